@@ -1,0 +1,27 @@
+"""Names and sizes shared by the simulator, the logs and the viewers.
+
+Every MuJoCo body, site and sensor name used outside the model builder lives here, so a
+rename is one edit and a typo is an ``AttributeError`` rather than a silent ``-1`` id.
+"""
+
+from __future__ import annotations
+
+N_KEYPOINTS = 13
+"""Keypoints along the DLO, both grasp points included (paper, Section V-A)."""
+
+N_GRIPPERS = 2
+POSE_DIM = 3
+"""Each gripper pose is ``(x, y, yaw)`` in the table plane."""
+
+ACTION_DIM = N_GRIPPERS * POSE_DIM
+OBS_DIM = 2 * N_KEYPOINTS * 2 + ACTION_DIM
+"""Observation = current shape X (26) + gripper poses r (6) + target shape X^d (26)."""
+
+GRIPPER_BODIES = ("gripper_left", "gripper_right")
+LINK_BODY = "link_{}"
+KEYPOINT_SITE = "kp_{}"
+KEYPOINT_SENSOR = "kp_pos_{}"
+CABLE_END_SITE = "cable_end"
+GRASP_SITES = ("grasp_left", "grasp_right")
+
+ENV_ID = "dlotk/DLOShape-v0"

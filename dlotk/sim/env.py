@@ -1,0 +1,359 @@
+"""The DLO shape-control environment: a gymnasium env and a batched vector env.
+
+Both are thin views of :class:`~dlotk.sim.physics.BatchSim`; the rules (action clipping,
+workspace boxes, overstretch, reward, time limit) live in :class:`EpisodeRules` so the two
+can never disagree.
+
+Observation: ``concat(X.flatten(), r.flatten(), X_goal.flatten())`` = 26 + 6 + 26 = 58 values
+(paper, Section IV-B). Action: ``dr.flatten()``, the increment of both gripper poses
+``[[dx, dy, dyaw], [dx, dy, dyaw]]``, bounded per step (see :mod:`dlotk.sim.config`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from dlotk.constants import ACTION_DIM, N_KEYPOINTS
+from dlotk.errors import DlotkError
+from dlotk.sim.config import EnvConfig
+from dlotk.sim.physics import BatchSim
+from dlotk.sim.shapes import chain_angles_from_keypoints, shape_error, straight_shape, validate_goal
+
+def straight_pose(length: float) -> np.ndarray:
+    """Gripper poses holding a straight DLO of ``length`` at the workspace centre."""
+    return np.array([[-length / 2, 0.0, 0.0], [length / 2, 0.0, 0.0]])
+
+
+def make_observation(X: np.ndarray, r: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """Flat observation(s) ``(..., 58)`` from shapes ``(..., 13, 2)``, poses and goals."""
+    lead = X.shape[:-2]
+    return np.concatenate(
+        [X.reshape(*lead, -1), r.reshape(*lead, -1), np.broadcast_to(goal, X.shape).reshape(*lead, -1)],
+        axis=-1,
+    )
+
+
+def observation_space() -> gym.spaces.Box:
+    """Box of the flat observation: positions within 1 m of the centre, yaws within 2 pi.
+
+    The bounds are loose on purpose (the workspace boxes are far inside them); they only
+    exist so that checkers and normalisers see finite limits.
+    """
+    n_pos = 2 * N_KEYPOINTS
+    high = np.concatenate([np.full(n_pos, 1.0), np.tile([1.0, 1.0, 2 * np.pi], 2), np.full(n_pos, 1.0)])
+    return gym.spaces.Box(-high, high, dtype=np.float64)
+
+
+@dataclass
+class EpisodeState:
+    """Per-episode bookkeeping of one simulation."""
+
+    goal: np.ndarray
+    steps: int = 0
+    milestones_passed: set[int] = field(default_factory=set)
+    done: bool = False
+
+
+class EpisodeRules:
+    """Action bounds, safety checks, reward and time limit, shared by all env front ends."""
+
+    def __init__(self, config: EnvConfig) -> None:
+        self.config = config
+        self.bound = np.tile([config.max_step_pos, config.max_step_pos, config.max_step_yaw], (2, 1))
+
+    def clip(self, dr: np.ndarray) -> np.ndarray:
+        """Clip increments ``(..., 2, 3)`` to the per-step bounds."""
+        return np.clip(dr, -self.bound, self.bound)
+
+    def safety(self, r: np.ndarray) -> str:
+        """``""`` if gripper poses ``r`` (2, 3) are safe, else ``"out_of_bounds"`` or ``"overstretch"``."""
+        for box, pose in zip(self.config.boxes, r, strict=True):
+            if not box.contains(pose):
+                return "out_of_bounds"
+        if np.linalg.norm(r[1, :2] - r[0, :2]) > self.config.stretch_limit * self.config.material.length:
+            return "overstretch"
+        return ""
+
+    def reward(self, error: float, ep: EpisodeState) -> tuple[float, dict[str, float], bool]:
+        """Reward, its terms, and whether the step is a success; updates milestones."""
+        rc = self.config.reward
+        milestone = 0.0
+        for i, threshold in enumerate(rc.milestones):
+            if error < threshold and i not in ep.milestones_passed:
+                ep.milestones_passed.add(i)
+                milestone += rc.milestone_bonus
+        success = error < rc.success_threshold
+        terms = {
+            "error": -rc.error_weight * error,
+            "milestone": milestone,
+            "success": rc.success_bonus if success else 0.0,
+        }
+        return sum(terms.values()), terms, success
+
+    def outcome(self, error: float, r: np.ndarray, ep: EpisodeState) -> tuple[float, bool, bool, dict[str, Any]]:
+        """Reward, terminated, truncated and info of the transition that led to ``(error, r)``."""
+        ep.steps += 1
+        reward, terms, success = self.reward(error, ep)
+        failure = self.safety(r)
+        terminated = bool(failure) or (success and self.config.terminate_on_success)
+        truncated = not terminated and ep.steps >= self.config.max_steps
+        reason = failure or ("success" if terminated else ("time_limit" if truncated else ""))
+        ep.done = terminated or truncated
+        info = {
+            "error": error,
+            "reward_terms": terms,
+            "is_success": success,
+            "failure": failure,
+            "end_reason": reason,
+            "step": ep.steps,
+        }
+        return reward, terminated, truncated, info
+
+
+class ShapeBank:
+    """Diverse reachable DLO states ``(X, r)`` used as initial conditions."""
+
+    def __init__(self, X: np.ndarray, r: np.ndarray, source: str) -> None:
+        if len(X) == 0:
+            raise DlotkError(f"shape bank {source} holds no states; collect some with `dlotk collect`")
+        self.X = X
+        self.r = r
+        self.source = source
+
+    def __len__(self) -> int:
+        return len(self.X)
+
+    def sample(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:
+        """A random state ``(X, r, index)``."""
+        i = int(rng.integers(len(self.X)))
+        return self.X[i], self.r[i], i
+
+
+class DLOShapeEnv(gym.Env[np.ndarray, np.ndarray]):
+    """Goal-conditioned planar DLO shape control with two 3-DOF grippers (gymnasium API).
+
+    ``reset(options=...)`` accepts ``goal`` (a (13, 2) target; default: a shape from the
+    shape bank, or the initial shape when there is none), ``init`` (``"straight"`` or
+    ``"diverse"``, overriding the config) and ``state`` (an explicit ``(X, r)`` initial
+    state). ``info`` carries ``error`` (m), ``reward_terms``, ``is_success``, ``failure``
+    and ``end_reason``. Success and safety failures terminate; the time limit truncates.
+
+    Args:
+        config: Environment configuration.
+        shape_bank: Diverse initial states and default goals; loaded from
+            ``config.shape_bank`` (or the shipped set) when needed and not given.
+        render_mode: ``"rgb_array"`` renders the overhead camera (needs an OpenGL context,
+            e.g. ``MUJOCO_GL=egl``).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}  # noqa: RUF012
+
+    def __init__(
+        self,
+        config: EnvConfig | None = None,
+        shape_bank: ShapeBank | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        self.config = config or EnvConfig()
+        self.sim = BatchSim(self.config, n=1, nthread=1)
+        self.rules = EpisodeRules(self.config)
+        self._bank = shape_bank
+        self.render_mode = render_mode
+        self._renderer: Any = None
+        self.observation_space = observation_space()
+        b = self.rules.bound.reshape(-1)
+        self.action_space = gym.spaces.Box(-b, b, shape=(ACTION_DIM,), dtype=np.float64)
+        self._ep = EpisodeState(goal=straight_shape(self.config.material.length))
+        self.X = straight_shape(self.config.material.length)
+
+    # -- properties a controller or logger reads -------------------------------------------
+    @property
+    def r(self) -> np.ndarray:
+        """Current gripper poses ``(2, 3)``."""
+        return self.sim.pose[0].copy()
+
+    @property
+    def goal(self) -> np.ndarray:
+        """Current target shape ``(13, 2)``."""
+        return self._ep.goal
+
+    @property
+    def time(self) -> float:
+        """Episode clock (s)."""
+        return self.sim.time(0)
+
+    @property
+    def shape_bank(self) -> ShapeBank:
+        """The bank of diverse states, loaded on first use."""
+        if self._bank is None:
+            from dlotk.sim.bank import load_shape_bank
+
+            self._bank = load_shape_bank(self.config.shape_bank)
+        return self._bank
+
+    # -- gymnasium API ---------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode; see the class docstring for ``options``."""
+        super().reset(seed=seed)
+        options = options or {}
+        init = options.get("init", self.config.init)
+        length = self.config.material.length
+        bank_index = -1
+        if "state" in options:
+            X0, r0 = (np.asarray(a, dtype=np.float64) for a in options["state"])
+            place_state(self.sim, 0, X0, r0, self.config)
+        elif init == "straight":
+            self.sim.set_pose(0, straight_pose(length))
+        elif init == "diverse":
+            X0, r0, bank_index = self.shape_bank.sample(self.np_random)
+            place_state(self.sim, 0, X0, r0, self.config)
+        else:
+            raise DlotkError(f"init={init!r} is not one of 'straight', 'diverse'")
+        self.X = self.sim.keypoints()[0]
+        if options.get("goal") is not None:
+            goal = validate_goal(options["goal"], length)
+        elif self._bank is not None or init == "diverse" or self.config.shape_bank is not None:
+            goal = self.shape_bank.sample(self.np_random)[0].copy()
+        else:
+            goal = self.X.copy()
+        self._ep = EpisodeState(goal=goal)
+        error = float(shape_error(self.X, goal))
+        info = {"error": error, "init": init, "bank_index": bank_index, "is_success": False}
+        return make_observation(self.X, self.r, goal), info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply one (clipped) gripper increment; returns the gymnasium 5-tuple."""
+        if self._ep.done:
+            raise DlotkError("step() called on a finished episode; call reset() first")
+        dr = self.rules.clip(np.asarray(action, dtype=np.float64).reshape(2, 3))
+        if not np.all(np.isfinite(dr)):
+            raise DlotkError(f"action contains NaN or infinite values: {np.asarray(action).tolist()}")
+        self.X = self.sim.step(dr[None])[0]
+        error = float(shape_error(self.X, self._ep.goal))
+        reward, terminated, truncated, info = self.rules.outcome(error, self.sim.pose[0], self._ep)
+        info["dr"] = dr
+        return make_observation(self.X, self.r, self._ep.goal), reward, terminated, truncated, info
+
+    def render(self) -> np.ndarray | None:  # type: ignore[override]
+        """Overhead camera image (H, W, 3) uint8 in ``rgb_array`` mode."""
+        if self.render_mode != "rgb_array":
+            return None
+        import mujoco
+
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.sim.model, 480, 640)
+            self._render_data = mujoco.MjData(self.sim.model)
+        self.sim.load(0, self._render_data)
+        mujoco.mj_forward(self.sim.model, self._render_data)
+        self._renderer.update_scene(self._render_data, camera="overhead")
+        return np.asarray(self._renderer.render())
+
+    def close(self) -> None:
+        """Release the renderer."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def place_state(sim: BatchSim, i: int, X: np.ndarray, r: np.ndarray, config: EnvConfig) -> None:
+    """Put simulation ``i`` into (approximately) the state ``(X, r)`` and let it settle."""
+    X = validate_goal(X, config.material.length, name="initial shape")
+    r = np.asarray(r, dtype=np.float64).reshape(2, 3)
+    hinge = chain_angles_from_keypoints(X, r, config.material.length, config.material.n_links)
+    sim.set_pose(i, r, hinge, settle=config.settle_time)
+
+
+class VecDLOEnv:
+    """``n`` DLO envs stepped together over ``nthread`` threads, for collection and evaluation.
+
+    Unlike a gymnasium vector env it never auto-resets: finished envs are reset explicitly
+    with :meth:`reset_one` and stepping a finished env is an error, so a logger sees every
+    episode boundary.
+
+    Args:
+        n: Number of envs.
+        config: Shared configuration.
+        nthread: Physics threads (both cores: 2).
+        shape_bank: Diverse initial states; loaded on first use when needed.
+    """
+
+    def __init__(
+        self, n: int, config: EnvConfig | None = None, nthread: int = 2, shape_bank: ShapeBank | None = None
+    ) -> None:
+        self.config = config or EnvConfig()
+        self.n = n
+        self.sim = BatchSim(self.config, n=n, nthread=nthread)
+        self.rules = EpisodeRules(self.config)
+        self._bank = shape_bank
+        length = self.config.material.length
+        self.X = np.tile(straight_shape(length), (n, 1, 1))
+        self.episodes = [EpisodeState(goal=self.X[i].copy(), done=True) for i in range(n)]
+        self.rngs = [np.random.default_rng(i) for i in range(n)]
+
+    @property
+    def shape_bank(self) -> ShapeBank:
+        """The bank of diverse states, loaded on first use."""
+        if self._bank is None:
+            from dlotk.sim.bank import load_shape_bank
+
+            self._bank = load_shape_bank(self.config.shape_bank)
+        return self._bank
+
+    def reset_one(
+        self, i: int, seed: int, goal: np.ndarray | None = None, init: str | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset env ``i`` with its own seed; same semantics as :meth:`DLOShapeEnv.reset`."""
+        rng = self.rngs[i] = np.random.default_rng(seed)
+        init = init or self.config.init
+        length = self.config.material.length
+        bank_index = -1
+        if init == "straight":
+            self.sim.set_pose(i, straight_pose(length))
+        elif init == "diverse":
+            X0, r0, bank_index = self.shape_bank.sample(rng)
+            place_state(self.sim, i, X0, r0, self.config)
+        else:
+            raise DlotkError(f"init={init!r} is not one of 'straight', 'diverse'")
+        self.X[i] = self.sim.keypoints(np.array([i]))[0]
+        if goal is not None:
+            g = validate_goal(goal, length)
+        elif self._bank is not None or init == "diverse" or self.config.shape_bank is not None:
+            g = self.shape_bank.sample(rng)[0].copy()
+        else:
+            g = self.X[i].copy()
+        self.episodes[i] = EpisodeState(goal=g)
+        error = float(shape_error(self.X[i], g))
+        return make_observation(self.X[i], self.sim.pose[i], g), {"error": error, "init": init, "bank_index": bank_index}
+
+    def step(self, actions: np.ndarray, idx: np.ndarray | None = None) -> tuple[
+        np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]
+    ]:
+        """Step envs ``idx`` (all by default) with actions ``(k, 6)`` or ``(k, 2, 3)``.
+
+        Returns:
+            observations ``(k, 58)``, rewards, terminated, truncated, infos.
+        """
+        ids = np.arange(self.n) if idx is None else np.asarray(idx)
+        if any(self.episodes[i].done for i in ids):
+            raise DlotkError("step() on a finished env; call reset_one() for it first")
+        dr = self.rules.clip(np.asarray(actions, dtype=np.float64).reshape(len(ids), 2, 3))
+        X = self.sim.step(dr, ids)
+        self.X[ids] = X
+        goals = np.stack([self.episodes[i].goal for i in ids])
+        errors = shape_error(X, goals)
+        rewards = np.zeros(len(ids))
+        term = np.zeros(len(ids), dtype=bool)
+        trunc = np.zeros(len(ids), dtype=bool)
+        infos = []
+        for j, i in enumerate(ids):
+            rewards[j], term[j], trunc[j], info = self.rules.outcome(float(errors[j]), self.sim.pose[i], self.episodes[i])
+            info["dr"] = dr[j]
+            infos.append(info)
+        obs = make_observation(X, self.sim.pose[ids], goals)
+        return obs, rewards, term, trunc, infos

@@ -1,0 +1,83 @@
+"""Exploration controllers for data collection, with the controller interface
+``reset(goal)`` / ``act(observation) -> (dr, info)`` that every dlotk controller shares.
+
+* ``random``: independent uniform increments within the per-step bounds, as in the paper's
+  random-policy initial dataset. From the straight start it ends early (half of all first
+  steps pull the DLO taut), which is faithful but wasteful.
+* ``scripted``: a smooth random walk (AR(1) increments) with a safety shield that turns an
+  increment back before it would leave a workspace box or overstretch the DLO. It wanders
+  much further from the start, which is what the diverse shape bank needs.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+
+from dlotk.constants import N_KEYPOINTS
+from dlotk.sim.config import EnvConfig
+
+ExploreMode = Literal["random", "scripted"]
+
+
+class Explorer:
+    """Random or scripted exploration (see the module docstring).
+
+    Args:
+        config: The env configuration (bounds, boxes, stretch limit).
+        mode: ``"random"`` or ``"scripted"``.
+        rng: Source of randomness; seed it for reproducible collection.
+        smoothness: AR(1) coefficient of the scripted walk (0: white noise).
+    """
+
+    def __init__(
+        self, config: EnvConfig, mode: ExploreMode, rng: np.random.Generator, smoothness: float = 0.8
+    ) -> None:
+        if mode not in ("random", "scripted"):
+            raise ValueError(f"explorer mode {mode!r} is not one of 'random', 'scripted'")
+        if not 0.0 <= smoothness < 1.0:
+            raise ValueError(f"smoothness={smoothness} must be in [0, 1)")
+        self.config = config
+        self.mode = mode
+        self.rng = rng
+        self.smoothness = smoothness
+        self.bound = np.tile([config.max_step_pos, config.max_step_pos, config.max_step_yaw], (2, 1))
+        self._prev = np.zeros((2, 3))
+
+    def reset(self, goal: np.ndarray | None = None) -> None:
+        """Start a new episode (the goal is ignored: exploration has none)."""
+        self._prev = np.zeros((2, 3))
+
+    def act(self, observation: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """Next increment ``(2, 3)`` for the flat observation ``(58,)``."""
+        noise = self.rng.uniform(-1.0, 1.0, size=(2, 3)) * self.bound
+        if self.mode == "random":
+            return noise, {"stage": "random"}
+        r = np.asarray(observation)[2 * N_KEYPOINTS : 2 * N_KEYPOINTS + 6].reshape(2, 3)
+        a = self.smoothness
+        dr = np.clip(a * self._prev + np.sqrt(1 - a * a) * noise * 1.5, -self.bound, self.bound)
+        dr = self._shield(r, dr)
+        self._prev = dr
+        return dr, {"stage": "scripted"}
+
+    def _shield(self, r: np.ndarray, dr: np.ndarray) -> np.ndarray:
+        """Reverse the parts of ``dr`` that would leave a box (with a one-step margin) or
+        pull the grippers further apart than the stretch limit allows."""
+        dr = dr.copy()
+        for m, box in enumerate(self.config.boxes):
+            for k, (lo, hi) in enumerate((box.x, box.y, box.yaw)):
+                margin = self.bound[m, k]
+                nxt = r[m, k] + dr[m, k]
+                if nxt < lo + margin or nxt > hi - margin:
+                    dr[m, k] = abs(dr[m, k]) if nxt < lo + margin else -abs(dr[m, k])
+        limit = self.config.stretch_limit * self.config.material.length
+        sep = r[1, :2] - r[0, :2]
+        if np.linalg.norm(sep + dr[1, :2] - dr[0, :2]) > 0.99 * limit:
+            # Remove the separating part of the relative motion and push slightly inward.
+            u = sep / max(np.linalg.norm(sep), 1e-9)
+            rel = dr[1, :2] - dr[0, :2]
+            excess = max(float(rel @ u), 0.0) + 0.25 * self.config.max_step_pos
+            dr[0, :2] += 0.5 * excess * u
+            dr[1, :2] -= 0.5 * excess * u
+        return np.clip(dr, -self.bound, self.bound)

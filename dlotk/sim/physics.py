@@ -1,0 +1,157 @@
+"""Batched physics of N copies of the DLO, stepped with ``mujoco.rollout`` on worker threads.
+
+The grippers are mocap bodies, so a control step is an open-loop trajectory of mocap poses:
+exactly what ``mujoco.rollout`` takes as its control (``mjSTATE_MOCAP_POS | MOCAP_QUAT``).
+One call steps every copy through all its substeps in C, spread over a thread pool with the
+GIL released, which is why the single env and the vector env share this one code path.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+from dlotk.constants import KEYPOINT_SITE, N_KEYPOINTS
+from dlotk.sim.config import EnvConfig
+from dlotk.sim.model import build_model
+
+_CONTROL = mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT
+STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
+"""State layout that ``mujoco.rollout`` takes. In MuJoCo 4 it leaves the mocap poses out,
+so the gripper poses are kept beside it (``BatchSim.pose``) and put back by :meth:`BatchSim.load`."""
+
+
+def yaw_quat(yaw: np.ndarray) -> np.ndarray:
+    """Quaternions ``(w, x, y, z)`` of rotations by ``yaw`` about +z; shape ``yaw.shape + (4,)``."""
+    half = np.asarray(yaw) / 2
+    q = np.zeros((*np.shape(half), 4))
+    q[..., 0] = np.cos(half)
+    q[..., 3] = np.sin(half)
+    return q
+
+
+class BatchSim:
+    """N independent DLO simulations sharing one compiled model.
+
+    Args:
+        config: Environment configuration (material, timestep, substeps, move profile).
+        n: Number of simulations.
+        nthread: Worker threads for ``mujoco.rollout`` (1 runs in the calling thread).
+    """
+
+    def __init__(self, config: EnvConfig, n: int = 1, nthread: int = 1) -> None:
+        if n < 1 or nthread < 1:
+            raise ValueError(f"need n >= 1 and nthread >= 1, got n={n}, nthread={nthread}")
+        self.config = config
+        self.model = build_model(config.material, config.timestep)
+        self.n = n
+        self.nthread = min(nthread, n)
+        self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
+        self._scratch = self._datas[0]
+        self.nstate = mujoco.mj_stateSize(self.model, STATE_SPEC)
+        self.state = np.zeros((n, self.nstate))
+        self.pose = np.zeros((n, 2, 3))
+        self._kp_ids = np.array([self.model.site(KEYPOINT_SITE.format(i)).id for i in range(N_KEYPOINTS)])
+        nsub = config.substeps
+        n_move = max(1, round(nsub * config.move_fraction))
+        a = np.minimum(1.0, np.arange(1, nsub + 1) / n_move)
+        # Smoothstep: the clamped end starts and stops with zero velocity, so the chain
+        # is not hit by an impulse at each control step.
+        self._profile = a * a * (3 - 2 * a)
+        self._ctrl = np.zeros((n, nsub, 14))
+        self._state_out = np.zeros((n, nsub, self.nstate))
+        self._sensor_out = np.zeros((n, nsub, self.model.nsensordata))
+        self._warmstart = np.zeros((n, self.model.nv))
+
+    @property
+    def control_period(self) -> float:
+        """Seconds per control step."""
+        return self.config.control_period
+
+    def set_pose(self, i: int, pose: np.ndarray, hinge: np.ndarray | None = None, settle: float = 0.0) -> None:
+        """Put simulation ``i`` at rest with grippers at ``pose`` and the given hinge angles.
+
+        Args:
+            i: Index of the simulation.
+            pose: ``(2, 3)`` gripper poses.
+            hinge: ``(nq,)`` hinge angles; ``None`` means straight.
+            settle: Seconds of physics with the grippers held, to reach equilibrium.
+        """
+        d = self._scratch
+        mujoco.mj_resetData(self.model, d)
+        if hinge is not None:
+            d.qpos[:] = hinge
+        d.mocap_pos[:, :2] = pose[:, :2]
+        d.mocap_quat[:] = yaw_quat(pose[:, 2])
+        mujoco.mj_forward(self.model, d)
+        if settle > 0:
+            mujoco.mj_step(self.model, d, nstep=max(1, round(settle / self.model.opt.timestep)))
+            d.time = 0.0
+            d.qvel[:] = 0.0
+        mujoco.mj_getState(self.model, d, self.state[i], STATE_SPEC)
+        self.pose[i] = pose
+
+    def keypoints(self, idx: np.ndarray | None = None) -> np.ndarray:
+        """Keypoints ``(k, 13, 2)`` of the simulations ``idx`` (all by default)."""
+        ids = np.arange(self.n) if idx is None else np.asarray(idx)
+        out = np.empty((len(ids), N_KEYPOINTS, 2))
+        d = self._scratch
+        for j, i in enumerate(ids):
+            self.load(int(i), d)
+            mujoco.mj_kinematics(self.model, d)
+            out[j] = d.site_xpos[self._kp_ids, :2]
+        return out
+
+    def load(self, i: int, d: mujoco.MjData) -> None:
+        """Copy simulation ``i`` (physics state and gripper poses) into ``d``."""
+        mujoco.mj_setState(self.model, d, self.state[i], STATE_SPEC)
+        d.mocap_pos[:, :2] = self.pose[i, :, :2]
+        d.mocap_pos[:, 2] = 0.0
+        d.mocap_quat[:] = yaw_quat(self.pose[i, :, 2])
+
+    def time(self, i: int) -> float:
+        """Simulation clock of simulation ``i`` (s)."""
+        return float(self.state[i, 0])
+
+    def hinge(self, i: int) -> np.ndarray:
+        """Hinge angles of simulation ``i``."""
+        return self.state[i, 1 : 1 + self.model.nq].copy()
+
+    def step(self, dr: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
+        """Move the grippers of simulations ``idx`` by ``dr`` over one control period.
+
+        Args:
+            dr: ``(k, 2, 3)`` pose increments, already clipped by the caller.
+            idx: Which simulations (all by default); the others do not advance.
+
+        Returns:
+            Keypoints ``(k, 13, 2)`` at the end of the period.
+        """
+        ids = np.arange(self.n) if idx is None else np.asarray(idx)
+        k = len(ids)
+        start = self.pose[ids]
+        traj = start[:, None] + self._profile[None, :, None, None] * dr[:, None]  # (k, nsub, 2, 3)
+        ctrl = self._ctrl[:k]
+        ctrl[:, :, 0:6:3] = traj[:, :, :, 0]
+        ctrl[:, :, 1:6:3] = traj[:, :, :, 1]
+        ctrl[:, :, 2:6:3] = 0.0
+        ctrl[:, :, 6:14] = yaw_quat(traj[:, :, :, 2]).reshape(k, -1, 8)
+        state_out = self._state_out[:k]
+        rollout.rollout(
+            self.model,
+            self._datas[: min(self.nthread, k)],
+            self.state[ids],
+            ctrl,
+            control_spec=_CONTROL,
+            # Without an explicit warmstart, rollout reuses whatever the thread's MjData
+            # last solved, so results would depend on how the batch is split over threads
+            # (a straight DLO under compression buckles either way on such a difference).
+            initial_warmstart=self._warmstart[:k],
+            state=state_out,
+            sensordata=self._sensor_out[:k],
+            persistent_pool=self.nthread > 1,
+        )
+        self.state[ids] = state_out[:, -1]
+        self.pose[ids] = start + dr
+        return self.keypoints(ids)

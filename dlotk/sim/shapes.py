@@ -1,0 +1,143 @@
+"""Shapes: the shape error, goal validation and goal files, and chain angles from keypoints.
+
+Goal file formats (a goal is 13 keypoints ``(x, y)`` in metres, table frame, ordered from
+the left grasp point to the right one):
+
+* ``.npy``: an array of shape ``(13, 2)`` (one goal) or ``(N, 13, 2)`` (several).
+* ``.csv`` / ``.txt``: one goal per line as 26 numbers ``x0,y0,x1,y1,...,x12,y12``;
+  blank lines and lines starting with ``#`` are ignored.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from dlotk.constants import N_KEYPOINTS
+from dlotk.errors import GoalError
+
+
+def shape_error(X: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """RMS distance between corresponding keypoints (paper eq. 1), over the last two axes.
+
+    Args:
+        X: Shapes ``(..., 13, 2)``.
+        goal: Targets broadcastable to ``X``.
+
+    Returns:
+        e with shape ``X.shape[:-2]``, in metres.
+    """
+    d = np.asarray(X) - np.asarray(goal)
+    return np.sqrt(np.mean(np.sum(d * d, axis=-1), axis=-1))
+
+
+def straight_shape(length: float, center: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """Keypoints of a straight DLO along +x centred at ``center``."""
+    x = np.linspace(-length / 2, length / 2, N_KEYPOINTS) + center[0]
+    return np.stack([x, np.full(N_KEYPOINTS, center[1])], axis=1)
+
+
+def validate_goal(goal: object, length: float, name: str = "goal", tolerance: float = 0.02) -> np.ndarray:
+    """Check that a goal is a finite ``(13, 2)`` shape that an inextensible DLO can take.
+
+    Consecutive keypoints lie ``L/12`` apart along the DLO, so their straight-line distance
+    can never exceed ``L/12``; ``tolerance`` (a fraction) allows for measurement noise.
+
+    Returns:
+        The goal as a float64 ``(13, 2)`` array (a ``(26,)`` input is reshaped).
+
+    Raises:
+        GoalError: With a one-line reason.
+    """
+    try:
+        arr = np.asarray(goal, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise GoalError(f"{name} is not numeric: {exc}") from None
+    if arr.shape == (2 * N_KEYPOINTS,):
+        arr = arr.reshape(N_KEYPOINTS, 2)
+    if arr.shape != (N_KEYPOINTS, 2):
+        raise GoalError(f"{name} has shape {arr.shape}; a goal is {N_KEYPOINTS} keypoints (x, y), shape (13, 2)")
+    if not np.all(np.isfinite(arr)):
+        raise GoalError(f"{name} contains NaN or infinite values; give finite coordinates in metres")
+    spacing = length / (N_KEYPOINTS - 1)
+    gaps = np.linalg.norm(np.diff(arr, axis=0), axis=1)
+    worst = int(np.argmax(gaps))
+    if gaps[worst] > spacing * (1 + tolerance):
+        raise GoalError(
+            f"{name} cannot be reached: keypoints {worst} and {worst + 1} are {gaps[worst] * 1000:.1f} mm apart "
+            f"but the DLO ({length * 1000:.0f} mm) puts them at most {spacing * 1000:.1f} mm apart "
+            "(coordinates are metres; is the goal longer than the DLO?)"
+        )
+    return arr
+
+
+def load_goals(path: str | Path, length: float) -> np.ndarray:
+    """Read and validate goals from a file (see the module docstring for the formats).
+
+    Returns:
+        ``(N, 13, 2)`` float64 array.
+
+    Raises:
+        GoalError: Missing file, unknown format, wrong shape, NaN or an unreachable goal.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise GoalError(f"goal file {p} does not exist")
+    try:
+        if p.suffix == ".npy":
+            arr = np.load(p, allow_pickle=False)
+        elif p.suffix in (".csv", ".txt"):
+            rows = []
+            for line in p.read_text().splitlines():
+                line = line.strip()
+                if line and not line.startswith("#"):
+                    rows.append([float(v) for v in line.replace(",", " ").split()])
+            if any(len(row) != 2 * N_KEYPOINTS for row in rows):
+                bad = next(i for i, row in enumerate(rows) if len(row) != 2 * N_KEYPOINTS)
+                raise GoalError(
+                    f"goal file {p}: goal {bad} has {len(rows[bad])} numbers; each line needs 26 (x0,y0,...,x12,y12)"
+                )
+            arr = np.asarray(rows, dtype=np.float64)
+        else:
+            raise GoalError(f"goal file {p}: unknown format {p.suffix!r}; use .npy or .csv (26 numbers per line)")
+    except (ValueError, OSError) as exc:
+        raise GoalError(f"goal file {p} cannot be read: {exc}") from None
+    if arr.ndim == 2 and arr.shape[-1] == 2 * N_KEYPOINTS:
+        arr = arr.reshape(-1, N_KEYPOINTS, 2)
+    elif arr.ndim == 2:
+        arr = arr[None]
+    if arr.ndim != 3 or arr.shape[0] == 0:
+        raise GoalError(f"goal file {p} holds an array of shape {arr.shape}; expected (13, 2) or (N, 13, 2)")
+    return np.stack([validate_goal(g, length, name=f"goal {i} in {p.name}") for i, g in enumerate(arr)])
+
+
+def chain_angles_from_keypoints(X: np.ndarray, r: np.ndarray, length: float, n_links: int) -> np.ndarray:
+    """Hinge angles of the chain that approximately passes through keypoints ``X``.
+
+    The absolute heading of each link is interpolated along the arc length from the
+    headings of the keypoint segments, pinned to the gripper yaws at the two ends; the
+    hinge angles are the differences of consecutive headings. The result is only a start:
+    the env lets the chain settle with the grippers held, which removes the remaining error.
+
+    Args:
+        X: ``(13, 2)`` keypoints.
+        r: ``(2, 3)`` gripper poses; ``r[0, 2]`` is the heading of the first link.
+        length: DLO length.
+        n_links: Number of links.
+
+    Returns:
+        ``(n_links - 1,)`` hinge angles (rad).
+    """
+    seg_dir = np.diff(X, axis=0)
+    heading = np.unwrap(np.arctan2(seg_dir[:, 1], seg_dir[:, 0]))
+    # Put the unwrapped headings on the same branch as the left gripper's yaw.
+    heading += 2 * np.pi * np.round((r[0, 2] - heading[0]) / (2 * np.pi))
+    yaw_right = r[1, 2] + 2 * np.pi * np.round((heading[-1] - r[1, 2]) / (2 * np.pi))
+    spacing = length / (N_KEYPOINTS - 1)
+    s_nodes = np.concatenate([[0.0], (np.arange(N_KEYPOINTS - 1) + 0.5) * spacing, [length]])
+    h_nodes = np.concatenate([[r[0, 2]], heading, [yaw_right]])
+    seg = length / n_links
+    link_heading = np.interp((np.arange(n_links) + 0.5) * seg, s_nodes, h_nodes)
+    link_heading[0] = r[0, 2]  # the first link is clamped in the left gripper
+    return np.diff(link_heading)
