@@ -66,8 +66,10 @@ def _default_boxes() -> tuple[WorkspaceBox, WorkspaceBox]:
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """Reward of Section IV-B: ``-error_weight * e``, a bonus the first time e drops below
-    each milestone, and a large bonus on success (e < success_threshold).
+    """Reward of Section IV-B, every constant configurable.
+
+    The reward is ``-error_weight * e``, plus a bonus the first time e drops below each
+    milestone, plus a large bonus on success (e < success_threshold).
 
     Attributes:
         error_weight: Penalty per metre of shape error, per step.

@@ -23,6 +23,7 @@ from dlotk.sim.config import EnvConfig
 from dlotk.sim.physics import BatchSim
 from dlotk.sim.shapes import chain_angles_from_keypoints, shape_error, straight_shape, validate_goal
 
+
 def straight_pose(length: float) -> np.ndarray:
     """Gripper poses holding a straight DLO of ``length`` at the workspace centre."""
     return np.array([[-length / 2, 0.0, 0.0], [length / 2, 0.0, 0.0]])
@@ -94,7 +95,9 @@ class EpisodeRules:
         }
         return sum(terms.values()), terms, success
 
-    def outcome(self, error: float, r: np.ndarray, ep: EpisodeState) -> tuple[float, bool, bool, dict[str, Any]]:
+    def outcome(
+        self, error: float, r: np.ndarray, ep: EpisodeState
+    ) -> tuple[float, bool, bool, dict[str, Any]]:
         """Reward, terminated, truncated and info of the transition that led to ``(error, r)``."""
         ep.steps += 1
         reward, terms, success = self.reward(error, ep)
@@ -133,6 +136,70 @@ class ShapeBank:
         return self.X[i], self.r[i], i
 
 
+class Scenario:
+    """Initial conditions and goals of episodes.
+
+    Initial conditions: straight, diverse (from the shape bank), or an explicit state.
+    Goals: given, the initial shape, or a shape from the bank.
+
+    Shared by the gymnasium env and the vector env so that both start episodes alike.
+
+    Args:
+        config: The env configuration (``init``, ``shape_bank``, material).
+        bank: A preloaded shape bank; otherwise ``config.shape_bank`` (or the shipped
+            set) is loaded the first time it is needed.
+    """
+
+    def __init__(self, config: EnvConfig, bank: ShapeBank | None = None) -> None:
+        self.config = config
+        self._bank = bank
+
+    @property
+    def bank(self) -> ShapeBank:
+        """The bank of diverse states, loaded on first use."""
+        if self._bank is None:
+            from dlotk.sim.bank import load_shape_bank
+
+            self._bank = load_shape_bank(self.config.shape_bank, self.config)
+        return self._bank
+
+    def place(
+        self, sim: BatchSim, i: int, init: str, rng: np.random.Generator, state: tuple[Any, Any] | None = None
+    ) -> int:
+        """Put simulation ``i`` in its initial state; returns the bank index (-1 if none)."""
+        length = self.config.material.length
+        if state is not None:
+            X0, r0 = (np.asarray(a, dtype=np.float64) for a in state)
+            place_state(sim, i, X0, r0, self.config)
+            return -1
+        if init == "straight":
+            sim.set_pose(i, straight_pose(length))
+            return -1
+        if init == "diverse":
+            X0, r0, index = self.bank.sample(rng)
+            place_state(sim, i, X0, r0, self.config)
+            return index
+        raise DlotkError(f"init={init!r} is not one of 'straight', 'diverse'")
+
+    def goal(
+        self, goal: np.ndarray | str | None, init: str, X: np.ndarray, rng: np.random.Generator
+    ) -> np.ndarray:
+        """The episode's target: given, ``"initial"`` (the start shape), or from the bank.
+
+        With no goal given: a shape from the bank when one is configured or in use, else the
+        initial shape (a straight DLO with no bank has nothing else to aim at).
+        """
+        if isinstance(goal, str):
+            if goal != "initial":
+                raise DlotkError(f"goal={goal!r}: give a (13, 2) array, 'initial' or None")
+            return X.copy()
+        if goal is not None:
+            return validate_goal(goal, self.config.material.length)
+        if self._bank is not None or init == "diverse" or self.config.shape_bank is not None:
+            return self.bank.sample(rng)[0].copy()
+        return X.copy()
+
+
 class DLOShapeEnv(gym.Env[np.ndarray, np.ndarray]):
     """Goal-conditioned planar DLO shape control with two 3-DOF grippers (gymnasium API).
 
@@ -161,7 +228,7 @@ class DLOShapeEnv(gym.Env[np.ndarray, np.ndarray]):
         self.config = config or EnvConfig()
         self.sim = BatchSim(self.config, n=1, nthread=1)
         self.rules = EpisodeRules(self.config)
-        self._bank = shape_bank
+        self.scenario = Scenario(self.config, shape_bank)
         self.render_mode = render_mode
         self._renderer: Any = None
         self.observation_space = observation_space()
@@ -186,15 +253,6 @@ class DLOShapeEnv(gym.Env[np.ndarray, np.ndarray]):
         """Episode clock (s)."""
         return self.sim.time(0)
 
-    @property
-    def shape_bank(self) -> ShapeBank:
-        """The bank of diverse states, loaded on first use."""
-        if self._bank is None:
-            from dlotk.sim.bank import load_shape_bank
-
-            self._bank = load_shape_bank(self.config.shape_bank)
-        return self._bank
-
     # -- gymnasium API ---------------------------------------------------------------------
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -203,25 +261,9 @@ class DLOShapeEnv(gym.Env[np.ndarray, np.ndarray]):
         super().reset(seed=seed)
         options = options or {}
         init = options.get("init", self.config.init)
-        length = self.config.material.length
-        bank_index = -1
-        if "state" in options:
-            X0, r0 = (np.asarray(a, dtype=np.float64) for a in options["state"])
-            place_state(self.sim, 0, X0, r0, self.config)
-        elif init == "straight":
-            self.sim.set_pose(0, straight_pose(length))
-        elif init == "diverse":
-            X0, r0, bank_index = self.shape_bank.sample(self.np_random)
-            place_state(self.sim, 0, X0, r0, self.config)
-        else:
-            raise DlotkError(f"init={init!r} is not one of 'straight', 'diverse'")
+        bank_index = self.scenario.place(self.sim, 0, init, self.np_random, options.get("state"))
         self.X = self.sim.keypoints()[0]
-        if options.get("goal") is not None:
-            goal = validate_goal(options["goal"], length)
-        elif self._bank is not None or init == "diverse" or self.config.shape_bank is not None:
-            goal = self.shape_bank.sample(self.np_random)[0].copy()
-        else:
-            goal = self.X.copy()
+        goal = self.scenario.goal(options.get("goal"), init, self.X, self.np_random)
         self._ep = EpisodeState(goal=goal)
         error = float(shape_error(self.X, goal))
         info = {"error": error, "init": init, "bank_index": bank_index, "is_success": False}
@@ -290,50 +332,32 @@ class VecDLOEnv:
         self.n = n
         self.sim = BatchSim(self.config, n=n, nthread=nthread)
         self.rules = EpisodeRules(self.config)
-        self._bank = shape_bank
+        self.scenario = Scenario(self.config, shape_bank)
         length = self.config.material.length
         self.X = np.tile(straight_shape(length), (n, 1, 1))
         self.episodes = [EpisodeState(goal=self.X[i].copy(), done=True) for i in range(n)]
         self.rngs = [np.random.default_rng(i) for i in range(n)]
 
-    @property
-    def shape_bank(self) -> ShapeBank:
-        """The bank of diverse states, loaded on first use."""
-        if self._bank is None:
-            from dlotk.sim.bank import load_shape_bank
-
-            self._bank = load_shape_bank(self.config.shape_bank)
-        return self._bank
-
     def reset_one(
-        self, i: int, seed: int, goal: np.ndarray | None = None, init: str | None = None
+        self, i: int, seed: int, goal: np.ndarray | str | None = None, init: str | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset env ``i`` with its own seed; same semantics as :meth:`DLOShapeEnv.reset`."""
         rng = self.rngs[i] = np.random.default_rng(seed)
         init = init or self.config.init
-        length = self.config.material.length
-        bank_index = -1
-        if init == "straight":
-            self.sim.set_pose(i, straight_pose(length))
-        elif init == "diverse":
-            X0, r0, bank_index = self.shape_bank.sample(rng)
-            place_state(self.sim, i, X0, r0, self.config)
-        else:
-            raise DlotkError(f"init={init!r} is not one of 'straight', 'diverse'")
+        bank_index = self.scenario.place(self.sim, i, init, rng)
         self.X[i] = self.sim.keypoints(np.array([i]))[0]
-        if goal is not None:
-            g = validate_goal(goal, length)
-        elif self._bank is not None or init == "diverse" or self.config.shape_bank is not None:
-            g = self.shape_bank.sample(rng)[0].copy()
-        else:
-            g = self.X[i].copy()
+        g = self.scenario.goal(goal, init, self.X[i], rng)
         self.episodes[i] = EpisodeState(goal=g)
         error = float(shape_error(self.X[i], g))
-        return make_observation(self.X[i], self.sim.pose[i], g), {"error": error, "init": init, "bank_index": bank_index}
+        return make_observation(self.X[i], self.sim.pose[i], g), {
+            "error": error,
+            "init": init,
+            "bank_index": bank_index,
+        }
 
-    def step(self, actions: np.ndarray, idx: np.ndarray | None = None) -> tuple[
-        np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]
-    ]:
+    def step(
+        self, actions: np.ndarray, idx: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         """Step envs ``idx`` (all by default) with actions ``(k, 6)`` or ``(k, 2, 3)``.
 
         Returns:
@@ -352,7 +376,9 @@ class VecDLOEnv:
         trunc = np.zeros(len(ids), dtype=bool)
         infos = []
         for j, i in enumerate(ids):
-            rewards[j], term[j], trunc[j], info = self.rules.outcome(float(errors[j]), self.sim.pose[i], self.episodes[i])
+            rewards[j], term[j], trunc[j], info = self.rules.outcome(
+                float(errors[j]), self.sim.pose[i], self.episodes[i]
+            )
             info["dr"] = dr[j]
             infos.append(info)
         obs = make_observation(X, self.sim.pose[ids], goals)

@@ -1,5 +1,7 @@
-"""Exploration controllers for data collection, with the controller interface
-``reset(goal)`` / ``act(observation) -> (dr, info)`` that every dlotk controller shares.
+"""Exploration controllers for data collection.
+
+They have the controller interface ``reset(goal)`` / ``act(observation) -> (dr, info)``
+that every dlotk controller shares.
 
 * ``random``: independent uniform increments within the per-step bounds, as in the paper's
   random-policy initial dataset. From the straight start it ends early (half of all first
@@ -62,8 +64,11 @@ class Explorer:
         return dr, {"stage": "scripted"}
 
     def _shield(self, r: np.ndarray, dr: np.ndarray) -> np.ndarray:
-        """Reverse the parts of ``dr`` that would leave a box (with a one-step margin) or
-        pull the grippers further apart than the stretch limit allows."""
+        """Reverse the parts of ``dr`` that would leave a box or overstretch the DLO.
+
+        The box check keeps a one-step margin; the stretch check removes the separating
+        part of the relative motion and pushes the grippers slightly together.
+        """
         dr = dr.copy()
         for m, box in enumerate(self.config.boxes):
             for k, (lo, hi) in enumerate((box.x, box.y, box.yaw)):

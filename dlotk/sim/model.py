@@ -33,7 +33,6 @@ from dlotk.constants import (
     N_KEYPOINTS,
 )
 
-
 JOINT_ARMATURE = 1e-4
 """Rotor-like inertia (kg m^2) added to each hinge. The capsules weigh about 1 g, and MuJoCo's
 soft weld is as stiff as the inertia it acts on, so without it the right clamp lagged the

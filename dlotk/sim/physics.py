@@ -69,7 +69,9 @@ class BatchSim:
         """Seconds per control step."""
         return self.config.control_period
 
-    def set_pose(self, i: int, pose: np.ndarray, hinge: np.ndarray | None = None, settle: float = 0.0) -> None:
+    def set_pose(
+        self, i: int, pose: np.ndarray, hinge: np.ndarray | None = None, settle: float = 0.0
+    ) -> None:
         """Put simulation ``i`` at rest with grippers at ``pose`` and the given hinge angles.
 
         Args:

@@ -57,7 +57,9 @@ def validate_goal(goal: object, length: float, name: str = "goal", tolerance: fl
     if arr.shape == (2 * N_KEYPOINTS,):
         arr = arr.reshape(N_KEYPOINTS, 2)
     if arr.shape != (N_KEYPOINTS, 2):
-        raise GoalError(f"{name} has shape {arr.shape}; a goal is {N_KEYPOINTS} keypoints (x, y), shape (13, 2)")
+        raise GoalError(
+            f"{name} has shape {arr.shape}; a goal is {N_KEYPOINTS} keypoints (x, y), shape (13, 2)"
+        )
     if not np.all(np.isfinite(arr)):
         raise GoalError(f"{name} contains NaN or infinite values; give finite coordinates in metres")
     spacing = length / (N_KEYPOINTS - 1)
@@ -100,7 +102,9 @@ def load_goals(path: str | Path, length: float) -> np.ndarray:
                 )
             arr = np.asarray(rows, dtype=np.float64)
         else:
-            raise GoalError(f"goal file {p}: unknown format {p.suffix!r}; use .npy or .csv (26 numbers per line)")
+            raise GoalError(
+                f"goal file {p}: unknown format {p.suffix!r}; use .npy or .csv (26 numbers per line)"
+            )
     except (ValueError, OSError) as exc:
         raise GoalError(f"goal file {p} cannot be read: {exc}") from None
     if arr.ndim == 2 and arr.shape[-1] == 2 * N_KEYPOINTS:

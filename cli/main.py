@@ -1,0 +1,35 @@
+"""The ``dlotk`` command: thin typer wrappers that build a config and call the library."""
+
+from __future__ import annotations
+
+import typer
+
+app = typer.Typer(
+    name="dlotk",
+    help="Shape control of deformable linear objects: collect, log, replay and inspect episodes.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _register() -> None:
+    # Imported here so that `dlotk --help` stays fast and one broken optional module
+    # cannot take the whole command down at import time.
+    from dlotk.cli import collect, dataset, replay
+
+    app.command("collect", help=collect.HELP)(collect.collect)
+    app.command("replay", help=replay.HELP)(replay.replay)
+    app.add_typer(dataset.app, name="dataset")
+
+
+_register()
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,208 @@
+"""Exploration episodes into a dataset, every step logged to MCAP as it happens.
+
+Episodes run in a :class:`~dlotk.sim.env.VecDLOEnv` whose physics is spread over the worker
+threads. Episode ``j`` draws all its randomness from ``(seed, j)`` and the physics does
+not depend on how episodes are batched, so a collection is identical for any ``workers``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dlotk.sim.config import EnvConfig, InitMode
+from dlotk.sim.env import VecDLOEnv
+from dlotk.sim.explore import ExploreMode, Explorer
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Configuration of ``dlotk collect``, validated on creation.
+
+    Attributes:
+        out: Dataset folder (created if missing, appended to if it exists).
+        episodes: Number of episodes to collect.
+        steps: Step limit per episode (the env truncates there).
+        init: Initial condition.
+        seed: Base seed; episode ``j`` uses ``(seed, j)``.
+        workers: Physics threads (this machine has 2 cores).
+        explorer: ``"random"`` (uniform increments) or ``"scripted"`` (safe random walk).
+        stiffness_scale: Multiplies the DLO's bending stiffness.
+        shape_bank: Dataset of diverse shapes for ``init="diverse"`` and for goals.
+        goals_from_bank: Log a goal from the shape bank (else the initial shape).
+        env: Remaining environment settings.
+    """
+
+    out: Path
+    episodes: int = 10
+    steps: int = 100
+    init: InitMode = "straight"
+    seed: int = 0
+    workers: int = 2
+    explorer: ExploreMode = "scripted"
+    stiffness_scale: float = 1.0
+    shape_bank: str | None = None
+    goals_from_bank: bool = False
+    env: EnvConfig = field(default_factory=lambda: EnvConfig(terminate_on_success=False))
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.episodes <= 1_000_000:
+            raise ValueError(f"--episodes {self.episodes} is out of range [1, 1000000]")
+        if not 1 <= self.steps <= 100_000:
+            raise ValueError(f"--steps {self.steps} is out of range [1, 100000]")
+        if not 1 <= self.workers <= 256:
+            raise ValueError(f"--workers {self.workers} is out of range [1, 256]")
+        if not 0 <= self.seed < 2**63:
+            raise ValueError(f"--seed {self.seed} must be a non-negative integer")
+        if self.init not in ("straight", "diverse"):
+            raise ValueError(f"--init {self.init!r} is not one of straight, diverse")
+        if self.explorer not in ("random", "scripted"):
+            raise ValueError(f"--explorer {self.explorer!r} is not one of random, scripted")
+        if not (math.isfinite(self.stiffness_scale) and 1e-3 <= self.stiffness_scale <= 1e3):
+            raise ValueError(f"--stiffness-scale {self.stiffness_scale} is out of range [0.001, 1000]")
+
+    def env_config(self) -> EnvConfig:
+        """The env configuration this collection runs with."""
+        material = replace(self.env.material, stiffness_scale=self.stiffness_scale)
+        return replace(
+            self.env, material=material, max_steps=self.steps, init=self.init, shape_bank=self.shape_bank
+        )
+
+
+@dataclass
+class CollectSummary:
+    """What a collection produced."""
+
+    dataset: Path
+    episode_ids: list[str]
+    steps: int
+    end_reasons: Counter[str]
+
+
+ProgressFn = Callable[[int, int, Counter[str]], None]
+"""Called after every finished episode with (episodes done, steps done, end reasons)."""
+
+
+def episode_seed(seed: int, index: int) -> int:
+    """The seed of episode ``index`` of a collection with base ``seed``."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1, dtype=np.uint64)[0] >> 1)
+
+
+def collect(config: CollectConfig, progress: ProgressFn | None = None) -> CollectSummary:
+    """Run ``config.episodes`` exploration episodes and log each one into the dataset.
+
+    Args:
+        config: What to collect.
+        progress: Optional callback for a progress display.
+
+    Returns:
+        A summary with the new episode ids.
+    """
+    from dlotk.logs.dataset import Dataset
+    from dlotk.provenance import provenance
+
+    env_cfg = config.env_config()
+    ds = (
+        Dataset.open(config.out) if (config.out / "index.jsonl").exists() or _is_dataset(config.out) else None
+    )
+    if ds is None:
+        ds = Dataset.create(config.out, meta={"created_by": "dlotk collect"})
+    ids = ds.allocate_ids(config.episodes)
+    n_slots = min(config.episodes, 4 * config.workers)
+    venv = VecDLOEnv(n_slots, env_cfg, nthread=config.workers)
+    if config.init == "diverse" or config.goals_from_bank:
+        venv.scenario.bank  # noqa: B018 - load it now so a missing bank fails before anything runs
+    base_meta: dict[str, Any] = {
+        "env": env_cfg.to_dict(),
+        "explorer": config.explorer,
+        "collection_seed": config.seed,
+        "init": config.init,
+        "command": "dlotk collect",
+        **provenance(),
+    }
+    pending = list(range(config.episodes))[::-1]
+    slot_ep: list[int | None] = [None] * n_slots
+    writers: list[Any] = [None] * n_slots
+    explorers: list[Explorer | None] = [None] * n_slots
+    obs = np.zeros((n_slots, 58))
+    reasons: Counter[str] = Counter()
+    steps_done = 0
+    done = 0
+
+    def start(slot: int) -> None:
+        j = pending.pop()
+        seed = episode_seed(config.seed, j)
+        # Exploration has no target of its own: unless asked for bank goals, the initial
+        # shape is logged as the nominal goal, so the error column reads "distance moved".
+        o, info = venv.reset_one(slot, seed=seed, goal=None if config.goals_from_bank else "initial")
+        obs[slot] = o
+        explorers[slot] = Explorer(env_cfg, config.explorer, np.random.default_rng([config.seed, j, 1]))
+        meta = {**base_meta, "episode_index": j, "seed": seed, "bank_index": info["bank_index"]}
+        w = ds.writer(ids[j], meta)
+        ep = venv.episodes[slot]
+        w.reset(venv.sim.time(slot), venv.X[slot], venv.sim.pose[slot], ep.goal, info["error"])
+        slot_ep[slot], writers[slot] = j, w
+
+    try:
+        for slot in range(n_slots):
+            start(slot)
+        while any(e is not None for e in slot_ep):
+            active = np.array([s for s in range(n_slots) if slot_ep[s] is not None])
+            actions, stages = [], []
+            for s in active:
+                ex = explorers[s]
+                assert ex is not None
+                a, ainfo = ex.act(obs[s])
+                actions.append(a)
+                stages.append(ainfo["stage"])
+            o, rew, term, trunc, infos = venv.step(np.stack(actions), active)
+            for k, s in enumerate(active):
+                obs[s] = o[k]
+                info = infos[k]
+                writers[s].step(
+                    venv.sim.time(s),
+                    venv.X[s],
+                    venv.sim.pose[s],
+                    venv.episodes[s].goal,
+                    info["error"],
+                    info["dr"],
+                    float(rew[k]),
+                    info["reward_terms"],
+                    bool(term[k]),
+                    bool(trunc[k]),
+                    stages[k],
+                )
+                steps_done += 1
+                if term[k] or trunc[k]:
+                    writers[s].close(info["end_reason"])
+                    writers[s] = None
+                    reasons[info["end_reason"]] += 1
+                    done += 1
+                    slot_ep[s] = None
+                    if progress is not None:
+                        progress(done, steps_done, reasons)
+                    if pending:
+                        start(int(s))
+    finally:
+        # An interrupted collection keeps every finished episode; unfinished ones stay
+        # as .partial files that `dlotk dataset check` reports.
+        for w in writers:
+            if w is not None:
+                w.abort()
+    return CollectSummary(dataset=config.out, episode_ids=ids, steps=steps_done, end_reasons=reasons)
+
+
+def _is_dataset(path: Path) -> bool:
+    from dlotk.logs.dataset import Dataset
+
+    try:
+        Dataset.open(path)
+    except Exception:
+        return False
+    return True

@@ -1,0 +1,260 @@
+"""The simulator: physics against beam theory, the gymnasium API, safety rules, vector env."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import dlotk.sim  # noqa: F401  (registers the env id)
+from dlotk.constants import ENV_ID, N_KEYPOINTS
+from dlotk.errors import DlotkError, GoalError
+from dlotk.sim.config import EnvConfig, RewardConfig, WorkspaceBox
+from dlotk.sim.env import DLOShapeEnv, VecDLOEnv
+from dlotk.sim.explore import Explorer
+from dlotk.sim.model import MaterialParams, build_model
+from dlotk.sim.shapes import load_goals, shape_error, straight_shape, validate_goal
+
+
+def _tip_deflection(material: MaterialParams, load: float) -> float:
+    """Static tip deflection of the chain clamped at the left end under a transverse tip load."""
+    m = build_model(material, right_end="free")
+    d = mujoco.MjData(m)
+    last = m.body(f"link_{material.n_links - 1}").id
+    mujoco.mj_forward(m, d)
+    # xfrc_applied acts at the body's centre of mass; add the moment that moves it to the tip.
+    lever = material.segment / 2
+    d.xfrc_applied[last] = [0.0, load, 0.0, 0.0, 0.0, load * lever]
+    mujoco.mj_step(m, d, nstep=int(15.0 / m.opt.timestep))  # 15 s >> the 1 s relaxation time
+    tip = d.site_xpos[m.site("cable_end").id]
+    assert np.abs(d.qvel).max() < 1e-6, "not at rest"
+    return float(tip[1])
+
+
+def test_bending_matches_euler_bernoulli_cantilever() -> None:
+    # delta = P L^3 / (3 EI) for small deflection (here 0.5 % of L). The discrete chain with
+    # k = EI/l at the 39 link joints is stiffer by the factor sum(m^2)/(n^3/3) = 0.963
+    # for n = 40, so 5 % is the stated tolerance.
+    material = MaterialParams()
+    ei = material.flexural_rigidity
+    assert ei == pytest.approx(5e6 * math.pi * 0.005**4 / 4)
+    assert material.joint_stiffness == pytest.approx(0.196, rel=0.01)
+    delta_target = 0.0025
+    load = 3 * ei * delta_target / material.length**3
+    delta = _tip_deflection(material, load)
+    assert delta == pytest.approx(delta_target, rel=0.05)
+
+
+def test_stiffness_scale_scales_deflection() -> None:
+    base = MaterialParams()
+    load = 3 * base.flexural_rigidity * 0.0025 / base.length**3
+    d1 = _tip_deflection(base, load)
+    d10 = _tip_deflection(MaterialParams(stiffness_scale=10.0), load)
+    assert d1 / d10 == pytest.approx(10.0, rel=0.02)
+
+
+def test_check_env_passes() -> None:
+    env = DLOShapeEnv()
+    check_env(env, skip_render_check=True)
+
+
+def test_registered_id_makes_the_env() -> None:
+    env = gym.make(ENV_ID)
+    obs, info = env.reset(seed=3)
+    assert obs.shape == (58,)
+    assert "error" in info
+    env.close()
+
+
+def _run(env: DLOShapeEnv, seed: int, steps: int) -> list[np.ndarray]:
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = [obs]
+    for _ in range(steps):
+        obs, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 6) * env.action_space.high)
+        out.append(obs)
+        if term or trunc:
+            break
+    return out
+
+
+def test_same_seed_is_deterministic() -> None:
+    a = _run(DLOShapeEnv(EnvConfig(terminate_on_success=False)), seed=7, steps=15)
+    b = _run(DLOShapeEnv(EnvConfig(terminate_on_success=False)), seed=7, steps=15)
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_observation_layout_and_reward_terms() -> None:
+    env = DLOShapeEnv()
+    goal = straight_shape(0.5) + np.array([0.0, 0.02])
+    obs, info = env.reset(seed=0, options={"goal": goal})
+    np.testing.assert_allclose(obs[:26].reshape(13, 2), env.X)
+    np.testing.assert_allclose(obs[26:32].reshape(2, 3), env.r)
+    np.testing.assert_allclose(obs[32:].reshape(13, 2), goal)
+    assert info["error"] == pytest.approx(0.02, abs=1e-6)
+    dr = np.array([0.0, 0.01, 0.0, 0.0, 0.01, 0.0])
+    obs, reward, term, trunc, info = env.step(dr)
+    terms = info["reward_terms"]
+    assert set(terms) == {"error", "milestone", "success"}
+    assert reward == pytest.approx(sum(terms.values()))
+    assert terms["error"] == pytest.approx(-10.0 * info["error"])
+    # Moving both grippers 1 cm up brings the straight DLO close to the raised goal.
+    assert info["error"] < 0.02 and info["is_success"] and term and not trunc
+    assert terms["success"] == 10.0
+
+
+def test_milestones_pay_once() -> None:
+    cfg = EnvConfig(reward=RewardConfig(milestones=(0.05, 0.03), success_threshold=0.001))
+    env = DLOShapeEnv(cfg)
+    goal = straight_shape(0.5) + np.array([0.0, 0.04])
+    env.reset(seed=0, options={"goal": goal})
+    paid = []
+    for dy in (0.01, 0.01, -0.01, 0.01):  # error 30, 20, 30, 20 mm
+        _, _, _, _, info = env.step(np.array([0.0, dy, 0.0, 0.0, dy, 0.0]))
+        paid.append(info["reward_terms"]["milestone"])
+    # 40 -> 30 mm passes 50 mm; 30 -> 20 mm passes 30 mm; going back and forth pays nothing.
+    assert paid == [1.0, 1.0, 0.0, 0.0]
+
+
+def test_actions_are_clipped_to_the_step_bounds() -> None:
+    env = DLOShapeEnv()
+    env.reset(seed=0)
+    r0 = env.r
+    _, _, _, _, info = env.step(np.array([1.0, -1.0, 1.0, 0.0, 0.0, -1.0]))
+    np.testing.assert_allclose(info["dr"], [[0.01, -0.01, 0.05], [0.0, 0.0, -0.05]])
+    np.testing.assert_allclose(env.r - r0, info["dr"])
+
+
+def test_leaving_the_box_terminates() -> None:
+    boxes = (WorkspaceBox(x=(-0.40, -0.05), y=(-0.015, 0.2)), WorkspaceBox(x=(0.05, 0.40), y=(-0.2, 0.2)))
+    env = DLOShapeEnv(EnvConfig(boxes=boxes, terminate_on_success=False))
+    env.reset(seed=0)
+    _, _, term, trunc, info = env.step(np.array([0.0, -0.01, 0.0, 0.0, 0.0, 0.0]))
+    assert not term
+    _, _, term, trunc, info = env.step(np.array([0.0, -0.01, 0.0, 0.0, 0.0, 0.0]))
+    assert term and not trunc and info["end_reason"] == "out_of_bounds"
+    with pytest.raises(DlotkError):
+        env.step(np.zeros(6))
+
+
+def test_pulling_apart_overstretches() -> None:
+    env = DLOShapeEnv(EnvConfig(terminate_on_success=False))
+    env.reset(seed=0)
+    _, _, term, _, info = env.step(np.array([-0.003, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    assert not term  # 3 mm past full length is within the 1.01 L limit
+    _, _, term, _, info = env.step(np.array([-0.003, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    assert term and info["end_reason"] == "overstretch"
+
+
+def test_time_limit_truncates_and_does_not_terminate() -> None:
+    env = DLOShapeEnv(EnvConfig(max_steps=3, terminate_on_success=False))
+    env.reset(seed=0)
+    flags = [env.step(np.zeros(6))[2:4] for _ in range(3)]
+    assert flags == [(False, False), (False, False), (False, True)]
+
+
+@pytest.mark.parametrize("mode", ["random", "scripted"])
+def test_long_random_runs_stay_finite_and_inextensible(mode: str) -> None:
+    cfg = EnvConfig(max_steps=300, terminate_on_success=False)
+    venv = VecDLOEnv(4, cfg, nthread=2)
+    explorers = [Explorer(cfg, mode, np.random.default_rng(i)) for i in range(4)]
+    obs = np.stack([venv.reset_one(i, seed=i)[0] for i in range(4)])
+    spacing = 0.5 / (N_KEYPOINTS - 1)
+    steps = 0
+    alive = np.ones(4, dtype=bool)
+    while alive.any() and steps < 1200:
+        ids = np.flatnonzero(alive)
+        acts = np.stack([explorers[i].act(obs[i])[0] for i in ids])
+        o, _, term, trunc, _ = venv.step(acts, ids)
+        obs[ids] = o
+        steps += len(ids)
+        assert np.all(np.isfinite(o))
+        gaps = np.linalg.norm(np.diff(venv.X[ids], axis=1), axis=2)
+        # A chord is never longer than its arc; even a tight bend at a clamp (radius 35 mm)
+        # shortens it by under 10 %.
+        assert gaps.max() <= spacing * 1.002
+        assert gaps.min() >= spacing * 0.90
+        # The welded right end follows its gripper (MuJoCo's weld is soft, and gives most
+        # when the DLO is pulled taut; past the stretch limit the episode has failed).
+        end_gap = np.linalg.norm(venv.X[ids, -1] - venv.sim.pose[ids, 1, :2], axis=1)
+        sep = np.linalg.norm(venv.sim.pose[ids, 1, :2] - venv.sim.pose[ids, 0, :2], axis=1) / 0.5
+        assert np.all(end_gap[sep < 0.97] < 5e-4)
+        assert np.all(end_gap[sep <= 1.0] < 3e-3)
+        alive[ids[term | trunc]] = False
+    if mode == "scripted":
+        assert steps == 1200  # the shield keeps the walk safe for all 300 steps
+
+
+def test_vector_env_matches_single_env_and_thread_count() -> None:
+    cfg = EnvConfig(terminate_on_success=False)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (12, 3, 6)) * np.tile([0.01, 0.01, 0.05], 2)
+    # Push the grippers together so that no episode ends by overstretching.
+    actions[..., 0] = np.abs(actions[..., 0])
+    actions[..., 3] = -np.abs(actions[..., 3])
+    results = []
+    for nthread in (1, 2):
+        venv = VecDLOEnv(3, cfg, nthread=nthread)
+        for i in range(3):
+            venv.reset_one(i, seed=i)
+        for a in actions:
+            venv.step(a)
+        results.append(venv.X.copy())
+    np.testing.assert_array_equal(results[0], results[1])
+    env = DLOShapeEnv(cfg)
+    env.reset(seed=1)
+    for a in actions:
+        env.step(a[1])
+    np.testing.assert_array_equal(env.X, results[0][1])
+
+
+def test_goal_validation_errors() -> None:
+    with pytest.raises(GoalError, match="shape"):
+        validate_goal(np.zeros((12, 2)), 0.5)
+    bad = straight_shape(0.5)
+    bad[3, 0] = np.nan
+    with pytest.raises(GoalError, match="NaN"):
+        validate_goal(bad, 0.5)
+    with pytest.raises(GoalError, match="cannot be reached"):
+        validate_goal(straight_shape(0.6), 0.5)
+    assert validate_goal(straight_shape(0.5).reshape(-1), 0.5).shape == (13, 2)
+    env = DLOShapeEnv()
+    with pytest.raises(GoalError):
+        env.reset(options={"goal": straight_shape(0.7)})
+
+
+def test_goal_files(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    goals = np.stack([straight_shape(0.5), straight_shape(0.5) + 0.01])
+    np.save(tmp_path / "g.npy", goals)
+    np.testing.assert_array_equal(load_goals(tmp_path / "g.npy", 0.5), goals)
+    (tmp_path / "g.csv").write_text("# two goals\n" + "\n".join(",".join(map(str, g.reshape(-1))) for g in goals))
+    np.testing.assert_allclose(load_goals(tmp_path / "g.csv", 0.5), goals)
+    (tmp_path / "short.csv").write_text("0,0,1,1\n")
+    with pytest.raises(GoalError, match="26"):
+        load_goals(tmp_path / "short.csv", 0.5)
+    with pytest.raises(GoalError, match="does not exist"):
+        load_goals(tmp_path / "missing.npy", 0.5)
+
+
+def test_diverse_reset_from_a_shape_settles_close_to_it() -> None:
+    env = DLOShapeEnv(EnvConfig(terminate_on_success=False))
+    env.reset(seed=0)
+    for _ in range(15):
+        env.step(np.array([0.01, 0.004, -0.05, -0.01, 0.0, 0.05]))
+    X, r = env.X.copy(), env.r.copy()
+    env.reset(seed=0, options={"state": (X, r), "goal": X})
+    assert shape_error(env.X, X) < 0.004
+    np.testing.assert_allclose(env.r, r)
+
+
+def test_material_validation() -> None:
+    with pytest.raises(ValueError, match="stiffness_scale"):
+        MaterialParams(stiffness_scale=-1.0)
+    with pytest.raises(ValueError, match="max_step_pos"):
+        EnvConfig(max_step_pos=1.0)
