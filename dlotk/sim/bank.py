@@ -40,5 +40,5 @@ def load_shape_bank(path: str | Path | None = None, config: EnvConfig | None = N
         )
     tr = Dataset.open(root).transitions()
     rules = EpisodeRules(config or EnvConfig())
-    safe = np.array([rules.safety(r) == "" for r in tr.r_next], dtype=bool)
+    safe = np.array([rules.safety(r, X) == "" for X, r in zip(tr.X_next, tr.r_next, strict=True)], dtype=bool)
     return ShapeBank(tr.X_next[safe], tr.r_next[safe], source=str(root))

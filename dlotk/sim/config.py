@@ -16,6 +16,8 @@ Choices where the paper is silent, with the reason for each:
 * **Stretch limit 1.01 L** between the grippers: the chain is inextensible, so beyond the
   DLO length the weld is being pulled apart; 5 mm past full length is treated as
   overstretching (the paper's failure condition) rather than any slack configuration.
+  Ends bent by the gripper yaws shorten the span a DLO can bridge, so the simulator also
+  fails an episode when the right clamp is pulled more than 2 mm off the DLO's end.
 """
 
 from __future__ import annotations
@@ -107,6 +109,8 @@ class EnvConfig:
         max_step_yaw: Bound on |dyaw| of each gripper per step (rad).
         boxes: Workspace box of the left and the right gripper.
         stretch_limit: Largest gripper distance, as a multiple of the DLO length.
+        max_clamp_gap: Largest distance (m) between the DLO's right end and its gripper
+            before the simulated DLO counts as overstretched.
         max_steps: Steps before the episode is truncated (a time limit, never terminal).
         init: Initial condition, ``"straight"`` or ``"diverse"``.
         shape_bank: Dataset folder of diverse reachable shapes (``None``: the shipped one).
@@ -123,6 +127,7 @@ class EnvConfig:
     max_step_yaw: float = 0.05
     boxes: tuple[WorkspaceBox, WorkspaceBox] = field(default_factory=_default_boxes)
     stretch_limit: float = 1.01
+    max_clamp_gap: float = 0.002
     max_steps: int = 250
     init: InitMode = "straight"
     shape_bank: str | None = None
@@ -137,6 +142,7 @@ class EnvConfig:
         _check_range("max_step_pos", self.max_step_pos, 1e-5, 0.1)
         _check_range("max_step_yaw", self.max_step_yaw, 1e-5, 0.5)
         _check_range("stretch_limit", self.stretch_limit, 1.0, 1.5)
+        _check_range("max_clamp_gap", self.max_clamp_gap, 1e-5, 0.1)
         _check_range("max_steps", self.max_steps, 1, 1_000_000)
         _check_range("settle_time", self.settle_time, 0.0, 10.0)
         if self.init not in ("straight", "diverse"):

@@ -70,12 +70,22 @@ class EpisodeRules:
         """Clip increments ``(..., 2, 3)`` to the per-step bounds."""
         return np.clip(dr, -self.bound, self.bound)
 
-    def safety(self, r: np.ndarray) -> str:
-        """``""`` if gripper poses ``r`` (2, 3) are safe, else ``"out_of_bounds"`` or ``"overstretch"``."""
+    def safety(self, r: np.ndarray, X: np.ndarray | None = None) -> str:
+        """``""`` if the state is safe, else ``"out_of_bounds"`` or ``"overstretch"``.
+
+        Args:
+            r: Gripper poses ``(2, 3)``.
+            X: Keypoints, when known. In simulation the right clamp is a weld that gives
+                when a taut DLO is pulled further; a gap between the DLO's end and its
+                gripper larger than ``max_clamp_gap`` is overstretching too, even while
+                the grippers are closer than the stretch limit (bent ends shorten the span).
+        """
         for box, pose in zip(self.config.boxes, r, strict=True):
             if not box.contains(pose):
                 return "out_of_bounds"
         if np.linalg.norm(r[1, :2] - r[0, :2]) > self.config.stretch_limit * self.config.material.length:
+            return "overstretch"
+        if X is not None and np.linalg.norm(X[-1] - r[1, :2]) > self.config.max_clamp_gap:
             return "overstretch"
         return ""
 
@@ -96,12 +106,12 @@ class EpisodeRules:
         return sum(terms.values()), terms, success
 
     def outcome(
-        self, error: float, r: np.ndarray, ep: EpisodeState
+        self, error: float, r: np.ndarray, X: np.ndarray, ep: EpisodeState
     ) -> tuple[float, bool, bool, dict[str, Any]]:
-        """Reward, terminated, truncated and info of the transition that led to ``(error, r)``."""
+        """Reward, terminated, truncated and info of the transition that led to ``(X, r)``."""
         ep.steps += 1
         reward, terms, success = self.reward(error, ep)
-        failure = self.safety(r)
+        failure = self.safety(r, X)
         terminated = bool(failure) or (success and self.config.terminate_on_success)
         truncated = not terminated and ep.steps >= self.config.max_steps
         reason = failure or ("success" if terminated else ("time_limit" if truncated else ""))
@@ -278,7 +288,7 @@ class DLOShapeEnv(gym.Env[np.ndarray, np.ndarray]):
             raise DlotkError(f"action contains NaN or infinite values: {np.asarray(action).tolist()}")
         self.X = self.sim.step(dr[None])[0]
         error = float(shape_error(self.X, self._ep.goal))
-        reward, terminated, truncated, info = self.rules.outcome(error, self.sim.pose[0], self._ep)
+        reward, terminated, truncated, info = self.rules.outcome(error, self.sim.pose[0], self.X, self._ep)
         info["dr"] = dr
         return make_observation(self.X, self.r, self._ep.goal), reward, terminated, truncated, info
 
@@ -377,7 +387,7 @@ class VecDLOEnv:
         infos = []
         for j, i in enumerate(ids):
             rewards[j], term[j], trunc[j], info = self.rules.outcome(
-                float(errors[j]), self.sim.pose[i], self.episodes[i]
+                float(errors[j]), self.sim.pose[i], X[j], self.episodes[i]
             )
             info["dr"] = dr[j]
             infos.append(info)
