@@ -1,0 +1,142 @@
+"""``dlotk replay``: turn logged episodes into a rerun recording (.rrd) or open a viewer."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from dlotk.cli.common import one_line_errors
+
+from dlotk.errors import DataError
+from dlotk.logs.types import EpisodeData
+
+# Typer (rich help) keeps the line breaks of this text and wraps long lines itself, so each
+# paragraph is one line and the examples keep their layout.
+HELP = """Replay episodes in the rerun viewer.
+
+PATH is a dataset folder (every episode, or those named by --episode) or a single .mcap episode file. All episodes go into one recording, each under episodes/<id>/, with a ready-made layout: the scene in the table frame (x right, y up), the shape error e in mm of all episodes overlaid, the reward terms, the acting stage and the configuration.
+
+Without --out or --spawn the recording is written to <PATH stem>.rrd next to PATH (or in the current folder if that one is not writable).
+
+Examples:
+
+  dlotk replay runs/sweep                # writes runs/sweep.rrd
+  dlotk replay runs/sweep -e ep-000003 -e ep-000007 --out cmp.rrd
+  dlotk replay runs/sweep/episodes/ep-000003.mcap --spawn
+  rerun runs/sweep.rrd                   # open it again later
+"""
+
+
+_MAX_LISTED_IDS = 5
+
+
+def _unknown_ids_message(unknown: list[str], valid: list[str]) -> str:
+    shown = ", ".join(valid[:_MAX_LISTED_IDS])
+    more = f", … ({len(valid)} in all)" if len(valid) > _MAX_LISTED_IDS else ""
+    names = ", ".join(repr(u) for u in unknown)
+    what = "episode id" if len(unknown) == 1 else "episode ids"
+    return (
+        f"unknown {what} {names}; valid ids: {shown}{more}"
+        if valid
+        else f"unknown {what} {names}; the dataset is empty"
+    )
+
+
+def load_episodes(path: Path, episode_ids: list[str] | None) -> list[EpisodeData]:
+    """Read the episodes to replay from a dataset folder or one ``.mcap`` file.
+
+    Args:
+        path: Dataset root folder or episode ``.mcap`` file.
+        episode_ids: Episodes to keep, in this order; ``None`` or empty for all of them.
+
+    Returns:
+        The episodes, in dataset order when ``episode_ids`` is not given.
+
+    Raises:
+        DataError: If ``path`` is missing or of the wrong kind, an id is unknown, or a file is
+            unreadable (raised by the logs module).
+
+    """
+    # Imported here: the logs module pulls in MCAP and protobuf, which `dlotk --help` and the
+    # other commands should not pay for.
+    if path.is_dir():
+        from dlotk.logs.dataset import Dataset
+
+        dataset = Dataset.open(path)
+        valid = list(dataset.episode_ids())
+        if episode_ids:
+            unknown = [i for i in episode_ids if i not in set(valid)]
+            if unknown:
+                raise DataError(_unknown_ids_message(unknown, valid))
+            chosen = list(dict.fromkeys(episode_ids))  # keep the user's order, drop repeats
+        else:
+            chosen = valid
+        if not chosen:
+            raise DataError(f"dataset {path} has no episodes to replay")
+        return [dataset.read(i) for i in chosen]
+    if path.is_file():
+        if path.suffix != ".mcap":
+            raise DataError(f"{path} is neither a dataset folder nor an .mcap episode file")
+        from dlotk.logs.reader import read_episode
+
+        ep = read_episode(path)
+        if episode_ids and any(i != ep.episode_id for i in episode_ids):
+            unknown = [i for i in episode_ids if i != ep.episode_id]
+            raise DataError(_unknown_ids_message(unknown, [ep.episode_id]) + f" (the only one in {path})")
+        return [ep]
+    raise DataError(f"{path} does not exist; give a dataset folder or an .mcap episode file")
+
+
+def _stem(path: Path) -> str:
+    # A folder's whole name (a dataset "sweep.v2" stays "sweep.v2"), a file's name less ".mcap".
+    resolved = path.resolve()
+    return (resolved.stem if resolved.is_file() else resolved.name) or "replay"
+
+
+def default_output(path: Path) -> Path:
+    """``<stem>.rrd`` next to ``path``, or in the current folder if that is not writable."""
+    parent = path.resolve().parent
+    if not os.access(parent, os.W_OK):
+        parent = Path.cwd()
+    return parent / f"{_stem(path)}.rrd"
+
+
+@one_line_errors
+def replay(
+    path: Annotated[
+        Path,
+        typer.Argument(help="Dataset folder, or one .mcap episode file.", metavar="PATH", show_default=False),
+    ],
+    episode: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--episode",
+            "-e",
+            metavar="ID",
+            help="Episode id to replay (repeat for several). Default: every episode in the dataset.",
+            show_default=False,
+        ),
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out", "-o", metavar="FILE", help="Write the recording to this .rrd file.", show_default=False
+        ),
+    ] = None,
+    spawn: Annotated[bool, typer.Option("--spawn", help="Open a rerun viewer on the recording.")] = False,
+) -> None:
+    """Replay episodes in the rerun viewer (see HELP)."""
+    from dlotk.viz.replay import episodes_to_recording
+
+    episodes = load_episodes(path, episode)
+    if out is None and not spawn:
+        out = default_output(path)
+    written = episodes_to_recording(episodes, out=out, spawn=spawn, recording_name=_stem(path))
+    n = len(episodes)
+    summary = f"{n} episode{'s' if n != 1 else ''}"
+    if written is not None:
+        typer.echo(f"wrote {written} ({summary}); open it with: rerun {written}")
+    else:
+        typer.echo(f"sent {summary} to a new rerun viewer")
