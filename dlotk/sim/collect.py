@@ -19,6 +19,7 @@ import numpy as np
 from dlotk.sim.config import EnvConfig, InitMode
 from dlotk.sim.env import VecDLOEnv
 from dlotk.sim.explore import ExploreMode, Explorer
+from dlotk.sim.shapes import load_goals
 
 
 @dataclass(frozen=True)
@@ -34,8 +35,10 @@ class CollectConfig:
         workers: Physics threads (this machine has 2 cores).
         explorer: ``"random"`` (uniform increments) or ``"scripted"`` (safe random walk).
         stiffness_scale: Multiplies the DLO's bending stiffness.
-        shape_bank: Dataset of diverse shapes for ``init="diverse"`` and for goals.
-        goals_from_bank: Log a goal from the shape bank (else the initial shape).
+        shape_bank: Dataset of diverse shapes for ``init="diverse"``.
+        goals: File of target shapes (see :mod:`dlotk.sim.shapes`); episode ``j`` logs
+            goal ``j mod N`` as its target, so its error and reward measure progress
+            towards it. Without it the initial shape is the nominal target.
         env: Remaining environment settings.
     """
 
@@ -48,7 +51,7 @@ class CollectConfig:
     explorer: ExploreMode = "scripted"
     stiffness_scale: float = 1.0
     shape_bank: str | None = None
-    goals_from_bank: bool = False
+    goals: Path | None = None
     env: EnvConfig = field(default_factory=lambda: EnvConfig(terminate_on_success=False))
 
     def __post_init__(self) -> None:
@@ -91,7 +94,7 @@ ProgressFn = Callable[[int, int, Counter[str]], None]
 
 def episode_seed(seed: int, index: int) -> int:
     """The seed of episode ``index`` of a collection with base ``seed``."""
-    return int(np.random.SeedSequence([seed, index]).generate_state(1, dtype=np.uint64)[0] >> 1)
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0] >> 1)
 
 
 def collect(config: CollectConfig, progress: ProgressFn | None = None) -> CollectSummary:
@@ -108,21 +111,19 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
     from dlotk.provenance import provenance
 
     env_cfg = config.env_config()
-    ds = (
-        Dataset.open(config.out) if (config.out / "index.jsonl").exists() or _is_dataset(config.out) else None
-    )
-    if ds is None:
-        ds = Dataset.create(config.out, meta={"created_by": "dlotk collect"})
+    ds = Dataset.create(config.out, meta={"created_by": "dlotk collect"}, exist_ok=True)
     ids = ds.allocate_ids(config.episodes)
     n_slots = min(config.episodes, 4 * config.workers)
     venv = VecDLOEnv(n_slots, env_cfg, nthread=config.workers)
-    if config.init == "diverse" or config.goals_from_bank:
+    goals = load_goals(config.goals, env_cfg.material.length) if config.goals is not None else None
+    if config.init == "diverse":
         venv.scenario.bank  # noqa: B018 - load it now so a missing bank fails before anything runs
     base_meta: dict[str, Any] = {
         "env": env_cfg.to_dict(),
         "explorer": config.explorer,
         "collection_seed": config.seed,
         "init": config.init,
+        "goals_file": str(config.goals) if config.goals is not None else None,
         "command": "dlotk collect",
         **provenance(),
     }
@@ -138,9 +139,9 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
     def start(slot: int) -> None:
         j = pending.pop()
         seed = episode_seed(config.seed, j)
-        # Exploration has no target of its own: unless asked for bank goals, the initial
-        # shape is logged as the nominal goal, so the error column reads "distance moved".
-        o, info = venv.reset_one(slot, seed=seed, goal=None if config.goals_from_bank else "initial")
+        # Exploration has no target of its own: unless goals are given, the initial shape
+        # is logged as the nominal goal, so the error column reads "distance moved".
+        o, info = venv.reset_one(slot, seed=seed, goal="initial" if goals is None else goals[j % len(goals)])
         obs[slot] = o
         explorers[slot] = Explorer(env_cfg, config.explorer, np.random.default_rng([config.seed, j, 1]))
         meta = {**base_meta, "episode_index": j, "seed": seed, "bank_index": info["bank_index"]}
@@ -197,12 +198,3 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
                 w.abort()
     return CollectSummary(dataset=config.out, episode_ids=ids, steps=steps_done, end_reasons=reasons)
 
-
-def _is_dataset(path: Path) -> bool:
-    from dlotk.logs.dataset import Dataset
-
-    try:
-        Dataset.open(path)
-    except Exception:
-        return False
-    return True

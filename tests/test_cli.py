@@ -1,0 +1,200 @@
+"""Every dlotk command through the real typer app, and every bad input it must refuse."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from dlotk.cli.main import app
+from dlotk.logs.dataset import Dataset
+from dlotk.sim.shapes import straight_shape
+
+runner = CliRunner()
+
+
+def _invoke(*args: str):  # type: ignore[no-untyped-def]
+    return runner.invoke(app, list(args), catch_exceptions=False)
+
+
+def _one_line_error(result, needle: str) -> None:  # type: ignore[no-untyped-def]
+    assert result.exit_code == 2, result.output
+    lines = [ln for ln in result.output.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if ln.startswith("error: ")]
+    assert len(errors) == 1, result.output
+    assert needle in errors[0]
+    assert "Traceback" not in result.output
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("cli") / "explore"
+    result = _invoke("collect", "--episodes", "3", "--steps", "12", "--seed", "5", "--out", str(out), "--quiet")
+    assert result.exit_code == 0, result.output
+    assert "wrote 3 episodes" in result.output
+    return out
+
+
+@pytest.mark.parametrize(
+    "command", [[], ["collect"], ["replay"], ["dataset"], ["dataset", "info"], ["dataset", "check"]]
+)
+def test_every_command_has_help_with_examples(command: list[str]) -> None:
+    result = _invoke(*command, "--help")
+    assert result.exit_code == 0
+    assert "Usage" in result.output
+    if command:
+        assert "dlotk " in result.output  # an example line
+
+
+def test_collect_writes_a_checked_dataset(small_dataset: Path) -> None:
+    ds = Dataset.open(small_dataset)
+    assert len(ds) == 3
+    tr = ds.transitions()
+    assert tr.X.shape == (36, 13, 2)
+    result = _invoke("dataset", "check", str(small_dataset))
+    assert result.exit_code == 0, result.output
+    result = _invoke("dataset", "info", str(small_dataset))
+    assert result.exit_code == 0
+    assert "36" in result.output
+
+
+def test_collect_is_reproducible_and_independent_of_workers(tmp_path: Path) -> None:
+    runs = []
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        result = _invoke(
+            "collect", "--episodes", "3", "--steps", "8", "--seed", "11", "--workers", str(workers), "--out", str(out), "-q"
+        )
+        assert result.exit_code == 0, result.output
+        runs.append(Dataset.open(out).transitions())
+    np.testing.assert_array_equal(runs[0].X_next, runs[1].X_next)
+    np.testing.assert_array_equal(runs[0].dr, runs[1].dr)
+
+
+def test_collect_appends_to_an_existing_dataset(tmp_path: Path) -> None:
+    out = tmp_path / "grow"
+    for _ in range(2):
+        assert _invoke("collect", "--episodes", "2", "--steps", "3", "--out", str(out), "-q").exit_code == 0
+    assert len(Dataset.open(out)) == 4
+
+
+def test_collect_towards_goals_from_a_file(tmp_path: Path) -> None:
+    goals = np.stack([straight_shape(0.5) + [0.0, 0.01], straight_shape(0.5) + [0.0, -0.01]])
+    np.save(tmp_path / "goals.npy", goals)
+    out = tmp_path / "towards"
+    result = _invoke("collect", "--episodes", "2", "--steps", "3", "--goals", str(tmp_path / "goals.npy"), "--out", str(out), "-q")
+    assert result.exit_code == 0, result.output
+    ds = Dataset.open(out)
+    logged = np.stack([ds.read(i).goal[0] for i in ds.episode_ids()])
+    np.testing.assert_array_equal(logged, goals)
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--episodes", "0"], "--episodes"),
+        (["--steps", "-3"], "--steps"),
+        (["--workers", "0"], "--workers"),
+        (["--init", "curly"], "--init"),
+        (["--explorer", "lazy"], "--explorer"),
+        (["--stiffness-scale", "-1"], "--stiffness-scale"),
+    ],
+)
+def test_collect_rejects_out_of_range_options(tmp_path: Path, args: list[str], needle: str) -> None:
+    result = _invoke("collect", *args, "--out", str(tmp_path / "x"), "-q")
+    _one_line_error(result, needle)
+    assert not (tmp_path / "x").exists()
+
+
+def test_collect_diverse_without_a_bank_says_what_to_do(tmp_path: Path) -> None:
+    result = _invoke("collect", "--init", "diverse", "--shape-bank", str(tmp_path / "nope"), "--out", str(tmp_path / "x"), "-q")
+    _one_line_error(result, "does not exist")
+
+
+def _goal_file(tmp_path: Path, name: str, goal: np.ndarray) -> Path:
+    p = tmp_path / name
+    np.save(p, goal)
+    return p
+
+
+@pytest.mark.parametrize(
+    ("goal", "needle"),
+    [
+        (np.zeros((12, 2)), "shape"),
+        (np.where(np.arange(26).reshape(13, 2) == 7, np.nan, straight_shape(0.5)), "NaN"),
+        (straight_shape(0.8), "cannot be reached"),
+    ],
+    ids=["wrong-shape", "nan", "too-long"],
+)
+def test_bad_goal_files_are_refused(tmp_path: Path, goal: np.ndarray, needle: str) -> None:
+    path = _goal_file(tmp_path, "goal.npy", goal)
+    result = _invoke("collect", "--goals", str(path), "--episodes", "1", "--steps", "2", "--out", str(tmp_path / "x"), "-q")
+    _one_line_error(result, needle)
+
+
+def test_missing_goal_file(tmp_path: Path) -> None:
+    result = _invoke("collect", "--goals", str(tmp_path / "none.csv"), "--out", str(tmp_path / "x"), "-q")
+    _one_line_error(result, "does not exist")
+
+
+def test_replay_of_a_dataset_verifies(small_dataset: Path, tmp_path: Path) -> None:
+    rrd = tmp_path / "replay.rrd"
+    result = _invoke("replay", str(small_dataset), "--out", str(rrd))
+    assert result.exit_code == 0, result.output
+    verify = subprocess.run(
+        [sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120
+    )
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+
+
+def test_replay_of_one_episode(small_dataset: Path, tmp_path: Path) -> None:
+    rrd = tmp_path / "one.rrd"
+    result = _invoke("replay", str(small_dataset), "--episode", "ep-000001", "--out", str(rrd))
+    assert result.exit_code == 0, result.output
+    assert rrd.stat().st_size > 0
+
+
+def _corrupt_copy(src: Path, dst: Path, how: str) -> Path:
+    shutil.copytree(src, dst)
+    victim = sorted((dst / "episodes").glob("*.mcap"))[0]
+    data = bytearray(victim.read_bytes())
+    if how == "truncated":
+        victim.write_bytes(bytes(data[: len(data) // 2]))
+    else:
+        mid = len(data) // 2
+        data[mid : mid + 64] = bytes(64)
+        victim.write_bytes(bytes(data))
+    return victim
+
+
+@pytest.mark.parametrize("how", ["truncated", "corrupt"])
+def test_bad_mcap_files_are_reported_without_losing_the_rest(small_dataset: Path, tmp_path: Path, how: str) -> None:
+    root = tmp_path / how
+    victim = _corrupt_copy(small_dataset, root, how)
+    result = _invoke("dataset", "check", str(root))
+    assert result.exit_code == 1
+    assert victim.name in result.output
+    result = _invoke("replay", str(victim), "--out", str(tmp_path / "bad.rrd"))
+    _one_line_error(result, victim.name)
+    # The other episodes are untouched and still replay.
+    good = [e for e in Dataset.open(root).episode_ids() if e not in victim.name]
+    result = _invoke("replay", str(root), "--episode", good[0], "--out", str(tmp_path / "good.rrd"))
+    assert result.exit_code == 0, result.output
+
+
+def test_missing_paths(tmp_path: Path) -> None:
+    for cmd in (["dataset", "info"], ["dataset", "check"], ["replay"]):
+        result = _invoke(*cmd, str(tmp_path / "nowhere"))
+        _one_line_error(result, "nowhere")
+
+
+def test_console_script_runs(small_dataset: Path) -> None:
+    exe = Path(sys.executable).parent / "dlotk"
+    assert exe.exists(), "install the package (pip install -e .) so that the dlotk command exists"
+    result = subprocess.run([str(exe), "dataset", "check", str(small_dataset)], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
