@@ -95,7 +95,9 @@ def main() -> None:
         "machine": f"{platform.processor() or platform.machine()} x{os.cpu_count()}",
         "mujoco": mujoco.__version__,
     }
-    print(f"raw mj_step x{cfg.substeps}: {raw:.0f}/s   env.step: {single:.0f}/s   vec ({args.n_envs} envs, {nthread} threads): {vec:.0f}/s")
+    print(
+        f"raw mj_step x{cfg.substeps}: {raw:.0f}/s   env.step: {single:.0f}/s   vec ({args.n_envs} envs, {nthread} threads): {vec:.0f}/s"
+    )
     print(json.dumps(result))
 
 

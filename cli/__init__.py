@@ -1,0 +1,1 @@
+"""The typer commands of ``dlotk`` (installed as the package ``dlotk.cli``)."""

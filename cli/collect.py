@@ -7,7 +7,6 @@ from collections import Counter
 from pathlib import Path
 
 import typer
-from dlotk.cli.common import one_line_errors
 from rich.console import Console
 from rich.progress import (
     BarColumn,
@@ -17,6 +16,8 @@ from rich.progress import (
     TimeElapsedColumn,
     TimeRemainingColumn,
 )
+
+from dlotk.cli.common import one_line_errors
 
 HELP = """Collect random or scripted exploration episodes into a dataset (one MCAP file per episode).
 
@@ -42,13 +43,17 @@ def collect(
     init: str = typer.Option("straight", "--init", help="Initial condition: straight | diverse."),
     seed: int = typer.Option(0, "--seed", help="Base seed; episode j uses (seed, j)."),
     workers: int = typer.Option(2, "--workers", "-w", help="Physics threads (cores)."),
-    explorer: str = typer.Option("scripted", "--explorer", help="random | scripted (safe smooth random walk)."),
+    explorer: str = typer.Option(
+        "scripted", "--explorer", help="random | scripted (safe smooth random walk)."
+    ),
     stiffness_scale: float = typer.Option(1.0, "--stiffness-scale", help="Multiply the bending stiffness."),
     shape_bank: Path | None = typer.Option(
         None, "--shape-bank", help="Dataset of diverse shapes for --init diverse (default: the shipped one)."
     ),
     goals: Path | None = typer.Option(
-        None, "--goals", help="Target shapes (.npy (N,13,2) or .csv, 26 numbers a line); episode j logs goal j mod N."
+        None,
+        "--goals",
+        help="Target shapes (.npy (N,13,2) or .csv, 26 numbers a line); episode j logs goal j mod N.",
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:

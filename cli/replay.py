@@ -7,8 +7,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from dlotk.cli.common import one_line_errors
 
+from dlotk.cli.common import one_line_errors
 from dlotk.errors import DataError
 from dlotk.logs.types import EpisodeData
 

@@ -34,7 +34,9 @@ def _one_line_error(result, needle: str) -> None:  # type: ignore[no-untyped-def
 @pytest.fixture(scope="module")
 def small_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("cli") / "explore"
-    result = _invoke("collect", "--episodes", "3", "--steps", "12", "--seed", "5", "--out", str(out), "--quiet")
+    result = _invoke(
+        "collect", "--episodes", "3", "--steps", "12", "--seed", "5", "--out", str(out), "--quiet"
+    )
     assert result.exit_code == 0, result.output
     assert "wrote 3 episodes" in result.output
     return out
@@ -68,7 +70,18 @@ def test_collect_is_reproducible_and_independent_of_workers(tmp_path: Path) -> N
     for workers in (1, 2):
         out = tmp_path / f"w{workers}"
         result = _invoke(
-            "collect", "--episodes", "3", "--steps", "8", "--seed", "11", "--workers", str(workers), "--out", str(out), "-q"
+            "collect",
+            "--episodes",
+            "3",
+            "--steps",
+            "8",
+            "--seed",
+            "11",
+            "--workers",
+            str(workers),
+            "--out",
+            str(out),
+            "-q",
         )
         assert result.exit_code == 0, result.output
         runs.append(Dataset.open(out).transitions())
@@ -84,10 +97,22 @@ def test_collect_appends_to_an_existing_dataset(tmp_path: Path) -> None:
 
 
 def test_collect_towards_goals_from_a_file(tmp_path: Path) -> None:
-    goals = np.stack([straight_shape(0.5) + [0.0, 0.01], straight_shape(0.5) + [0.0, -0.01]])
+    up = np.array([0.0, 0.01])
+    goals = np.stack([straight_shape(0.5) + up, straight_shape(0.5) - up])
     np.save(tmp_path / "goals.npy", goals)
     out = tmp_path / "towards"
-    result = _invoke("collect", "--episodes", "2", "--steps", "3", "--goals", str(tmp_path / "goals.npy"), "--out", str(out), "-q")
+    result = _invoke(
+        "collect",
+        "--episodes",
+        "2",
+        "--steps",
+        "3",
+        "--goals",
+        str(tmp_path / "goals.npy"),
+        "--out",
+        str(out),
+        "-q",
+    )
     assert result.exit_code == 0, result.output
     ds = Dataset.open(out)
     logged = np.stack([ds.read(i).goal[0] for i in ds.episode_ids()])
@@ -112,7 +137,16 @@ def test_collect_rejects_out_of_range_options(tmp_path: Path, args: list[str], n
 
 
 def test_collect_diverse_without_a_bank_says_what_to_do(tmp_path: Path) -> None:
-    result = _invoke("collect", "--init", "diverse", "--shape-bank", str(tmp_path / "nope"), "--out", str(tmp_path / "x"), "-q")
+    result = _invoke(
+        "collect",
+        "--init",
+        "diverse",
+        "--shape-bank",
+        str(tmp_path / "nope"),
+        "--out",
+        str(tmp_path / "x"),
+        "-q",
+    )
     _one_line_error(result, "does not exist")
 
 
@@ -133,7 +167,9 @@ def _goal_file(tmp_path: Path, name: str, goal: np.ndarray) -> Path:
 )
 def test_bad_goal_files_are_refused(tmp_path: Path, goal: np.ndarray, needle: str) -> None:
     path = _goal_file(tmp_path, "goal.npy", goal)
-    result = _invoke("collect", "--goals", str(path), "--episodes", "1", "--steps", "2", "--out", str(tmp_path / "x"), "-q")
+    result = _invoke(
+        "collect", "--goals", str(path), "--episodes", "1", "--steps", "2", "--out", str(tmp_path / "x"), "-q"
+    )
     _one_line_error(result, needle)
 
 
@@ -147,7 +183,10 @@ def test_replay_of_a_dataset_verifies(small_dataset: Path, tmp_path: Path) -> No
     result = _invoke("replay", str(small_dataset), "--out", str(rrd))
     assert result.exit_code == 0, result.output
     verify = subprocess.run(
-        [sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert verify.returncode == 0, verify.stdout + verify.stderr
 
@@ -173,7 +212,9 @@ def _corrupt_copy(src: Path, dst: Path, how: str) -> Path:
 
 
 @pytest.mark.parametrize("how", ["truncated", "corrupt"])
-def test_bad_mcap_files_are_reported_without_losing_the_rest(small_dataset: Path, tmp_path: Path, how: str) -> None:
+def test_bad_mcap_files_are_reported_without_losing_the_rest(
+    small_dataset: Path, tmp_path: Path, how: str
+) -> None:
     root = tmp_path / how
     victim = _corrupt_copy(small_dataset, root, how)
     result = _invoke("dataset", "check", str(root))
@@ -196,5 +237,7 @@ def test_missing_paths(tmp_path: Path) -> None:
 def test_console_script_runs(small_dataset: Path) -> None:
     exe = Path(sys.executable).parent / "dlotk"
     assert exe.exists(), "install the package (pip install -e .) so that the dlotk command exists"
-    result = subprocess.run([str(exe), "dataset", "check", str(small_dataset)], capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [str(exe), "dataset", "check", str(small_dataset)], capture_output=True, text=True, timeout=120
+    )
     assert result.returncode == 0, result.stderr

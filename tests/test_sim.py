@@ -243,7 +243,9 @@ def test_goal_files(tmp_path) -> None:  # type: ignore[no-untyped-def]
     goals = np.stack([straight_shape(0.5), straight_shape(0.5) + 0.01])
     np.save(tmp_path / "g.npy", goals)
     np.testing.assert_array_equal(load_goals(tmp_path / "g.npy", 0.5), goals)
-    (tmp_path / "g.csv").write_text("# two goals\n" + "\n".join(",".join(map(str, g.reshape(-1))) for g in goals))
+    (tmp_path / "g.csv").write_text(
+        "# two goals\n" + "\n".join(",".join(map(str, g.reshape(-1))) for g in goals)
+    )
     np.testing.assert_allclose(load_goals(tmp_path / "g.csv", 0.5), goals)
     (tmp_path / "short.csv").write_text("0,0,1,1\n")
     with pytest.raises(GoalError, match="26"):

@@ -197,4 +197,3 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
             if w is not None:
                 w.abort()
     return CollectSummary(dataset=config.out, episode_ids=ids, steps=steps_done, end_reasons=reasons)
-

@@ -1,0 +1,154 @@
+"""``dlotk dataset``: inspect and validate datasets of MCAP episodes (thin wrappers over dlotk.logs)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from dlotk.cli.common import one_line_errors
+from dlotk.errors import DataError
+from dlotk.logs.dataset import MARKER, Dataset
+from dlotk.logs.reader import check_episode, episode_info
+
+app = typer.Typer(
+    help="Inspect and validate datasets (folders of MCAP episode files).\n\n"
+    "Example: dlotk dataset info runs/demo",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+PathArg = Annotated[
+    Path,
+    typer.Argument(
+        help=f"A dataset folder (holding {MARKER}) or a single episode .mcap file.", show_default=False
+    ),
+]
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} GiB"  # pragma: no cover
+
+
+def _when(t: float) -> str:
+    return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
+
+
+def _kv_table(title: str, rows: list[tuple[str, str]]) -> Table:
+    table = Table(title=title, show_header=False, title_justify="left")
+    table.add_column("key", style="bold")
+    table.add_column("value", overflow="fold")
+    for k, v in rows:
+        table.add_row(k, v)
+    return table
+
+
+def _require(path: Path) -> None:
+    if not path.exists() and not path.name.endswith(".partial"):
+        raise DataError(f"{path}: no such file or folder; check the path")
+
+
+def _file_info(path: Path, console: Console) -> None:
+    info = episode_info(path)
+    rows = [
+        ("episode", info.episode_id),
+        ("steps", str(info.n_steps)),
+        ("time span", f"{info.t_start:.3f} .. {info.t_end:.3f} s (sim time)"),
+        ("end reason", info.end_reason),
+        ("final error", f"{info.final_error * 1000:.2f} mm"),
+        ("size", _size(info.size_bytes)),
+        ("schema version", str(info.schema_version)),
+    ]
+    console.print(_kv_table(str(path), rows))
+    topics = Table("topic", "messages", title="topics", title_justify="left")
+    for topic, n in sorted(info.messages.items()):
+        topics.add_row(topic, str(n))
+    console.print(topics)
+    flat = {k: str(v) for k, v in sorted(info.config.items()) if not isinstance(v, (dict, list))}
+    if flat:
+        console.print(_kv_table("config", list(flat.items())))
+
+
+@app.command(
+    epilog="Examples: dlotk dataset info runs/demo    dlotk dataset info runs/demo/episodes/ep-000000.mcap"
+)
+@one_line_errors
+def info(path: PathArg) -> None:
+    """Print episodes, steps, topics, sizes, time span and a configuration summary.
+
+    Reads only the index (repaired from the files when out of date), so it is fast.
+
+    Use `dlotk dataset check` to validate every file.
+    """
+    _require(path)
+    console = Console()
+    if path.is_file():
+        _file_info(path, console)
+        return
+    ds = Dataset.open(path)
+    i = ds.info()
+    lo, mean, hi = i.duration_s
+    rows = [
+        ("episodes", str(i.episodes)),
+        ("steps", str(i.steps)),
+        (
+            "size",
+            f"{_size(i.total_bytes)}"
+            + (f" ({_size(i.total_bytes / i.episodes)} per episode)" if i.episodes else ""),
+        ),
+        ("episode length", f"{lo:.2f} / {mean:.2f} / {hi:.2f} s (min / mean / max, sim time)"),
+        ("total sim time", f"{i.total_time_s:.1f} s"),
+        ("recorded", f"{_when(i.recorded[0])} .. {_when(i.recorded[1])}" if i.recorded else "-"),
+        ("end reasons", ", ".join(f"{k} ({n})" for k, n in i.end_reasons.items()) or "-"),
+        ("schema versions", ", ".join(f"v{k} ({n})" for k, n in sorted(i.schema_versions.items())) or "-"),
+    ]
+    if i.unfinished or i.unreadable:
+        rows.append(
+            ("problems", f"{i.unfinished} unfinished, {i.unreadable} unreadable: run `dlotk dataset check`")
+        )
+    rows += [(f"meta.{k}", str(v)) for k, v in sorted(i.meta.items())]
+    console.print(_kv_table(str(i.root), rows))
+    topics = Table("topic", "messages", title="topics", title_justify="left")
+    for topic, n in i.topics.items():
+        topics.add_row(topic, str(n))
+    console.print(topics)
+    if i.config:
+        console.print(_kv_table("configuration (over all episodes)", list(i.config.items())))
+
+
+@app.command(
+    epilog="Examples: dlotk dataset check runs/demo    dlotk dataset check runs/demo/episodes/ep-000003.mcap"
+)
+@one_line_errors
+def check(path: PathArg) -> None:
+    """Validate every episode file: opens, CRCs, schemas and versions, complete episodes.
+
+    Prints OK, or one line `name: reason` per bad file (unfinished .partial files too), exit code 1.
+
+    A missing path or a folder that is not a dataset: one `error:` line, exit code 2.
+    """
+    _require(path)
+    if path.is_file() or path.name.endswith(".partial"):
+        reason = check_episode(path)
+        if reason is None:
+            typer.echo(f"OK: {path} is a complete episode")
+            return
+        typer.echo(f"{path.name}: {reason}")
+        raise typer.Exit(1)
+    report = Dataset.open(path).check()
+    if report.ok:
+        typer.echo(f"OK: {report.checked} episode files checked in {report.root}")
+        return
+    for name, reason in report.problems:
+        typer.echo(f"{name}: {reason}")
+    typer.echo(f"{len(report.problems)} of {report.checked} files are bad", err=True)
+    raise typer.Exit(1)

@@ -1,0 +1,1 @@
+"""MCAP episode logs, datasets, and the Arrow cache that training loads from."""

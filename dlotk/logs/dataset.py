@@ -1,0 +1,512 @@
+"""A dataset: a folder of per-episode MCAP files plus an index, that only grows by complete episodes.
+
+Layout of ``<root>``::
+
+    dataset.json          format marker, creation time, the caller's meta dict
+    episodes/<id>.mcap    one complete episode each (written as <id>.mcap.partial, then renamed)
+    index.jsonl           one line per complete episode, appended after the rename
+    .next_id              id allocation counter (see :meth:`Dataset.allocate_ids`)
+    .lock                 fcntl lock shared by every process writing into the dataset
+    .cache/               Arrow cache for training, derived from the MCAP files (see cache.py)
+
+The MCAP files are the record; the index is only a fast summary of them. Whenever the index
+disagrees with the folder (a process killed between rename and append, a file deleted or
+replaced by hand, a torn last line), it is rebuilt from the files' MCAP summaries.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import re
+import time
+from collections import Counter
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import dlotk
+from dlotk.errors import DataError
+from dlotk.logs import types
+from dlotk.logs.reader import episode_info, read_episode
+from dlotk.logs.types import EpisodeData
+from dlotk.logs.writer import PARTIAL_SUFFIX, EpisodeInfo, EpisodeWriter
+
+if TYPE_CHECKING:
+    from dlotk.logs.cache import Transitions
+
+FORMAT = "dlotk-dataset"
+FORMAT_VERSION = 1
+MARKER = "dataset.json"
+EPISODES = "episodes"
+INDEX = "index.jsonl"
+_LOCK = ".lock"
+_NEXT_ID = ".next_id"
+ID_PREFIX = "ep-"
+_ID_RE = re.compile(r"^ep-(\d+)$")
+_MAX_FLAT_KEYS = 64
+UNFINISHED = (
+    "unfinished episode: its writer crashed, was killed or aborted before close(); "
+    "delete the file once you no longer need it"
+)
+
+Scalar = str | int | float | bool
+
+
+def flatten_config(config: Mapping[str, Any], prefix: str = "") -> dict[str, Scalar]:
+    """Scalar leaves of a nested config as dotted keys (lists and arrays are left out).
+
+    This is what the index keeps per episode, so that ``dataset info`` can summarise seeds,
+    materials and initial conditions without opening every file.
+    """
+    out: dict[str, Scalar] = {}
+    for key, value in config.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(flatten_config(value, name + "."))
+        elif isinstance(value, (str, int, float, bool)) or value is None:
+            out[name] = "None" if value is None else value
+        if len(out) >= _MAX_FLAT_KEYS:
+            break
+    return out
+
+
+def _entry(info: EpisodeInfo, root: Path) -> dict[str, Any]:
+    return {
+        "episode_id": info.episode_id,
+        "file": info.path.relative_to(root).as_posix(),
+        "n_steps": info.n_steps,
+        "t_start": info.t_start,
+        "t_end": info.t_end,
+        "end_reason": info.end_reason,
+        "final_error": info.final_error,
+        "messages": info.messages,
+        "size": info.size_bytes,
+        "mtime_ns": info.mtime_ns,
+        "schema_version": info.schema_version,
+        "config": flatten_config(info.config),
+    }
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    """What ``dlotk dataset info`` prints.
+
+    Attributes:
+        root: Dataset folder.
+        episodes: Complete, readable episodes.
+        steps: Control steps over all of them.
+        unfinished: ``.partial`` files (writers that crashed or were killed).
+        unreadable: Episode files whose summary cannot be read (``check`` says why).
+        total_bytes: Size of the complete episode files.
+        topics: Message count per topic, over all episodes.
+        duration_s: Episode durations (sim time): ``(min, mean, max)``; zeros when empty.
+        total_time_s: Sum of episode durations (sim time).
+        recorded: First and last file modification time (UNIX s), ``None`` when empty.
+        end_reasons: Episodes per end reason.
+        schema_versions: Episodes per schema version.
+        config: Per flattened config key, a one-line summary of its values over all episodes.
+        meta: The dict given to :meth:`Dataset.create`.
+    """
+
+    root: Path
+    episodes: int
+    steps: int
+    unfinished: int
+    unreadable: int
+    total_bytes: int
+    topics: dict[str, int]
+    duration_s: tuple[float, float, float]
+    total_time_s: float
+    recorded: tuple[float, float] | None
+    end_reasons: dict[str, int]
+    schema_versions: dict[int, int]
+    config: dict[str, str]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class CheckReport:
+    """Result of :meth:`Dataset.check`.
+
+    Attributes:
+        root: Dataset folder.
+        checked: Files examined (complete and unfinished).
+        problems: ``(file name, one-line reason)`` for every bad file, sorted by name.
+    """
+
+    root: Path
+    checked: int
+    problems: list[tuple[str, str]]
+
+    @property
+    def ok(self) -> bool:
+        """True when every file is a complete, valid episode."""
+        return not self.problems
+
+
+def _summarise(values: list[Scalar]) -> str:
+    nums = [v for v in values if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    if len(nums) == len(values) and nums:
+        distinct = len(set(nums))
+        lo, hi = min(nums), max(nums)
+        if distinct == 1:
+            return f"{lo:g}"
+        return f"{lo:g} .. {hi:g} ({distinct} distinct)"
+    counts = Counter(str(v) for v in values)
+    shown = ", ".join(f"{k} ({n})" for k, n in counts.most_common(4))
+    more = len(counts) - 4
+    return shown + (f", +{more} more" if more > 0 else "")
+
+
+class Dataset:
+    """A folder of complete episode files with an index and a training cache.
+
+    Use :meth:`create` or :meth:`open`, not the constructor.
+
+    Example:
+        >>> ds = Dataset.create(Path("runs/demo"), {"purpose": "smoke test"})  # doctest: +SKIP
+        >>> (eid,) = ds.allocate_ids(1)
+        >>> with ds.writer(eid, cfg) as w:
+        ...     w.reset(0.0, X, r, goal, e)
+        ...     w.close("stopped")
+        >>> ds.transitions().X.shape
+    """
+
+    def __init__(self, root: Path, marker: dict[str, Any]) -> None:
+        self.root = root
+        self.meta: dict[str, Any] = dict(marker.get("meta", {}))
+        self._index: dict[str, dict[str, Any]] = {}
+        self._bad: dict[str, str] = {}
+
+    # ------------------------------------------------------------------ opening
+
+    @classmethod
+    def create(
+        cls, root: Path | str, meta: Mapping[str, Any] | None = None, *, exist_ok: bool = False
+    ) -> Dataset:
+        """Create an empty dataset folder.
+
+        Args:
+            root: Folder to create (may exist if empty).
+            meta: Free-form description stored in ``dataset.json`` (purpose, author, ...).
+            exist_ok: Open the dataset instead of failing when ``root`` already is one.
+
+        Raises:
+            DataError: ``root`` is already a dataset (and not ``exist_ok``) or a non-empty folder.
+        """
+        root = Path(root)
+        if (root / MARKER).exists():
+            if exist_ok:
+                return cls.open(root)
+            raise DataError(f"{root}: already a dataset; open it with Dataset.open or pick a new folder")
+        if root.exists() and any(root.iterdir()):
+            raise DataError(f"{root}: folder exists and is not empty; pick a new folder for the dataset")
+        (root / EPISODES).mkdir(parents=True, exist_ok=True)
+        marker = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "dlotk_version": dlotk.__version__,
+            "schema_version": types.SCHEMA_VERSION,
+            "meta": dict(meta or {}),
+        }
+        tmp = root / (MARKER + ".tmp")
+        tmp.write_text(json.dumps(marker, indent=2, sort_keys=True, default=str) + "\n")
+        os.replace(tmp, root / MARKER)
+        (root / INDEX).touch()
+        return cls.open(root)
+
+    @classmethod
+    def open(cls, root: Path | str) -> Dataset:
+        """Open an existing dataset.
+
+        Raises:
+            DataError: ``root`` is missing or not a dlotk dataset, or of a newer format.
+        """
+        root = Path(root)
+        if not root.exists():
+            raise DataError(f"{root}: no such folder; check the path")
+        if not root.is_dir():
+            raise DataError(f"{root}: not a folder; give the dataset folder (the one holding {MARKER})")
+        marker_path = root / MARKER
+        if not marker_path.exists():
+            raise DataError(f"{root}: not a dlotk dataset (no {MARKER}); create one with Dataset.create")
+        try:
+            marker = json.loads(marker_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise DataError(
+                f"{marker_path}: unreadable ({exc}); restore it or recreate the dataset"
+            ) from None
+        if not isinstance(marker, dict) or marker.get("format") != FORMAT:
+            raise DataError(f"{marker_path}: not a dlotk dataset marker")
+        if int(marker.get("format_version", 0)) > FORMAT_VERSION:
+            raise DataError(
+                f"{root}: dataset format {marker['format_version']} is newer than this dlotk reads "
+                f"({FORMAT_VERSION}); upgrade dlotk"
+            )
+        (root / EPISODES).mkdir(exist_ok=True)
+        ds = cls(root, marker)
+        ds._sync_index()
+        return ds
+
+    # ------------------------------------------------------------------ writing
+
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        # One lock for appends, id allocation and index rebuilds, across processes.
+        with open(self.root / _LOCK, "a") as f:
+            fcntl.flock(f, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
+    def episode_path(self, episode_id: str) -> Path:
+        """Final path of an episode's file (whether or not it exists)."""
+        if not episode_id or "/" in episode_id or episode_id.startswith("."):
+            raise ValueError(f"episode id must be a plain name, got {episode_id!r}")
+        return self.root / EPISODES / f"{episode_id}.mcap"
+
+    def writer(self, episode_id: str, config: Mapping[str, Any], **kwargs: Any) -> EpisodeWriter:
+        """An :class:`EpisodeWriter` for a new episode of this dataset.
+
+        After its ``close()`` the episode is in the folder and in the index. Safe to use from
+        several processes at once, each with ids from :meth:`allocate_ids`.
+
+        Args:
+            episode_id: A new id, normally from :meth:`allocate_ids`.
+            config: The episode's full configuration.
+            **kwargs: Passed to :class:`EpisodeWriter` (``visuals``, ``chunk_size``).
+
+        Raises:
+            DataError: The id is already used in this dataset.
+        """
+        return EpisodeWriter(
+            self.episode_path(episode_id),
+            episode_id,
+            config,
+            on_close=self._append,
+            publish_lock=self._locked,
+            **kwargs,
+        )
+
+    def _append(self, info: EpisodeInfo) -> None:
+        # Called by the writer with the dataset lock held, right after its rename.
+        line = json.dumps(_entry(info, self.root), sort_keys=True) + "\n"
+        fd = os.open(self.root / INDEX, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, line.encode())
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        self._index[info.episode_id] = _entry(info, self.root)
+
+    def allocate_ids(self, n: int) -> list[str]:
+        """Reserve ``n`` new episode ids (``ep-000000`` ...), continuing after every id ever used.
+
+        The counter lives in the dataset folder under a file lock, so processes that allocate
+        concurrently never get the same id, and ids handed to worker processes stay unique
+        whether or not those workers ever finish their episodes.
+
+        Raises:
+            ValueError: ``n`` is negative.
+        """
+        if n < 0:
+            raise ValueError(f"n must be >= 0, got {n}")
+        with self._locked():
+            counter = self.root / _NEXT_ID
+            try:
+                nxt = int(counter.read_text().strip() or 0)
+            except FileNotFoundError:
+                nxt = 0
+            except ValueError:
+                nxt = 0  # a damaged counter is recovered from the files below
+            for entry in os.scandir(self.root / EPISODES):
+                stem = entry.name.removesuffix(PARTIAL_SUFFIX).removesuffix(".mcap")
+                m = _ID_RE.match(stem)
+                if m:
+                    nxt = max(nxt, int(m.group(1)) + 1)
+            tmp = counter.with_name(_NEXT_ID + ".tmp")
+            tmp.write_text(f"{nxt + n}\n")
+            os.replace(tmp, counter)
+        return [f"{ID_PREFIX}{i:06d}" for i in range(nxt, nxt + n)]
+
+    # ------------------------------------------------------------------ index
+
+    def _files(self) -> tuple[dict[str, os.stat_result], list[str]]:
+        complete: dict[str, os.stat_result] = {}
+        partial: list[str] = []
+        for entry in os.scandir(self.root / EPISODES):
+            if entry.name.endswith(".mcap") and entry.is_file():
+                complete[entry.name[: -len(".mcap")]] = entry.stat()
+            elif entry.name.endswith(PARTIAL_SUFFIX):
+                partial.append(entry.name)
+        return complete, sorted(partial)
+
+    def _read_index(self) -> tuple[dict[str, dict[str, Any]], bool]:
+        entries: dict[str, dict[str, Any]] = {}
+        torn = False
+        try:
+            text = (self.root / INDEX).read_text()
+        except FileNotFoundError:
+            return entries, True
+        for line in text.splitlines():
+            if not line.strip():
+                continue
+            try:
+                e = json.loads(line)
+                entries[e["episode_id"]] = e
+            except (json.JSONDecodeError, KeyError, TypeError):
+                torn = True  # e.g. a process killed mid-append: rebuild rather than guess
+        return entries, torn
+
+    def _sync_index(self) -> None:
+        """Load the index and rebuild it from the files if it disagrees with the folder."""
+        entries, torn = self._read_index()
+        files, _ = self._files()
+        if not torn and self._consistent(entries, files):
+            self._index, self._bad = entries, {}
+            return
+        with self._locked():
+            entries, _ = self._read_index()  # another process may have appended meanwhile
+            files, _ = self._files()
+            fresh: dict[str, dict[str, Any]] = {}
+            bad: dict[str, str] = {}
+            for eid in sorted(files):
+                st = files[eid]
+                e = entries.get(eid)
+                if e is not None and e.get("size") == st.st_size and e.get("mtime_ns") == st.st_mtime_ns:
+                    fresh[eid] = e
+                    continue
+                path = self.episode_path(eid)
+                try:
+                    fresh[eid] = _entry(episode_info(path), self.root)
+                except DataError as exc:
+                    bad[path.name] = str(exc).removeprefix(f"{path}: ")
+            tmp = self.root / (INDEX + ".tmp")
+            with open(tmp, "w") as f:
+                for e in fresh.values():
+                    f.write(json.dumps(e, sort_keys=True) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.root / INDEX)
+        self._index, self._bad = fresh, bad
+
+    @staticmethod
+    def _consistent(entries: dict[str, dict[str, Any]], files: dict[str, os.stat_result]) -> bool:
+        if entries.keys() != files.keys():
+            return False
+        return all(
+            e.get("size") == files[k].st_size and e.get("mtime_ns") == files[k].st_mtime_ns
+            for k, e in entries.items()
+        )
+
+    def entries(self) -> dict[str, dict[str, Any]]:
+        """Index entries of the complete, readable episodes by id (refreshed from the folder)."""
+        self._sync_index()
+        return dict(self._index)
+
+    def unreadable(self) -> dict[str, str]:
+        """Episode files whose summary cannot be read: file name -> reason."""
+        self._sync_index()
+        return dict(self._bad)
+
+    # ------------------------------------------------------------------ reading
+
+    def episode_ids(self) -> list[str]:
+        """Ids of the complete, readable episodes, sorted."""
+        self._sync_index()
+        return sorted(self._index)
+
+    def __len__(self) -> int:
+        return len(self.episode_ids())
+
+    def read(self, episode_id: str) -> EpisodeData:
+        """Read one episode by id (opens only that file).
+
+        Raises:
+            DataError: No such episode, or its file is bad (see :func:`read_episode`).
+        """
+        path = self.episode_path(episode_id)
+        if not path.exists():
+            partial = path.with_name(path.name + PARTIAL_SUFFIX)
+            if partial.exists():
+                return read_episode(partial)  # raises: unfinished episode
+            raise DataError(f"{self.root}: no episode {episode_id!r}; Dataset.episode_ids() lists them")
+        return read_episode(path)
+
+    def transitions(self) -> Transitions:
+        """All transitions ``(s, a, r, s')`` of the dataset, through the Arrow cache.
+
+        The cache under ``<root>/.cache/`` is brought up to date first (one new shard for the
+        episodes added since the last call; shards of removed or changed episodes rebuilt).
+
+        Raises:
+            DataError: Some episode file is unreadable; nothing is skipped silently.
+        """
+        from dlotk.logs.cache import load_transitions
+
+        return load_transitions(self)
+
+    # ------------------------------------------------------------------ reports
+
+    def info(self) -> DatasetInfo:
+        """Summary of the dataset from the index (no episode file is read)."""
+        self._sync_index()
+        _, partial = self._files()
+        entries = list(self._index.values())
+        topics: Counter[str] = Counter()
+        for e in entries:
+            topics.update(e.get("messages", {}))
+        durations = [float(e["t_end"]) - float(e["t_start"]) for e in entries]
+        mtimes = [e["mtime_ns"] / 1e9 for e in entries]
+        keys = sorted({k for e in entries for k in e.get("config", {})})
+        config = {k: _summarise([e["config"][k] for e in entries if k in e.get("config", {})]) for k in keys}
+        return DatasetInfo(
+            root=self.root,
+            episodes=len(entries),
+            steps=sum(int(e["n_steps"]) for e in entries),
+            unfinished=len(partial),
+            unreadable=len(self._bad),
+            total_bytes=sum(int(e["size"]) for e in entries),
+            topics=dict(sorted(topics.items())),
+            duration_s=(min(durations), sum(durations) / len(durations), max(durations))
+            if durations
+            else (0.0, 0.0, 0.0),
+            total_time_s=sum(durations),
+            recorded=(min(mtimes), max(mtimes)) if mtimes else None,
+            end_reasons=dict(Counter(str(e["end_reason"]) for e in entries).most_common()),
+            schema_versions=dict(Counter(int(e["schema_version"]) for e in entries)),
+            config=config,
+            meta=self.meta,
+        )
+
+    def check(self) -> CheckReport:
+        """Validate every file: opens, CRCs, schemas and versions, complete episodes.
+
+        Each complete file is read in full (see :func:`read_episode`) and must hold the episode
+        its name says; every ``.partial`` file is reported as an unfinished episode. The index is
+        repaired from the files if it was out of date.
+
+        Returns:
+            A report listing every bad file with a one-line reason.
+        """
+        files, partial = self._files()
+        problems: list[tuple[str, str]] = []
+        for eid in sorted(files):
+            path = self.episode_path(eid)
+            try:
+                ep = read_episode(path)
+            except DataError as exc:
+                problems.append((path.name, str(exc).removeprefix(f"{path}: ")))
+                continue
+            if ep.episode_id != eid:
+                problems.append((path.name, f"holds episode {ep.episode_id!r}, not {eid!r}"))
+        for name in partial:
+            problems.append((name, UNFINISHED))
+        self._sync_index()
+        return CheckReport(root=self.root, checked=len(files) + len(partial), problems=sorted(problems))
