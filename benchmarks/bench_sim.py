@@ -1,9 +1,19 @@
-"""Simulator speed: env step rate against raw ``mj_step`` of the same model and substeps,
-and the vector env over both cores against one env on one core.
+"""Simulator speed: the env against raw ``mj_step`` of the same model and substeps, and the
+vector env over both cores against one env on one core.
 
-Run: ``python benchmarks/bench_sim.py [--seconds 3]``. The last line printed is a JSON
-object with ``env_overhead`` (env time / raw physics time per control step, target <= 1.15)
-and ``vec_speedup`` (vector-env steps/s on all threads / single-env steps/s, target >= 1.7).
+Run: ``python benchmarks/bench_sim.py [--rounds 5] [--seconds 0.6]``.
+
+* raw: ``mujoco.mj_step(m, d, nstep=substeps)``, one C call per control step, on the same
+  compiled model, driven through the same gripper motion as the env (the mocap target is
+  set once per control step, so the constraint work is the same as the env's).
+* env: ``DLOShapeEnv.step`` (clipping, smooth mocap profile through ``mujoco.rollout``,
+  keypoints, reward, safety, observation).
+* vec: ``VecDLOEnv.step`` with ``--n-envs`` envs over all cores.
+
+This machine's speed drifts from second to second (shared cores), so the three are measured
+interleaved, round after round, and each keeps its best round. The last line printed is a
+JSON object with ``env_overhead`` (env time / raw time per control step, target <= 1.15) and
+``vec_speedup`` (vec-env steps/s / single-env steps/s, target >= 1.7).
 """
 
 from __future__ import annotations
@@ -13,90 +23,96 @@ import json
 import os
 import platform
 import time
+from collections.abc import Callable
 
 import mujoco
 import numpy as np
 
 from dlotk.sim.config import EnvConfig
-from dlotk.sim.env import DLOShapeEnv, VecDLOEnv, straight_pose
+from dlotk.sim.env import DLOShapeEnv, VecDLOEnv
 from dlotk.sim.physics import yaw_quat
 
-
-def _actions(n: int, k: int) -> np.ndarray:
-    """Safe periodic increments: each gripper follows ``A (1 - cos)`` towards the centre and
-    back, so the DLO buckles and unbuckles and no episode ends."""
-    t = np.arange(n + 1)[:, None, None]
-    period = 40 + 4 * np.arange(k)[None, :, None]
-    amp = np.array([0.04, 0.03, 0.3, -0.04, 0.03, -0.3])[None, None, :]
-    pose = amp * (1 - np.cos(2 * np.pi * t / period))
-    return np.diff(pose, axis=0)
+PERIOD = 40
 
 
-def _rate(fn, seconds: float) -> float:  # type: ignore[no-untyped-def]
-    """Calls per second of ``fn`` over about ``seconds`` (best of 3 rounds)."""
-    best = 0.0
-    for _ in range(3):
-        n, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < seconds / 3:
-            fn()
-            n += 1
-        best = max(best, n / (time.perf_counter() - t0))
-    return best
+def _actions(k: int) -> np.ndarray:
+    """Safe periodic increments ``(PERIOD, k, 6)``: each gripper follows ``A (1 - cos)``
+    towards the centre and back, so the DLO buckles and unbuckles and no episode ends."""
+    # Every env gets the single env's motion, so each does the same physics work and the
+    # speed-up measures parallelism alone (unequal envs would also unbalance the threads).
+    t = np.arange(PERIOD + 1)[:, None, None]
+    amp = np.tile([0.04, 0.03, 0.3, -0.04, 0.03, -0.3], (1, k, 1))
+    return np.diff(amp * (1 - np.cos(2 * np.pi * t / PERIOD)), axis=0)
+
+
+def _rate(fn: Callable[[], None], seconds: float) -> float:
+    """Calls per second of ``fn`` over about ``seconds``."""
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        fn()
+        n += 1
+    return n / (time.perf_counter() - t0)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--seconds", type=float, default=3.0, help="time per measurement")
+    p.add_argument("--rounds", type=int, default=5, help="interleaved measurement rounds")
+    p.add_argument("--seconds", type=float, default=0.6, help="time per measurement per round")
     p.add_argument("--n-envs", type=int, default=8, help="envs in the vector env")
     args = p.parse_args()
     cfg = EnvConfig(terminate_on_success=False, max_steps=10**6)
     nthread = os.cpu_count() or 2
+    acts1 = _actions(1)[:, 0]
+    actsn = _actions(args.n_envs)
 
-    # Raw physics: the same compiled model, the same substeps, mj_step in C.
     env = DLOShapeEnv(cfg)
     env.reset(seed=0)
     m = env.sim.model
     d = mujoco.MjData(m)
-    d.mocap_pos[:, :2] = straight_pose(0.5)[:, :2]
-    d.mocap_quat[:] = yaw_quat(np.zeros(2))
-    mujoco.mj_forward(m, d)
-    raw = _rate(lambda: mujoco.mj_step(m, d, nstep=cfg.substeps), args.seconds)
-
-    acts = _actions(40, 1)[:, 0]
-    i = [0]
-
-    def env_step() -> None:
-        env.step(acts[i[0] % 40])
-        i[0] += 1
-
-    single = _rate(env_step, args.seconds)
-
+    env.sim.load(0, d)
+    raw_pose = env.r.copy()
     venv = VecDLOEnv(args.n_envs, cfg, nthread=nthread)
     for k in range(args.n_envs):
         venv.reset_one(k, seed=k)
-    vacts = _actions(40, args.n_envs)
-    j = [0]
+    counters = {"raw": 0, "env": 0, "vec": 0}
+
+    def raw_step() -> None:
+        i = counters["raw"] % PERIOD
+        raw_pose[:] += acts1[i].reshape(2, 3)
+        d.mocap_pos[:, :2] = raw_pose[:, :2]
+        d.mocap_quat[:] = yaw_quat(raw_pose[:, 2])
+        mujoco.mj_step(m, d, nstep=cfg.substeps)
+        counters["raw"] += 1
+
+    def env_step() -> None:
+        env.step(acts1[counters["env"] % PERIOD])
+        counters["env"] += 1
 
     def vec_step() -> None:
-        venv.step(vacts[j[0] % 40])
-        j[0] += 1
+        venv.step(actsn[counters["vec"] % PERIOD])
+        counters["vec"] += 1
 
-    vec = _rate(vec_step, args.seconds) * args.n_envs
-
+    best = {"raw": 0.0, "env": 0.0, "vec": 0.0}
+    for _ in range(args.rounds):
+        for name, fn in (("raw", raw_step), ("env", env_step), ("vec", vec_step)):
+            best[name] = max(best[name], _rate(fn, args.seconds))
+    vec_steps = best["vec"] * args.n_envs
     result = {
-        "raw_physics_steps_per_s": round(raw, 1),
-        "env_steps_per_s": round(single, 1),
-        "vec_env_steps_per_s": round(vec, 1),
-        "env_overhead": round(raw / single, 3),
-        "vec_speedup": round(vec / single, 3),
+        "raw_physics_steps_per_s": round(best["raw"], 1),
+        "env_steps_per_s": round(best["env"], 1),
+        "vec_env_steps_per_s": round(vec_steps, 1),
+        "env_overhead": round(best["raw"] / best["env"], 3),
+        "vec_speedup": round(vec_steps / best["env"], 3),
         "substeps": cfg.substeps,
         "n_envs": args.n_envs,
         "threads": nthread,
-        "machine": f"{platform.processor() or platform.machine()} x{os.cpu_count()}",
+        "rounds": args.rounds,
+        "machine": f"{platform.machine()} x{os.cpu_count()}",
         "mujoco": mujoco.__version__,
     }
     print(
-        f"raw mj_step x{cfg.substeps}: {raw:.0f}/s   env.step: {single:.0f}/s   vec ({args.n_envs} envs, {nthread} threads): {vec:.0f}/s"
+        f"control steps/s: raw mj_step x{cfg.substeps} {best['raw']:.0f}, env.step {best['env']:.0f}, "
+        f"vec ({args.n_envs} envs, {nthread} threads) {vec_steps:.0f}"
     )
     print(json.dumps(result))
 

@@ -55,6 +55,9 @@ def collect(
         "--goals",
         help="Target shapes (.npy (N,13,2) or .csv, 26 numbers a line); episode j logs goal j mod N.",
     ),
+    visuals: bool = typer.Option(
+        True, "--visuals/--no-visuals", help="Also log the Foxglove topics viewers draw (cable, target, grippers)."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Collect exploration episodes (see HELP)."""
@@ -72,6 +75,7 @@ def collect(
         stiffness_scale=stiffness_scale,
         shape_bank=str(shape_bank) if shape_bank is not None else None,
         goals=goals,
+        visuals=visuals,
     )
     console = Console(stderr=True)
     t0 = time.perf_counter()

@@ -270,3 +270,19 @@ def test_material_validation() -> None:
         MaterialParams(stiffness_scale=-1.0)
     with pytest.raises(ValueError, match="max_step_pos"):
         EnvConfig(max_step_pos=1.0)
+
+
+def test_diverse_init_samples_the_shipped_bank() -> None:
+    from dlotk.sim.bank import load_shape_bank
+
+    bank = load_shape_bank()
+    assert len(bank) >= 1000
+    env = DLOShapeEnv(EnvConfig(init="diverse"), shape_bank=bank)
+    _, info = env.reset(seed=4)
+    i = info["bank_index"]
+    assert 0 <= i < len(bank)
+    # Rebuilt from its keypoints and let settle, the DLO lands within a few mm of the logged state.
+    assert shape_error(env.X, bank.X[i]) < 0.006
+    np.testing.assert_allclose(env.r, bank.r[i])
+    _, info2 = env.reset(seed=4)
+    assert info2["bank_index"] == i

@@ -39,6 +39,7 @@ class CollectConfig:
         goals: File of target shapes (see :mod:`dlotk.sim.shapes`); episode ``j`` logs
             goal ``j mod N`` as its target, so its error and reward measure progress
             towards it. Without it the initial shape is the nominal target.
+        visuals: Also log the Foxglove topics that viewers draw (about 2.3x the size).
         env: Remaining environment settings.
     """
 
@@ -52,6 +53,7 @@ class CollectConfig:
     stiffness_scale: float = 1.0
     shape_bank: str | None = None
     goals: Path | None = None
+    visuals: bool = True
     env: EnvConfig = field(default_factory=lambda: EnvConfig(terminate_on_success=False))
 
     def __post_init__(self) -> None:
@@ -145,7 +147,7 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
         obs[slot] = o
         explorers[slot] = Explorer(env_cfg, config.explorer, np.random.default_rng([config.seed, j, 1]))
         meta = {**base_meta, "episode_index": j, "seed": seed, "bank_index": info["bank_index"]}
-        w = ds.writer(ids[j], meta)
+        w = ds.writer(ids[j], meta, visuals=config.visuals)
         ep = venv.episodes[slot]
         w.reset(venv.sim.time(slot), venv.X[slot], venv.sim.pose[slot], ep.goal, info["error"])
         slot_ep[slot], writers[slot] = j, w

@@ -31,10 +31,18 @@ class Explorer:
         mode: ``"random"`` or ``"scripted"``.
         rng: Source of randomness; seed it for reproducible collection.
         smoothness: AR(1) coefficient of the scripted walk (0: white noise).
+        max_span: Largest gripper distance the scripted walk moves to, as a fraction of the
+            DLO length. Ends bent by the gripper yaws cannot bridge the full length, and one
+            10 mm step from 0.97 L can already pull a bent DLO taut, hence the margin.
     """
 
     def __init__(
-        self, config: EnvConfig, mode: ExploreMode, rng: np.random.Generator, smoothness: float = 0.8
+        self,
+        config: EnvConfig,
+        mode: ExploreMode,
+        rng: np.random.Generator,
+        smoothness: float = 0.8,
+        max_span: float = 0.95,
     ) -> None:
         if mode not in ("random", "scripted"):
             raise ValueError(f"explorer mode {mode!r} is not one of 'random', 'scripted'")
@@ -44,6 +52,7 @@ class Explorer:
         self.mode = mode
         self.rng = rng
         self.smoothness = smoothness
+        self.max_span = max_span
         self.bound = np.tile([config.max_step_pos, config.max_step_pos, config.max_step_yaw], (2, 1))
         self._prev = np.zeros((2, 3))
 
@@ -59,15 +68,19 @@ class Explorer:
         r = np.asarray(observation)[2 * N_KEYPOINTS : 2 * N_KEYPOINTS + 6].reshape(2, 3)
         a = self.smoothness
         dr = np.clip(a * self._prev + np.sqrt(1 - a * a) * noise * 1.5, -self.bound, self.bound)
-        dr = self._shield(r, dr)
+        X = np.asarray(observation)[: 2 * N_KEYPOINTS].reshape(N_KEYPOINTS, 2)
+        dr = self._shield(
+            r, dr, taut=bool(np.linalg.norm(X[-1] - r[1, :2]) > 0.25 * self.config.max_clamp_gap)
+        )
         self._prev = dr
         return dr, {"stage": "scripted"}
 
-    def _shield(self, r: np.ndarray, dr: np.ndarray) -> np.ndarray:
+    def _shield(self, r: np.ndarray, dr: np.ndarray, taut: bool = False) -> np.ndarray:
         """Reverse the parts of ``dr`` that would leave a box or overstretch the DLO.
 
-        The box check keeps a one-step margin; the stretch check removes the separating
-        part of the relative motion and pushes the grippers slightly together.
+        The box check keeps a one-step margin; the stretch check (the grippers close to the
+        stretch limit, or the DLO already ``taut``) removes the separating part of the
+        relative motion and pushes the grippers slightly together.
         """
         dr = dr.copy()
         for m, box in enumerate(self.config.boxes):
@@ -76,9 +89,12 @@ class Explorer:
                 nxt = r[m, k] + dr[m, k]
                 if nxt < lo + margin or nxt > hi - margin:
                     dr[m, k] = abs(dr[m, k]) if nxt < lo + margin else -abs(dr[m, k])
-        limit = self.config.stretch_limit * self.config.material.length
+        length = self.config.material.length
+        limit = self.config.stretch_limit * length
         sep = r[1, :2] - r[0, :2]
-        if np.linalg.norm(sep + dr[1, :2] - dr[0, :2]) > 0.99 * limit:
+        # "taut": the DLO's end already lags its clamp, i.e. the span is as long as the bent
+        # DLO can bridge, so any further separation would overstretch it.
+        if taut or np.linalg.norm(sep + dr[1, :2] - dr[0, :2]) > min(0.99 * limit, self.max_span * length):
             # Remove the separating part of the relative motion and push slightly inward.
             u = sep / max(np.linalg.norm(sep), 1e-9)
             rel = dr[1, :2] - dr[0, :2]

@@ -2,11 +2,15 @@
 
 The grippers are mocap bodies, so a control step is an open-loop trajectory of mocap poses:
 exactly what ``mujoco.rollout`` takes as its control (``mjSTATE_MOCAP_POS | MOCAP_QUAT``).
-One call steps every copy through all its substeps in C, spread over a thread pool with the
-GIL released, which is why the single env and the vector env share this one code path.
+One call steps a copy through all its substeps in C with the GIL released; a batch is split
+into one contiguous chunk per worker thread. The single env and the vector env share this
+one code path, so they produce bit-identical trajectories.
 """
 
 from __future__ import annotations
+
+import itertools
+from concurrent.futures import ThreadPoolExecutor
 
 import mujoco
 import numpy as np
@@ -37,7 +41,8 @@ class BatchSim:
     Args:
         config: Environment configuration (material, timestep, substeps, move profile).
         n: Number of simulations.
-        nthread: Worker threads for ``mujoco.rollout`` (1 runs in the calling thread).
+        nthread: Worker threads, each running a serial ``mujoco.rollout`` on its share of
+            the batch (1 runs in the calling thread).
     """
 
     def __init__(self, config: EnvConfig, n: int = 1, nthread: int = 1) -> None:
@@ -63,6 +68,10 @@ class BatchSim:
         self._state_out = np.zeros((n, nsub, self.nstate))
         self._sensor_out = np.zeros((n, nsub, self.model.nsensordata))
         self._warmstart = np.zeros((n, self.model.nv))
+        self._rollouts = [rollout.Rollout(nthread=0) for _ in range(self.nthread)]
+        self._pool = (
+            ThreadPoolExecutor(self.nthread, thread_name_prefix="dlotk-sim") if self.nthread > 1 else None
+        )
 
     @property
     def control_period(self) -> float:
@@ -139,21 +148,35 @@ class BatchSim:
         ctrl[:, :, 1:6:3] = traj[:, :, :, 1]
         ctrl[:, :, 2:6:3] = 0.0
         ctrl[:, :, 6:14] = yaw_quat(traj[:, :, :, 2]).reshape(k, -1, 8)
-        state_out = self._state_out[:k]
-        rollout.rollout(
-            self.model,
-            self._datas[: min(self.nthread, k)],
-            self.state[ids],
-            ctrl,
-            control_spec=_CONTROL,
-            # Without an explicit warmstart, rollout reuses whatever the thread's MjData
-            # last solved, so results would depend on how the batch is split over threads
-            # (a straight DLO under compression buckles either way on such a difference).
-            initial_warmstart=self._warmstart[:k],
-            state=state_out,
-            sensordata=self._sensor_out[:k],
-            persistent_pool=self.nthread > 1,
-        )
-        self.state[ids] = state_out[:, -1]
+        init = self.state[ids]
+        bounds = np.linspace(0, k, min(self.nthread, k) + 1).astype(int)
+        chunks = [(c, int(a), int(b)) for c, (a, b) in enumerate(itertools.pairwise(bounds))]
+
+        def run(chunk: tuple[int, int, int]) -> None:
+            c, a, b = chunk
+            self._rollouts[c].rollout(
+                [self.model] * (b - a),
+                [self._datas[c]],
+                init[a:b],
+                ctrl[a:b],
+                control_spec=_CONTROL,
+                skip_checks=True,
+                nstep=self.config.substeps,
+                # Without an explicit warmstart, rollout reuses whatever its MjData last
+                # solved, so results would depend on how the batch is split over threads
+                # (a straight DLO under compression buckles either way on such a difference).
+                initial_warmstart=self._warmstart[a:b],
+                state=self._state_out[a:b],
+                sensordata=self._sensor_out[a:b],
+            )
+
+        if self._pool is None or len(chunks) == 1:
+            for chunk in chunks:
+                run(chunk)
+        else:
+            # One contiguous chunk per thread, each a serial rollout that releases the GIL;
+            # measured a little faster here than mujoco.rollout's own pool with many small chunks.
+            list(self._pool.map(run, chunks))
+        self.state[ids] = self._state_out[:k, -1]
         self.pose[ids] = start + dr
         return self.keypoints(ids)
