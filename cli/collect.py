@@ -56,7 +56,9 @@ def collect(
         help="Target shapes (.npy (N,13,2) or .csv, 26 numbers a line); episode j logs goal j mod N.",
     ),
     visuals: bool = typer.Option(
-        True, "--visuals/--no-visuals", help="Also log the Foxglove topics viewers draw (cable, target, grippers)."
+        True,
+        "--visuals/--no-visuals",
+        help="Also log the Foxglove topics viewers draw (cable, target, grippers).",
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
