@@ -185,10 +185,12 @@ def test_long_random_runs_stay_finite_and_inextensible(mode: str) -> None:
         steps += len(ids)
         assert np.all(np.isfinite(o))
         gaps = np.linalg.norm(np.diff(venv.X[ids], axis=1), axis=2)
-        # A chord is never longer than its arc (no stretching); bending only shortens it,
-        # by up to 15 % where a gripper's yaw puts a tight bend right at the clamp.
+        # A chord is never longer than its arc (no stretching), most keypoint gaps stay
+        # within 1 % of L/12, and only tight bends (radius down to about 15 mm, where a
+        # gripper's yaw bends the DLO right at the clamp) shorten one by up to 25 %.
         assert gaps.max() <= spacing * 1.002
-        assert gaps.min() >= spacing * 0.85
+        assert np.median(gaps) >= spacing * 0.99
+        assert gaps.min() >= spacing * 0.75
         # The welded right end follows its gripper (MuJoCo's weld is soft, and gives most
         # when the DLO is pulled taut; past the stretch limit the episode has failed).
         end_gap = np.linalg.norm(venv.X[ids, -1] - venv.sim.pose[ids, 1, :2], axis=1)
