@@ -58,7 +58,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--rounds", type=int, default=5, help="interleaved measurement rounds")
     p.add_argument("--seconds", type=float, default=0.6, help="time per measurement per round")
-    p.add_argument("--n-envs", type=int, default=8, help="envs in the vector env")
+    p.add_argument("--n-envs", type=int, default=16, help="envs in the vector env")
     args = p.parse_args()
     cfg = EnvConfig(terminate_on_success=False, max_steps=10**6)
     nthread = os.cpu_count() or 2

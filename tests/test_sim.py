@@ -256,6 +256,17 @@ def test_goal_files(tmp_path) -> None:  # type: ignore[no-untyped-def]
         load_goals(tmp_path / "missing.npy", 0.5)
 
 
+def test_goals_from_a_dataset_are_its_final_shapes() -> None:
+    from dlotk.logs.dataset import Dataset
+    from dlotk.sim.bank import datasets_dir
+
+    root = datasets_dir() / "diverse_shapes"
+    goals = load_goals(root, 0.5)
+    ds = Dataset.open(root)
+    assert goals.shape == (len(ds), 13, 2)
+    np.testing.assert_array_equal(goals[0], ds.read(ds.episode_ids()[0]).X[-1])
+
+
 def test_diverse_reset_from_a_shape_settles_close_to_it() -> None:
     env = DLOShapeEnv(EnvConfig(terminate_on_success=False))
     env.reset(seed=0)

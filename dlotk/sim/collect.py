@@ -115,7 +115,9 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
     env_cfg = config.env_config()
     ds = Dataset.create(config.out, meta={"created_by": "dlotk collect"}, exist_ok=True)
     ids = ds.allocate_ids(config.episodes)
-    n_slots = min(config.episodes, 4 * config.workers)
+    # Eight envs per thread: batches that large keep both cores busy (bench_sim: 1.8x on
+    # two cores with 16 envs, 1.65x with 8).
+    n_slots = min(config.episodes, 8 * config.workers)
     venv = VecDLOEnv(n_slots, env_cfg, nthread=config.workers)
     goals = load_goals(config.goals, env_cfg.material.length) if config.goals is not None else None
     if config.init == "diverse":

@@ -6,6 +6,7 @@ the left grasp point to the right one):
 * ``.npy``: an array of shape ``(13, 2)`` (one goal) or ``(N, 13, 2)`` (several).
 * ``.csv`` / ``.txt``: one goal per line as 26 numbers ``x0,y0,x1,y1,...,x12,y12``;
   blank lines and lines starting with ``#`` are ignored.
+* a dlotk dataset folder: the final shape reached in each of its episodes.
 """
 
 from __future__ import annotations
@@ -84,6 +85,19 @@ def load_goals(path: str | Path, length: float) -> np.ndarray:
         GoalError: Missing file, unknown format, wrong shape, NaN or an unreachable goal.
     """
     p = Path(path)
+    if p.is_dir():
+        from dlotk.logs.dataset import Dataset
+
+        ds = Dataset.open(p)
+        arr = np.stack([ds.read(eid).X[-1] for eid in ds.episode_ids()]) if len(ds) else np.zeros((0, 13, 2))
+        if len(arr) == 0:
+            raise GoalError(f"goal dataset {p} has no episodes")
+        return np.stack(
+            [
+                validate_goal(g, length, name=f"final shape of episode {i} in {p.name}")
+                for i, g in enumerate(arr)
+            ]
+        )
     if not p.is_file():
         raise GoalError(f"goal file {p} does not exist")
     try:
