@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import subprocess
 import sys
-import types
 from pathlib import Path
 from typing import Any
 
@@ -17,34 +15,11 @@ import typer
 from rerun.chunk import RrdReader
 from typer.testing import CliRunner
 
+from dlotk.cli import replay as cli_replay
 from dlotk.errors import DataError
 from dlotk.logs.types import REWARD_TERMS, EpisodeData
 from dlotk.viz import replay as rp
 from dlotk.viz.blueprint import EpisodePaths
-
-
-def _import_cli_replay() -> types.ModuleType:
-    """``dlotk.cli.replay``, also when dlotk is run from the source tree rather than installed.
-
-    pyproject maps the top-level ``cli/`` folder onto ``dlotk.cli``; with only
-    ``PYTHONPATH=<repo>`` that mapping does not exist, so mirror it here.
-    """
-    try:
-        from dlotk.cli import replay
-    except ModuleNotFoundError:
-        cli_dir = Path(__file__).resolve().parents[1] / "cli"
-        spec = importlib.util.spec_from_file_location(
-            "dlotk.cli", cli_dir / "__init__.py", submodule_search_locations=[str(cli_dir)]
-        )
-        assert spec is not None and spec.loader is not None
-        package = importlib.util.module_from_spec(spec)
-        sys.modules["dlotk.cli"] = package
-        spec.loader.exec_module(package)
-        from dlotk.cli import replay
-    return replay
-
-
-cli_replay = _import_cli_replay()
 
 N_KP = 13
 LENGTH = 0.5
@@ -358,36 +333,16 @@ def _invoke(*args: str) -> Any:
     return CliRunner().invoke(_app(), ["replay", *args])
 
 
-class _FakeDataset:
-    """Stands in for dlotk.logs.dataset.Dataset (open / episode_ids / read) over in-memory episodes."""
-
-    def __init__(self, episodes: list[EpisodeData]) -> None:
-        self._episodes = {ep.episode_id: ep for ep in episodes}
-
-    def episode_ids(self) -> list[str]:
-        return list(self._episodes)
-
-    def read(self, episode_id: str) -> EpisodeData:
-        return self._episodes[episode_id]
-
-
 @pytest.fixture
-def fake_logs(monkeypatch: pytest.MonkeyPatch) -> list[EpisodeData]:
-    """Install in-memory dlotk.logs.dataset and dlotk.logs.reader modules for the CLI to import."""
+def sweep(tmp_path: Path) -> tuple[Path, list[EpisodeData]]:
+    """A real dataset ``<tmp>/sweep`` of seven short episodes written by the logs module."""
+    from dlotk.logs.dataset import Dataset
+
+    ds = Dataset.create(tmp_path / "sweep")
     eps = [make_episode(f"ep-{i:06d}", n_steps=8, seed=i) for i in range(7)]
-    dataset_mod = types.ModuleType("dlotk.logs.dataset")
-    dataset_mod.Dataset = types.SimpleNamespace(open=lambda root: _FakeDataset(eps))  # type: ignore[attr-defined]
-    reader_mod = types.ModuleType("dlotk.logs.reader")
-
-    def read_episode(path: Path) -> EpisodeData:
-        if path.read_bytes() != b"mcap":
-            raise DataError(f"{path} is not an MCAP file")
-        return eps[2]
-
-    reader_mod.read_episode = read_episode  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "dlotk.logs.dataset", dataset_mod)
-    monkeypatch.setitem(sys.modules, "dlotk.logs.reader", reader_mod)
-    return eps
+    for ep in eps:
+        _write_real(ds, ep)
+    return ds.root, eps
 
 
 def test_cli_help_shows_examples() -> None:
@@ -411,9 +366,8 @@ def test_cli_wrong_file_kind(tmp_path: Path) -> None:
     assert result.exit_code == 2 and "neither a dataset folder nor an .mcap" in result.output
 
 
-def test_cli_dataset_default_out(fake_logs: list[EpisodeData], tmp_path: Path) -> None:
-    root = tmp_path / "sweep"
-    root.mkdir()
+def test_cli_dataset_default_out(sweep: tuple[Path, list[EpisodeData]], tmp_path: Path) -> None:
+    root, _ = sweep
     result = _invoke(str(root))
     assert result.exit_code == 0, result.output
     out = tmp_path / "sweep.rrd"
@@ -421,9 +375,8 @@ def test_cli_dataset_default_out(fake_logs: list[EpisodeData], tmp_path: Path) -
     assert _rerun("rrd", "verify", str(out)).returncode == 0
 
 
-def test_cli_selected_episodes(fake_logs: list[EpisodeData], tmp_path: Path) -> None:
-    root = tmp_path / "sweep"
-    root.mkdir()
+def test_cli_selected_episodes(sweep: tuple[Path, list[EpisodeData]], tmp_path: Path) -> None:
+    root, _ = sweep
     out = tmp_path / "sub" / "cmp.rrd"
     result = _invoke(str(root), "--episode", "ep-000004", "-e", "ep-000001", "--out", str(out))
     assert result.exit_code == 0, result.output
@@ -433,8 +386,9 @@ def test_cli_selected_episodes(fake_logs: list[EpisodeData], tmp_path: Path) -> 
     assert not any(e.startswith("/episodes/ep-000000") for e in entities)
 
 
-def test_cli_unknown_episode_lists_valid_ids(fake_logs: list[EpisodeData], tmp_path: Path) -> None:
-    result = _invoke(str(tmp_path), "--episode", "ep-999999")
+def test_cli_unknown_episode_lists_valid_ids(sweep: tuple[Path, list[EpisodeData]]) -> None:
+    root, _ = sweep
+    result = _invoke(str(root), "--episode", "ep-999999")
     assert result.exit_code == 2
     line = result.output.strip()
     assert line == (
@@ -443,56 +397,42 @@ def test_cli_unknown_episode_lists_valid_ids(fake_logs: list[EpisodeData], tmp_p
     )
 
 
-def test_cli_single_mcap(fake_logs: list[EpisodeData], tmp_path: Path) -> None:
-    f = tmp_path / "ep-000002.mcap"
-    f.write_bytes(b"mcap")
+def test_cli_single_mcap(sweep: tuple[Path, list[EpisodeData]]) -> None:
+    root, _ = sweep
+    f = root / "episodes" / "ep-000002.mcap"
     result = _invoke(str(f))
     assert result.exit_code == 0, result.output
-    assert (tmp_path / "ep-000002.rrd").is_file()
+    assert (root / "episodes" / "ep-000002.rrd").is_file()
     wrong = _invoke(str(f), "--episode", "ep-000005")
     assert wrong.exit_code == 2 and "the only one in" in wrong.output
 
 
-def test_cli_bad_mcap_is_one_line_error(fake_logs: list[EpisodeData], tmp_path: Path) -> None:
+def test_cli_bad_mcap_is_one_line_error(tmp_path: Path) -> None:
     f = tmp_path / "broken.mcap"
     f.write_bytes(b"garbage")
     result = _invoke(str(f))
-    assert result.exit_code == 2 and result.output.strip() == f"error: {f} is not an MCAP file"
+    lines = result.output.strip().splitlines()
+    assert result.exit_code == 2 and len(lines) == 1
+    assert lines[0].startswith("error: ") and "broken.mcap" in lines[0]
 
 
-# --- CLI over a real dataset, once dlotk.logs lands ----------------------------------------
+# --- CLI over real datasets ----------------------------------------------------------------
 
 
 def _write_real(ds: Any, ep: EpisodeData) -> str:
     """Write ``ep`` through the real EpisodeWriter, as the collector would; returns its new id."""
+    from dlotk.logs.writer import write_episode
+
     (eid,) = ds.allocate_ids(1)
-    with ds.writer(eid, ep.config) as w:
-        w.reset(float(ep.t[0]), ep.X[0], ep.r[0], ep.goal[0], float(ep.error[0]))
-        for k in range(ep.n_steps):
-            w.step(
-                float(ep.t[k + 1]),
-                ep.X[k + 1],
-                ep.r[k + 1],
-                ep.goal[k + 1],
-                float(ep.error[k + 1]),
-                ep.dr[k],
-                float(ep.reward[k]),
-                {name: float(v[k]) for name, v in ep.terms.items()},
-                bool(ep.terminated[k]),
-                bool(ep.truncated[k]),
-                ep.stage[k],
-            )
-        w.close(ep.end_reason)
+    write_episode(ds.writer(eid, ep.config), ep)
     return str(eid)
 
 
 @pytest.fixture
 def real_dataset(tmp_path: Path) -> tuple[Path, list[str]]:
-    """A dataset written by the real logs module; skipped until that module exists."""
-    try:
-        from dlotk.logs.dataset import Dataset
-    except ImportError:
-        pytest.skip("dlotk.logs.dataset is not there yet (being written in parallel)")
+    """A dataset of two episodes written by the real logs module."""
+    from dlotk.logs.dataset import Dataset
+
     root = tmp_path / "real"
     ds = Dataset.create(root, {"purpose": "replay test"})
     ids = [_write_real(ds, ep) for ep in (make_episode(n_steps=12), make_episode(n_steps=9, seed=2))]
