@@ -148,6 +148,26 @@ def test_collect_diverse_without_a_bank_says_what_to_do(tmp_path: Path) -> None:
         "-q",
     )
     _one_line_error(result, "does not exist")
+    assert not (tmp_path / "x").exists()
+
+
+def test_collect_diverse_from_the_shipped_bank(tmp_path: Path) -> None:
+    out = tmp_path / "div"
+    result = _invoke(
+        "collect", "--init", "diverse", "--episodes", "2", "--steps", "3", "--out", str(out), "-q"
+    )
+    assert result.exit_code == 0, result.output
+    ds = Dataset.open(out)
+    ep = ds.read(ds.episode_ids()[0])
+    assert ep.config["init"] == "diverse" and ep.config["bank_index"] >= 0
+
+
+def test_collect_into_a_folder_that_is_not_a_dataset(tmp_path: Path) -> None:
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    result = _invoke("collect", "--episodes", "1", "--steps", "2", "--out", str(tmp_path / "mine"), "-q")
+    _one_line_error(result, "not empty")
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
 
 
 def _goal_file(tmp_path: Path, name: str, goal: np.ndarray) -> Path:
@@ -171,6 +191,7 @@ def test_bad_goal_files_are_refused(tmp_path: Path, goal: np.ndarray, needle: st
         "collect", "--goals", str(path), "--episodes", "1", "--steps", "2", "--out", str(tmp_path / "x"), "-q"
     )
     _one_line_error(result, needle)
+    assert not (tmp_path / "x").exists()
 
 
 def test_missing_goal_file(tmp_path: Path) -> None:

@@ -113,15 +113,16 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
     from dlotk.provenance import provenance
 
     env_cfg = config.env_config()
-    ds = Dataset.create(config.out, meta={"created_by": "dlotk collect"}, exist_ok=True)
-    ids = ds.allocate_ids(config.episodes)
     # Eight envs per thread: batches that large keep both cores busy (bench_sim: 1.8x on
     # two cores with 16 envs, 1.65x with 8).
     n_slots = min(config.episodes, 8 * config.workers)
     venv = VecDLOEnv(n_slots, env_cfg, nthread=config.workers)
+    # Every input is checked before the dataset is touched, so bad input creates nothing.
     goals = load_goals(config.goals, env_cfg.material.length) if config.goals is not None else None
     if config.init == "diverse":
         venv.scenario.bank  # noqa: B018 - load it now so a missing bank fails before anything runs
+    ds = Dataset.create(config.out, meta={"created_by": "dlotk collect"}, exist_ok=True)
+    ids = ds.allocate_ids(config.episodes)
     base_meta: dict[str, Any] = {
         "env": env_cfg.to_dict(),
         "explorer": config.explorer,
