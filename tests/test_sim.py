@@ -299,3 +299,16 @@ def test_diverse_init_samples_the_shipped_bank() -> None:
     np.testing.assert_allclose(env.r, bank.r[i])
     _, info2 = env.reset(seed=4)
     assert info2["bank_index"] == i
+
+
+def test_overhead_camera_renders_the_dlo() -> None:
+    env = DLOShapeEnv(render_mode="rgb_array")
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(np.array([0.01, 0.005, -0.05, -0.01, 0.0, 0.05]))
+    img = env.render()
+    env.close()
+    assert img is not None and img.shape == (480, 640, 3) and img.dtype == np.uint8
+    # The blue cable is in the picture: pixels where blue clearly dominates.
+    blue = (img[..., 2].astype(int) - img[..., 0].astype(int)) > 60
+    assert 500 < blue.sum() < 20000
