@@ -262,3 +262,45 @@ def test_console_script_runs(small_dataset: Path) -> None:
         [str(exe), "dataset", "check", str(small_dataset)], capture_output=True, text=True, timeout=120
     )
     assert result.returncode == 0, result.stderr
+
+
+def test_sigkill_during_collect_keeps_every_finished_episode(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "dlotk.cli.main",
+            "collect",
+            "--episodes",
+            "400",
+            "--steps",
+            "40",
+            "--out",
+            str(out),
+            "-q",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            done = list((out / "episodes").glob("*.mcap")) if (out / "episodes").exists() else []
+            if len(done) >= 3:
+                break
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait()
+    ds = Dataset.open(out)
+    assert len(ds) >= 3
+    for eid in ds.episode_ids():
+        assert ds.read(eid).n_steps == 40
+    result = _invoke("dataset", "check", str(out))
+    assert result.exit_code == 1  # the episodes in flight are reported as unfinished
+    assert "unfinished" in result.output
+    assert len(ds.transitions()) == 40 * len(ds)
