@@ -312,3 +312,23 @@ def test_overhead_camera_renders_the_dlo() -> None:
     # The blue cable is in the picture: pixels where blue clearly dominates.
     blue = (img[..., 2].astype(int) - img[..., 0].astype(int)) > 60
     assert 500 < blue.sum() < 20000
+
+
+def test_batched_rules_agree_with_one_state_at_a_time() -> None:
+    from dlotk.sim.env import FAILURES, EpisodeRules
+
+    rules = EpisodeRules(EnvConfig())
+    rng = np.random.default_rng(0)
+    r = np.tile(np.array([[-0.2, 0.0, 0.0], [0.2, 0.0, 0.0]]), (200, 1, 1)) + rng.normal(0, 0.12, (200, 2, 3))
+    X = np.tile(straight_shape(0.5), (200, 1, 1))
+    X[:, -1] = r[:, 1, :2] + rng.normal(0, 0.002, (200, 2))
+    codes = rules.safety_codes(r, X)
+    assert set(codes.tolist()) == {0, 1, 2}
+    assert [FAILURES[c] for c in codes] == [rules.safety(r[k], X[k]) for k in range(200)]
+    errors = np.array([0.2, 0.06, 0.025, 0.01])
+    reward, terms, success, passed = rules.rewards(errors, np.zeros((4, 4), dtype=bool))
+    np.testing.assert_array_equal(terms["milestone"], [0, 2, 4, 4])
+    np.testing.assert_array_equal(success, [False, False, False, True])
+    np.testing.assert_allclose(reward, -10 * errors + terms["milestone"] + terms["success"])
+    _, terms2, _, _ = rules.rewards(errors, passed)
+    assert terms2["milestone"].sum() == 0

@@ -5,8 +5,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
-
 from dlotk.errors import DlotkError
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import EpisodeRules, ShapeBank
@@ -40,5 +38,5 @@ def load_shape_bank(path: str | Path | None = None, config: EnvConfig | None = N
         )
     tr = Dataset.open(root).transitions()
     rules = EpisodeRules(config or EnvConfig())
-    safe = np.array([rules.safety(r, X) == "" for X, r in zip(tr.X_next, tr.r_next, strict=True)], dtype=bool)
+    safe = rules.safety_codes(tr.r_next, tr.X_next) == 0
     return ShapeBank(tr.X_next[safe], tr.r_next[safe], source=str(root))

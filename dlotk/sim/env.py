@@ -54,77 +54,119 @@ class EpisodeState:
     """Per-episode bookkeeping of one simulation."""
 
     goal: np.ndarray
+    n_milestones: int = 0
     steps: int = 0
-    milestones_passed: set[int] = field(default_factory=set)
+    milestones_passed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     done: bool = False
+
+    def __post_init__(self) -> None:
+        if self.milestones_passed.shape != (self.n_milestones,):
+            self.milestones_passed = np.zeros(self.n_milestones, dtype=bool)
+
+
+FAILURES = ("", "out_of_bounds", "overstretch")
+"""Safety outcomes by code: 0 safe, 1 a gripper left its box, 2 the DLO is overstretched."""
 
 
 class EpisodeRules:
-    """Action bounds, safety checks, reward and time limit, shared by all env front ends."""
+    """Action bounds, safety checks, reward and time limit, shared by all env front ends.
+
+    The checks are written once, batched over a leading axis, so that the single env, the
+    vector env and the learned model env (imagined rollouts) apply exactly the same rules.
+    """
 
     def __init__(self, config: EnvConfig) -> None:
         self.config = config
         self.bound = np.tile([config.max_step_pos, config.max_step_pos, config.max_step_yaw], (2, 1))
+        self._lo = np.array([[b.x[0], b.y[0], b.yaw[0]] for b in config.boxes])
+        self._hi = np.array([[b.x[1], b.y[1], b.yaw[1]] for b in config.boxes])
+        self._milestones = np.asarray(config.reward.milestones, dtype=np.float64)
+
+    def new_episode(self, goal: np.ndarray, done: bool = False) -> EpisodeState:
+        """Bookkeeping for a fresh episode towards ``goal``."""
+        return EpisodeState(goal=goal, n_milestones=len(self._milestones), done=done)
 
     def clip(self, dr: np.ndarray) -> np.ndarray:
         """Clip increments ``(..., 2, 3)`` to the per-step bounds."""
         return np.clip(dr, -self.bound, self.bound)
 
-    def safety(self, r: np.ndarray, X: np.ndarray | None = None) -> str:
-        """``""`` if the state is safe, else ``"out_of_bounds"`` or ``"overstretch"``.
+    def safety_codes(self, r: np.ndarray, X: np.ndarray | None = None) -> np.ndarray:
+        """Safety of states, batched: codes into :data:`FAILURES` with shape ``r.shape[:-2]``.
 
         Args:
-            r: Gripper poses ``(2, 3)``.
-            X: Keypoints, when known. In simulation the right clamp is a weld that gives
-                when a taut DLO is pulled further; a gap between the DLO's end and its
-                gripper larger than ``max_clamp_gap`` is overstretching too, even while
-                the grippers are closer than the stretch limit (bent ends shorten the span).
+            r: Gripper poses ``(..., 2, 3)``.
+            X: Keypoints ``(..., 13, 2)``, when known. In simulation the right clamp is a weld
+                that gives when a taut DLO is pulled further; a gap between the DLO's end and
+                its gripper larger than ``max_clamp_gap`` is overstretching too, even while the
+                grippers are closer than the stretch limit (bent ends shorten the span).
         """
-        for box, pose in zip(self.config.boxes, r, strict=True):
-            if not box.contains(pose):
-                return "out_of_bounds"
-        if np.linalg.norm(r[1, :2] - r[0, :2]) > self.config.stretch_limit * self.config.material.length:
-            return "overstretch"
-        if X is not None and np.linalg.norm(X[-1] - r[1, :2]) > self.config.max_clamp_gap:
-            return "overstretch"
-        return ""
+        r = np.asarray(r)
+        outside = np.any((r < self._lo) | (r > self._hi), axis=(-2, -1))
+        span = np.linalg.norm(r[..., 1, :2] - r[..., 0, :2], axis=-1)
+        stretched = span > self.config.stretch_limit * self.config.material.length
+        if X is not None:
+            gap = np.linalg.norm(np.asarray(X)[..., -1, :] - r[..., 1, :2], axis=-1)
+            stretched |= gap > self.config.max_clamp_gap
+        return np.where(outside, 1, np.where(stretched, 2, 0))
 
-    def reward(self, error: float, ep: EpisodeState) -> tuple[float, dict[str, float], bool]:
-        """Reward, its terms, and whether the step is a success; updates milestones."""
+    def safety(self, r: np.ndarray, X: np.ndarray | None = None) -> str:
+        """``""`` if one state is safe, else ``"out_of_bounds"`` or ``"overstretch"``."""
+        return FAILURES[int(self.safety_codes(r, X))]
+
+    def rewards(
+        self, error: np.ndarray, passed: np.ndarray
+    ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        """Rewards of transitions, batched over a leading axis.
+
+        Args:
+            error: Shape errors (m) after the transitions, ``(B,)``.
+            passed: Milestones already paid in each episode, bool ``(B, n_milestones)``.
+
+        Returns:
+            Total reward ``(B,)``, the terms by name, success ``(B,)``, updated ``passed``.
+        """
         rc = self.config.reward
-        milestone = 0.0
-        for i, threshold in enumerate(rc.milestones):
-            if error < threshold and i not in ep.milestones_passed:
-                ep.milestones_passed.add(i)
-                milestone += rc.milestone_bonus
-        success = error < rc.success_threshold
+        below = np.asarray(error)[:, None] < self._milestones[None, :]
+        new = below & ~passed
+        success = np.asarray(error) < rc.success_threshold
         terms = {
-            "error": -rc.error_weight * error,
-            "milestone": milestone,
-            "success": rc.success_bonus if success else 0.0,
+            "error": -rc.error_weight * np.asarray(error, dtype=np.float64),
+            "milestone": rc.milestone_bonus * new.sum(axis=1),
+            "success": np.where(success, rc.success_bonus, 0.0),
         }
-        return sum(terms.values()), terms, success
+        return terms["error"] + terms["milestone"] + terms["success"], terms, success, passed | new
 
-    def outcome(
-        self, error: float, r: np.ndarray, X: np.ndarray, ep: EpisodeState
-    ) -> tuple[float, bool, bool, dict[str, Any]]:
-        """Reward, terminated, truncated and info of the transition that led to ``(X, r)``."""
-        ep.steps += 1
-        reward, terms, success = self.reward(error, ep)
-        failure = self.safety(r, X)
-        terminated = bool(failure) or (success and self.config.terminate_on_success)
-        truncated = not terminated and ep.steps >= self.config.max_steps
-        reason = failure or ("success" if terminated else ("time_limit" if truncated else ""))
-        ep.done = terminated or truncated
-        info = {
-            "error": error,
-            "reward_terms": terms,
-            "is_success": success,
-            "failure": failure,
-            "end_reason": reason,
-            "step": ep.steps,
-        }
-        return reward, terminated, truncated, info
+    def outcomes(
+        self, error: np.ndarray, r: np.ndarray, X: np.ndarray | None, episodes: list[EpisodeState]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        """Reward, terminated, truncated and info of transitions into ``(X, r)``, batched.
+
+        Updates each :class:`EpisodeState` (step count, milestones, done).
+        """
+        passed = np.stack([ep.milestones_passed for ep in episodes])
+        reward, terms, success, passed = self.rewards(error, passed)
+        codes = self.safety_codes(r, X)
+        steps = np.array([ep.steps + 1 for ep in episodes])
+        terminated = (codes > 0) | (success & self.config.terminate_on_success)
+        truncated = ~terminated & (steps >= self.config.max_steps)
+        infos = []
+        for k, ep in enumerate(episodes):
+            ep.steps = int(steps[k])
+            ep.milestones_passed = passed[k]
+            ep.done = bool(terminated[k] or truncated[k])
+            failure = FAILURES[int(codes[k])]
+            reason = failure or ("success" if terminated[k] else ("time_limit" if truncated[k] else ""))
+            infos.append(
+                {
+                    "error": float(error[k]),
+                    "reward_terms": {name: float(v[k]) for name, v in terms.items()},
+                    "is_success": bool(success[k]),
+                    "failure": failure,
+                    "end_reason": reason,
+                    "step": ep.steps,
+                }
+            )
+        return reward, terminated, truncated, infos
 
 
 class ShapeBank:
@@ -244,7 +286,7 @@ class DLOShapeEnv(gym.Env[np.ndarray, np.ndarray]):
         self.observation_space = observation_space()
         b = self.rules.bound.reshape(-1)
         self.action_space = gym.spaces.Box(-b, b, shape=(ACTION_DIM,), dtype=np.float64)
-        self._ep = EpisodeState(goal=straight_shape(self.config.material.length))
+        self._ep = self.rules.new_episode(straight_shape(self.config.material.length))
         self.X = straight_shape(self.config.material.length)
 
     # -- properties a controller or logger reads -------------------------------------------
@@ -274,7 +316,7 @@ class DLOShapeEnv(gym.Env[np.ndarray, np.ndarray]):
         bank_index = self.scenario.place(self.sim, 0, init, self.np_random, options.get("state"))
         self.X = self.sim.keypoints()[0]
         goal = self.scenario.goal(options.get("goal"), init, self.X, self.np_random)
-        self._ep = EpisodeState(goal=goal)
+        self._ep = self.rules.new_episode(goal)
         error = float(shape_error(self.X, goal))
         info = {"error": error, "init": init, "bank_index": bank_index, "is_success": False}
         return make_observation(self.X, self.r, goal), info
@@ -288,7 +330,10 @@ class DLOShapeEnv(gym.Env[np.ndarray, np.ndarray]):
             raise DlotkError(f"action contains NaN or infinite values: {np.asarray(action).tolist()}")
         self.X = self.sim.step(dr[None])[0]
         error = float(shape_error(self.X, self._ep.goal))
-        reward, terminated, truncated, info = self.rules.outcome(error, self.sim.pose[0], self.X, self._ep)
+        rewards, term, trunc, infos = self.rules.outcomes(
+            np.array([error]), self.sim.pose[:1], self.X[None], [self._ep]
+        )
+        reward, terminated, truncated, info = float(rewards[0]), bool(term[0]), bool(trunc[0]), infos[0]
         info["dr"] = dr
         return make_observation(self.X, self.r, self._ep.goal), reward, terminated, truncated, info
 
@@ -345,7 +390,7 @@ class VecDLOEnv:
         self.scenario = Scenario(self.config, shape_bank)
         length = self.config.material.length
         self.X = np.tile(straight_shape(length), (n, 1, 1))
-        self.episodes = [EpisodeState(goal=self.X[i].copy(), done=True) for i in range(n)]
+        self.episodes = [self.rules.new_episode(self.X[i].copy(), done=True) for i in range(n)]
         self.rngs = [np.random.default_rng(i) for i in range(n)]
 
     def reset_one(
@@ -357,7 +402,7 @@ class VecDLOEnv:
         bank_index = self.scenario.place(self.sim, i, init, rng)
         self.X[i] = self.sim.keypoints(np.array([i]))[0]
         g = self.scenario.goal(goal, init, self.X[i], rng)
-        self.episodes[i] = EpisodeState(goal=g)
+        self.episodes[i] = self.rules.new_episode(g)
         error = float(shape_error(self.X[i], g))
         return make_observation(self.X[i], self.sim.pose[i], g), {
             "error": error,
@@ -381,15 +426,10 @@ class VecDLOEnv:
         self.X[ids] = X
         goals = np.stack([self.episodes[i].goal for i in ids])
         errors = shape_error(X, goals)
-        rewards = np.zeros(len(ids))
-        term = np.zeros(len(ids), dtype=bool)
-        trunc = np.zeros(len(ids), dtype=bool)
-        infos = []
-        for j, i in enumerate(ids):
-            rewards[j], term[j], trunc[j], info = self.rules.outcome(
-                float(errors[j]), self.sim.pose[i], X[j], self.episodes[i]
-            )
+        rewards, term, trunc, infos = self.rules.outcomes(
+            errors, self.sim.pose[ids], X, [self.episodes[i] for i in ids]
+        )
+        for j, info in enumerate(infos):
             info["dr"] = dr[j]
-            infos.append(info)
         obs = make_observation(X, self.sim.pose[ids], goals)
         return obs, rewards, term, trunc, infos
