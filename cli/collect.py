@@ -101,6 +101,13 @@ def collect(
 
         summary = run_collect(cfg, progress)
     ends = ", ".join(f"{v} {k}" for k, v in sorted(summary.end_reasons.items()))
+    if summary.interrupted:
+        typer.echo(
+            f"interrupted: wrote {len(summary.episode_ids)} complete episodes ({summary.steps} steps; {ends}) "
+            f"to {summary.dataset}; episodes in flight were closed as 'stopped'",
+            err=True,
+        )
+        raise typer.Exit(130)
     typer.echo(
         f"wrote {len(summary.episode_ids)} episodes ({summary.steps} steps; {ends}) to {summary.dataset} "
         f"in {time.perf_counter() - t0:.1f} s"

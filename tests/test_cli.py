@@ -304,3 +304,41 @@ def test_sigkill_during_collect_keeps_every_finished_episode(tmp_path: Path) -> 
     assert result.exit_code == 1  # the episodes in flight are reported as unfinished
     assert "unfinished" in result.output
     assert len(ds.transitions()) == 40 * len(ds)
+
+
+def test_ctrl_c_during_collect_closes_the_episodes_in_flight(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    out = tmp_path / "interrupted"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "dlotk.cli.main",
+            "collect",
+            "--episodes",
+            "400",
+            "--steps",
+            "40",
+            "--out",
+            str(out),
+            "-q",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if (out / "episodes").exists() and len(list((out / "episodes").glob("*.mcap"))) >= 3:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert err.startswith("interrupted: wrote") and "Traceback" not in err
+    assert _invoke("dataset", "check", str(out)).exit_code == 0  # no .partial left behind
+    ds = Dataset.open(out)
+    ends = [ds.read(e).end_reason for e in ds.episode_ids()]
+    assert "stopped" in ends and ends.count("time_limit") >= 3

@@ -245,6 +245,11 @@ class EpisodeWriter:
     # ------------------------------------------------------------------ public API
 
     @property
+    def closed(self) -> bool:
+        """Whether the episode was closed or aborted (no more writes)."""
+        return self._closed
+
+    @property
     def n_steps(self) -> int:
         """Control steps written so far."""
         return max(self._n_obs - 1, 0)

@@ -88,6 +88,7 @@ class CollectSummary:
     episode_ids: list[str]
     steps: int
     end_reasons: Counter[str]
+    interrupted: bool = False
 
 
 ProgressFn = Callable[[int, int, Counter[str]], None]
@@ -195,9 +196,20 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
                         progress(done, steps_done, reasons)
                     if pending:
                         start(int(s))
+    except KeyboardInterrupt:
+        # Ctrl-C: the episodes in flight are closed as complete episodes ending "stopped"
+        # (their last step is a truncation, not a terminal state), so nothing is lost and
+        # the dataset stays valid. Only a hard kill leaves .partial files behind.
+        for s, w in enumerate(writers):
+            if w is not None and not w.closed:
+                w.close("stopped")
+                reasons["stopped"] += 1
+            writers[s] = None
+        written = [i for i in ids if ds.episode_path(i).exists()]
+        return CollectSummary(config.out, written, steps_done, reasons, interrupted=True)
     finally:
-        # An interrupted collection keeps every finished episode; unfinished ones stay
-        # as .partial files that `dlotk dataset check` reports.
+        # Any other failure keeps every finished episode; the unfinished ones stay as
+        # .partial files that `dlotk dataset check` reports.
         for w in writers:
             if w is not None:
                 w.abort()
