@@ -8,6 +8,8 @@ not depend on how episodes are batched, so a collection is identical for any ``w
 from __future__ import annotations
 
 import math
+import signal
+import threading
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -156,10 +158,11 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
         w.reset(venv.sim.time(slot), venv.X[slot], venv.sim.pose[slot], ep.goal, info["error"])
         slot_ep[slot], writers[slot] = j, w
 
+    stop = _StopOnCtrlC()
     try:
         for slot in range(n_slots):
             start(slot)
-        while any(e is not None for e in slot_ep):
+        while any(e is not None for e in slot_ep) and not stop.requested:
             active = np.array([s for s in range(n_slots) if slot_ep[s] is not None])
             actions, stages = [], []
             for s in active:
@@ -196,21 +199,49 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
                         progress(done, steps_done, reasons)
                     if pending:
                         start(int(s))
-    except KeyboardInterrupt:
-        # Ctrl-C: the episodes in flight are closed as complete episodes ending "stopped"
-        # (their last step is a truncation, not a terminal state), so nothing is lost and
-        # the dataset stays valid. Only a hard kill leaves .partial files behind.
-        for s, w in enumerate(writers):
-            if w is not None and not w.closed:
-                w.close("stopped")
-                reasons["stopped"] += 1
-            writers[s] = None
-        written = [i for i in ids if ds.episode_path(i).exists()]
-        return CollectSummary(config.out, written, steps_done, reasons, interrupted=True)
+        if stop.requested:
+            # Ctrl-C: the episodes in flight are closed as complete episodes ending "stopped"
+            # (their last step is a truncation, not a terminal state), so nothing is lost and
+            # the dataset stays valid. Only a hard kill leaves .partial files behind.
+            for s, w in enumerate(writers):
+                if w is not None:
+                    w.close("stopped")
+                    reasons["stopped"] += 1
+                    writers[s] = None
+            written = [i for i in ids if ds.episode_path(i).exists()]
+            return CollectSummary(config.out, written, steps_done, reasons, interrupted=True)
     finally:
+        stop.restore()
         # Any other failure keeps every finished episode; the unfinished ones stay as
         # .partial files that `dlotk dataset check` reports.
         for w in writers:
             if w is not None:
                 w.abort()
     return CollectSummary(dataset=config.out, episode_ids=ids, steps=steps_done, end_reasons=reasons)
+
+
+class _StopOnCtrlC:
+    """Turns SIGINT into a flag that the collection loop checks between steps.
+
+    A KeyboardInterrupt raised at an arbitrary point could land between creating a writer
+    and recording it, or inside ``close()``; a flag stops the loop only where every writer
+    is in a known state. A second Ctrl-C raises KeyboardInterrupt as usual. Outside the main
+    thread (where signal handlers cannot be set) nothing changes.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: Any = None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def restore(self) -> None:
+        """Put the previous SIGINT handler back."""
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
