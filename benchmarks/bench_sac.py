@@ -1,0 +1,164 @@
+"""SAC gradient updates per second: dlotk's SAC against stable-baselines3's, in the same run.
+
+Run: ``python benchmarks/bench_sac.py [--rounds 5] [--steps 200] [--threads 2] [--bf16]``
+(needs ``pip install -e ".[bench]"`` for stable-baselines3).
+
+Both agents get the same problem: observation 58, action 6 (the DLO env's bounds), 256x256
+actor and twin critics, batch 256, automatic entropy tuning, one actor, critic, alpha and
+target update per gradient step, on the CPU with the same torch thread count. Both sample
+their batches from a replay buffer pre-filled with the same random transitions (100k rows),
+and the sampling is part of what is timed:
+
+* sb3: ``model.train(gradient_steps=steps, batch_size=256)``.
+* dlotk: ``steps`` times ``agent.update(buffer.sample(256, rng))`` (float32, or bf16 autocast
+  with ``--bf16``).
+
+This machine's speed drifts (shared cores), so the two are measured interleaved, round after
+round, and each keeps its best round (the median is printed too). The last line is a JSON
+object with ``updates_vs_sb3`` (dlotk updates/s / sb3 updates/s, target >= 1.5).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+import warnings
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from dlotk.constants import ACTION_DIM, OBS_DIM
+from dlotk.rl import SAC, ReplayBuffer, SACConfig
+from dlotk.rl.sac import DEFAULT_ACTION_HIGH
+
+
+class _Spaces(gym.Env[np.ndarray, np.ndarray]):
+    """An env with the DLO env's spaces; SB3 only reads them (it is never stepped)."""
+
+    def __init__(self) -> None:
+        high = np.asarray(DEFAULT_ACTION_HIGH, dtype=np.float32)
+        self.action_space = gym.spaces.Box(-high, high, dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(OBS_DIM,), dtype=np.float32)
+
+
+def _random_data(n: int, seed: int) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    high = np.asarray(DEFAULT_ACTION_HIGH)
+    return {
+        "obs": rng.uniform(-0.4, 0.4, (n, OBS_DIM)).astype(np.float32),
+        "next_obs": rng.uniform(-0.4, 0.4, (n, OBS_DIM)).astype(np.float32),
+        "action": rng.uniform(-high, high, (n, ACTION_DIM)).astype(np.float32),
+        "reward": rng.normal(-1.0, 0.5, n).astype(np.float32),
+        "terminated": rng.random(n) < 0.01,
+    }
+
+
+def _sb3_model(data: dict[str, np.ndarray], seed: int) -> Callable[[int], None]:
+    from stable_baselines3 import SAC as SB3SAC
+    from stable_baselines3.common.logger import configure
+
+    n = len(data["reward"])
+    model = SB3SAC(
+        "MlpPolicy",
+        _Spaces(),
+        buffer_size=n,
+        batch_size=256,
+        learning_starts=0,
+        policy_kwargs={"net_arch": [256, 256]},
+        device="cpu",
+        seed=seed,
+    )
+    model.set_logger(configure(None, []))
+    rb = model.replay_buffer
+    assert rb is not None
+    # Fill SB3's own buffer arrays directly (its add() is one row at a time); layout (n, n_envs, dim).
+    rb.observations[:, 0] = data["obs"]
+    rb.next_observations[:, 0] = data["next_obs"]
+    rb.actions[:, 0] = data["action"]
+    rb.rewards[:, 0] = data["reward"]
+    rb.dones[:, 0] = data["terminated"]
+    rb.timeouts[:, 0] = False
+    rb.full, rb.pos = True, 0
+
+    def run(steps: int) -> None:
+        model.train(gradient_steps=steps, batch_size=256)
+
+    return run
+
+
+def _dlotk_agent(data: dict[str, np.ndarray], seed: int, bf16: bool) -> Callable[[int], None]:
+    n = len(data["reward"])
+    buf = ReplayBuffer(n)
+    buf.add(data["obs"], data["action"], data["reward"], data["next_obs"], data["terminated"], False)
+    agent = SAC(SACConfig(hidden=(256, 256), batch_size=256, bf16=bf16, seed=seed))
+    rng = np.random.default_rng(seed)
+
+    def run(steps: int) -> None:
+        for _ in range(steps):
+            agent.update(buf.sample(256, rng))
+
+    return run
+
+
+def _rate(fn: Callable[[int], None], steps: int) -> float:
+    t0 = time.perf_counter()
+    fn(steps)
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--rounds", type=int, default=5, help="interleaved measurement rounds")
+    p.add_argument("--steps", type=int, default=200, help="gradient steps per agent per round")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (both agents)")
+    p.add_argument("--bf16", action="store_true", help="dlotk under bfloat16 autocast")
+    p.add_argument("--rows", type=int, default=100_000, help="rows of the pre-filled buffers")
+    args = p.parse_args()
+
+    torch.set_num_threads(args.threads)
+    warnings.filterwarnings("ignore", category=UserWarning)
+    data = _random_data(args.rows, seed=0)
+    agents = {"sb3": _sb3_model(data, seed=0), "dlotk": _dlotk_agent(data, seed=0, bf16=args.bf16)}
+    for run in agents.values():  # warm-up: allocator, oneDNN kernels, optimiser state
+        run(20)
+    rates: dict[str, list[float]] = {k: [] for k in agents}
+    for r in range(args.rounds):
+        # Alternate who goes first, so a drift inside a round does not favour one side.
+        order = list(agents) if r % 2 == 0 else list(agents)[::-1]
+        for name in order:
+            rates[name].append(_rate(agents[name], args.steps))
+        print(f"round {r}: " + ", ".join(f"{k} {v[-1]:.1f}/s" for k, v in rates.items()), flush=True)
+
+    best = {k: max(v) for k, v in rates.items()}
+    result = {
+        "updates_vs_sb3": round(best["dlotk"] / best["sb3"], 3),
+        "dlotk_updates_per_s": round(best["dlotk"], 1),
+        "sb3_updates_per_s": round(best["sb3"], 1),
+        "median_ratio": round(
+            statistics.median(d / s for d, s in zip(rates["dlotk"], rates["sb3"], strict=True)), 3
+        ),
+        "dtype": "bfloat16-autocast" if args.bf16 else "float32",
+        "threads": torch.get_num_threads(),
+        "batch_size": 256,
+        "hidden": [256, 256],
+        "obs_dim": OBS_DIM,
+        "act_dim": ACTION_DIM,
+        "steps_per_round": args.steps,
+        "rounds": args.rounds,
+        "torch": torch.__version__,
+        "machine": platform.machine(),
+        # Another busy process on this 2-core machine stalls torch's OpenMP barriers and makes
+        # both rates meaningless; the 1-minute load average says whether that happened.
+        "loadavg_1min": round(os.getloadavg()[0], 2),
+    }
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,580 @@
+"""Goal-conditioned Soft Actor-Critic (paper, Section IV-B), written for speed on small batches.
+
+The update follows CleanRL's ``sac_continuous_action.py`` (twin Q, target networks with Polyak
+averaging, automatic entropy tuning, tanh-squashed Gaussian policy), with these choices:
+
+* **Fused twin Q.** Both critics are one :class:`EnsembleMLP` whose weights carry a leading
+  member axis, so one ``baddbmm`` per layer evaluates both, and one fused Adam steps both.
+* **Entropy in the normalised action space.** The policy samples ``u ~ N``, squashes
+  ``a = tanh(u)`` in ``[-1, 1]`` and only then scales to the env's bounds. The log-probability
+  (and so the entropy that alpha tunes towards ``-act_dim``) is that of the ``[-1, 1]`` action,
+  as in SB3. Including the scale's Jacobian (CleanRL does) would shift the entropy by
+  ``sum(log scale)`` = -27.6 nats for the DLO's 10 mm / 0.05 rad bounds, below even the
+  uniform distribution's, and alpha would grow without limit.
+* **Observation normalisation** with running statistics (see :class:`ObsNormalizer`).
+* **Truncation.** The target uses ``(1 - terminated)``; batches carry no ``done`` or
+  ``truncated`` (see :mod:`dlotk.rl.buffers`), so a time limit always bootstraps.
+* **Own random generator.** Policy noise comes from a ``torch.Generator`` saved in the
+  checkpoint, so a loaded agent acts and updates exactly as the saved one would have.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F  # noqa: N812  (the universal torch idiom)
+
+from dlotk.constants import ACTION_DIM, N_KEYPOINTS, OBS_DIM
+from dlotk.errors import DlotkError
+from dlotk.rl.buffers import TransitionBatch
+
+DEFAULT_ACTION_HIGH = (0.01, 0.01, 0.05, 0.01, 0.01, 0.05)
+"""The DLO env's per-step bounds (``EnvConfig`` defaults): 10 mm and 0.05 rad per gripper."""
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+CHECKPOINT_VERSION = 1
+_METRICS = ("q_loss", "policy_loss", "alpha", "alpha_loss", "entropy", "q_mean")
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """SAC hyper-parameters; validated on creation.
+
+    Attributes:
+        obs_dim: Observation size (58 for the DLO env: X, r, goal).
+        act_dim: Action size (6: both grippers' ``(dx, dy, dyaw)``).
+        action_low: Lower action bound per dimension, env units; ``None``: ``-action_high``.
+        action_high: Upper action bound per dimension, env units.
+        hidden: Hidden layer widths of the actor and of each critic.
+        gamma: Discount.
+        tau: Polyak factor of the target critics (``target += tau * (online - target)``).
+        actor_lr: Adam learning rate of the policy.
+        critic_lr: Adam learning rate of the critics.
+        alpha_lr: Adam learning rate of ``log(alpha)``.
+        init_alpha: Initial entropy temperature.
+        autotune_alpha: Tune alpha towards ``target_entropy``; else keep ``init_alpha``.
+        target_entropy: Entropy target (nats, of the ``[-1, 1]`` action); ``None``: ``-act_dim``.
+        batch_size: Default batch size for callers that sample for :meth:`SAC.update`.
+        obs_norm: ``"running"`` (statistics updated from every update's batch), ``"fixed"``
+            (set once with :meth:`SAC.set_obs_stats`) or ``"none"``.
+        obs_clip: Normalised observations are clipped to ``[-obs_clip, obs_clip]``.
+        obs_min_std: Floor of the normaliser's standard deviation (units of the observation:
+            m and rad), so a coordinate that barely varies is not blown up.
+        bf16: Run the network matmuls under bfloat16 autocast (CPU AMX or CUDA); losses,
+            log-probabilities, alpha and optimiser state stay float32.
+        device: ``"cpu"``, ``"cuda"``, ``"cuda:1"``, ... or ``"auto"`` (CUDA when available).
+        seed: Seed of the agent's own generator (weight init and policy noise).
+    """
+
+    obs_dim: int = OBS_DIM
+    act_dim: int = ACTION_DIM
+    action_low: tuple[float, ...] | None = None
+    action_high: tuple[float, ...] = DEFAULT_ACTION_HIGH
+    hidden: tuple[int, ...] = (256, 256)
+    gamma: float = 0.99
+    tau: float = 0.005
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    init_alpha: float = 1.0
+    autotune_alpha: bool = True
+    target_entropy: float | None = None
+    batch_size: int = 256
+    obs_norm: Literal["running", "fixed", "none"] = "running"
+    obs_clip: float = 10.0
+    obs_min_std: float = 1e-3
+    bf16: bool = False
+    device: str = "cpu"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("obs_dim", "act_dim", "batch_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if len(self.action_high) != self.act_dim:
+            raise ValueError(f"action_high has {len(self.action_high)} values, act_dim={self.act_dim}")
+        low = self.low
+        if len(low) != self.act_dim:
+            raise ValueError(f"action_low has {len(low)} values, act_dim={self.act_dim}")
+        if not all(
+            math.isfinite(lo) and math.isfinite(hi) and lo < hi
+            for lo, hi in zip(low, self.action_high, strict=True)
+        ):
+            raise ValueError(
+                f"action_low={low} and action_high={self.action_high} must be finite with low < high"
+            )
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(f"hidden={self.hidden} must be a non-empty tuple of positive widths")
+        if not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"gamma={self.gamma} must be in [0, 1)")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau={self.tau} must be in (0, 1]")
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha", "obs_clip", "obs_min_std"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}={v} must be finite and > 0")
+        if self.target_entropy is not None and not math.isfinite(self.target_entropy):
+            raise ValueError(f"target_entropy={self.target_entropy} must be finite")
+        if self.obs_norm not in ("running", "fixed", "none"):
+            raise ValueError(f"obs_norm={self.obs_norm!r} is not one of 'running', 'fixed', 'none'")
+        if not (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda")):
+            raise ValueError(f"device={self.device!r} is not 'cpu', 'cuda[:i]' or 'auto'")
+
+    @property
+    def low(self) -> tuple[float, ...]:
+        """Lower action bounds (``action_low``, or ``-action_high`` when not given)."""
+        return tuple(-h for h in self.action_high) if self.action_low is None else tuple(self.action_low)
+
+    @property
+    def entropy_target(self) -> float:
+        """The entropy alpha is tuned towards: ``target_entropy`` or ``-act_dim``."""
+        return -float(self.act_dim) if self.target_entropy is None else float(self.target_entropy)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The constructor arguments as plain Python values (for checkpoints and logs)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SACConfig:
+        """Inverse of :meth:`to_dict` (lists from JSON become tuples)."""
+        d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**d)
+
+    @classmethod
+    def for_env(cls, env: Any, **kwargs: Any) -> SACConfig:
+        """A config whose sizes and action bounds are read from a gymnasium env's spaces."""
+        return cls(
+            obs_dim=int(np.prod(env.observation_space.shape)),
+            act_dim=int(np.prod(env.action_space.shape)),
+            action_low=tuple(float(v) for v in np.ravel(env.action_space.low)),
+            action_high=tuple(float(v) for v in np.ravel(env.action_space.high)),
+            **kwargs,
+        )
+
+
+def resolve_device(device: str) -> torch.device:
+    """``"auto"`` -> CUDA when available, else CPU; anything else as given (checked)."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise DlotkError(f"device={device!r} was asked for but torch sees no CUDA device; use 'cpu'")
+    return torch.device(device)
+
+
+class ObsNormalizer(nn.Module):
+    """Per-dimension ``(obs - mean) / std``, clipped, with running or fixed statistics.
+
+    Why running statistics: the observation mixes metres (keypoints of 0.5 m cables, each at
+    its own mean x along the cable) and radians (yaws up to 2), and the spread of each
+    coordinate depends on the data the agent has seen, which grows over MBPO epochs. Fixed
+    bounds from the workspace would be stationary but leave every keypoint's coordinate
+    off-centre. The batch statistics are merged with Chan's parallel formula (exact in
+    float64), so after ``N`` samples a new batch of ``b`` moves them by about ``b / N``:
+    they settle within a few thousand updates, and they are part of the checkpoint.
+
+    Args:
+        dim: Observation size.
+        clip: Clip of the normalised values.
+        min_std: Floor of the standard deviation.
+    """
+
+    mean: torch.Tensor
+    var: torch.Tensor
+    count: torch.Tensor
+    _shift: torch.Tensor
+    _scale: torch.Tensor
+
+    def __init__(self, dim: int, clip: float = 10.0, min_std: float = 1e-3) -> None:
+        super().__init__()
+        self.clip, self.min_std = clip, min_std
+        self.register_buffer("mean", torch.zeros(dim, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(dim, dtype=torch.float64))
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        # float32 copies used in forward, refreshed after every change of the statistics.
+        self.register_buffer("_shift", torch.zeros(dim), persistent=False)
+        self.register_buffer("_scale", torch.ones(dim), persistent=False)
+        self._frozen = False  # a Python flag, so that update() needs no device sync to check it
+        self._refresh()
+
+    def _refresh(self) -> None:
+        self._shift.copy_(self.mean)
+        self._scale.copy_(1.0 / self.var.sqrt().clamp_min(self.min_std))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        """Merge the statistics of a batch ``(B, dim)`` into the running ones."""
+        b = x.shape[0]
+        if b == 0 or self.frozen:
+            return
+        # Batch moments in the batch's precision (float32 is plenty for one batch), merged in float64.
+        x = x.detach()
+        bmean = x.mean(0)
+        bvar = (x - bmean).square().mean(0).to(torch.float64)  # two-pass; 3x faster than var_mean here
+        bmean = bmean.to(torch.float64)
+        n = self.count + b
+        delta = bmean - self.mean
+        m2 = self.var * self.count + bvar * b + delta.square() * self.count * b / n
+        self.mean.add_(delta * b / n)
+        self.var.copy_(m2 / n)
+        self.count.copy_(n)
+        self._refresh()
+
+    @torch.no_grad()
+    def set(self, mean: np.ndarray | torch.Tensor, std: np.ndarray | torch.Tensor) -> None:
+        """Set fixed statistics (``count`` becomes infinite so that nothing moves them)."""
+        m = torch.as_tensor(np.asarray(mean, dtype=np.float64)).to(self.mean.device)
+        s = torch.as_tensor(np.asarray(std, dtype=np.float64)).to(self.mean.device)
+        if m.shape != self.mean.shape or s.shape != self.mean.shape:
+            raise ValueError(f"mean and std must have shape {tuple(self.mean.shape)}")
+        self.mean.copy_(m)
+        self.var.copy_(s.square())
+        self.count.fill_(math.inf)
+        self._frozen = True
+        self._refresh()
+
+    @property
+    def frozen(self) -> bool:
+        """Whether the statistics were fixed with :meth:`set`."""
+        return self._frozen
+
+    def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any:
+        """Load statistics and refresh the float32 copies used by :meth:`forward`."""
+        out = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        self._frozen = math.isinf(float(self.count))
+        self._refresh()
+        return out
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised and clipped observations."""
+        return ((x - self._shift) * self._scale).clamp_(-self.clip, self.clip)
+
+
+class EnsembleMLP(nn.Module):
+    """``members`` independent ReLU MLPs evaluated together: weights ``(members, in, out)``.
+
+    Every layer is one ``baddbmm`` over the members (the input is shared, so the first
+    layer's is a stride-0 view, not a copy).
+
+    Args:
+        members: Number of independent networks (2 for twin Q).
+        in_dim: Input size.
+        hidden: Hidden widths.
+        out_dim: Output size of each member.
+        generator: Generator of the initial weights (``nn.Linear``'s default distribution).
+    """
+
+    def __init__(
+        self,
+        members: int,
+        in_dim: int,
+        hidden: tuple[int, ...],
+        out_dim: int,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        self.members = members
+        sizes = [in_dim, *hidden, out_dim]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in itertools.pairwise(sizes):
+            bound = 1.0 / math.sqrt(fan_in)  # nn.Linear's default init (kaiming_uniform, a=sqrt(5))
+            w = (torch.rand(members, fan_in, fan_out, generator=generator) * 2 - 1) * bound
+            b = (torch.rand(members, 1, fan_out, generator=generator) * 2 - 1) * bound
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(b))
+
+    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        """Outputs ``(members, B, out)`` for a shared input ``(B, in)``.
+
+        Args:
+            x: Shared input of every member.
+            detach: Use detached weights, so gradients reach ``x`` but not the parameters
+                (the actor loss backpropagates through the critics without touching them).
+        """
+        h = x.expand(self.members, *x.shape)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if detach:
+                w, b = w.detach(), b.detach()
+            if i < last or not torch.is_autocast_enabled(h.device.type):
+                h = torch.baddbmm(b, F.relu(h) if i else h, w)
+            else:
+                # The output layer (width 1 for Q, 2 act_dim for the policy) stays float32 under
+                # bf16 autocast: its outputs keep float32 precision, and at these widths the
+                # bf16 kernels are slower than float32 anyway (no AMX tile to fill).
+                with torch.autocast(h.device.type, enabled=False):
+                    h = torch.baddbmm(b, F.relu(h).float(), w)
+        return h
+
+
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian policy on normalised observations; actions in ``[-1, 1]``.
+
+    Args:
+        obs_dim: Observation size.
+        act_dim: Action size.
+        hidden: Hidden widths.
+        generator: Generator of the initial weights.
+    """
+
+    def __init__(
+        self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], generator: torch.Generator | None = None
+    ) -> None:
+        super().__init__()
+        self.net = EnsembleMLP(1, obs_dim, hidden, 2 * act_dim, generator)
+        self.act_dim = act_dim
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and log standard deviation of the pre-tanh Gaussian, both ``(B, act_dim)``."""
+        out = self.net(obs)[0].float()
+        mean, log_std = out[:, : self.act_dim], out[:, self.act_dim :]
+        # CleanRL's soft clamp keeps gradients alive at the bounds (a hard clamp would zero them).
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+        return mean, log_std
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterised action in ``[-1, 1]`` and its log-probability ``(B,)``."""
+        mean, log_std = self(obs)
+        noise = torch.randn(mean.shape, generator=generator, device=mean.device)
+        u = mean + log_std.exp() * noise
+        # log N(u) - log|d tanh(u)/du|, with log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)),
+        # exact and stable where tanh saturates (CleanRL's log(1 - a^2 + 1e-6) is biased there).
+        log_prob = (-0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - (2 * (math.log(2.0) - u - F.softplus(-2 * u))).sum(-1)
+        return torch.tanh(u), log_prob
+
+
+class SAC:
+    """Soft Actor-Critic agent: networks, optimisers, entropy temperature and acting.
+
+    Args:
+        config: Hyper-parameters and device; defaults fit the DLO env.
+    """
+
+    def __init__(self, config: SACConfig | None = None) -> None:
+        cfg = self.config = config or SACConfig()
+        self.device = resolve_device(cfg.device)
+        self.generator = torch.Generator(self.device)
+        self.generator.manual_seed(cfg.seed)
+        init_gen = torch.Generator().manual_seed(cfg.seed)  # CPU: same weights on any device
+        self.actor = Actor(cfg.obs_dim, cfg.act_dim, cfg.hidden, init_gen).to(self.device)
+        self.critic = EnsembleMLP(2, cfg.obs_dim + cfg.act_dim, cfg.hidden, 1, init_gen).to(self.device)
+        self.critic_target = EnsembleMLP(2, cfg.obs_dim + cfg.act_dim, cfg.hidden, 1).to(self.device)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.normalizer = ObsNormalizer(cfg.obs_dim, cfg.obs_clip, cfg.obs_min_std).to(self.device)
+        self.log_alpha = torch.tensor(math.log(cfg.init_alpha), device=self.device, requires_grad=True)
+        # One optimiser, one group per loss (see update()); fused: one kernel, no Python loop.
+        groups = [
+            {"params": list(self.critic.parameters()), "lr": cfg.critic_lr},
+            {"params": list(self.actor.parameters()), "lr": cfg.actor_lr},
+            {"params": [self.log_alpha], "lr": cfg.alpha_lr},
+        ]
+        self.optimizer = torch.optim.Adam(groups, fused=self.device.type in ("cpu", "cuda"))
+        high = torch.tensor(cfg.action_high, dtype=torch.float32, device=self.device)
+        low = torch.tensor(cfg.low, dtype=torch.float32, device=self.device)
+        self.action_scale, self.action_bias = (high - low) / 2, (high + low) / 2
+        self.target_entropy = cfg.entropy_target
+        self.n_updates = 0
+        self._online: list[torch.Tensor] = list(self.critic.parameters())
+        self._target: list[torch.Tensor] = list(self.critic_target.parameters())
+
+    # -- pieces of the update, public so that tests can check them -------------------------------
+    @property
+    def alpha(self) -> float:
+        """Current entropy temperature."""
+        return float(self.log_alpha.detach().exp())
+
+    def _autocast(self) -> torch.autocast:
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.bf16)
+
+    def _norm_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        return obs if self.config.obs_norm == "none" else self.normalizer(obs)
+
+    def _norm_act(self, action: torch.Tensor) -> torch.Tensor:
+        return (action - self.action_bias) / self.action_scale
+
+    @torch.no_grad()
+    def td_target(self, batch: TransitionBatch) -> torch.Tensor:
+        """Soft Bellman target ``r + gamma (1 - terminated) (min Q'(s', a') - alpha log pi(a'|s'))``."""
+        with self._autocast():
+            next_obs = self._norm_obs(batch.next_obs)
+            next_a, next_logp = self.actor.sample(next_obs, self.generator)
+            q_next = self.critic_target(torch.cat([next_obs, next_a.to(next_obs.dtype)], 1)).float()
+        v_next = q_next.min(0).values.squeeze(-1) - self.log_alpha.exp() * next_logp
+        # (1 - terminated), never (1 - done): a time-limit truncation is not terminal and bootstraps.
+        return batch.reward + self.config.gamma * (1.0 - batch.terminated) * v_next
+
+    def update(self, batch: TransitionBatch) -> dict[str, float]:
+        """One gradient step of critics, actor and alpha, then a Polyak step of the targets.
+
+        The three losses depend on disjoint parameters (critics, actor, ``log_alpha``), so
+        one backward pass and one Adam step with three parameter groups perform the three
+        updates at once. The actor is therefore scored by the critics of before this step's
+        critic update (as in softlearning, the authors' code); CleanRL and SB3 step the
+        critics first. The difference is one step of lag; it has not been ablated here.
+
+        Args:
+            batch: Transitions with actions in env units (as stored in the buffers).
+
+        Returns:
+            ``q_loss``, ``policy_loss``, ``alpha``, ``alpha_loss``, ``entropy`` (of the
+            ``[-1, 1]`` action, nats) and ``q_mean``.
+        """
+        if self.config.obs_norm == "running":
+            self.normalizer.update(batch.obs)
+        elif self.config.obs_norm == "fixed" and not self.normalizer.frozen:
+            raise DlotkError("obs_norm='fixed' needs SAC.set_obs_stats(mean, std) before the first update")
+        target = self.td_target(batch)
+        obs = self._norm_obs(batch.obs)
+        alpha = self.log_alpha.exp().detach()
+        with self._autocast():
+            q = self.critic(torch.cat([obs, self._norm_act(batch.action)], 1)).float().squeeze(-1)
+            a, logp = self.actor.sample(obs, self.generator)
+            # Detached critic weights: the policy gradient flows through Q into the actor only.
+            q_pi = self.critic(torch.cat([obs, a.to(obs.dtype)], 1), detach=True).float()
+        q_loss = (q - target).square().mean(1).sum()  # each twin's MSE, summed
+        policy_loss = (alpha * logp - q_pi.min(0).values.squeeze(-1)).mean()
+        # logp detached: the temperature loss must not push the policy.
+        alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
+
+        self.optimizer.zero_grad(set_to_none=True)
+        (q_loss + policy_loss + (alpha_loss if self.config.autotune_alpha else 0.0)).backward()
+        self.optimizer.step()
+        with torch.no_grad():  # target <- target + tau (online - target)
+            torch._foreach_lerp_(self._target, self._online, self.config.tau)
+        self.n_updates += 1
+        stats = torch.stack([q_loss, policy_loss, alpha, alpha_loss, -logp.mean(), q.mean()]).detach()
+        return dict(zip(_METRICS, stats.tolist(), strict=True))
+
+    # -- acting ------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        """Actions in env units for observations ``(obs_dim,)`` or ``(B, obs_dim)``.
+
+        Args:
+            obs: Flat observation(s), numpy.
+            deterministic: The squashed mean (evaluation) instead of a sample (exploration).
+
+        Returns:
+            ``(act_dim,)`` or ``(B, act_dim)`` float64, within the action bounds.
+        """
+        x = np.asarray(obs, dtype=np.float32)
+        single = x.ndim == 1
+        t = torch.from_numpy(x.reshape(-1, self.config.obs_dim)).to(self.device)
+        with self._autocast():
+            t = self._norm_obs(t)
+            a = torch.tanh(self.actor(t)[0]) if deterministic else self.actor.sample(t, self.generator)[0]
+        out = (a.float() * self.action_scale + self.action_bias).cpu().numpy().astype(np.float64)
+        return out[0] if single else out
+
+    def set_obs_stats(self, mean: np.ndarray, std: np.ndarray) -> None:
+        """Fix the observation statistics (``obs_norm="fixed"``), e.g. from the real buffer."""
+        self.normalizer.set(mean, std)
+
+    # -- checkpoints -------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume exactly: config, weights, optimisers, statistics, RNG."""
+        return {
+            "version": CHECKPOINT_VERSION,
+            "config": self.config.to_dict(),
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "normalizer": self.normalizer.state_dict(),
+            "log_alpha": self.log_alpha.detach().clone(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "generator_device": self.device.type,
+            "n_updates": self.n_updates,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict` taken from an agent of the same configuration."""
+        if state.get("version") != CHECKPOINT_VERSION:
+            raise DlotkError(f"SAC checkpoint version {state.get('version')} is not {CHECKPOINT_VERSION}")
+        if SACConfig.from_dict(state["config"]) != self.config:
+            raise DlotkError("SAC checkpoint was saved with another config; build the agent with SAC.load()")
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        self.normalizer.load_state_dict(state["normalizer"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        if state.get("generator_device") == self.device.type:
+            self.generator.set_state(state["generator"].cpu())
+        else:  # CPU and CUDA generator states differ in kind; continue with a fresh stream
+            self.generator.manual_seed(self.config.seed + int(state["n_updates"]))
+        self.n_updates = int(state["n_updates"])
+
+    def save(self, path: str | Path) -> None:
+        """Write a checkpoint (config included) with ``torch.save``."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(self.state_dict(), tmp)
+        tmp.replace(path)  # never leave a half-written checkpoint under the real name
+
+    @classmethod
+    def load(cls, path: str | Path, device: str | None = None) -> SAC:
+        """An agent restored from :meth:`save`, optionally on another device.
+
+        Args:
+            path: Checkpoint file.
+            device: Override of the saved config's device (e.g. train on CUDA, act on CPU).
+        """
+        try:
+            state = torch.load(Path(path), map_location="cpu", weights_only=True)
+        except FileNotFoundError:
+            raise DlotkError(f"SAC checkpoint {path} does not exist") from None
+        except Exception as e:
+            raise DlotkError(f"SAC checkpoint {path} could not be read: {e}") from None
+        d = dict(state["config"])
+        if device is not None:
+            d["device"] = device
+            state["config"] = d
+        agent = cls(SACConfig.from_dict(d))
+        agent.load_state_dict(state)
+        return agent
+
+
+class SACPolicyController:
+    """The SAC policy behind dlotk's controller interface ``reset(goal)`` / ``act(observation)``.
+
+    Args:
+        agent: A trained agent.
+        deterministic: Act with the policy mean (evaluation); ``False`` samples.
+    """
+
+    def __init__(self, agent: SAC, deterministic: bool = True) -> None:
+        self.agent = agent
+        self.deterministic = deterministic
+        self.goal: np.ndarray | None = None
+
+    def reset(self, goal: np.ndarray | None = None) -> None:
+        """Start an episode towards ``goal`` ``(13, 2)``; ``None``: the observation's own goal."""
+        self.goal = None if goal is None else np.asarray(goal, dtype=np.float64).reshape(N_KEYPOINTS, 2)
+
+    def act(self, observation: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """Increment ``dr`` ``(2, 3)`` for the flat env observation ``(58,)``.
+
+        The goal given to :meth:`reset`, if any, replaces the observation's goal part, so a
+        two-stage controller can aim the policy at a goal of its own.
+        """
+        obs = np.array(observation, dtype=np.float64).reshape(-1)
+        if obs.shape != (self.agent.config.obs_dim,):
+            raise DlotkError(
+                f"observation has shape {np.shape(observation)}, expected ({self.agent.config.obs_dim},)"
+            )
+        if self.goal is not None:
+            obs[-2 * N_KEYPOINTS :] = self.goal.reshape(-1)
+        dr = self.agent.act(obs, deterministic=self.deterministic)
+        return dr.reshape(2, 3), {"stage": "rl"}
