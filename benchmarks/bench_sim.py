@@ -11,7 +11,8 @@ Run: ``python benchmarks/bench_sim.py [--rounds 5] [--seconds 0.6]``.
 * vec: ``VecDLOEnv.step`` with ``--n-envs`` envs over all cores.
 
 This machine's speed drifts from second to second (shared cores), so the three are measured
-interleaved, round after round, and each keeps its best round. The last line printed is a
+interleaved, round after round; the headline ratios use each one's best round, and the
+medians of the ratios within each round are printed beside them. The last line printed is a
 JSON object with ``env_overhead`` (env time / raw time per control step, target <= 1.15) and
 ``vec_speedup`` (vec-env steps/s / single-env steps/s, target >= 1.7).
 """
@@ -92,17 +93,24 @@ def main() -> None:
         venv.step(actsn[counters["vec"] % PERIOD])
         counters["vec"] += 1
 
-    best = {"raw": 0.0, "env": 0.0, "vec": 0.0}
+    rounds: dict[str, list[float]] = {"raw": [], "env": [], "vec": []}
     for _ in range(args.rounds):
         for name, fn in (("raw", raw_step), ("env", env_step), ("vec", vec_step)):
-            best[name] = max(best[name], _rate(fn, args.seconds))
+            rounds[name].append(_rate(fn, args.seconds))
+    best = {name: max(rates) for name, rates in rounds.items()}
     vec_steps = best["vec"] * args.n_envs
+    # Ratios within one round compare measurements taken seconds apart, so they are less
+    # exposed to the machine's drift than ratios of the best rounds.
+    overhead_rounds = [r / e for r, e in zip(rounds["raw"], rounds["env"], strict=True)]
+    speedup_rounds = [v * args.n_envs / e for v, e in zip(rounds["vec"], rounds["env"], strict=True)]
     result = {
         "raw_physics_steps_per_s": round(best["raw"], 1),
         "env_steps_per_s": round(best["env"], 1),
         "vec_env_steps_per_s": round(vec_steps, 1),
         "env_overhead": round(best["raw"] / best["env"], 3),
         "vec_speedup": round(vec_steps / best["env"], 3),
+        "env_overhead_median_round": round(float(np.median(overhead_rounds)), 3),
+        "vec_speedup_median_round": round(float(np.median(speedup_rounds)), 3),
         "substeps": cfg.substeps,
         "n_envs": args.n_envs,
         "threads": nthread,
