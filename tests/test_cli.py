@@ -264,11 +264,10 @@ def test_console_script_runs(small_dataset: Path) -> None:
     assert result.returncode == 0, result.stderr
 
 
-def test_sigkill_during_collect_keeps_every_finished_episode(tmp_path: Path) -> None:
-    import signal
+def _collect_in_background(out: Path, capture: bool) -> subprocess.Popen[str]:
+    """Start a long `dlotk collect` in a subprocess and return once 3 episodes are complete."""
     import time
 
-    out = tmp_path / "killed"
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -283,19 +282,25 @@ def test_sigkill_during_collect_keeps_every_finished_episode(tmp_path: Path) -> 
             str(out),
             "-q",
         ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        stdout=subprocess.PIPE if capture else subprocess.DEVNULL,
+        stderr=subprocess.PIPE if capture else subprocess.DEVNULL,
+        text=True,
     )
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            done = list((out / "episodes").glob("*.mcap")) if (out / "episodes").exists() else []
-            if len(done) >= 3:
-                break
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGKILL)
-    finally:
-        proc.wait()
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if (out / "episodes").exists() and len(list((out / "episodes").glob("*.mcap"))) >= 3:
+            break
+        time.sleep(0.05)
+    return proc
+
+
+def test_sigkill_during_collect_keeps_every_finished_episode(tmp_path: Path) -> None:
+    import signal
+
+    out = tmp_path / "killed"
+    proc = _collect_in_background(out, capture=False)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
     ds = Dataset.open(out)
     assert len(ds) >= 3
     for eid in ds.episode_ids():
@@ -308,32 +313,9 @@ def test_sigkill_during_collect_keeps_every_finished_episode(tmp_path: Path) -> 
 
 def test_ctrl_c_during_collect_closes_the_episodes_in_flight(tmp_path: Path) -> None:
     import signal
-    import time
 
     out = tmp_path / "interrupted"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "dlotk.cli.main",
-            "collect",
-            "--episodes",
-            "400",
-            "--steps",
-            "40",
-            "--out",
-            str(out),
-            "-q",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if (out / "episodes").exists() and len(list((out / "episodes").glob("*.mcap"))) >= 3:
-            break
-        time.sleep(0.05)
+    proc = _collect_in_background(out, capture=True)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err

@@ -35,14 +35,21 @@ from torch import Tensor
 logger = logging.getLogger(__name__)
 
 
-def _cell_forward(gx: Tensor, gh: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """One LSTM step from gate pre-activations ``gx + gh``; returns ``h``, ``c`` and the activations."""
+def _gates(gx: Tensor, gh: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Input, forget, cell and output gate activations from the pre-activations ``gx + gh``."""
     H = c.shape[-1]
     g = gx.to(c.dtype) + gh.to(c.dtype)
-    i = torch.sigmoid(g[..., :H])
-    f = torch.sigmoid(g[..., H : 2 * H])
-    gg = torch.tanh(g[..., 2 * H : 3 * H])
-    o = torch.sigmoid(g[..., 3 * H :])
+    return (
+        torch.sigmoid(g[..., :H]),
+        torch.sigmoid(g[..., H : 2 * H]),
+        torch.tanh(g[..., 2 * H : 3 * H]),
+        torch.sigmoid(g[..., 3 * H :]),
+    )
+
+
+def _cell_forward(gx: Tensor, gh: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """One LSTM step from gate pre-activations ``gx + gh``; returns ``h``, ``c`` and the activations."""
+    i, f, gg, o = _gates(gx, gh, c)
     c_new = f * c + i * gg
     h = o * torch.tanh(c_new)
     return h, c_new, torch.cat([i, f, gg, o], dim=-1)
@@ -50,12 +57,7 @@ def _cell_forward(gx: Tensor, gh: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Te
 
 def _cell_infer(gx: Tensor, gh: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
     """:func:`_cell_forward` without the activations (nothing is kept for a backward pass)."""
-    H = c.shape[-1]
-    g = gx.to(c.dtype) + gh.to(c.dtype)
-    i = torch.sigmoid(g[..., :H])
-    f = torch.sigmoid(g[..., H : 2 * H])
-    gg = torch.tanh(g[..., 2 * H : 3 * H])
-    o = torch.sigmoid(g[..., 3 * H :])
+    i, f, gg, o = _gates(gx, gh, c)
     c_new = f * c + i * gg
     return o * torch.tanh(c_new), c_new
 
