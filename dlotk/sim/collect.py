@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from dlotk.constants import OBS_DIM
 from dlotk.sim.config import EnvConfig, InitMode
 from dlotk.sim.env import VecDLOEnv
 from dlotk.sim.explore import ExploreMode, Explorer
@@ -139,7 +140,7 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
     slot_ep: list[int | None] = [None] * n_slots
     writers: list[Any] = [None] * n_slots
     explorers: list[Explorer | None] = [None] * n_slots
-    obs = np.zeros((n_slots, 58))
+    obs = np.zeros((n_slots, OBS_DIM))
     reasons: Counter[str] = Counter()
     steps_done = 0
     done = 0

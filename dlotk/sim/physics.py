@@ -73,11 +73,6 @@ class BatchSim:
             ThreadPoolExecutor(self.nthread, thread_name_prefix="dlotk-sim") if self.nthread > 1 else None
         )
 
-    @property
-    def control_period(self) -> float:
-        """Seconds per control step."""
-        return self.config.control_period
-
     def set_pose(
         self, i: int, pose: np.ndarray, hinge: np.ndarray | None = None, settle: float = 0.0
     ) -> None:
@@ -124,10 +119,6 @@ class BatchSim:
     def time(self, i: int) -> float:
         """Simulation clock of simulation ``i`` (s)."""
         return float(self.state[i, 0])
-
-    def hinge(self, i: int) -> np.ndarray:
-        """Hinge angles of simulation ``i``."""
-        return self.state[i, 1 : 1 + self.model.nq].copy()
 
     def step(self, dr: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
         """Move the grippers of simulations ``idx`` by ``dr`` over one control period.
