@@ -6,7 +6,7 @@ import typer
 
 app = typer.Typer(
     name="dlotk",
-    help="Shape control of deformable linear objects: collect, log, replay and inspect episodes.",
+    help="Shape control of deformable linear objects: collect, log, replay and inspect episodes; train policies.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -16,11 +16,12 @@ app = typer.Typer(
 def _register() -> None:
     # Imported here so that `dlotk --help` stays fast and one broken optional module
     # cannot take the whole command down at import time.
-    from dlotk.cli import collect, dataset, replay
+    from dlotk.cli import collect, dataset, replay, train
 
     app.command("collect", help=collect.HELP)(collect.collect)
     app.command("replay", help=replay.HELP)(replay.replay)
     app.add_typer(dataset.app, name="dataset")
+    app.add_typer(train.app, name="train")
 
 
 _register()

@@ -159,7 +159,7 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
         w.reset(venv.sim.time(slot), venv.X[slot], venv.sim.pose[slot], ep.goal, info["error"])
         slot_ep[slot], writers[slot] = j, w
 
-    stop = _StopOnCtrlC()
+    stop = StopOnCtrlC()
     try:
         for slot in range(n_slots):
             start(slot)
@@ -221,7 +221,7 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
     return CollectSummary(dataset=config.out, episode_ids=ids, steps=steps_done, end_reasons=reasons)
 
 
-class _StopOnCtrlC:
+class StopOnCtrlC:
     """Turns SIGINT into a flag that the collection loop checks between steps.
 
     A KeyboardInterrupt raised at an arbitrary point could land between creating a writer

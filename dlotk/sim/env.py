@@ -394,12 +394,21 @@ class VecDLOEnv:
         self.rngs = [np.random.default_rng(i) for i in range(n)]
 
     def reset_one(
-        self, i: int, seed: int, goal: np.ndarray | str | None = None, init: str | None = None
+        self,
+        i: int,
+        seed: int,
+        goal: np.ndarray | str | None = None,
+        init: str | None = None,
+        state: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Reset env ``i`` with its own seed; same semantics as :meth:`DLOShapeEnv.reset`."""
+        """Reset env ``i`` with its own seed; same semantics as :meth:`DLOShapeEnv.reset`.
+
+        ``state`` is an explicit initial state ``(X (13, 2), r (2, 3))``, as the ``"state"``
+        reset option of :class:`DLOShapeEnv`.
+        """
         rng = self.rngs[i] = np.random.default_rng(seed)
         init = init or self.config.init
-        bank_index = self.scenario.place(self.sim, i, init, rng)
+        bank_index = self.scenario.place(self.sim, i, init, rng, state)
         self.X[i] = self.sim.keypoints(np.array([i]))[0]
         g = self.scenario.goal(goal, init, self.X[i], rng)
         self.episodes[i] = self.rules.new_episode(g)

@@ -1,0 +1,328 @@
+"""``dlotk train``: the dynamics ensemble, MBPO and model-free SAC, and their learning curves."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import typer
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+
+from dlotk.cli.common import one_line_errors
+
+app = typer.Typer(
+    help="Train the dynamics ensemble (model), MBPO policies (mbpo), model-free SAC (sac); plot curves (plot).",
+    no_args_is_help=True,
+)
+
+MODEL_HELP = """Fit the probabilistic Bi-LSTM ensemble on one or more datasets and report each member.
+
+Prints holdout NLL and MSE per member and which are the elites; writes OUT/model.pt
+(Ensemble.load), OUT/report.json and OUT/members.md/.csv.
+
+Examples:
+
+  dlotk train model datasets/diverse_shapes --out runs/model
+
+  dlotk train model runs/explore runs/random --members 7 --elites 5 --time-limit 120 --out runs/model
+"""
+
+RUN_HELP = """Train a goal-conditioned SAC policy {how}.
+
+Every environment episode is logged to RUN/episodes (MCAP), periodic evaluations on a fixed set
+of 50 targets per initial condition to RUN/eval, learning curves to RUN/curves.csv/.md/.png,
+checkpoints to RUN/checkpoints. Running the same command again resumes the run (after Ctrl-C or
+a kill, losing at most the episode in flight); --epochs may be raised to train on.
+
+Profiles: --profile cpu (default; sized for two CPU cores) or --profile paper (the paper's and
+MBPO's settings). Options given explicitly override the profile.
+
+Examples:
+
+  dlotk train {algo} --run-dir runs/{algo}-s0
+
+  dlotk train {algo} --profile paper --init diverse --seed 1 --device cuda --run-dir runs/{algo}-paper
+
+  dlotk train {algo} --epochs 2 --epoch-steps 200 --random-steps 200 --run-dir runs/tiny
+"""
+
+PLOT_HELP = """Overlay the learning curves of several runs (PNG) and tabulate them (Markdown and CSV).
+
+Also prints, for each run, the environment steps at which it first reached the final success
+rate of the first run (the baseline).
+
+Examples:
+
+  dlotk train plot runs/sac-s0 runs/mbpo-s0 --out runs/compare
+"""
+
+
+@one_line_errors
+def model(
+    datasets: list[Path] = typer.Argument(..., help="Dataset folders (their transitions are pooled)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder for model.pt and the report."),
+    members: int = typer.Option(7, "--members", help="Ensemble size B."),
+    elites: int = typer.Option(5, "--elites", help="Elites B' (best holdout NLL)."),
+    hidden: int = typer.Option(256, "--hidden", help="LSTM hidden units per direction."),
+    max_epochs: int = typer.Option(200, "--max-epochs", help="Cap on passes over the data."),
+    patience: int = typer.Option(
+        5, "--patience", help="Epochs without holdout improvement before a member stops."
+    ),
+    time_limit: float | None = typer.Option(None, "--time-limit", help="Cap on training time (s)."),
+    holdout: float = typer.Option(0.2, "--holdout", help="Holdout fraction."),
+    seed: int = typer.Option(0, "--seed", help="Seed of weights, split and bootstraps."),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
+    precision: str = typer.Option("auto", "--precision", help="auto (bf16 on AMX/CUDA) | fp32 | bf16."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Fit the dynamics ensemble (see MODEL_HELP)."""
+    from dlotk.models.ensemble import EnsembleConfig
+    from dlotk.models.fit_dataset import FitDatasetConfig, fit_dataset, member_rows
+    from dlotk.models.train import TrainConfig
+
+    cfg = FitDatasetConfig(
+        datasets=tuple(datasets),
+        out=out,
+        ensemble=EnsembleConfig(
+            n_members=members, n_elites=elites, hidden=hidden, device=device, seed=seed,
+            precision=precision,  # type: ignore[arg-type]  # validated by EnsembleConfig
+        ),
+        train=TrainConfig(
+            max_epochs=max_epochs, patience=patience, time_limit_s=time_limit, holdout_fraction=holdout, seed=seed
+        ),
+    )  # fmt: skip
+    console = Console(stderr=True)
+    with Progress(
+        TextColumn("[bold]model"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[live]}"),
+        TimeElapsedColumn(), console=console, disable=quiet,
+    ) as bar:  # fmt: skip
+        task = bar.add_task("fit", total=max_epochs, live="")
+
+        def on_epoch(epoch: int, _model: Any) -> None:
+            bar.update(task, completed=epoch, live=f"epoch {epoch}")
+
+        _, report = fit_dataset(cfg, on_epoch)
+    typer.echo(
+        f"trained {members} members on {report.n_train} transitions ({report.n_holdout} held out): "
+        f"{report.epochs} epochs, stopped by {report.stopped_by}, {report.wall_time_s:.1f} s"
+    )
+    typer.echo("| member | holdout NLL | holdout MSE | best epoch | elite |")
+    typer.echo("| --- | --- | --- | --- | --- |")
+    for r in member_rows(report):
+        elite = f"yes (#{r['elite_rank'] + 1})" if r["elite"] else "no"
+        typer.echo(
+            f"| {r['member']} | {r['holdout_nll']:.4f} | {r['holdout_mse']:.4f} | {r['best_epoch']} | {elite} |"
+        )
+    typer.echo(f"elites {report.elites}; wrote {out / 'model.pt'}, report.json, members.md/.csv")
+
+
+def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
+    from dlotk.rl.trainer import RunState, Trainer, TrainRunConfig
+
+    profile = options.pop("profile")
+    cfg = TrainRunConfig.from_profile(algo, profile, run_dir, **options)  # type: ignore[arg-type]
+    console = Console(stderr=True)
+    total = (
+        cfg.random_steps + cfg.epochs * cfg.epoch_steps
+        if cfg.init_dataset is None
+        else cfg.epochs * cfg.epoch_steps
+    )
+    t0 = time.perf_counter()
+    with Progress(
+        TextColumn("[bold]{task.fields[phase]}"), BarColumn(), MofNCompleteColumn(),
+        TextColumn("{task.fields[live]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+        console=console, disable=quiet,
+    ) as bar:  # fmt: skip
+        task = bar.add_task("train", total=total, phase=f"{algo} starting", live="")
+
+        def progress(phase: str, st: RunState, live: dict[str, float]) -> None:
+            shown = [f"epoch {min(st.epoch + 1, cfg.epochs)}/{cfg.epochs}"]
+            for key, fmt in (
+                ("eval_success", "eval {:.0%}"),
+                ("eval_min_err_mm", "min err {:.0f} mm"),
+                ("train_success", "train succ {:.0%}"),
+                ("return", "ret {:.1f}"),
+                ("q_loss", "q {:.3g}"),
+                ("alpha", "alpha {:.3g}"),
+                ("model_nll", "model nll {:.3f}"),
+            ):
+                if key in live:
+                    shown.append(fmt.format(live[key]))
+            rate = st.env_steps / max(time.perf_counter() - t0, 1e-9)
+            shown.append(f"{rate:.1f} steps/s")
+            done = st.env_steps if cfg.init_dataset is None else max(st.env_steps - 0, 0)
+            bar.update(task, completed=min(done, total), phase=f"{algo} {phase}", live="  ".join(shown))
+
+        summary = Trainer(cfg, progress).run()
+    st = summary.state
+    last = st.curve[-1] if st.curve else None
+    what = "resumed" if summary.resumed else "trained"
+    lost = (
+        f"; {len(summary.lost_episodes)} unfinished episode(s) of a killed run moved to lost/"
+        if summary.lost_episodes
+        else ""
+    )
+    result = (
+        f"; last eval: success {last['success_rate']:.0%}, mean min error {last['mean_min_error_mm']:.1f} mm"
+        if last
+        else ""
+    )
+    msg = (
+        f"{what} {algo} to epoch {st.epoch}/{cfg.epochs}: {st.env_steps} env steps, {st.updates} updates, "
+        f"{st.wall_s / 60:.1f} min training + {st.eval_s / 60:.1f} min evaluation{result}{lost}; run in {summary.run_dir}"
+    )
+    if summary.interrupted:
+        typer.echo(f"interrupted: {msg}; run the same command again to resume", err=True)
+        raise typer.Exit(130)
+    typer.echo(msg)
+
+
+_RUN_DIR = typer.Option(..., "--run-dir", "-r", help="Run directory (an existing run in it is resumed).")
+_PROFILE = typer.Option("cpu", "--profile", help="cpu (two cores) | paper.")
+_INIT = typer.Option("straight", "--init", help="Initial condition: straight | diverse.")
+_EPOCHS = typer.Option(None, "--epochs", help="Epochs (default: the profile's).")
+_SEED = typer.Option(0, "--seed", help="Seed of everything in the run.")
+_DEVICE = typer.Option("auto", "--device", help="auto (CUDA when present) | cpu | cuda.")
+_THREADS = typer.Option(2, "--threads", help="Torch and physics threads.")
+_EPOCH_STEPS = typer.Option(None, "--epoch-steps", help="Environment steps per epoch.")
+_RANDOM_STEPS = typer.Option(None, "--random-steps", help="Random-policy steps before the first epoch.")
+_INIT_DATASET = typer.Option(
+    None, "--init-dataset", help="Dataset loaded into the real buffer instead of the random phase."
+)
+_UPDATES = typer.Option(None, "--updates-per-step", help="SAC updates per environment step (G).")
+_EVAL_EVERY = typer.Option(None, "--eval-every", help="Evaluate every N epochs (0: never).")
+_MAX_EP = typer.Option(None, "--max-episode-steps", help="Step limit per episode (default 250).")
+_QUIET = typer.Option(False, "--quiet", "-q", help="No progress bar.")
+
+
+@one_line_errors
+def mbpo(
+    run_dir: Path = _RUN_DIR,
+    profile: str = _PROFILE,
+    init: str = _INIT,
+    epochs: int | None = _EPOCHS,
+    seed: int = _SEED,
+    device: str = _DEVICE,
+    threads: int = _THREADS,
+    epoch_steps: int | None = _EPOCH_STEPS,
+    random_steps: int | None = _RANDOM_STEPS,
+    init_dataset: Path | None = _INIT_DATASET,
+    updates_per_step: int | None = _UPDATES,
+    rollout_batch: int | None = typer.Option(None, "--rollout-batch", help="Rollouts per rollout round."),
+    rollout_length: int | None = typer.Option(None, "--rollout-length", help="Model steps per rollout."),
+    rollout_every: int | None = typer.Option(
+        None, "--rollout-every", help="Env steps between rollout rounds."
+    ),
+    model_time_limit: float | None = typer.Option(
+        None, "--model-time-limit", help="Cap per model round (s)."
+    ),
+    model_max_epochs: int | None = typer.Option(
+        None, "--model-max-epochs", help="Cap on model epochs a round."
+    ),
+    eval_every: int | None = _EVAL_EVERY,
+    max_episode_steps: int | None = _MAX_EP,
+    quiet: bool = _QUIET,
+) -> None:
+    """Train with MBPO (see RUN_HELP)."""
+    _run(
+        "mbpo", run_dir, quiet, profile=profile, init=init, epochs=epochs, seed=seed, device=device,
+        threads=threads, epoch_steps=epoch_steps, random_steps=random_steps, init_dataset=init_dataset,
+        updates_per_step=updates_per_step, rollout_batch=rollout_batch, rollout_length=rollout_length,
+        rollout_every=rollout_every, model_time_limit_s=model_time_limit, model_max_epochs=model_max_epochs,
+        eval_every=eval_every, max_episode_steps=max_episode_steps,
+    )  # fmt: skip
+
+
+@one_line_errors
+def sac(
+    run_dir: Path = _RUN_DIR,
+    profile: str = _PROFILE,
+    init: str = _INIT,
+    epochs: int | None = _EPOCHS,
+    seed: int = _SEED,
+    device: str = _DEVICE,
+    threads: int = _THREADS,
+    epoch_steps: int | None = _EPOCH_STEPS,
+    random_steps: int | None = _RANDOM_STEPS,
+    init_dataset: Path | None = _INIT_DATASET,
+    updates_per_step: int | None = _UPDATES,
+    eval_every: int | None = _EVAL_EVERY,
+    max_episode_steps: int | None = _MAX_EP,
+    quiet: bool = _QUIET,
+) -> None:
+    """Train model-free SAC on real transitions only (see RUN_HELP)."""
+    _run(
+        "sac", run_dir, quiet, profile=profile, init=init, epochs=epochs, seed=seed, device=device,
+        threads=threads, epoch_steps=epoch_steps, random_steps=random_steps, init_dataset=init_dataset,
+        updates_per_step=updates_per_step, eval_every=eval_every, max_episode_steps=max_episode_steps,
+    )  # fmt: skip
+
+
+@one_line_errors
+def plot(
+    runs: list[Path] = typer.Argument(..., help="Run directories; the first is the baseline."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output stem: OUT.png, OUT.md, OUT.csv."),
+    title: str = typer.Option("", "--title", help="Figure title."),
+) -> None:
+    """Compare learning curves (see PLOT_HELP)."""
+    from dlotk.rl.curves import plot_curves, steps_to_reach
+    from dlotk.rl.trainer import load_run_config, read_curve
+
+    curves: dict[str, list[dict[str, float]]] = {}
+    for r in runs:
+        run = load_run_config(r)["run"]
+        label = f"{run['algo']} seed {run['seed']} ({r.name})"
+        curves[label] = read_curve(r)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    plot_curves(curves, out.with_suffix(".png"), title=title)
+    labels = list(curves)
+    base = curves[labels[0]]
+    target = base[-1]["success_rate"] if base else 0.0
+    base_steps = steps_to_reach(base, target)
+    cols = [
+        "run",
+        "final env_steps",
+        "final success",
+        "best success",
+        "final min err (mm)",
+        "wall (min)",
+        f"steps to {target:.0%}",
+        "speed-up",
+    ]
+    rows = []
+    for label, c in curves.items():
+        if not c:
+            continue
+        s = steps_to_reach(c, target)
+        speed = f"{base_steps / s:.2f}" if s and base_steps else "-"
+        rows.append([
+            label, f"{int(c[-1]['env_steps'])}", f"{c[-1]['success_rate']:.0%}",
+            f"{max(x['success_rate'] for x in c):.0%}", f"{c[-1]['mean_min_error_mm']:.1f}",
+            f"{c[-1]['wall_s'] / 60:.1f}", f"{int(s)}" if s is not None else "never", speed,
+        ])  # fmt: skip
+    md = ["| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)] + [
+        "| " + " | ".join(r) + " |" for r in rows
+    ]
+    out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    out.with_suffix(".csv").write_text(
+        "\n".join(",".join(x.replace(",", ";") for x in r) for r in [cols, *rows]) + "\n"
+    )
+    typer.echo("\n".join(md))
+    typer.echo(f"wrote {out.with_suffix('.png')}, {out.with_suffix('.md')}, {out.with_suffix('.csv')}")
+
+
+HELP = {"model": MODEL_HELP, "mbpo": RUN_HELP.format(how="with MBPO: model rollouts from the Bi-LSTM ensemble", algo="mbpo"),
+        "sac": RUN_HELP.format(how="model-free, on real transitions only (the baseline)", algo="sac"), "plot": PLOT_HELP}  # fmt: skip
+app.command("model", help=HELP["model"])(model)
+app.command("mbpo", help=HELP["mbpo"])(mbpo)
+app.command("sac", help=HELP["sac"])(sac)
+app.command("plot", help=HELP["plot"])(plot)

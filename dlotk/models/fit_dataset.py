@@ -1,0 +1,102 @@
+"""``dlotk train model``: fit the dynamics ensemble on a dataset's transitions and report on it."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dlotk.errors import DlotkError
+from dlotk.models.ensemble import Ensemble, EnsembleConfig
+from dlotk.models.train import TrainConfig, TrainReport, fit
+
+
+@dataclass(frozen=True)
+class FitDatasetConfig:
+    """What ``dlotk train model`` does; validated on creation.
+
+    Attributes:
+        datasets: One or more dataset folders whose transitions are pooled.
+        out: Folder for ``model.pt`` (``Ensemble.load``), ``report.json`` and ``members.md/.csv``.
+        ensemble: Ensemble shape and numerics.
+        train: The training round.
+    """
+
+    datasets: tuple[Path, ...]
+    out: Path
+    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self) -> None:
+        if not self.datasets:
+            raise ValueError("give at least one dataset folder")
+        for d in self.datasets:
+            if not Path(d).is_dir():
+                raise DlotkError(f"dataset {d} does not exist; collect one with `dlotk collect --out {d}`")
+
+
+def member_rows(report: TrainReport) -> list[dict[str, Any]]:
+    """One row per member: holdout NLL, MSE, best epoch, elite rank."""
+    rank = {m: i for i, m in enumerate(report.elites)}
+    return [
+        {
+            "member": m,
+            "holdout_nll": report.holdout_nll[m],
+            "holdout_mse": report.holdout_mse[m],
+            "best_epoch": report.best_epoch[m],
+            "elite": m in rank,
+            "elite_rank": rank.get(m, -1),
+        }
+        for m in range(len(report.holdout_nll))
+    ]
+
+
+def fit_dataset(config: FitDatasetConfig, epoch_callback: Any = None) -> tuple[Ensemble, TrainReport]:
+    """Train an ensemble on the pooled transitions and write the model and its report.
+
+    Args:
+        config: Datasets, output folder and settings.
+        epoch_callback: Passed to :func:`dlotk.models.train.fit` (progress display).
+
+    Returns:
+        The trained model and the round's report.
+    """
+    import numpy as np
+
+    from dlotk.logs.dataset import Dataset
+
+    parts = [Dataset.open(d).transitions() for d in config.datasets]
+    X = np.concatenate([np.asarray(t.X) for t in parts])
+    dr = np.concatenate([np.asarray(t.dr) for t in parts])
+    X_next = np.concatenate([np.asarray(t.X_next) for t in parts])
+    if len(X) < 10:
+        raise DlotkError(f"the datasets hold {len(X)} transitions; the ensemble needs at least 10")
+    model = Ensemble(config.ensemble)
+    report = fit(model, (X, dr, X_next), config.train, epoch_callback=epoch_callback)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    model.save(out / "model.pt.tmp")
+    os.replace(out / "model.pt.tmp", out / "model.pt")
+    blob = {
+        "datasets": [str(d) for d in config.datasets],
+        "n_transitions": len(X),
+        "ensemble": config.ensemble.to_dict(),
+        "train": asdict(config.train),
+        "report": asdict(report),
+        "members": member_rows(report),
+    }
+    (out / "report.json").write_text(json.dumps(blob, indent=2) + "\n")
+    rows = member_rows(report)
+    cols = ["member", "holdout_nll", "holdout_mse", "best_epoch", "elite_rank"]
+    md = ["| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
+    md += [
+        f"| {r['member']} | {r['holdout_nll']:.4f} | {r['holdout_mse']:.4f} | {r['best_epoch']} | "
+        f"{r['elite_rank'] if r['elite'] else '-'} |"
+        for r in rows
+    ]
+    (out / "members.md").write_text("\n".join(md) + "\n")
+    csv_lines = [",".join(cols)] + [",".join(str(r[c]) for c in cols) for r in rows]
+    (out / "members.csv").write_text("\n".join(csv_lines) + "\n")
+    return model, report

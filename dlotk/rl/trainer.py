@@ -1,0 +1,857 @@
+"""MBPO and model-free SAC training runs, logged to MCAP and resumable (paper, Section IV-B).
+
+One :class:`Trainer` runs either algorithm in a run directory that explains itself::
+
+    RUN/
+      config.json          resolved configuration (profile, env, SAC, ensemble) and provenance
+      episodes/            dlotk dataset: one MCAP file per environment episode of training
+      eval/                dlotk dataset: every periodic-evaluation episode
+      eval_targets.npz     the fixed periodic-evaluation set the curves are measured on
+      checkpoints/         latest.pt (everything to resume), agent.pt (SAC.load), model.pt (Ensemble.load)
+      metrics.jsonl        one line per epoch: losses, model report, rollouts, timings
+      curves.csv/.md/.png  learning curves: success rate and mean minimum error against
+                           environment steps and against training wall-clock
+
+**The loop.** A random-policy phase fills the real buffer (``random_steps``, or an initial
+dataset from ``dlotk collect``). Each epoch then: the goal generator is refreshed; (MBPO) the
+ensemble is trained on all real data and becomes the model of ``rollout_batch`` short branched
+rollouts from real states every ``rollout_every`` environment steps, through random elites
+with the current policy; ``epoch_steps`` environment steps with the stochastic policy towards
+goals from the generator, each followed by ``updates_per_step`` SAC updates on batches mixed
+``synthetic_fraction`` synthetic / rest real (model-free SAC: real only); a periodic
+evaluation every ``eval_every`` epochs.
+
+**Resuming.** Finished episodes are on disk (fsynced) the moment they end, and a checkpoint is
+written at every epoch end and at episode ends at most every ``checkpoint_every_s``. Running the
+same command again loads the checkpoint, rebuilds the real buffer from the run's own MCAP
+episodes (so episodes that ended after the checkpoint are kept and counted), moves the
+unfinished episode of a killed process to ``RUN/lost/``, regenerates the synthetic buffer with
+a rollout round, and carries on: a SIGKILL costs at most the episode in flight (and the
+gradient updates since the checkpoint). Ctrl-C stops cleanly: the episode in flight is closed
+as ``"stopped"`` and a checkpoint is written.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from dlotk.constants import N_KEYPOINTS
+from dlotk.errors import DlotkError
+from dlotk.rl.buffers import ReplayBuffer, sample_mixed
+from dlotk.rl.evaluate import EvalResult, EvalTargets, evaluate_policy, periodic_targets
+from dlotk.rl.goals import GENERATORS, GoalContext, make_goal_generator
+from dlotk.rl.sac import SAC, SACConfig
+from dlotk.sim.config import EnvConfig, InitMode
+from dlotk.sim.env import VecDLOEnv
+from dlotk.sim.explore import Explorer
+
+Algo = Literal["mbpo", "sac"]
+Profile = Literal["cpu", "paper"]
+CHECKPOINT_VERSION = 1
+
+PROFILES: dict[str, dict[str, Any]] = {
+    # The paper's settings where it states them (B=7, B'=5, hidden 256, 99 % synthetic, 3000
+    # steps per epoch), MBPO's defaults (Janner et al. 2019) where it does not: 5000 random
+    # steps, 20 updates per env step, 400 rollouts per env step in rounds of 250 steps,
+    # rollout length 1, one epoch of rollouts retained, the model trained to convergence.
+    "paper": {
+        "epochs": 100,
+        "epoch_steps": 3000,
+        "random_steps": 5000,
+        "updates_per_step": 20,
+        "rollout_every": 250,
+        "rollout_batch": 100_000,
+        "rollout_length": 1,
+        "retain_epochs": 1,
+        "model_max_epochs": 200,
+        "model_time_limit_s": None,
+        "eval_every": 1,
+    },
+    # Two CPU cores: a third of the epoch, 4x fewer updates per step, 40x fewer but 5x longer
+    # rollouts (20k imagined steps per epoch instead of 1.2M), and the model's training capped
+    # at 30 s a round (it continues from the previous round's weights).
+    "cpu": {
+        "epochs": 30,
+        "epoch_steps": 1000,
+        "random_steps": 1000,
+        "updates_per_step": 5,
+        "rollout_every": 250,
+        "rollout_batch": 1000,
+        "rollout_length": 5,
+        "retain_epochs": 5,
+        "model_max_epochs": 50,
+        "model_time_limit_s": 30.0,
+        "eval_every": 1,
+    },
+}
+# Model-free SAC keeps the usual one update per environment step in both profiles.
+SAC_OVERRIDES: dict[str, Any] = {"updates_per_step": 1}
+RESUMABLE_CHANGES = ("epochs", "device", "threads", "checkpoint_every_s", "eval_envs")
+"""Settings a resumed run may change; any other difference means another run."""
+
+
+@dataclass(frozen=True)
+class TrainRunConfig:
+    """Configuration of ``dlotk train mbpo`` / ``dlotk train sac``; validated on creation.
+
+    Build it with :meth:`from_profile`, which fills in a profile's settings.
+
+    Attributes:
+        algo: ``"mbpo"`` or ``"sac"`` (model-free: real transitions only).
+        run_dir: The run directory (created; an existing run in it is resumed).
+        profile: ``"cpu"`` or ``"paper"`` (see :data:`PROFILES`).
+        init: Initial condition of every training and evaluation episode.
+        epochs: Epochs to train (a resumed run may raise it).
+        seed: Seed of everything: networks, episodes, goals, rollouts, batches.
+        device: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``.
+        threads: Torch threads and evaluation physics threads.
+        epoch_steps: Environment steps per epoch.
+        random_steps: Random-policy steps before the first epoch (skipped with ``init_dataset``).
+        init_dataset: A dataset (e.g. from ``dlotk collect --explorer random``) loaded into the
+            real buffer instead of the random-policy phase.
+        updates_per_step: SAC gradient updates per environment step (G).
+        batch_size: SAC batch size.
+        hidden: SAC hidden layer widths.
+        synthetic_fraction: Share of synthetic transitions in each SAC batch (MBPO).
+        rollout_every: Environment steps between rollout rounds (MBPO).
+        rollout_batch: Rollouts started per round (MBPO).
+        rollout_length: Model steps per rollout (MBPO).
+        retain_epochs: Epochs of rollouts the synthetic buffer keeps (MBPO).
+        model_members: Ensemble size B.
+        model_elites: Elites B'.
+        model_hidden: LSTM hidden units.
+        model_max_epochs: Cap on the passes over the data per model round.
+        model_time_limit_s: Cap on a model round's time (``None``: none).
+        goal_generator: Where training goals come from (``"uniform"``: states of the real buffer).
+        eval_every: Evaluate every this many epochs (and before the first); 0 disables it.
+        eval_targets: Size of the periodic evaluation set.
+        eval_envs: Evaluation episodes in flight.
+        max_episode_steps: Step limit of an episode.
+        checkpoint_every_s: Least time between checkpoints at episode ends.
+        visuals: Also log the viewer topics in training episodes (larger files).
+    """
+
+    algo: Algo
+    run_dir: Path
+    profile: Profile = "cpu"
+    init: InitMode = "straight"
+    epochs: int = 30
+    seed: int = 0
+    device: str = "auto"
+    threads: int = 2
+    epoch_steps: int = 1000
+    random_steps: int = 1000
+    init_dataset: Path | None = None
+    updates_per_step: int = 5
+    batch_size: int = 256
+    hidden: tuple[int, ...] = (256, 256)
+    synthetic_fraction: float = 0.99
+    rollout_every: int = 250
+    rollout_batch: int = 1000
+    rollout_length: int = 5
+    retain_epochs: int = 5
+    model_members: int = 7
+    model_elites: int = 5
+    model_hidden: int = 256
+    model_max_epochs: int = 50
+    model_time_limit_s: float | None = 30.0
+    goal_generator: str = "uniform"
+    eval_every: int = 1
+    eval_targets: int = 50
+    eval_envs: int = 16
+    max_episode_steps: int = 250
+    checkpoint_every_s: float = 60.0
+    visuals: bool = False
+
+    def __post_init__(self) -> None:
+        if self.algo not in ("mbpo", "sac"):
+            raise ValueError(f"algo={self.algo!r} is not one of mbpo, sac")
+        if self.profile not in PROFILES:
+            raise ValueError(f"--profile {self.profile!r} is not one of {', '.join(PROFILES)}")
+        if self.init not in ("straight", "diverse"):
+            raise ValueError(f"--init {self.init!r} is not one of straight, diverse")
+        if self.goal_generator not in GENERATORS:
+            raise ValueError(f"goal generator {self.goal_generator!r} is not one of {', '.join(GENERATORS)}")
+        ranges: tuple[tuple[str, int, int, int], ...] = (
+            ("epochs", self.epochs, 1, 1_000_000),
+            ("seed", self.seed, 0, 2**31 - 1),
+            ("threads", self.threads, 1, 256),
+            ("epoch_steps", self.epoch_steps, 1, 10_000_000),
+            ("random_steps", self.random_steps, 0, 10_000_000),
+            ("updates_per_step", self.updates_per_step, 0, 1000),
+            ("batch_size", self.batch_size, 1, 1_000_000),
+            ("rollout_every", self.rollout_every, 1, 10_000_000),
+            ("rollout_batch", self.rollout_batch, 1, 10_000_000),
+            ("rollout_length", self.rollout_length, 1, 1000),
+            ("retain_epochs", self.retain_epochs, 1, 1000),
+            ("model_members", self.model_members, 1, 1024),
+            ("model_elites", self.model_elites, 1, self.model_members),
+            ("model_hidden", self.model_hidden, 1, 8192),
+            ("model_max_epochs", self.model_max_epochs, 1, 100_000),
+            ("eval_every", self.eval_every, 0, 1_000_000),
+            ("eval_targets", self.eval_targets, 1, 100_000),
+            ("eval_envs", self.eval_envs, 1, 1024),
+            ("max_episode_steps", self.max_episode_steps, 1, 100_000),
+        )
+        for name, v, lo, hi in ranges:
+            if not lo <= v <= hi:
+                raise ValueError(f"{name}={v} is out of range [{lo}, {hi}]")
+        if not 0.0 <= self.synthetic_fraction <= 1.0:
+            raise ValueError(f"synthetic_fraction={self.synthetic_fraction} must be in [0, 1]")
+        if self.model_time_limit_s is not None and not (
+            math.isfinite(self.model_time_limit_s) and self.model_time_limit_s > 0
+        ):
+            raise ValueError(f"model_time_limit_s={self.model_time_limit_s} must be positive or None")
+        if not (math.isfinite(self.checkpoint_every_s) and self.checkpoint_every_s > 0):
+            raise ValueError(f"checkpoint_every_s={self.checkpoint_every_s} must be positive")
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(f"hidden={self.hidden} must be positive layer widths")
+
+    @classmethod
+    def from_profile(cls, algo: Algo, profile: Profile, run_dir: Path, **overrides: Any) -> TrainRunConfig:
+        """A configuration from a profile, with ``overrides`` (``None`` values are ignored)."""
+        if profile not in PROFILES:
+            raise ValueError(f"--profile {profile!r} is not one of {', '.join(PROFILES)}")
+        settings = dict(PROFILES[profile])
+        if algo == "sac":
+            settings |= SAC_OVERRIDES
+        settings |= {k: v for k, v in overrides.items() if v is not None}
+        return cls(algo=algo, run_dir=Path(run_dir), profile=profile, **settings)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        d = asdict(self)
+        d["run_dir"] = str(self.run_dir)
+        d["init_dataset"] = str(self.init_dataset) if self.init_dataset is not None else None
+        d["hidden"] = list(self.hidden)
+        return d
+
+    def env_config(self) -> EnvConfig:
+        """The environment every training and evaluation episode runs in."""
+        return EnvConfig(init=self.init, max_steps=self.max_episode_steps, terminate_on_success=True)
+
+    def sac_config(self) -> SACConfig:
+        """The agent's configuration."""
+        env = self.env_config()
+        high = (env.max_step_pos, env.max_step_pos, env.max_step_yaw) * 2
+        return SACConfig(
+            action_high=high,
+            hidden=self.hidden,
+            batch_size=self.batch_size,
+            device=self.device,
+            seed=self.seed,
+        )
+
+
+@dataclass
+class RunState:
+    """Progress of a run; checkpointed.
+
+    Attributes:
+        epoch: The epoch in progress (0-based); ``epochs`` when done.
+        epoch_step: Environment steps done in the epoch in progress.
+        env_steps: Environment steps of this run (random phase included).
+        episodes: Episodes started (seeds are numbered by it).
+        episodes_done: Episodes finished and logged.
+        updates: SAC gradient updates.
+        wall_s: Training time in seconds over all sessions, evaluation excluded.
+        eval_s: Time spent in periodic evaluations.
+        random_done: The random-policy phase is over.
+        model_epoch: Last epoch whose model round ran (-1: none).
+        curve: One row per evaluation (see :meth:`Trainer.curve_rows`).
+        sessions: Times the run was started or resumed.
+    """
+
+    epoch: int = 0
+    epoch_step: int = 0
+    env_steps: int = 0
+    episodes: int = 0
+    episodes_done: int = 0
+    updates: int = 0
+    wall_s: float = 0.0
+    eval_s: float = 0.0
+    random_done: bool = False
+    model_epoch: int = -1
+    curve: list[dict[str, float]] = field(default_factory=list)
+    sessions: int = 0
+
+
+@dataclass
+class TrainSummary:
+    """What a :meth:`Trainer.run` call did."""
+
+    run_dir: Path
+    state: RunState
+    resumed: bool
+    interrupted: bool
+    lost_episodes: list[str]
+
+
+ProgressFn = Callable[[str, RunState, dict[str, float]], None]
+"""Called as ``progress(phase, state, live)``; phase is random, train, model, rollout, eval or done."""
+
+
+def _atomic_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+class Trainer:
+    """One MBPO or SAC run in its run directory (see the module docstring).
+
+    Args:
+        config: The run's configuration.
+        progress: Optional callback for a live display.
+    """
+
+    def __init__(self, config: TrainRunConfig, progress: ProgressFn | None = None) -> None:
+        self.config = config
+        self.progress = progress
+        self.root = Path(config.run_dir)
+        self.env_config = config.env_config()
+        self.state = RunState()
+        self.rng = np.random.default_rng([config.seed, 7])
+        self._live: dict[str, float] = {}
+        self._writer: Any = None
+        self._obs = np.zeros(0)
+        self._ep_return = 0.0
+        self._ep_stage = "random"
+        self._last_ckpt = 0.0
+        self._mark = 0.0
+        self._epoch_log: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ set-up
+    def _prepare(self) -> bool:
+        """Create or reopen the run directory; returns whether a run was resumed."""
+        from dlotk.logs.dataset import Dataset
+        from dlotk.provenance import provenance
+
+        cfg = self.config
+        torch.set_num_threads(cfg.threads)
+        self.root.mkdir(parents=True, exist_ok=True)
+        cfg_path = self.root / "config.json"
+        resolved = {
+            "command": f"dlotk train {cfg.algo}",
+            "run": cfg.to_dict(),
+            "env": self.env_config.to_dict(),
+            "sac": cfg.sac_config().to_dict(),
+            "ensemble": self._ensemble_config().to_dict() if cfg.algo == "mbpo" else None,
+            "provenance": provenance(),
+        }
+        ckpt = self.root / "checkpoints" / "latest.pt"
+        resumed = cfg_path.exists()
+        if resumed:
+            try:
+                old = json.loads(cfg_path.read_text())["run"]
+            except (OSError, ValueError, KeyError) as exc:
+                raise DlotkError(f"{cfg_path} cannot be read ({exc}); use a new --run-dir") from None
+            new = cfg.to_dict()
+            diff = sorted(k for k in new if k not in RESUMABLE_CHANGES and old.get(k) != new[k])
+            if diff:
+                shown = ", ".join(f"{k}: {old.get(k)!r} -> {new[k]!r}" for k in diff[:4])
+                raise DlotkError(
+                    f"{self.root} holds another run ({shown}); resume it with the same settings or use a new --run-dir"
+                )
+        _atomic_json(cfg_path, resolved)
+
+        self.episodes = Dataset.create(
+            self.root / "episodes", meta={"created_by": resolved["command"]}, exist_ok=True
+        )
+        self.eval_ds = Dataset.create(
+            self.root / "eval", meta={"created_by": resolved["command"]}, exist_ok=True
+        )
+        targets_path = self.root / "eval_targets.npz"
+        if targets_path.exists():
+            self.targets = EvalTargets.load(targets_path)
+        else:
+            from dlotk.sim.bank import load_shape_bank
+
+            bank = load_shape_bank(None, self.env_config)
+            self.targets = periodic_targets(cfg.init, bank, cfg.eval_targets)
+            self.targets.save(targets_path)
+
+        self.agent = SAC(cfg.sac_config())
+        self.model: Any = None
+        self.synthetic: ReplayBuffer | None = None
+        if cfg.algo == "mbpo":
+            from dlotk.models.ensemble import Ensemble
+
+            self.model = Ensemble(self._ensemble_config())
+            rounds = math.ceil(cfg.epoch_steps / cfg.rollout_every)
+            self.synthetic = ReplayBuffer.for_model_rollouts(
+                cfg.rollout_length, cfg.rollout_batch * rounds, cfg.retain_epochs, device=self.agent.device
+            )
+            self.model_gen = torch.Generator(device=self.model.device).manual_seed(cfg.seed)
+        self.goals = make_goal_generator(cfg.goal_generator)
+        self.real = ReplayBuffer(
+            max(4096, cfg.random_steps + cfg.epoch_steps), grow=True, device=self.agent.device
+        )
+        if cfg.init_dataset is not None:
+            init_ds = Dataset.open(cfg.init_dataset)
+            self.real.add_transitions(init_ds.transitions())
+            self.state.random_done = True
+
+        self.lost: list[str] = []
+        if resumed and ckpt.exists():
+            self._load_checkpoint(ckpt)
+        # (Killed before the first checkpoint: the run starts over, keeping its logged episodes.)
+        self.lost = self._move_partials()
+        logged = self.real.add_transitions(self.episodes.transitions()) if len(self.episodes) else 0
+        if logged > self.state.env_steps:
+            # Episodes that ended after the checkpoint: kept, and counted where they belong.
+            extra = logged - self.state.env_steps
+            if self.state.random_done:
+                self.state.epoch_step += extra
+            self.state.env_steps = logged
+        self.state.episodes_done = len(self.episodes)
+        self.state.episodes = max(self.state.episodes, self.state.episodes_done + len(self.lost))
+        self.state.sessions += 1
+        return resumed
+
+    def _ensemble_config(self) -> Any:
+        from dlotk.models.ensemble import EnsembleConfig
+
+        cfg = self.config
+        return EnsembleConfig(
+            n_members=cfg.model_members,
+            n_elites=cfg.model_elites,
+            hidden=cfg.model_hidden,
+            device=cfg.device,
+            seed=cfg.seed,
+        )
+
+    def _move_partials(self) -> list[str]:
+        """Unfinished episodes of a killed process go to ``RUN/lost/`` (kept as evidence)."""
+        from dlotk.logs.writer import PARTIAL_SUFFIX
+
+        folder = self.root / "episodes" / "episodes"
+        lost = sorted(folder.glob(f"*{PARTIAL_SUFFIX}")) if folder.exists() else []
+        if lost:
+            (self.root / "lost").mkdir(exist_ok=True)
+            for p in lost:
+                shutil.move(str(p), self.root / "lost" / p.name)
+        return [p.name.removesuffix(PARTIAL_SUFFIX) for p in lost]
+
+    # ------------------------------------------------------------------ checkpoints
+    def _checkpoint(self) -> None:
+        self._tick()
+        folder = self.root / "checkpoints"
+        folder.mkdir(exist_ok=True)
+        blob: dict[str, Any] = {
+            "version": CHECKPOINT_VERSION,
+            "state": asdict(self.state),
+            "rng": self.rng.bit_generator.state,
+            "agent": self.agent.state_dict(),
+            "goals": self.goals.state_dict(),
+            "model": None,
+        }
+        if self.model is not None:
+            blob["model"] = {k: v.detach().cpu() for k, v in self.model.state_dict().items()}
+            blob["model_gen"] = self.model_gen.get_state()
+        tmp = folder / "latest.pt.tmp"
+        torch.save(blob, tmp)
+        os.replace(tmp, folder / "latest.pt")
+        self.agent.save(folder / "agent.pt")
+        if self.model is not None and self.state.model_epoch >= 0:
+            self.model.save(folder / "model.pt.tmp")
+            os.replace(folder / "model.pt.tmp", folder / "model.pt")
+        self._last_ckpt = time.perf_counter()
+
+    def _load_checkpoint(self, path: Path) -> None:
+        try:
+            blob = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise DlotkError(
+                f"checkpoint {path} cannot be read ({exc}); delete it to restart the run"
+            ) from None
+        if blob.get("version") != CHECKPOINT_VERSION:
+            raise DlotkError(f"checkpoint {path} has version {blob.get('version')}, not {CHECKPOINT_VERSION}")
+        known = {f.name for f in fields(RunState)}
+        self.state = RunState(**{k: v for k, v in blob["state"].items() if k in known})
+        self.rng.bit_generator.state = blob["rng"]
+        self.agent.load_state_dict(blob["agent"])
+        self.goals.load_state_dict(blob["goals"])
+        if self.model is not None and blob.get("model") is not None:
+            self.model.load_state_dict(blob["model"])
+            if self.model.device.type == "cpu":
+                self.model_gen.set_state(blob["model_gen"])
+
+    # ------------------------------------------------------------------ time
+    def _tick(self) -> None:
+        now = time.perf_counter()
+        self.state.wall_s += now - self._mark
+        self._mark = now
+
+    def _report(self, phase: str) -> None:
+        if self.progress is not None:
+            self.progress(phase, self.state, self._live)
+
+    # ------------------------------------------------------------------ environment
+    def _episode_meta(self) -> dict[str, Any]:
+        return {
+            "command": f"dlotk train {self.config.algo}",
+            "run_dir": str(self.root),
+            "algo": self.config.algo,
+            "profile": self.config.profile,
+            "epoch": self.state.epoch,
+            "updates": self.state.updates,
+            "goal_generator": self.goals.name,
+            "env": self.env_config.to_dict(),
+        }
+
+    def _start_episode(self) -> None:
+        from dlotk.sim.collect import episode_seed
+
+        j = self.state.episodes
+        seed = episode_seed(self.config.seed, j)
+        goal = self.goals.sample(self.real, self.rng)
+        obs, info = self.venv.reset_one(0, seed=seed, goal="initial" if goal is None else goal)
+        ep_id = self.episodes.allocate_ids(1)[0]
+        meta = {**self._episode_meta(), "episode_index": j, "seed": seed, "stage": self._ep_stage}
+        w = self.episodes.writer(ep_id, meta, visuals=self.config.visuals)
+        w.reset(
+            self.venv.sim.time(0),
+            self.venv.X[0],
+            self.venv.sim.pose[0],
+            self.venv.episodes[0].goal,
+            info["error"],
+        )
+        self._writer, self._obs, self._ep_return = w, obs, 0.0
+        self.state.episodes += 1
+
+    def _env_step(self, action: np.ndarray, stage: str) -> None:
+        if self._writer is None:
+            self._start_episode()
+        o, rew, term, trunc, infos = self.venv.step(action.reshape(1, -1), np.array([0]))
+        info = infos[0]
+        v = self.venv
+        self._writer.step(
+            v.sim.time(0), v.X[0], v.sim.pose[0], v.episodes[0].goal, info["error"], info["dr"],
+            float(rew[0]), info["reward_terms"], bool(term[0]), bool(trunc[0]), stage,
+        )  # fmt: skip
+        self.real.add(self._obs, info["dr"], rew[0], o[0], term[0], trunc[0])
+        self.state.env_steps += 1
+        self._ep_return += float(rew[0])
+        self._obs = o[0]
+        if term[0] or trunc[0]:
+            self._writer.close(info["end_reason"])
+            self._writer = None
+            self.state.episodes_done += 1
+            log = self._epoch_log
+            log["episodes"] = log.get("episodes", 0) + 1
+            log["return_sum"] = log.get("return_sum", 0.0) + self._ep_return
+            log["successes"] = log.get("successes", 0) + int(info["is_success"])
+            self._live["return"] = self._ep_return
+            self._live["train_success"] = log["successes"] / log["episodes"]
+            if time.perf_counter() - self._last_ckpt > self.config.checkpoint_every_s:
+                self._checkpoint()
+
+    def _close_in_flight(self, keep: bool) -> None:
+        """End the episode in flight.
+
+        Closed as ``"stopped"`` when ``keep`` (its rows are already in the real buffer, so the
+        log must have them too); after a failure it is left as a ``.partial`` file.
+        """
+        if self._writer is not None:
+            if self._writer.n_steps == 0:
+                self._writer.abort(keep=False)
+            elif keep:
+                self._writer.close("stopped")
+                self.state.episodes_done += 1
+            else:
+                self._writer.abort()
+            self._writer = None
+
+    # ------------------------------------------------------------------ learning
+    def _updates(self, n: int) -> None:
+        cfg = self.config
+        if n == 0 or len(self.real) < min(cfg.batch_size, 64):
+            return
+        sums: dict[str, float] = {}
+        for _ in range(n):
+            if self.synthetic is not None:
+                batch = sample_mixed(
+                    self.real, self.synthetic, cfg.batch_size, cfg.synthetic_fraction, self.rng
+                )
+            else:
+                batch = self.real.sample(cfg.batch_size, self.rng)
+            m = self.agent.update(batch)
+            for k, val in m.items():
+                sums[k] = sums.get(k, 0.0) + val
+        self.state.updates += n
+        for k, val in sums.items():
+            self._live[k] = val / n
+            acc = self._epoch_log.setdefault("sac", {})
+            acc[k] = acc.get(k, 0.0) + val
+        self._epoch_log["sac_updates"] = self._epoch_log.get("sac_updates", 0) + n
+
+    def _train_model(self) -> None:
+        from dlotk.models.train import TrainConfig, fit
+
+        cfg = self.config
+        self._report("model")
+        n = len(self.real)
+        X = self.real.obs[:n, : 2 * N_KEYPOINTS].reshape(n, N_KEYPOINTS, 2)
+        X_next = self.real.next_obs[:n, : 2 * N_KEYPOINTS].reshape(n, N_KEYPOINTS, 2)
+        dr = self.real.action[:n].reshape(n, 2, 3)
+        tc = TrainConfig(
+            max_epochs=cfg.model_max_epochs,
+            time_limit_s=cfg.model_time_limit_s,
+            seed=int(self.rng.integers(2**31)),
+        )
+        report = fit(self.model, (X, dr, X_next), tc)
+        self.state.model_epoch = self.state.epoch
+        elites = report.elites
+        self._live["model_nll"] = float(np.mean([report.holdout_nll[i] for i in elites]))
+        self._live["model_mse"] = float(np.mean([report.holdout_mse[i] for i in elites]))
+        self._epoch_log["model"] = {
+            "holdout_nll": report.holdout_nll,
+            "holdout_mse": report.holdout_mse,
+            "elites": elites,
+            "epochs": report.epochs,
+            "stopped_by": report.stopped_by,
+            "wall_time_s": report.wall_time_s,
+            "n_train": report.n_train,
+        }
+
+    def _rollout(self) -> None:
+        """Branch ``rollout_batch`` model rollouts from real states with the current policy."""
+        from dlotk.models.model_env import ModelEnv
+
+        cfg = self.config
+        assert self.synthetic is not None
+        if len(self.real) == 0 or self.state.model_epoch < 0:
+            return
+        self._report("rollout")
+        t0 = time.perf_counter()
+        menv = ModelEnv(self.model, self.env_config, "random_elite", self.model_gen)
+        idx = self.real.indices(cfg.rollout_batch, self.rng)
+        obs = self.real.obs[idx]
+        # Milestones below the start state's error count as paid: the real episode got there.
+        X, goal = obs[:, : 2 * N_KEYPOINTS], obs[:, -2 * N_KEYPOINTS :]
+        err = np.sqrt(((X - goal).reshape(-1, N_KEYPOINTS, 2) ** 2).sum(-1).mean(-1))
+        passed = err[:, None] < np.asarray(self.env_config.reward.milestones)[None, :]
+        o = menv.reset(obs, passed=passed)
+        added, var_sum, n_steps = 0, 0.0, 0
+        for _ in range(cfg.rollout_length):
+            o_np = o.cpu().numpy()
+            a = self.agent.act(o_np)
+            o2, rew, term, trunc, info = menv.step(a)
+            term_np = term.cpu().numpy()
+            self.synthetic.add(
+                o_np,
+                info["dr"].cpu().numpy(),
+                rew.cpu().numpy(),
+                o2.cpu().numpy(),
+                term_np,
+                trunc.cpu().numpy(),
+            )
+            added += len(o_np)
+            var_sum += float(info["variance"].sum())
+            n_steps += len(o_np)
+            alive = ~(term_np | trunc.cpu().numpy())
+            if not alive.any():
+                break
+            # Only the rollouts that go on are stepped again (a terminal state has no successor).
+            o = menv.reset(o2[torch.from_numpy(alive).to(o2.device)], passed=menv.passed[alive])
+        log = self._epoch_log.setdefault(
+            "rollouts", {"rounds": 0, "transitions": 0, "variance_sum": 0.0, "time_s": 0.0}
+        )
+        log["rounds"] += 1
+        log["transitions"] += added
+        log["variance_sum"] += var_sum
+        log["time_s"] += time.perf_counter() - t0
+        self._live["model_var_mm2"] = var_sum / max(n_steps, 1) * 1e6
+
+    # ------------------------------------------------------------------ evaluation
+    def _evaluate(self, epochs_done: int) -> EvalResult:
+        self._tick()
+        self._report("eval")
+        t0 = time.perf_counter()
+        meta = {**self._episode_meta(), "purpose": "periodic evaluation", "env_steps": self.state.env_steps}
+        result = evaluate_policy(
+            lambda o: self.agent.act(o, deterministic=True),
+            self.targets,
+            self.env_config,
+            n_envs=self.config.eval_envs,
+            nthread=self.config.threads,
+            dataset=self.eval_ds,
+            meta=meta,
+        )
+        dt = time.perf_counter() - t0
+        self.state.eval_s += dt
+        self._mark = time.perf_counter()  # evaluation time is not training time
+        row = {
+            "epoch": float(epochs_done),
+            "env_steps": float(self.state.env_steps),
+            "wall_s": round(self.state.wall_s, 2),
+            "updates": float(self.state.updates),
+            "success_rate": result.success_rate,
+            "mean_min_error_mm": result.mean_min_error * 1e3,
+            "mean_final_error_mm": result.mean_final_error * 1e3,
+            "eval_s": round(dt, 2),
+        }
+        self.state.curve.append(row)
+        self._live["eval_success"] = result.success_rate
+        self._live["eval_min_err_mm"] = result.mean_min_error * 1e3
+        self._write_curves()
+        return result
+
+    def curve_rows(self) -> list[dict[str, float]]:
+        """The learning curve: one row per periodic evaluation."""
+        return list(self.state.curve)
+
+    def _write_curves(self) -> None:
+        from dlotk.rl.curves import plot_curves, write_curve_table
+
+        label = f"{self.config.algo} seed {self.config.seed}"
+        write_curve_table(self.state.curve, self.root / "curves")
+        plot_curves(
+            {label: self.state.curve},
+            self.root / "curves.png",
+            title=f"{self.root.name} ({self.config.init})",
+        )
+
+    def _end_epoch(self) -> None:
+        log = self._epoch_log
+        n_up = log.pop("sac_updates", 0)
+        sac = {k: v / max(n_up, 1) for k, v in log.pop("sac", {}).items()}
+        eps = log.get("episodes", 0)
+        line = {
+            "epoch": self.state.epoch,
+            "env_steps": self.state.env_steps,
+            "updates": self.state.updates,
+            "wall_s": round(self.state.wall_s, 2),
+            "episodes": eps,
+            "mean_return": log.get("return_sum", 0.0) / eps if eps else None,
+            "train_success_rate": log.get("successes", 0) / eps if eps else None,
+            "sac": sac,
+            **{k: v for k, v in log.items() if k not in ("episodes", "return_sum", "successes")},
+        }
+        with open(self.root / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(line) + "\n")
+        self._epoch_log = {}
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> TrainSummary:
+        """Train (or resume) until ``epochs`` epochs are done or Ctrl-C."""
+        from dlotk.sim.collect import StopOnCtrlC
+
+        resumed = self._prepare()
+        cfg = self.config
+        self.venv = VecDLOEnv(1, self.env_config, nthread=1)
+        self._mark = self._last_ckpt = time.perf_counter()
+        stop = StopOnCtrlC()
+        ok = False
+        try:
+            if not self.state.random_done:
+                self.goals.begin_epoch(self._context(-1))
+                explorer = Explorer(self.env_config, "random", self.rng)
+                self._ep_stage = "random"
+                while self.state.env_steps < cfg.random_steps and not stop.requested:
+                    if self._writer is None:
+                        self._start_episode()
+                    a, _ = explorer.act(self._obs)
+                    self._env_step(np.asarray(a), "random")
+                    if self.state.env_steps % 50 == 0:
+                        self._report("random")
+                if not stop.requested:
+                    # The random phase's last episode ends with it, so every policy episode is the policy's.
+                    self._close_in_flight(keep=True)
+                    self.state.random_done = True
+                    self._checkpoint()
+            self._ep_stage = "rl"
+            if not stop.requested and not self.state.curve and cfg.eval_every:
+                self._evaluate(0)
+                self._checkpoint()
+            while self.state.epoch < cfg.epochs and not stop.requested:
+                self._run_epoch(stop)
+            ok = True
+        finally:
+            stop.restore()
+            # Done or Ctrl-C: the episode in flight is closed as "stopped". An exception leaves
+            # it as a .partial file, moved to lost/ when the run is resumed.
+            self._close_in_flight(keep=ok)
+        interrupted = stop.requested
+        self._checkpoint()
+        self._report("done")
+        return TrainSummary(self.root, self.state, resumed, interrupted, self.lost)
+
+    def _context(self, epoch: int) -> GoalContext:
+        return GoalContext(epoch, self.real, self.agent, self.model, self.env_config, self.rng)
+
+    def _run_epoch(self, stop: Any) -> None:
+        cfg, st = self.config, self.state
+        if st.epoch_step == 0:
+            self._epoch_log |= {"goals": self.goals.begin_epoch(self._context(st.epoch))}
+        if self.model is not None and st.model_epoch < st.epoch:
+            self._train_model()
+        if self.synthetic is not None and len(self.synthetic) == 0:
+            self._rollout()
+        while st.epoch_step < cfg.epoch_steps and not stop.requested:
+            if self.synthetic is not None and st.epoch_step % cfg.rollout_every == 0 and st.epoch_step > 0:
+                self._rollout()
+            if self._writer is None:
+                self._start_episode()
+            self._env_step(self.agent.act(self._obs), "rl")
+            self._updates(cfg.updates_per_step)
+            st.epoch_step += 1
+            if st.epoch_step % 25 == 0:
+                self._tick()
+                self._live["steps_per_s"] = st.env_steps / max(st.wall_s, 1e-9)
+                self._report("train")
+        if stop.requested:
+            return
+        self._tick()
+        if cfg.eval_every and (st.epoch + 1) % cfg.eval_every == 0:
+            self._evaluate(st.epoch + 1)
+        self._end_epoch()
+        st.epoch += 1
+        st.epoch_step = 0
+        self._checkpoint()
+
+
+def load_run_config(run_dir: Path) -> dict[str, Any]:
+    """The resolved ``config.json`` of a run directory."""
+    p = Path(run_dir) / "config.json"
+    try:
+        return dict(json.loads(p.read_text()))
+    except FileNotFoundError:
+        raise DlotkError(
+            f"{run_dir} is not a training run (no config.json); give the --run-dir of dlotk train"
+        ) from None
+    except ValueError as exc:
+        raise DlotkError(f"{p} is not valid JSON ({exc})") from None
+
+
+def read_curve(run_dir: Path) -> list[dict[str, float]]:
+    """A run's learning curve from its ``curves.csv``."""
+    p = Path(run_dir) / "curves.csv"
+    if not p.exists():
+        raise DlotkError(f"{run_dir} has no curves.csv yet; it is written after the first evaluation")
+    with open(p, newline="") as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+__all__ = [
+    "PROFILES",
+    "RunState",
+    "TrainRunConfig",
+    "TrainSummary",
+    "Trainer",
+    "load_run_config",
+    "read_curve",
+]

@@ -1,0 +1,261 @@
+"""Training runs: goal generator, periodic evaluation, MBPO and SAC end to end, resume after SIGKILL."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from dlotk.cli.main import app
+from dlotk.logs.dataset import Dataset
+from dlotk.rl.buffers import ReplayBuffer
+from dlotk.rl.evaluate import EvalTargets, evaluate_policy, periodic_targets
+from dlotk.rl.goals import UniformBufferGoals
+from dlotk.rl.trainer import TrainRunConfig
+from dlotk.sim.bank import load_shape_bank
+from dlotk.sim.config import EnvConfig
+from dlotk.sim.shapes import shape_error, straight_shape
+
+runner = CliRunner()
+
+# Small enough for two cores: 40 random steps, epochs of 30 steps, episodes of at most 20.
+TINY = [
+    "--epochs", "2", "--epoch-steps", "30", "--random-steps", "40", "--max-episode-steps", "20",
+    "--device", "cpu", "--quiet",
+]  # fmt: skip
+TINY_MBPO = [
+    "--rollout-batch",
+    "64",
+    "--rollout-every",
+    "15",
+    "--model-max-epochs",
+    "2",
+    "--updates-per-step",
+    "2",
+]
+
+
+def _invoke(*args: str):  # type: ignore[no-untyped-def]
+    return runner.invoke(app, list(args), catch_exceptions=False)
+
+
+def _one_line_error(result, needle: str) -> None:  # type: ignore[no-untyped-def]
+    assert result.exit_code == 2, result.output
+    errors = [ln for ln in result.output.splitlines() if ln.startswith("error: ")]
+    assert len(errors) == 1 and needle in errors[0], result.output
+    assert "Traceback" not in result.output
+
+
+def _buffer_with_shapes(shapes: np.ndarray) -> ReplayBuffer:
+    buf = ReplayBuffer(16, grow=True)
+    n = len(shapes)
+    obs = np.zeros((n, 58))
+    nxt = np.zeros((n, 58))
+    nxt[:, :26] = shapes.reshape(n, -1)
+    buf.add(obs, np.zeros((n, 6)), np.zeros(n), nxt, np.zeros(n, bool), np.zeros(n, bool))
+    return buf
+
+
+def test_uniform_goals_come_from_reached_shapes() -> None:
+    gen = UniformBufferGoals()
+    rng = np.random.default_rng(0)
+    assert gen.sample(ReplayBuffer(4), rng) is None  # empty buffer: the initial shape
+    shapes = np.stack([straight_shape(0.5) + 0.01 * k for k in range(5)])
+    buf = _buffer_with_shapes(shapes)
+    drawn = np.stack([gen.sample(buf, rng) for _ in range(200)])
+    matches = [int(np.argmin(shape_error(shapes, g[None]))) for g in drawn]
+    assert all(shape_error(shapes[m], g) < 1e-6 for m, g in zip(matches, drawn, strict=True))
+    assert set(matches) == set(range(5))  # uniform: every shape turns up in 200 draws
+    gen.load_state_dict(gen.state_dict())
+    with pytest.raises(Exception, match="goal generator"):
+        gen.load_state_dict({"name": "curriculum"})
+
+
+def test_periodic_targets_are_fixed_and_valid(tmp_path: Path) -> None:
+    bank = load_shape_bank()
+    a = periodic_targets("straight", bank)
+    b = periodic_targets("straight", bank)
+    assert len(a) == 50 and np.array_equal(a.goals, b.goals) and a.init_X is None
+    d = periodic_targets("diverse", bank)
+    assert d.init_X is not None and d.init_r is not None
+    assert np.all(shape_error(d.init_X, d.goals) > 0)  # never the start itself
+    assert not np.array_equal(a.goals, d.goals)
+    d.save(tmp_path / "t.npz")
+    e = EvalTargets.load(tmp_path / "t.npz")
+    assert e.init == "diverse" and np.array_equal(e.goals, d.goals) and np.array_equal(e.init_r, d.init_r)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(Exception, match="delete it to redraw"):
+        EvalTargets.load(tmp_path / "bad.npz")
+
+
+def test_evaluation_counts_successes_and_logs_episodes(tmp_path: Path) -> None:
+    # Goals: the straight start itself (reached by standing still) and a far bank shape (not).
+    bank = load_shape_bank()
+    far = bank.X[int(np.argmax(shape_error(bank.X, straight_shape(0.5)[None])))]
+    targets = EvalTargets("straight", np.stack([straight_shape(0.5), far, straight_shape(0.5)]))
+    ds = Dataset.create(tmp_path / "eval")
+    res = evaluate_policy(
+        lambda o: np.zeros((len(o), 6)), targets, EnvConfig(max_steps=5), n_envs=2, dataset=ds
+    )
+    assert res.successes == [True, False, True] and res.success_rate == pytest.approx(2 / 3)
+    assert res.min_errors[1] > 0.1 and res.min_errors[0] < 0.02
+    assert res.end_reasons == {"success": 2, "time_limit": 1}
+    assert len(Dataset.open(tmp_path / "eval")) == 3 and Dataset.open(tmp_path / "eval").check().ok
+
+
+def test_run_config_validation_and_profiles(tmp_path: Path) -> None:
+    cpu = TrainRunConfig.from_profile("mbpo", "cpu", tmp_path)
+    paper = TrainRunConfig.from_profile("mbpo", "paper", tmp_path)
+    sac = TrainRunConfig.from_profile("sac", "cpu", tmp_path)
+    assert (cpu.epoch_steps, paper.epoch_steps) == (1000, 3000)
+    assert paper.updates_per_step == 20 and sac.updates_per_step == 1
+    assert TrainRunConfig.from_profile("sac", "cpu", tmp_path, updates_per_step=3).updates_per_step == 3
+    for bad, needle in (
+        ({"epochs": 0}, "epochs"),
+        ({"synthetic_fraction": 1.5}, "synthetic_fraction"),
+        ({"model_elites": 9}, "model_elites"),
+        ({"init": "curly"}, "--init"),
+        ({"model_time_limit_s": -1.0}, "model_time_limit_s"),
+    ):
+        with pytest.raises(ValueError, match=needle):
+            TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, **bad)
+    with pytest.raises(ValueError, match="--profile"):
+        TrainRunConfig.from_profile("mbpo", "gpu", tmp_path)  # type: ignore[arg-type]
+
+
+def _check_run(run: Path, epochs: int) -> dict:  # type: ignore[type-arg]
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["run"]["epochs"] == epochs and cfg["provenance"]
+    ds = Dataset.open(run / "episodes")
+    assert len(ds) > 0 and ds.check().ok
+    meta_stages = {ds.read(e).config.get("stage") for e in ds.episode_ids()}
+    assert {"random", "rl"} <= meta_stages
+    assert Dataset.open(run / "eval").check().ok
+    curve = (run / "curves.csv").read_text().splitlines()
+    assert (
+        curve[0].startswith("epoch,env_steps,wall_s") and len(curve) == 1 + 1 + epochs
+    )  # eval 0, then each epoch
+    assert (run / "curves.md").exists() and (run / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [x["epoch"] for x in lines] == list(range(epochs))
+    assert (run / "checkpoints" / "latest.pt").exists() and (run / "checkpoints" / "agent.pt").exists()
+    blob = torch.load(run / "checkpoints" / "latest.pt", weights_only=True)
+    assert blob["state"]["epoch"] == epochs
+    # Every logged step is in the real buffer the run trained from: the counts agree.
+    assert blob["state"]["env_steps"] == len(ds.transitions()) == 40 + 30 * epochs
+    return lines[-1]
+
+
+def test_mbpo_end_to_end_through_the_cli(tmp_path: Path) -> None:
+    run = tmp_path / "mbpo"
+    result = _invoke("train", "mbpo", "--run-dir", str(run), *TINY, *TINY_MBPO)
+    assert result.exit_code == 0, result.output
+    assert "trained mbpo to epoch 2/2: 100 env steps" in result.output
+    last = _check_run(run, 2)
+    assert len(last["model"]["elites"]) == 5 and len(last["model"]["holdout_nll"]) == 7
+    assert last["rollouts"]["transitions"] > 0 and last["sac"]["q_loss"] > 0
+    assert (run / "checkpoints" / "model.pt").exists()
+    # Running it again with more epochs resumes where it ended.
+    result = _invoke("train", "mbpo", "--run-dir", str(run), *TINY, *TINY_MBPO, "--epochs", "3")
+    assert result.exit_code == 0, result.output
+    assert "resumed mbpo to epoch 3/3: 130 env steps" in result.output
+
+
+def test_sac_end_to_end_and_plot(tmp_path: Path) -> None:
+    run = tmp_path / "sac"
+    result = _invoke("train", "sac", "--run-dir", str(run), *TINY)
+    assert result.exit_code == 0, result.output
+    last = _check_run(run, 2)
+    assert "model" not in last and "rollouts" not in last
+    assert not (run / "checkpoints" / "model.pt").exists()
+    # A different run in the same directory is refused, not mixed in.
+    result = _invoke("train", "sac", "--run-dir", str(run), *TINY, "--seed", "3")
+    _one_line_error(result, "holds another run")
+    result = _invoke("train", "plot", str(run), str(run), "--out", str(tmp_path / "cmp"))
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "cmp.png").exists() and "| run |" in (tmp_path / "cmp.md").read_text()
+
+
+def test_train_model_reports_members_and_elites(tmp_path: Path) -> None:
+    src = Path(__file__).resolve().parents[1] / "datasets" / "diverse_shapes"
+    out = tmp_path / "model"
+    result = _invoke(
+        "train", "model", str(src), "--out", str(out), "--members", "3", "--elites", "2", "--hidden", "16",
+        "--max-epochs", "2", "--device", "cpu", "--quiet",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert result.output.count("| yes (#") == 2 and result.output.count("| no |") == 1
+    report = json.loads((out / "report.json").read_text())
+    assert report["n_transitions"] == 4000 and len(report["members"]) == 3
+    from dlotk.models.ensemble import Ensemble
+
+    assert Ensemble.load(out / "model.pt").elites.tolist() == report["report"]["elites"]
+    _one_line_error(_invoke("train", "model", str(tmp_path / "nope"), "--out", str(out)), "does not exist")
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--epochs", "0"], "epochs"),
+        (["--profile", "fast"], "--profile"),
+        (["--init", "curly"], "--init"),
+        (["--init-dataset", "/nonexistent/ds"], "/nonexistent/ds"),
+    ],
+)
+def test_train_rejects_bad_options(tmp_path: Path, args: list[str], needle: str) -> None:
+    _one_line_error(_invoke("train", "sac", "--run-dir", str(tmp_path / "r"), "--quiet", *args), needle)
+
+
+@pytest.mark.parametrize(
+    "command", [["train"], ["train", "model"], ["train", "mbpo"], ["train", "sac"], ["train", "plot"]]
+)
+def test_train_commands_have_help_with_examples(command: list[str]) -> None:
+    result = _invoke(*command, "--help")
+    assert result.exit_code == 0 and "Usage" in result.output
+    assert "dlotk train" in result.output
+
+
+def test_resume_after_sigkill_loses_at_most_the_episode_in_flight(tmp_path: Path) -> None:
+    run = tmp_path / "killed"
+    args = [
+        "train", "sac", "--run-dir", str(run), "--epochs", "4", "--epoch-steps", "60", "--random-steps", "40",
+        "--max-episode-steps", "15", "--device", "cpu", "--eval-every", "0", "--quiet",
+    ]  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dlotk.cli.main", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    ckpt = run / "checkpoints" / "latest.pt"
+    deadline = time.monotonic() + 180
+    killed_at = None
+    while time.monotonic() < deadline and proc.poll() is None:
+        if ckpt.exists():
+            state = torch.load(ckpt, weights_only=True)["state"]
+            if state["random_done"] and state["env_steps"] >= 70:  # in the first epoch, past the random phase
+                proc.send_signal(signal.SIGKILL)
+                killed_at = state["env_steps"]
+                break
+        time.sleep(0.05)
+    proc.wait()
+    assert killed_at is not None, "the run finished or stalled before it could be killed"
+    logged = len(Dataset.open(run / "episodes").transitions())
+    result = _invoke(*args)
+    assert result.exit_code == 0, result.output
+    assert "resumed sac to epoch 4/4" in result.output
+    ds = Dataset.open(run / "episodes")
+    assert ds.check().ok  # the unfinished episode went to lost/, nothing is half-written
+    lost = list((run / "lost").glob("*")) if (run / "lost").exists() else []
+    assert len(lost) <= 1
+    blob = torch.load(ckpt, weights_only=True)
+    assert blob["state"]["epoch"] == 4 and blob["state"]["sessions"] == 2
+    # Nothing logged before the kill was dropped, and every epoch got its steps.
+    n = len(ds.transitions())
+    assert n >= logged and n >= 40 + 4 * 60 - 15
+    assert blob["state"]["env_steps"] >= 40 + 4 * 60
