@@ -332,3 +332,29 @@ def test_batched_rules_agree_with_one_state_at_a_time() -> None:
     np.testing.assert_allclose(reward, -10 * errors + terms["milestone"] + terms["success"])
     _, terms2, _, _ = rules.rewards(errors, passed)
     assert terms2["milestone"].sum() == 0
+
+
+def test_a_diverging_step_is_resimulated_finer_and_never_corrupts_the_clock() -> None:
+    # Both grippers pulling a straight DLO apart: near that singular configuration the coarse
+    # step diverges (MuJoCo resets it and warns); the env re-simulates it at dt/4.
+    from dlotk.sim.env import VecDLOEnv
+
+    venv = VecDLOEnv(1, EnvConfig(), nthread=1)
+    venv.reset_one(0, seed=230, goal="initial")
+    t0 = venv.sim.time(0)
+    dr = np.array([[[-0.0098, 0.0003, 0.0414], [0.0099, -0.002, 0.0425]]])
+    _, _, term, _, infos = venv.step(dr, np.array([0]))
+    assert venv.sim.retries == 1 and not venv.sim.unstable[0]
+    assert venv.sim.time(0) == pytest.approx(t0 + 0.2)
+    assert np.isfinite(venv.sim.state).all() and np.isfinite(venv.X).all()
+    assert term[0] and infos[0]["end_reason"] == "overstretch"
+
+
+def test_an_unstable_step_terminates_as_sim_unstable() -> None:
+    from dlotk.sim.env import EpisodeRules
+
+    rules = EpisodeRules(EnvConfig())
+    ep = rules.new_episode(straight_shape(0.5))
+    r = np.array([[[-0.25, 0.0, 0.0], [0.25, 0.0, 0.0]]])
+    _, term, _, infos = rules.outcomes(np.array([0.05]), r, None, [ep], unstable=np.array([True]))
+    assert term[0] and infos[0]["end_reason"] == "sim_unstable"

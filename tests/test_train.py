@@ -29,7 +29,7 @@ runner = CliRunner()
 # Small enough for two cores: 40 random steps, epochs of 30 steps, episodes of at most 20.
 TINY = [
     "--epochs", "2", "--epoch-steps", "30", "--random-steps", "40", "--max-episode-steps", "20",
-    "--device", "cpu", "--quiet",
+    "--eval-every", "1", "--device", "cpu", "--quiet",
 ]  # fmt: skip
 TINY_MBPO = [
     "--rollout-batch",
@@ -185,7 +185,8 @@ def test_sac_end_to_end_and_plot(tmp_path: Path) -> None:
 
 
 def test_train_model_reports_members_and_elites(tmp_path: Path) -> None:
-    src = Path(__file__).resolve().parents[1] / "datasets" / "diverse_shapes"
+    src = tmp_path / "explore"
+    assert _invoke("collect", "--episodes", "4", "--steps", "15", "--out", str(src), "--quiet").exit_code == 0
     out = tmp_path / "model"
     result = _invoke(
         "train", "model", str(src), "--out", str(out), "--members", "3", "--elites", "2", "--hidden", "16",
@@ -194,7 +195,7 @@ def test_train_model_reports_members_and_elites(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     assert result.output.count("| yes (#") == 2 and result.output.count("| no |") == 1
     report = json.loads((out / "report.json").read_text())
-    assert report["n_transitions"] == 4000 and len(report["members"]) == 3
+    assert report["n_transitions"] == 60 and len(report["members"]) == 3
     from dlotk.models.ensemble import Ensemble
 
     assert Ensemble.load(out / "model.pt").elites.tolist() == report["report"]["elites"]
@@ -259,3 +260,35 @@ def test_resume_after_sigkill_loses_at_most_the_episode_in_flight(tmp_path: Path
     n = len(ds.transitions())
     assert n >= logged and n >= 40 + 4 * 60 - 15
     assert blob["state"]["env_steps"] >= 40 + 4 * 60
+
+
+def test_ctrl_c_closes_the_episode_in_flight_and_the_run_resumes(tmp_path: Path) -> None:
+    run = tmp_path / "interrupted"
+    args = [
+        "train", "sac", "--run-dir", str(run), "--epochs", "50", "--epoch-steps", "100", "--random-steps", "30",
+        "--max-episode-steps", "200", "--device", "cpu", "--eval-every", "0", "--quiet",
+    ]  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dlotk.cli.main", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and proc.poll() is None:
+        ckpt = run / "checkpoints" / "latest.pt"
+        if ckpt.exists() and torch.load(ckpt, weights_only=True)["state"]["random_done"]:
+            time.sleep(1.0)  # into the first epoch
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert err.startswith("interrupted: trained sac") and "Traceback" not in err
+    ds = Dataset.open(run / "episodes")
+    assert ds.check().ok and not (run / "lost").exists()
+    ends = [ds.read(e).end_reason for e in ds.episode_ids()]
+    assert ends[-1] == "stopped"
+    state = torch.load(run / "checkpoints" / "latest.pt", weights_only=True)["state"]
+    assert state["env_steps"] == len(ds.transitions())  # the checkpoint matches the logs exactly
+    args[args.index("50")] = "1"  # resume, finishing the first epoch only
+    result = _invoke(*args)
+    assert result.exit_code == 0, result.output
+    assert "resumed sac to epoch 1/1: 130 env steps" in result.output

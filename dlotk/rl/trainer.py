@@ -80,8 +80,8 @@ PROFILES: dict[str, dict[str, Any]] = {
         "eval_every": 1,
     },
     # Two CPU cores: a third of the epoch, 4x fewer updates per step, 40x fewer but 5x longer
-    # rollouts (20k imagined steps per epoch instead of 1.2M), and the model's training capped
-    # at 30 s a round (it continues from the previous round's weights).
+    # rollouts (20k imagined steps per epoch instead of 1.2M), the model's training capped at
+    # 30 s a round (it continues from the previous round's weights), evaluation every 2 epochs.
     "cpu": {
         "epochs": 30,
         "epoch_steps": 1000,
@@ -93,7 +93,8 @@ PROFILES: dict[str, dict[str, Any]] = {
         "retain_epochs": 5,
         "model_max_epochs": 50,
         "model_time_limit_s": 30.0,
-        "eval_every": 1,
+        # An evaluation is up to 50 x 250 simulated steps, about 40 s on one core.
+        "eval_every": 2,
     },
 }
 # Model-free SAC keeps the usual one update per environment step in both profiles.

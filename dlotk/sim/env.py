@@ -64,7 +64,7 @@ class EpisodeState:
             self.milestones_passed = np.zeros(self.n_milestones, dtype=bool)
 
 
-FAILURES = ("", "out_of_bounds", "overstretch")
+FAILURES = ("", "out_of_bounds", "overstretch", "sim_unstable")
 """Safety outcomes by code: 0 safe, 1 a gripper left its box, 2 the DLO is overstretched."""
 
 
@@ -137,15 +137,24 @@ class EpisodeRules:
         return terms["error"] + terms["milestone"] + terms["success"], terms, success, passed | new
 
     def outcomes(
-        self, error: np.ndarray, r: np.ndarray, X: np.ndarray | None, episodes: list[EpisodeState]
+        self,
+        error: np.ndarray,
+        r: np.ndarray,
+        X: np.ndarray | None,
+        episodes: list[EpisodeState],
+        unstable: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         """Reward, terminated, truncated and info of transitions into ``(X, r)``, batched.
 
-        Updates each :class:`EpisodeState` (step count, milestones, done).
+        Updates each :class:`EpisodeState` (step count, milestones, done). ``unstable`` marks
+        transitions whose simulation diverged (:attr:`BatchSim.unstable`): they terminate as
+        the failure ``sim_unstable``.
         """
         passed = np.stack([ep.milestones_passed for ep in episodes])
         reward, terms, success, passed = self.rewards(error, passed)
         codes = self.safety_codes(r, X)
+        if unstable is not None:
+            codes = np.where(np.asarray(unstable, dtype=bool), 3, codes)
         steps = np.array([ep.steps + 1 for ep in episodes])
         terminated = (codes > 0) | (success & self.config.terminate_on_success)
         truncated = ~terminated & (steps >= self.config.max_steps)
@@ -331,7 +340,7 @@ class DLOShapeEnv(gym.Env[np.ndarray, np.ndarray]):
         self.X = self.sim.step(dr[None])[0]
         error = float(shape_error(self.X, self._ep.goal))
         rewards, term, trunc, infos = self.rules.outcomes(
-            np.array([error]), self.sim.pose[:1], self.X[None], [self._ep]
+            np.array([error]), self.sim.pose[:1], self.X[None], [self._ep], self.sim.unstable[:1]
         )
         reward, terminated, truncated, info = float(rewards[0]), bool(term[0]), bool(trunc[0]), infos[0]
         info["dr"] = dr
@@ -436,7 +445,7 @@ class VecDLOEnv:
         goals = np.stack([self.episodes[i].goal for i in ids])
         errors = shape_error(X, goals)
         rewards, term, trunc, infos = self.rules.outcomes(
-            errors, self.sim.pose[ids], X, [self.episodes[i] for i in ids]
+            errors, self.sim.pose[ids], X, [self.episodes[i] for i in ids], self.sim.unstable[ids]
         )
         for j, info in enumerate(infos):
             info["dr"] = dr[j]

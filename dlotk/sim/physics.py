@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -69,6 +70,11 @@ class BatchSim:
         self._sensor_out = np.zeros((n, nsub, self.model.nsensordata))
         self._warmstart = np.zeros((n, self.model.nv))
         self._rollouts = [rollout.Rollout(nthread=0) for _ in range(self.nthread)]
+        self.unstable = np.zeros(n, dtype=bool)
+        """Per simulation: its last step diverged even at the finer timestep (see :meth:`step`)."""
+        self.retries = 0
+        """Steps re-simulated at the finer timestep so far."""
+        self._fine: tuple[Any, ...] | None = None
         self._pool = (
             ThreadPoolExecutor(self.nthread, thread_name_prefix="dlotk-sim") if self.nthread > 1 else None
         )
@@ -168,6 +174,54 @@ class BatchSim:
             # One contiguous chunk per thread, each a serial rollout that releases the GIL;
             # measured a little faster here than mujoco.rollout's own pool with many small chunks.
             list(self._pool.map(run, chunks))
-        self.state[ids] = self._state_out[:k, -1]
-        self.pose[ids] = start + dr
+        final = self._state_out[:k, -1]
+        dt = self.model.opt.timestep
+        # MuJoCo resets a diverged simulation to its initial state (time 0) and warns; that
+        # shows as a clock that did not advance by the full period, or as non-finite values.
+        bad = ~(
+            (final[:, 0] > init[:, 0] + (self.config.substeps - 0.5) * dt) & np.isfinite(final).all(axis=1)
+        )
+        self.unstable[ids] = False
+        for j in np.flatnonzero(bad):
+            final[j] = self._step_fine(init[j], start[j], dr[j], int(ids[j]))
+        self.state[ids] = final
+        self.pose[ids] = np.where(self.unstable[ids][:, None, None], start, start + dr)
         return self.keypoints(ids)
+
+    def _step_fine(self, init: np.ndarray, start: np.ndarray, dr: np.ndarray, i: int) -> np.ndarray:
+        """Re-simulate one diverged step at a quarter of the timestep.
+
+        Divergence happens when the grippers pull a DLO that is already straight further apart:
+        near that singular configuration the right clamp's weld produces huge accelerations.
+        The finer step survives it (the episode then ends as an overstretch by the safety
+        rules). Should it diverge too, the step is undone (state and grippers as before it)
+        and ``unstable[i]`` is set, which the env reports as the failure ``sim_unstable``.
+        """
+        self.retries += 1
+        if self._fine is None:
+            factor = 4
+            model = build_model(self.config.material, self.config.timestep / factor)
+            nsub = self.config.substeps * factor
+            n_move = max(1, round(nsub * self.config.move_fraction))
+            a = np.minimum(1.0, np.arange(1, nsub + 1) / n_move)
+            self._fine = (model, mujoco.MjData(model), rollout.Rollout(nthread=0), nsub, a * a * (3 - 2 * a))
+        model, data, roll, nsub, profile = self._fine
+        traj = start[None] + profile[:, None, None] * dr[None]  # (nsub, 2, 3)
+        ctrl = np.zeros((1, nsub, 14))
+        ctrl[0, :, 0:6:3] = traj[:, :, 0]
+        ctrl[0, :, 1:6:3] = traj[:, :, 1]
+        ctrl[0, :, 6:14] = yaw_quat(traj[:, :, 2]).reshape(nsub, 8)
+        state = np.zeros((1, nsub, self.nstate))
+        roll.rollout(
+            [model], [data], init[None], ctrl, control_spec=_CONTROL, skip_checks=True, nstep=nsub,
+            initial_warmstart=np.zeros((1, model.nv)), state=state,
+            sensordata=np.zeros((1, nsub, model.nsensordata)),
+        )  # fmt: skip
+        final = state[0, -1]
+        ok = final[0] > init[0] + (nsub - 0.5) * model.opt.timestep and np.isfinite(final).all()
+        if ok:
+            return final
+        self.unstable[i] = True
+        undone = init.copy()
+        undone[0] += self.config.substeps * self.model.opt.timestep  # the clock still advances
+        return undone
