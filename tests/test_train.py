@@ -224,15 +224,29 @@ def test_train_commands_have_help_with_examples(command: list[str]) -> None:
     assert "dlotk train" in result.output
 
 
+def _sac_args(
+    run: Path, epochs: int, epoch_steps: int, random_steps: int, max_episode_steps: int
+) -> list[str]:
+    return [
+        "train", "sac", "--run-dir", str(run), "--epochs", str(epochs), "--epoch-steps", str(epoch_steps),
+        "--random-steps", str(random_steps), "--max-episode-steps", str(max_episode_steps), "--device", "cpu",
+        "--eval-every", "0", "--quiet",
+    ]  # fmt: skip
+
+
+def _in_background(args: list[str]) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "dlotk.cli.main", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
 def test_resume_after_sigkill_loses_at_most_the_episode_in_flight(tmp_path: Path) -> None:
     run = tmp_path / "killed"
-    args = [
-        "train", "sac", "--run-dir", str(run), "--epochs", "4", "--epoch-steps", "60", "--random-steps", "40",
-        "--max-episode-steps", "15", "--device", "cpu", "--eval-every", "0", "--quiet",
-    ]  # fmt: skip
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dlotk.cli.main", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
+    args = _sac_args(run, epochs=4, epoch_steps=60, random_steps=40, max_episode_steps=15)
+    proc = _in_background(args)
     ckpt = run / "checkpoints" / "latest.pt"
     deadline = time.monotonic() + 180
     killed_at = None
@@ -244,7 +258,7 @@ def test_resume_after_sigkill_loses_at_most_the_episode_in_flight(tmp_path: Path
                 killed_at = state["env_steps"]
                 break
         time.sleep(0.05)
-    proc.wait()
+    proc.communicate()
     assert killed_at is not None, "the run finished or stalled before it could be killed"
     logged = len(Dataset.open(run / "episodes").transitions())
     result = _invoke(*args)
@@ -264,13 +278,8 @@ def test_resume_after_sigkill_loses_at_most_the_episode_in_flight(tmp_path: Path
 
 def test_ctrl_c_closes_the_episode_in_flight_and_the_run_resumes(tmp_path: Path) -> None:
     run = tmp_path / "interrupted"
-    args = [
-        "train", "sac", "--run-dir", str(run), "--epochs", "50", "--epoch-steps", "100", "--random-steps", "30",
-        "--max-episode-steps", "200", "--device", "cpu", "--eval-every", "0", "--quiet",
-    ]  # fmt: skip
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dlotk.cli.main", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
+    args = _sac_args(run, epochs=50, epoch_steps=100, random_steps=30, max_episode_steps=200)
+    proc = _in_background(args)
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline and proc.poll() is None:
         ckpt = run / "checkpoints" / "latest.pt"
@@ -292,3 +301,22 @@ def test_ctrl_c_closes_the_episode_in_flight_and_the_run_resumes(tmp_path: Path)
     result = _invoke(*args)
     assert result.exit_code == 0, result.output
     assert "resumed sac to epoch 1/1: 130 env steps" in result.output
+
+
+def test_an_initial_dataset_replaces_the_random_phase(tmp_path: Path) -> None:
+    src = tmp_path / "explore"
+    assert _invoke("collect", "--episodes", "6", "--steps", "12", "--out", str(src), "-q").exit_code == 0
+    n_init = len(Dataset.open(src).transitions())
+    run = tmp_path / "from-dataset"
+    args = [
+        *_sac_args(run, epochs=1, epoch_steps=20, random_steps=500, max_episode_steps=10),
+        "--init-dataset",
+        str(src),
+    ]
+    result = _invoke(*args)
+    assert result.exit_code == 0, result.output
+    ds = Dataset.open(run / "episodes")
+    assert {ds.read(e).config["stage"] for e in ds.episode_ids()} == {"rl"}  # no random phase of its own
+    blob = torch.load(run / "checkpoints" / "latest.pt", weights_only=True)
+    assert blob["state"]["env_steps"] == len(ds.transitions()) == 20
+    assert n_init == 72 and blob["agent"]["n_updates"] == 20  # real buffer >= 64 rows from the first step

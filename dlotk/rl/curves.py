@@ -76,6 +76,7 @@ def plot_curves(runs: Mapping[str, Sequence[Mapping[str, float]]], path: Path, t
             (axes[1, 1], wall, err),
         ):
             ax.plot(x, y, marker="o", markersize=3, label=label)
+    axes[0, 0].set_ylim(-3, 103)  # shared by the row: always the whole 0-100 % range
     axes[0, 0].set_ylabel("success rate (%), eps_RL = 20 mm")
     axes[1, 0].set_ylabel("mean minimum error (mm)")
     axes[1, 0].set_xlabel("environment steps (thousands)")
