@@ -77,9 +77,11 @@ def reference_forward(model: Ensemble, X: np.ndarray, dr: np.ndarray) -> tuple[t
 
 @pytest.mark.parametrize(("precision", "atol"), [("fp32", 1e-5), ("bf16", 3e-2)])
 def test_batched_members_match_torch_lstm(precision: str, atol: float) -> None:
-    # fp32: same math, different summation order: 1e-5. bf16: the recurrent matmul's operands
-    # are rounded to 8 bits of mantissa (relative 4e-3) and errors compound over 13 steps;
-    # states and outputs are O(1), so 3e-2 absolute is the stated bound (typically ~1e-2).
+    # fp32: same math, different summation order: 1e-5. bf16: the stacked matmul's operands
+    # (h, and the hi/lo halves of x and W_ih) and its output, the gate pre-activations, are
+    # rounded to 8 bits of mantissa (relative 4e-3) and errors compound over 13 steps; states
+    # and outputs are O(1), so 3e-2 absolute is the stated bound for the states (measured
+    # here: outputs within 2e-4, states within ~1e-2).
     model = Ensemble(small(n_members=3, n_elites=2, hidden=32, precision=precision, seed=1))
     X, dr, _ = toy_data(64, seed=0)
     with torch.no_grad():
@@ -96,6 +98,29 @@ def test_batched_members_match_torch_lstm(precision: str, atol: float) -> None:
             ref = reference_lstm(model, e)(x[0])[0]
             torch.testing.assert_close(hs[:, 2 * e], ref[..., :32], atol=atol, rtol=0)
             torch.testing.assert_close(hs[:, 2 * e + 1], ref[..., 32:], atol=atol, rtol=0)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_training_and_inference_paths_agree(precision: str) -> None:
+    # Inference fuses the head into the cell kernel and reuses pooled buffers; training keeps
+    # the states for its backward pass. Two training graphs alive at once keep their own buffers.
+    model = Ensemble(small(n_members=2, n_elites=1, hidden=24, precision=precision, seed=4))
+    X, dr, _ = toy_data(30, seed=3)
+    X2, dr2, _ = toy_data(30, seed=4)
+    with torch.no_grad():
+        ref, ref2 = model(X, dr)[0], model(X2, dr2)[0]
+    mean, _ = model(X, dr)
+    mean2, _ = model(X2, dr2)
+    # fp32: one summation order apart. bf16: the head reads the fp32 h at inference, the
+    # bf16-rounded h in training (relative 4e-3 of a head output of ~0.1).
+    atol = 1e-6 if precision == "fp32" else 2e-3
+    torch.testing.assert_close(mean.detach(), ref, atol=atol, rtol=0)
+    torch.testing.assert_close(mean2.detach(), ref2, atol=atol, rtol=0)
+    (mean.sum() + 0 * mean2.sum()).backward()
+    g = model.w_hh.grad.clone()
+    model.zero_grad()
+    model(X, dr)[0].sum().backward()
+    torch.testing.assert_close(model.w_hh.grad, g, atol=1e-6, rtol=1e-5)
 
 
 def test_member_subset_matches_full_pass() -> None:

@@ -37,7 +37,7 @@ from torch.nn import functional
 
 from dlotk.constants import ACTION_DIM, N_KEYPOINTS
 from dlotk.errors import DlotkError
-from dlotk.models.lstm import CellKernels, bilstm, compile_available
+from dlotk.models.lstm import CellKernels, bilstm, bilstm_head, compile_available, stacked_weight
 
 FORMAT = "dlotk.ensemble"
 FORMAT_VERSION = 1
@@ -104,8 +104,11 @@ class EnsembleConfig:
         n_elites: Elite count B' (paper: 5), chosen after each training round.
         hidden: LSTM hidden units per direction (paper: 256).
         precision: ``"auto"`` (bf16 where the hardware has bf16 matmul units: AMX CPUs,
-            CUDA), ``"fp32"`` or ``"bf16"``. Only the recurrent matmul uses it; gate math,
-            cell state, input projection and head are always fp32.
+            CUDA), ``"fp32"`` or ``"bf16"``. Only the per-step matmul uses it (recurrence,
+            input projection and bias stacked into one; in bf16 the input part is split into
+            high and low halves, see :mod:`dlotk.models.lstm`); gate math, cell state and head
+            are always fp32. At hidden 256, bf16 predictions are within about 2e-4 of fp32
+            (normalised units, 7 members, 1024 random states).
         device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``, ``"cuda:1"``, ...
         compile: Fuse the elementwise LSTM cell with ``torch.compile`` (``"auto"``: when a
             compiler for the device is present). Costs a few seconds once per process
@@ -297,37 +300,49 @@ class Ensemble(nn.Module):
         Returns:
             ``(mean, logvar)``, each ``(m, n, 13, 2)`` float32, normalised units.
         """
-        x = self._inputs(X, dr)
-        w_ih: Tensor
-        w_hh: Tensor
-        bias: Tensor
-        head_w: Tensor
-        head_b: Tensor
-        lo: Tensor
-        hi: Tensor
+        return self._forward(self._inputs(X, dr), self._select(members))
+
+    def _select(self, members: Tensor | None) -> tuple[Tensor, ...]:
+        """``(w_ih, w_hh, bias, head_w, head_b, min_logvar, max_logvar)`` of the selected members."""
         if members is None:
-            w_ih, w_hh, bias, head_w = self.w_ih, self.w_hh, self.bias, self.head_w
-            head_b, lo, hi = self.head_b, self.min_logvar, self.max_logvar
-        else:
-            members = members.to(self.device)
-            pairs = torch.stack([2 * members, 2 * members + 1], dim=1).reshape(-1)
-            w_ih, w_hh, bias, head_w = (
-                p.index_select(0, pairs) for p in (self.w_ih, self.w_hh, self.bias, self.head_w)
+            return (
+                self.w_ih,
+                self.w_hh,
+                self.bias,
+                self.head_w,
+                self.head_b,
+                self.min_logvar,
+                self.max_logvar,
             )
-            head_b, lo, hi = (
-                p.index_select(0, members) for p in (self.head_b, self.min_logvar, self.max_logvar)
-            )
+        members = members.to(self.device)
+        pairs = torch.stack([2 * members, 2 * members + 1], dim=1).reshape(-1)
+        per_dir = tuple(p.index_select(0, pairs) for p in (self.w_ih, self.w_hh, self.bias, self.head_w))
+        per_member = tuple(
+            p.index_select(0, members) for p in (self.head_b, self.min_logvar, self.max_logvar)
+        )
+        return per_dir + per_member
+
+    def _forward(self, x: Tensor, sel: tuple[Tensor, ...], W: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """:meth:`forward` on built inputs ``x`` and selected weights (``W``: their stacked weight)."""
+        w_ih, w_hh, bias, head_w, head_b, lo, hi = sel
         m = head_b.shape[0]
         if x.shape[0] not in (1, m):
             raise DlotkError(f"inputs for {x.shape[0]} members given to {m} selected members")
-        T, n = x.shape[1], x.shape[2]
+        T, n, H = x.shape[1], x.shape[2], w_hh.shape[-1]
         # States in processing order: the backward direction's step t is keypoint T-1-t. The
         # head runs per direction and only its 4-channel output is flipped back.
-        hs = bilstm(x, w_ih, w_hh, bias, self.compute_dtype, self.kernels, natural_order=False)
-        # (T, 2m, n, H) @ (2m, H, 4), broadcast over T: one batched matmul, no copy of hs.
-        out = torch.matmul(hs.float(), head_w).view(T, m, 2, n, 4)
-        out = out[:, :, 0] + out[:, :, 1].flip(0) + head_b[None, :, None, :]
-        out = out.permute(1, 2, 0, 3)  # (m, n, 13, 4)
+        if torch.is_grad_enabled() and any(p.requires_grad for p in sel):
+            hs = bilstm(x, w_ih, w_hh, bias, self.compute_dtype, self.kernels, natural_order=False)
+            # The states are a member-major buffer seen time-major: (2m, T * n, H) is a view of
+            # it, and the head is one bmm over all steps, (2m, T n, H) @ (2m, H, 4).
+            out = torch.bmm(hs.transpose(0, 1).reshape(2 * m, T * n, H).float(), head_w).view(m, 2, T, n, 4)
+        else:
+            # Inference: the head is fused into each step's cell kernel (no states are stored).
+            if W is None:
+                W = stacked_weight(w_ih, w_hh, bias, self.compute_dtype)
+            out = bilstm_head(x, W, head_w, H, self.compute_dtype, self.kernels).view(m, 2, T, n, 4)
+        out = out[:, 0] + out[:, 1].flip(1) + head_b[:, None, None, :]
+        out = out.transpose(1, 2)  # (m, n, 13, 4)
         mean, raw = out[..., :2], out[..., 2:]
         hi, lo = hi.unsqueeze(1), lo.unsqueeze(1)
         logvar = hi - functional.softplus(hi - raw)
@@ -399,8 +414,10 @@ class Ensemble(nn.Module):
         n, step = X.shape[0], self.config.predict_chunk
         means, variances = [], []
         scale, shift = self.dx_std.float(), self.dx_mean.float()
+        sel = self._select(members)
+        W = stacked_weight(sel[0], sel[1], sel[2], self.compute_dtype)  # once, not per chunk
         for s in range(0, max(n, 1), step):
-            mean, logvar = self(X[s : s + step], dr[s : s + step], members)
+            mean, logvar = self._forward(self._inputs(X[s : s + step], dr[s : s + step]), sel, W)
             means.append(mean * scale + shift)
             variances.append(logvar.exp() * scale.square())
         return torch.cat(means, dim=1), torch.cat(variances, dim=1)
