@@ -290,7 +290,8 @@ def test_ctrl_c_closes_the_episode_in_flight_and_the_run_resumes(tmp_path: Path)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
-    assert err.startswith("interrupted: trained sac") and "Traceback" not in err
+    # (MuJoCo may print its own "simulation is unstable" warning first: see test_sim's re-simulation test.)
+    assert err.strip().splitlines()[-1].startswith("interrupted: trained sac") and "Traceback" not in err
     ds = Dataset.open(run / "episodes")
     assert ds.check().ok and not (run / "lost").exists()
     ends = [ds.read(e).end_reason for e in ds.episode_ids()]
