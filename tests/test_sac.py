@@ -459,3 +459,27 @@ def test_sac_learns_to_reach_goals(one_thread: None) -> None:
     sac_rate = success_rate(lambda o: agent.act(o, deterministic=True))
     assert random_rate < 0.2
     assert sac_rate >= 0.6, (sac_rate, random_rate)
+
+
+def test_q_bounds_clamp_the_target_and_grad_norm_is_clipped() -> None:
+    from dlotk.rl.buffers import TransitionBatch
+
+    n = 64
+    g = torch.Generator().manual_seed(0)
+    batch = TransitionBatch(
+        torch.randn(n, 58, generator=g), torch.zeros(n, 6), torch.full((n,), 1e6), torch.randn(n, 58, generator=g),
+        torch.zeros(n),
+    )  # fmt: skip
+    agent = SAC(SACConfig(q_bounds=(-100.0, 50.0), max_grad_norm=1e-3, obs_norm="none"))
+    assert torch.all(agent.td_target(batch) == 50.0)
+    before = [p.detach().clone() for p in agent.critic.parameters()]
+    agent.update(batch)
+    # Adam's first step moves each weight by about lr whatever the gradient's size, so the
+    # clipping shows in the gradient, not the step: check the norm Adam was given.
+    norm = torch.nn.utils.get_total_norm([p.grad for p in agent.critic.parameters()])
+    assert float(norm) <= 1e-3 * 1.0001
+    assert any(not torch.equal(a, b) for a, b in zip(before, agent.critic.parameters(), strict=True))
+    with pytest.raises(ValueError, match="q_bounds"):
+        SACConfig(q_bounds=(1.0, -1.0))
+    with pytest.raises(ValueError, match="max_grad_norm"):
+        SACConfig(max_grad_norm=0.0)

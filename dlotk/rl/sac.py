@@ -67,6 +67,10 @@ class SACConfig:
         obs_clip: Normalised observations are clipped to ``[-obs_clip, obs_clip]``.
         obs_min_std: Floor of the normaliser's standard deviation (units of the observation:
             m and rad), so a coordinate that barely varies is not blown up.
+        q_bounds: Clamp of the soft Bellman target to ``(low, high)``, e.g. the range that the
+            reward's bounds allow (``r_min / (1 - gamma)``, ``r_max / (1 - gamma)``): no true
+            value lies outside, and a target outside is the start of a divergence feeding itself.
+        max_grad_norm: Clip the critics' gradient norm to this (``None``: no clipping).
         bf16: Run the network matmuls under bfloat16 autocast (CPU AMX or CUDA); losses,
             log-probabilities, alpha and optimiser state stay float32.
         device: ``"cpu"``, ``"cuda"``, ``"cuda:1"``, ... or ``"auto"`` (CUDA when available).
@@ -90,6 +94,8 @@ class SACConfig:
     obs_norm: Literal["running", "fixed", "none"] = "running"
     obs_clip: float = 10.0
     obs_min_std: float = 1e-3
+    q_bounds: tuple[float, float] | None = None
+    max_grad_norm: float | None = None
     bf16: bool = False
     device: str = "cpu"
     seed: int = 0
@@ -122,6 +128,16 @@ class SACConfig:
                 raise ValueError(f"{name}={v} must be finite and > 0")
         if self.target_entropy is not None and not math.isfinite(self.target_entropy):
             raise ValueError(f"target_entropy={self.target_entropy} must be finite")
+        if self.q_bounds is not None and not (
+            len(self.q_bounds) == 2
+            and all(math.isfinite(v) for v in self.q_bounds)
+            and self.q_bounds[0] < self.q_bounds[1]
+        ):
+            raise ValueError(f"q_bounds={self.q_bounds} must be two finite values, low < high")
+        if self.max_grad_norm is not None and not (
+            math.isfinite(self.max_grad_norm) and self.max_grad_norm > 0
+        ):
+            raise ValueError(f"max_grad_norm={self.max_grad_norm} must be positive (or None)")
         if self.obs_norm not in ("running", "fixed", "none"):
             raise ValueError(f"obs_norm={self.obs_norm!r} is not one of 'running', 'fixed', 'none'")
         if not (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda")):
@@ -410,7 +426,10 @@ class SAC:
             q_next = self.critic_target(torch.cat([next_obs, next_a.to(next_obs.dtype)], 1)).float()
         v_next = q_next.min(0).values.squeeze(-1) - self.log_alpha.exp() * next_logp
         # (1 - terminated), never (1 - done): a time-limit truncation is not terminal and bootstraps.
-        return batch.reward + self.config.gamma * (1.0 - batch.terminated) * v_next
+        target = batch.reward + self.config.gamma * (1.0 - batch.terminated) * v_next
+        if self.config.q_bounds is not None:
+            target = target.clamp(*self.config.q_bounds)
+        return target
 
     def update(self, batch: TransitionBatch) -> dict[str, float]:
         """One gradient step of critics, actor and alpha, then a Polyak step of the targets.
@@ -447,6 +466,8 @@ class SAC:
 
         self.optimizer.zero_grad(set_to_none=True)
         (q_loss + policy_loss + (alpha_loss if self.config.autotune_alpha else 0.0)).backward()
+        if self.config.max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self._online, self.config.max_grad_norm, foreach=True)
         self.optimizer.step()
         with torch.no_grad():  # target <- target + tau (online - target)
             torch._foreach_lerp_(self._target, self._online, self.config.tau)

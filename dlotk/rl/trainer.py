@@ -244,8 +244,20 @@ class TrainRunConfig:
         return EnvConfig(init=self.init, max_steps=self.max_episode_steps, terminate_on_success=True)
 
     def sac_config(self) -> SACConfig:
-        """The agent's configuration."""
+        """The agent's configuration.
+
+        Two guards against a critic divergence (seen in an MBPO run on the CPU profile, where
+        Q grew to 5e4 within two epochs): the Bellman target is clamped to the values the
+        reward's bounds allow, and the critics' gradient norm is clipped at 20 (on this task it
+        is 4.5 at the median and below 9 in 200 updates of a healthy run).
+        """
         env = self.env_config()
+        rc = env.reward
+        gamma = SACConfig.gamma
+        # Per step: at worst -error_weight x 1 m (no shape in the workspace is 1 m RMS from
+        # another); at best every milestone and the success bonus at once.
+        r_min = -rc.error_weight * 1.0
+        r_max = rc.milestone_bonus * len(rc.milestones) + rc.success_bonus
         high = (env.max_step_pos, env.max_step_pos, env.max_step_yaw) * 2
         return SACConfig(
             action_high=high,
@@ -253,6 +265,8 @@ class TrainRunConfig:
             batch_size=self.batch_size,
             device=self.device,
             seed=self.seed,
+            q_bounds=(r_min / (1 - gamma), r_max / (1 - gamma)),
+            max_grad_norm=20.0,
         )
 
 
