@@ -159,8 +159,9 @@ def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
                     shown.append(fmt.format(live[key]))
             rate = st.env_steps / max(time.perf_counter() - t0, 1e-9)
             shown.append(f"{rate:.1f} steps/s")
-            done = st.env_steps if cfg.init_dataset is None else max(st.env_steps - 0, 0)
-            bar.update(task, completed=min(done, total), phase=f"{algo} {phase}", live="  ".join(shown))
+            bar.update(
+                task, completed=min(st.env_steps, total), phase=f"{algo} {phase}", live="  ".join(shown)
+            )
 
         summary = Trainer(cfg, progress).run()
     st = summary.state

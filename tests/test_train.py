@@ -134,6 +134,7 @@ def test_run_config_validation_and_profiles(tmp_path: Path) -> None:
 def _check_run(run: Path, epochs: int) -> dict:  # type: ignore[type-arg]
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["run"]["epochs"] == epochs and cfg["provenance"]
+    assert cfg["eval_targets"]["n"] == 50 and cfg["eval_targets"]["initial_error_mm"]["median"] > 20
     ds = Dataset.open(run / "episodes")
     assert len(ds) > 0 and ds.check().ok
     meta_stages = {ds.read(e).config.get("stage") for e in ds.episode_ids()}

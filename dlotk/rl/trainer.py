@@ -50,7 +50,7 @@ import torch
 from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DlotkError
 from dlotk.rl.buffers import ReplayBuffer, sample_mixed
-from dlotk.rl.evaluate import EvalResult, EvalTargets, evaluate_policy, periodic_targets
+from dlotk.rl.evaluate import EvalResult, EvalTargets, evaluate_policy, initial_errors, periodic_targets
 from dlotk.rl.goals import GENERATORS, GoalContext, make_goal_generator
 from dlotk.rl.sac import SAC, SACConfig
 from dlotk.sim.config import EnvConfig, InitMode
@@ -285,7 +285,7 @@ class RunState:
         eval_s: Time spent in periodic evaluations.
         random_done: The random-policy phase is over.
         model_epoch: Last epoch whose model round ran (-1: none).
-        curve: One row per evaluation (see :meth:`Trainer.curve_rows`).
+        curve: The learning curve: one row per periodic evaluation (``curves.csv``'s columns).
         sessions: Times the run was started or resumed.
     """
 
@@ -380,7 +380,6 @@ class Trainer:
                 raise DlotkError(
                     f"{self.root} holds another run ({shown}); resume it with the same settings or use a new --run-dir"
                 )
-        _atomic_json(cfg_path, resolved)
 
         self.episodes = Dataset.create(
             self.root / "episodes", meta={"created_by": resolved["command"]}, exist_ok=True
@@ -397,6 +396,17 @@ class Trainer:
             bank = load_shape_bank(None, self.env_config)
             self.targets = periodic_targets(cfg.init, bank, cfg.eval_targets)
             self.targets.save(targets_path)
+        e0 = initial_errors(self.targets, self.env_config.material.length) * 1e3
+        resolved["eval_targets"] = {
+            "n": len(self.targets),
+            "source": self.targets.source,
+            "initial_error_mm": {
+                "median": float(np.median(e0)),
+                "min": float(e0.min()),
+                "max": float(e0.max()),
+            },
+        }
+        _atomic_json(cfg_path, resolved)
 
         self.agent = SAC(cfg.sac_config())
         self.model: Any = None
@@ -724,10 +734,6 @@ class Trainer:
         self._live["eval_min_err_mm"] = result.mean_min_error * 1e3
         self._write_curves()
         return result
-
-    def curve_rows(self) -> list[dict[str, float]]:
-        """The learning curve: one row per periodic evaluation."""
-        return list(self.state.curve)
 
     def _write_curves(self) -> None:
         from dlotk.rl.curves import plot_curves, write_curve_table
