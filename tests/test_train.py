@@ -168,6 +168,8 @@ def test_mbpo_end_to_end_through_the_cli(tmp_path: Path) -> None:
     result = _invoke("train", "mbpo", "--run-dir", str(run), *TINY, *TINY_MBPO, "--epochs", "3")
     assert result.exit_code == 0, result.output
     assert "resumed mbpo to epoch 3/3: 130 env steps" in result.output
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["run"]["epochs"] == 3 and len(cfg["resumed_with"]) == 1 and cfg["provenance"]
 
 
 def test_sac_end_to_end_and_plot(tmp_path: Path) -> None:

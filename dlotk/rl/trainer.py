@@ -370,9 +370,13 @@ class Trainer:
         resumed = cfg_path.exists()
         if resumed:
             try:
-                old = json.loads(cfg_path.read_text())["run"]
+                previous = json.loads(cfg_path.read_text())
+                old = previous["run"]
             except (OSError, ValueError, KeyError) as exc:
                 raise DlotkError(f"{cfg_path} cannot be read ({exc}); use a new --run-dir") from None
+            # The code that started the run stays on record; each resume adds its own.
+            resolved["provenance"] = previous.get("provenance", resolved["provenance"])
+            resolved["resumed_with"] = [*previous.get("resumed_with", []), provenance()]
             new = cfg.to_dict()
             diff = sorted(k for k in new if k not in RESUMABLE_CHANGES and old.get(k) != new[k])
             if diff:
