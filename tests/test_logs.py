@@ -516,3 +516,27 @@ def test_cache_refuses_bad_files(tmp_path: Path, rng: np.random.Generator) -> No
 def test_empty_dataset_transitions(tmp_path: Path) -> None:
     tr = Dataset.create(tmp_path / "d").transitions()
     assert len(tr) == 0 and tr.X.shape == (0, 13, 2) and tr.episode_ids == ()
+
+
+def test_new_mtimes_alone_leave_the_index_untouched(tmp_path: Path) -> None:
+    # A fresh clone or a copy gives every file a new mtime; the tracked index and the recorded
+    # times must stay as they were, and the check is done once.
+    src = Path(__file__).resolve().parents[1] / "datasets" / "diverse_shapes"
+    ds_dir = tmp_path / "copy"
+    shutil.copytree(src, ds_dir, ignore=shutil.ignore_patterns(".cache", ".lock", ".next_id"))
+    for p in (ds_dir / "episodes").glob("*.mcap"):
+        st = p.stat()
+        os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    before = (ds_dir / "index.jsonl").read_bytes()
+    recorded = Dataset.open(src).info().recorded
+    ds = Dataset.open(ds_dir)
+    assert (ds_dir / "index.jsonl").read_bytes() == before
+    assert ds.info().recorded == recorded and len(ds) == 40 and ds.check().ok
+    verified = json.loads((ds_dir / ".cache" / "verified.json").read_text())
+    assert len(verified) == 40
+    # A real change is still seen: a different (valid) episode under an existing name.
+    first, second = sorted((ds_dir / "episodes").glob("*.mcap"))[:2]
+    shutil.copyfile(second, first)
+    ds = Dataset.open(ds_dir)
+    assert (ds_dir / "index.jsonl").read_bytes() != before
+    assert ds.entries()[first.stem]["size"] == second.stat().st_size

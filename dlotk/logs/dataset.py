@@ -45,6 +45,7 @@ EPISODES = "episodes"
 INDEX = "index.jsonl"
 _LOCK = ".lock"
 _NEXT_ID = ".next_id"
+_VERIFIED = ".cache/verified.json"
 ID_PREFIX = "ep-"
 _ID_RE = re.compile(r"^ep-(\d+)$")
 _MAX_FLAT_KEYS = 64
@@ -72,6 +73,11 @@ def flatten_config(config: Mapping[str, Any], prefix: str = "") -> dict[str, Sca
         if len(out) >= _MAX_FLAT_KEYS:
             break
     return out
+
+
+def _same_content(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Two index entries of the same file that differ at most in its modification time."""
+    return {k: v for k, v in a.items() if k != "mtime_ns"} == {k: v for k, v in b.items() if k != "mtime_ns"}
 
 
 def _entry(info: EpisodeInfo, root: Path) -> dict[str, Any]:
@@ -364,46 +370,89 @@ class Dataset:
                 torn = True  # e.g. a process killed mid-append: rebuild rather than guess
         return entries, torn
 
+    def _read_verified(self) -> dict[str, list[int]]:
+        try:
+            v = json.loads((self.root / _VERIFIED).read_text())
+            return {str(k): [int(x) for x in val] for k, val in v.items()}
+        except (OSError, ValueError, TypeError, AttributeError):
+            return {}
+
     def _sync_index(self) -> None:
-        """Load the index and rebuild it from the files if it disagrees with the folder."""
+        """Load the index and rebuild it from the files if it disagrees with the folder.
+
+        A file whose modification time changed but whose content did not (a fresh clone or a
+        copy of the dataset gives every file a new mtime) keeps its index entry, so the index,
+        a tracked part of shipped datasets, and its recording times stay as they were; the new
+        (size, mtime) is remembered in ``.cache/verified.json`` so that it is checked once.
+        """
         entries, torn = self._read_index()
         files, _ = self._files()
-        if not torn and self._consistent(entries, files):
+        verified = self._read_verified()
+        if not torn and self._consistent(entries, files, verified):
             self._index, self._bad = entries, {}
             return
         with self._locked():
-            entries, _ = self._read_index()  # another process may have appended meanwhile
+            entries, torn = self._read_index()  # another process may have appended meanwhile
             files, _ = self._files()
+            verified = self._read_verified()
             fresh: dict[str, dict[str, Any]] = {}
             bad: dict[str, str] = {}
+            changed = torn or entries.keys() != files.keys()
+            new_verified: dict[str, list[int]] = {}
             for eid in sorted(files):
                 st = files[eid]
                 e = entries.get(eid)
-                if e is not None and e.get("size") == st.st_size and e.get("mtime_ns") == st.st_mtime_ns:
+                if e is not None and self._unchanged(e, st, verified.get(eid)):
                     fresh[eid] = e
+                    if e.get("mtime_ns") != st.st_mtime_ns:
+                        new_verified[eid] = [st.st_size, st.st_mtime_ns]
                     continue
                 path = self.episode_path(eid)
                 try:
-                    fresh[eid] = _entry(episode_info(path), self.root)
+                    entry = _entry(episode_info(path), self.root)
                 except DataError as exc:
                     bad[path.name] = str(exc).removeprefix(f"{path}: ")
-            tmp = self.root / (INDEX + ".tmp")
-            with open(tmp, "w") as f:
-                for e in fresh.values():
-                    f.write(json.dumps(e, sort_keys=True) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.root / INDEX)
+                    changed = True
+                    continue
+                if e is not None and _same_content(e, entry):
+                    fresh[eid] = e  # only the mtime moved
+                    new_verified[eid] = [st.st_size, st.st_mtime_ns]
+                else:
+                    fresh[eid] = entry
+                    changed = True
+            if changed or bad:
+                tmp = self.root / (INDEX + ".tmp")
+                with open(tmp, "w") as f:
+                    for e in fresh.values():
+                        f.write(json.dumps(e, sort_keys=True) + "\n")
+                    f.flush()
+                    os.fsync(f.fileno())
+                os.replace(tmp, self.root / INDEX)
+            if new_verified != verified:
+                vpath = self.root / _VERIFIED
+                vpath.parent.mkdir(exist_ok=True)
+                vtmp = vpath.with_name(vpath.name + ".tmp")
+                vtmp.write_text(json.dumps(new_verified, sort_keys=True))
+                os.replace(vtmp, vpath)
         self._index, self._bad = fresh, bad
 
     @staticmethod
-    def _consistent(entries: dict[str, dict[str, Any]], files: dict[str, os.stat_result]) -> bool:
+    def _unchanged(e: dict[str, Any], st: os.stat_result, verified: list[int] | None) -> bool:
+        """The file is the one the entry describes: same size, and its mtime or a verified one."""
+        if e.get("size") != st.st_size:
+            return False
+        return e.get("mtime_ns") == st.st_mtime_ns or verified == [st.st_size, st.st_mtime_ns]
+
+    @classmethod
+    def _consistent(
+        cls,
+        entries: dict[str, dict[str, Any]],
+        files: dict[str, os.stat_result],
+        verified: dict[str, list[int]],
+    ) -> bool:
         if entries.keys() != files.keys():
             return False
-        return all(
-            e.get("size") == files[k].st_size and e.get("mtime_ns") == files[k].st_mtime_ns
-            for k, e in entries.items()
-        )
+        return all(cls._unchanged(e, files[k], verified.get(k)) for k, e in entries.items())
 
     def entries(self) -> dict[str, dict[str, Any]]:
         """Index entries of the complete, readable episodes by id (refreshed from the folder)."""
