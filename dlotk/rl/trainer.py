@@ -674,24 +674,18 @@ class Trainer:
         err = np.sqrt(((X - goal).reshape(-1, N_KEYPOINTS, 2) ** 2).sum(-1).mean(-1))
         passed = err[:, None] < np.asarray(self.env_config.reward.milestones)[None, :]
         o = menv.reset(obs, passed=passed)
-        added, var_sum, n_steps = 0, 0.0, 0
+        added, var_sum = 0, 0.0
         for _ in range(cfg.rollout_length):
             o_np = o.cpu().numpy()
             a = self.agent.act(o_np)
             o2, rew, term, trunc, info = menv.step(a)
-            term_np = term.cpu().numpy()
+            term_np, trunc_np = term.cpu().numpy(), trunc.cpu().numpy()
             self.synthetic.add(
-                o_np,
-                info["dr"].cpu().numpy(),
-                rew.cpu().numpy(),
-                o2.cpu().numpy(),
-                term_np,
-                trunc.cpu().numpy(),
+                o_np, info["dr"].cpu().numpy(), rew.cpu().numpy(), o2.cpu().numpy(), term_np, trunc_np
             )
             added += len(o_np)
             var_sum += float(info["variance"].sum())
-            n_steps += len(o_np)
-            alive = ~(term_np | trunc.cpu().numpy())
+            alive = ~(term_np | trunc_np)
             if not alive.any():
                 break
             # Only the rollouts that go on are stepped again (a terminal state has no successor).
@@ -703,7 +697,7 @@ class Trainer:
         log["transitions"] += added
         log["variance_sum"] += var_sum
         log["time_s"] += time.perf_counter() - t0
-        self._live["model_var_mm2"] = var_sum / max(n_steps, 1) * 1e6
+        self._live["model_var_mm2"] = var_sum / max(added, 1) * 1e6
 
     # ------------------------------------------------------------------ evaluation
     def _evaluate(self, epochs_done: int) -> EvalResult:
