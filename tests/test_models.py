@@ -10,7 +10,7 @@ import torch
 
 from dlotk.errors import DlotkError
 from dlotk.models import Ensemble, EnsembleConfig, ModelEnv, TrainConfig, fit
-from dlotk.models.lstm import CellKernels, bilstm, compile_available
+from dlotk.models.lstm import CellKernels, bilstm, bilstm_head, compile_available, fast_sigmoid, fast_tanh
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import EpisodeRules
 from dlotk.sim.shapes import shape_error, straight_shape
@@ -102,8 +102,8 @@ def test_batched_members_match_torch_lstm(precision: str, atol: float) -> None:
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_training_and_inference_paths_agree(precision: str) -> None:
-    # Inference fuses the head into the cell kernel and reuses pooled buffers; training keeps
-    # the states for its backward pass. Two training graphs alive at once keep their own buffers.
+    # Inference keeps no states and reuses pooled buffers; training keeps the activations for
+    # its backward pass. Two training graphs alive at once keep their own buffers.
     model = Ensemble(small(n_members=2, n_elites=1, hidden=24, precision=precision, seed=4))
     X, dr, _ = toy_data(30, seed=3)
     X2, dr2, _ = toy_data(30, seed=4)
@@ -111,11 +111,9 @@ def test_training_and_inference_paths_agree(precision: str) -> None:
         ref, ref2 = model(X, dr)[0], model(X2, dr2)[0]
     mean, _ = model(X, dr)
     mean2, _ = model(X2, dr2)
-    # fp32: one summation order apart. bf16: the head reads the fp32 h at inference, the
-    # bf16-rounded h in training (relative 4e-3 of a head output of ~0.1).
-    atol = 1e-6 if precision == "fp32" else 2e-3
-    torch.testing.assert_close(mean.detach(), ref, atol=atol, rtol=0)
-    torch.testing.assert_close(mean2.detach(), ref2, atol=atol, rtol=0)
+    # The same matmuls on the same operands, the head on the same fp32 h (measured: equal).
+    torch.testing.assert_close(mean.detach(), ref, atol=1e-6, rtol=0)
+    torch.testing.assert_close(mean2.detach(), ref2, atol=1e-6, rtol=0)
     (mean.sum() + 0 * mean2.sum()).backward()
     g = model.w_hh.grad.clone()
     model.zero_grad()
@@ -134,20 +132,22 @@ def test_member_subset_matches_full_pass() -> None:
 
 def test_handwritten_backward_matches_gradcheck_and_reference() -> None:
     torch.manual_seed(0)
-    E, H, T, n = 2, 5, 13, 3
+    E, H, T, n, C = 2, 5, 13, 3, 4
     w_ih = (torch.randn(2 * E, 4 * H, 8, dtype=torch.float64) * 0.5).requires_grad_()
     w_hh = (torch.randn(2 * E, 4 * H, H, dtype=torch.float64) * 0.5).requires_grad_()
     b = (torch.randn(2 * E, 4 * H, dtype=torch.float64) * 0.5).requires_grad_()
+    hw = (torch.randn(2 * E, H, C, dtype=torch.float64) * 0.5).requires_grad_()
     x = torch.randn(E, T, n, 8, dtype=torch.float64, requires_grad=True)
     k = CellKernels(False)
     # Numerical gradients on a 5-step sequence (fewer inputs to perturb), in float64.
     assert torch.autograd.gradcheck(
-        lambda *a: bilstm(*a, torch.float64, k), (x[:, :5, :2].detach().requires_grad_(), w_ih, w_hh, b)
+        lambda *a: bilstm_head(*a, torch.float64, k),
+        (x[:, :5, :2].detach().requires_grad_(), w_ih, w_hh, b, hw),
     )
-    # Same gradients as autograd through torch.nn.LSTM, member 1, fp32.
-    w = torch.randn(T, 2 * E, n, H)
-    p = [t.detach().float().requires_grad_() for t in (x, w_ih, w_hh, b)]
-    (bilstm(*p, torch.float32, k) * w).sum().backward()
+    # Same gradients as autograd through torch.nn.LSTM and the head, member 1, fp32.
+    w = torch.randn(2 * E, T, n, C)
+    p = [t.detach().float().requires_grad_() for t in (x, w_ih, w_hh, b, hw)]
+    (bilstm_head(*p, torch.float32, k) * w).sum().backward()
     ref = torch.nn.LSTM(8, H, bidirectional=True)
     with torch.no_grad():
         for suffix, d in (("", 2), ("_reverse", 3)):
@@ -156,10 +156,16 @@ def test_handwritten_backward_matches_gradcheck_and_reference() -> None:
             getattr(ref, "bias_ih_l0" + suffix).copy_(p[3][d])
             getattr(ref, "bias_hh_l0" + suffix).zero_()
     xr = p[0][1].detach().requires_grad_()
-    (ref(xr)[0] * torch.cat([w[:, 2], w[:, 3]], dim=-1)).sum().backward()
+    hr = p[4].detach().clone().requires_grad_()
+    out = ref(xr)[0]
+    # The backward direction's outputs come in processing order: step t is keypoint T-1-t.
+    y_fwd, y_bwd = out[..., :H] @ hr[2], out[..., H:] @ hr[3]
+    ((y_fwd * w[2]).sum() + (y_bwd * w[3].flip(0)).sum()).backward()
     torch.testing.assert_close(p[2].grad[2], ref.weight_hh_l0.grad, atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(p[2].grad[3], ref.weight_hh_l0_reverse.grad, atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(p[1].grad[3], ref.weight_ih_l0_reverse.grad, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(p[3].grad[2], ref.bias_ih_l0.grad, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(p[4].grad[2:4], hr.grad[2:4], atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(p[0].grad[1], xr.grad, atol=1e-5, rtol=1e-4)
 
 
@@ -175,6 +181,28 @@ def test_compiled_cell_matches_eager() -> None:
     with torch.no_grad():
         torch.testing.assert_close(comp(X, dr)[0], eager(X, dr)[0], atol=1e-5, rtol=0)
     torch.testing.assert_close(comp.w_hh.grad, eager.w_hh.grad, atol=1e-5, rtol=1e-3)
+
+
+def test_fast_activations_are_within_their_stated_error() -> None:
+    x = torch.cat([torch.linspace(-30, 30, 600_001), torch.tensor([0.0, -0.0, float("inf"), -float("inf")])])
+    t, s = fast_tanh(x).double(), fast_sigmoid(x).double()
+    assert (t - torch.tanh(x.double())).abs().max() < 4e-7
+    assert (s - torch.sigmoid(x.double())).abs().max() < 3e-7
+    assert fast_tanh(torch.tensor(0.0)).item() == 0.0 and torch.isnan(fast_tanh(torch.tensor(float("nan"))))
+    # Odd like tanh, so the backward direction of a mirrored input is mirrored exactly.
+    torch.testing.assert_close(fast_tanh(-x), -fast_tanh(x), atol=0, rtol=0)
+
+
+@pytest.mark.skipif(not compile_available(torch.device("cpu")), reason="torch.compile needs a C++ compiler")
+def test_compiled_exact_and_fast_math_agree_in_fp32() -> None:
+    # In fp32 no bf16 rounding amplifies the 4e-7 activation differences: outputs within 1e-5.
+    X, dr, _ = toy_data(40, seed=5)
+    exact = Ensemble(small(n_members=2, n_elites=1, compile=True))
+    fast = Ensemble(small(n_members=2, n_elites=1, compile=True))
+    exact.kernels = CellKernels(True, fast_math=False)
+    assert fast.kernels.fast_math and fast.kernels.compile
+    with torch.no_grad():
+        torch.testing.assert_close(fast(X, dr)[0], exact(X, dr)[0], atol=1e-5, rtol=0)
 
 
 # -- training ---------------------------------------------------------------------------------

@@ -37,7 +37,7 @@ from torch.nn import functional
 
 from dlotk.constants import ACTION_DIM, N_KEYPOINTS
 from dlotk.errors import DlotkError
-from dlotk.models.lstm import CellKernels, bilstm, bilstm_head, compile_available, stacked_weight
+from dlotk.models.lstm import CellKernels, bilstm_head, compile_available, stacked_weight
 
 FORMAT = "dlotk.ensemble"
 FORMAT_VERSION = 1
@@ -328,19 +328,12 @@ class Ensemble(nn.Module):
         m = head_b.shape[0]
         if x.shape[0] not in (1, m):
             raise DlotkError(f"inputs for {x.shape[0]} members given to {m} selected members")
-        T, n, H = x.shape[1], x.shape[2], w_hh.shape[-1]
-        # States in processing order: the backward direction's step t is keypoint T-1-t. The
-        # head runs per direction and only its 4-channel output is flipped back.
-        if torch.is_grad_enabled() and any(p.requires_grad for p in sel):
-            hs = bilstm(x, w_ih, w_hh, bias, self.compute_dtype, self.kernels, natural_order=False)
-            # The states are a member-major buffer seen time-major: (2m, T * n, H) is a view of
-            # it, and the head is one bmm over all steps, (2m, T n, H) @ (2m, H, 4).
-            out = torch.bmm(hs.transpose(0, 1).reshape(2 * m, T * n, H).float(), head_w).view(m, 2, T, n, 4)
-        else:
-            # Inference: the head is fused into each step's cell kernel (no states are stored).
-            if W is None:
-                W = stacked_weight(w_ih, w_hh, bias, self.compute_dtype)
-            out = bilstm_head(x, W, head_w, H, self.compute_dtype, self.kernels).view(m, 2, T, n, 4)
+        T, n = x.shape[1], x.shape[2]
+        # Head outputs in processing order: the backward direction's step t is keypoint T-1-t;
+        # only the 4-channel output is flipped back. With gradients the head runs inside the
+        # recurrence's autograd function; at inference per step on the fp32 states.
+        out = bilstm_head(x, w_ih, w_hh, bias, head_w, self.compute_dtype, self.kernels, W=W)
+        out = out.reshape(m, 2, T, n, 4)
         out = out[:, 0] + out[:, 1].flip(1) + head_b[:, None, None, :]
         out = out.transpose(1, 2)  # (m, n, 13, 4)
         mean, raw = out[..., :2], out[..., 2:]

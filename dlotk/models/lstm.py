@@ -25,16 +25,22 @@ The gate nonlinearities and the cell update run in fp32 (float64 for float64 inp
 elementwise kernel per step that reads the matmul's output and writes ``h``, ``c`` (and for
 training the activations) directly into their buffers (fused by ``torch.compile`` when enabled:
 5 to 15 separate eager elementwise passes over ``(D, n, 4H)`` would cost several times the
-bf16 matmul).
+bf16 matmul). Compiled kernels evaluate sigmoid and tanh with a rational approximation
+(:func:`fast_tanh`, within 4e-7): Inductor's vectorised Sleef functions took two thirds of a
+prediction.
 
-Training goes through :class:`_Recurrence`, a custom autograd function with a hand-written
-backward pass through time: one ``bmm`` per step for ``dh``, then one ``bmm`` over all steps at
-once for the gradient of the stacked ``W`` (``W_hh``, ``W_ih`` and the bias together) instead of
-autograd's graph of about 15 small ops per step. The gate gradients are stored in the compute
-dtype (they are the bf16 operand of both matmuls anyway), so in bf16 the gradients of ``W_ih``
-and the bias are rounded to bf16 like ``W_hh``'s (relative 2^-9; Adam normalises per element).
-bf16 is applied by explicit casts rather than by ``torch.autocast``: autocast does not reach
-into a custom function's backward, and explicit casts treat both passes alike.
+The linear head (``C = 4`` outputs per keypoint and direction) runs per step on the fp32 ``h``,
+in training and inference alike, so the ``(T, D, n, H)`` states are never copied, converted or
+fed to a matmul with a contraction of 4. Training goes through :class:`_RecurrenceHead`, a
+custom autograd function with a hand-written backward pass through time: the head's gradient
+inside the backward cell kernel, one ``bmm`` per step for ``dh``, then one ``bmm`` over all
+steps at once for the gradients of the stacked ``W`` (``W_hh``, ``W_ih`` and the bias) and of
+the head together, instead of autograd's graph of about 15 small ops per step. The gate
+gradients are stored in the compute dtype (they are the bf16 operand of both matmuls anyway),
+so in bf16 the gradients of ``W_ih``, the bias and the head are rounded to bf16 like
+``W_hh``'s (relative 2^-9; Adam normalises per element). bf16 is applied by explicit casts
+rather than by ``torch.autocast``: autocast does not reach into a custom function's backward,
+and explicit casts treat both passes alike.
 
 Gate order is PyTorch's ``(i, f, g, o)`` and the bias is ``b_ih + b_hh``, so weights copy one to
 one from and to ``torch.nn.LSTM``.
@@ -42,11 +48,12 @@ one from and to ``torch.nn.LSTM``.
 
 from __future__ import annotations
 
+import functools
 import logging
 import shutil
 import weakref
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
@@ -57,110 +64,163 @@ _K_ALIGN = 32
 """Contraction depth of an AMX bf16 tile: the stacked operand is padded to a multiple of it."""
 
 
-def _gates(g: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+# tanh(x) ~= x P(x^2) / Q(x^2) on |x| <= _TANH_CLAMP (tanh(9.5) is 1 - 1.1e-8). Fitted for this
+# project by weighted least squares on [0, 9.5], reweighted toward minimax (Lawson); evaluated in
+# fp32 it is within 3.7e-7 of tanh over all reals (tests/test_models.py checks it), about 6 ulp
+# of 1. Inductor's Sleef exp/tanh cost most of a step; this is 9 FMAs, a divide and a clamp.
+_TANH_P = (1.0, 0.13347260099292088, 0.0034556455234592883, 1.9959838714741304e-05, 1.2473628613532248e-08)
+_TANH_Q = (1.0, 0.4668056817605234, 0.02572459141780024, 0.00032206389677858323, 7.411837010227787e-07)
+_TANH_CLAMP = 9.5
+
+
+def fast_tanh(x: Tensor) -> Tensor:
+    """A rational approximation of ``tanh`` (within 3.7e-7 in fp32), pure multiply-adds and one divide."""
+    x = x.clamp(-_TANH_CLAMP, _TANH_CLAMP)
+    z = x * x
+    p = (((_TANH_P[4] * z + _TANH_P[3]) * z + _TANH_P[2]) * z + _TANH_P[1]) * z + _TANH_P[0]
+    q = (((_TANH_Q[4] * z + _TANH_Q[3]) * z + _TANH_Q[2]) * z + _TANH_Q[1]) * z + _TANH_Q[0]
+    return x * p / q
+
+
+def fast_sigmoid(x: Tensor) -> Tensor:
+    """``sigmoid(x) = (1 + tanh(x / 2)) / 2`` through :func:`fast_tanh` (within 2.5e-7)."""
+    return 0.5 + 0.5 * fast_tanh(0.5 * x)
+
+
+def _activations(fast: bool, t: Tensor) -> tuple[Callable[[Tensor], Tensor], Callable[[Tensor], Tensor]]:
+    """``(sigmoid, tanh)``: the rational ones for fp32 gate math when ``fast``, else torch's."""
+    if fast and t.dtype == torch.float32:
+        return fast_sigmoid, fast_tanh
+    return torch.sigmoid, torch.tanh
+
+
+def _gates(g: Tensor, c: Tensor, fast: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Input, forget, cell and output gate activations from the pre-activations ``g``."""
     H = c.shape[-1]
     g = g.to(c.dtype)
-    return (
-        torch.sigmoid(g[..., :H]),
-        torch.sigmoid(g[..., H : 2 * H]),
-        torch.tanh(g[..., 2 * H : 3 * H]),
-        torch.sigmoid(g[..., 3 * H :]),
-    )
+    sig, tanh = _activations(fast, c)
+    return sig(g[..., :H]), sig(g[..., H : 2 * H]), tanh(g[..., 2 * H : 3 * H]), sig(g[..., 3 * H :])
 
 
-def _cell_forward(g: Tensor, c: Tensor, h_out: Tensor, c_out: Tensor, act_out: Tensor) -> None:
-    """One LSTM step from gate pre-activations ``g``; writes ``h``, ``c`` and the activations."""
-    H = c.shape[-1]
-    i, f, gg, o = _gates(g, c)
+# The kernels write every result with one store per output: results that share a buffer (the
+# four gates of ``act`` and ``dg_out``) are stacked, not copied into slices one by one; Inductor
+# turns slice-by-slice copies into masked loops over the whole buffer, 2-3x slower per step.
+
+
+def _cell_forward(
+    g: Tensor, c: Tensor, h_out: Tensor, c_out: Tensor, act_out: Tensor, h32_out: Tensor, fast: bool = False
+) -> None:
+    """One LSTM step from gate pre-activations ``g``; writes ``h`` (also in fp32), ``c`` and the activations."""
+    i, f, gg, o = _gates(g, c, fast)
     c_new = f * c + i * gg
-    h_out.copy_(o * torch.tanh(c_new))
-    c_out.copy_(c_new)
-    act_out[..., :H].copy_(i)
-    act_out[..., H : 2 * H].copy_(f)
-    act_out[..., 2 * H : 3 * H].copy_(gg)
-    act_out[..., 3 * H :].copy_(o)
-
-
-def _cell_infer(g: Tensor, c: Tensor, h_out: Tensor) -> None:
-    """:func:`_cell_forward` without the activations; ``c`` is updated in place."""
-    i, f, gg, o = _gates(g, c)
-    c_new = f * c + i * gg
-    h_out.copy_(o * torch.tanh(c_new))
-    c.copy_(c_new)
-
-
-def _cell_infer_head(g: Tensor, c: Tensor, h_out: Tensor, head_w: Tensor, y_out: Tensor) -> None:
-    """:func:`_cell_infer` plus the linear head on the fp32 ``h``: ``y = h @ head_w`` ``(D, n, 4)``."""
-    i, f, gg, o = _gates(g, c)
-    c_new = f * c + i * gg
-    h = o * torch.tanh(c_new)
+    h = o * _activations(fast, c)[1](c_new)
     h_out.copy_(h)
+    h32_out.copy_(h)
+    c_out.copy_(c_new)
+    act_out.copy_(torch.stack([i, f, gg, o], dim=-2).flatten(-2))
+
+
+def _cell_infer(g: Tensor, c: Tensor, h_out: Tensor, fast: bool = False) -> None:
+    """:func:`_cell_forward` without the activations; ``c`` is updated in place."""
+    i, f, gg, o = _gates(g, c, fast)
+    c_new = f * c + i * gg
+    h_out.copy_(o * _activations(fast, c)[1](c_new))
     c.copy_(c_new)
-    y_out.copy_(torch.bmm(h, head_w.to(h.dtype)))
+
+
+def _cell_infer_h32(g: Tensor, c: Tensor, h_out: Tensor, h32_out: Tensor, fast: bool = False) -> None:
+    """:func:`_cell_infer` that also writes the fp32 ``h`` (which the linear head reads)."""
+    i, f, gg, o = _gates(g, c, fast)
+    c_new = f * c + i * gg
+    h = o * _activations(fast, c)[1](c_new)
+    h_out.copy_(h)
+    h32_out.copy_(h)
+    c.copy_(c_new)
 
 
 def _cell_backward(
-    dh_out: Tensor,
+    dy: Tensor,
+    head_wT: Tensor,
     dh_rec: Tensor,
     dc: Tensor,
     act: Tensor,
     c: Tensor,
     c_prev: Tensor,
     dg_out: Tensor,
+    dg_copy: Tensor,
+    fast: bool = False,
 ) -> None:
-    """Gradients of one step from ``dh_t`` (output's plus recurrent) and ``dc_t``.
+    """Gradients of one step from the head's output gradient ``dy``, ``dh_rec`` and ``dc_t``.
 
-    Writes ``d(gate pre-activations)`` into ``dg_out`` (compute dtype) and ``dc_{t-1}`` into ``dc``.
+    ``dh_t = dy_t @ head_wT + dh_rec`` (``C`` multiply-adds per element). Writes ``d(gate
+    pre-activations)`` into ``dg_out`` and ``dg_copy`` (compute dtype) and ``dc_{t-1}`` into
+    ``dc``. The derivatives use the identities of the exact functions (``sigmoid' = s (1 - s)``,
+    ``tanh' = 1 - tanh^2``) on the stored activations, which the approximations meet to 1e-6.
     """
     H = c.shape[-1]
     a = act.to(c.dtype)
     i, f, g, o = a[..., :H], a[..., H : 2 * H], a[..., 2 * H : 3 * H], a[..., 3 * H :]
-    dh = dh_out.to(c.dtype) + dh_rec.to(c.dtype)
-    tc = torch.tanh(c)
+    dh = dh_rec.to(c.dtype)
+    for k in range(dy.shape[-1]):
+        dh = dh + dy[..., k : k + 1] * head_wT[:, k : k + 1, :]
+    tc = _activations(fast, c)[1](c)
     dcc = dc + dh * o * (1.0 - tc * tc)
-    dg_out[..., :H].copy_(dcc * g * i * (1.0 - i))
-    dg_out[..., H : 2 * H].copy_(dcc * c_prev * f * (1.0 - f))
-    dg_out[..., 2 * H : 3 * H].copy_(dcc * i * (1.0 - g * g))
-    dg_out[..., 3 * H :].copy_(dh * tc * o * (1.0 - o))
+    dg = [
+        dcc * g * i * (1.0 - i),
+        dcc * c_prev * f * (1.0 - f),
+        dcc * i * (1.0 - g * g),
+        dh * tc * o * (1.0 - o),
+    ]
+    dg_all = torch.stack(dg, dim=-2).flatten(-2)
+    dg_out.copy_(dg_all)
+    dg_copy.copy_(dg_all)
     dc.copy_(dcc * f)
 
 
 class CellKernels:
-    """The three elementwise kernels, eager or compiled with ``torch.compile``.
+    """The elementwise cell kernels, eager or compiled with ``torch.compile``.
 
     Each kernel writes its results into buffers given by the caller (views of the recurrence's
     buffers), so a compiled kernel stores straight into them, with no copy after it.
     Compiled kernels are built once per process and shared by every ensemble. If compilation
     fails (no C++ compiler, an unsupported back end) the kernels fall back to eager with one
     warning, so a model always runs.
+
+    Args:
+        compile: Compile the kernels with ``torch.compile``.
+        fast_math: In compiled kernels with fp32 gate math, use :func:`fast_sigmoid` and
+            :func:`fast_tanh` (within 4e-7 of torch's, about 3x cheaper per step than the
+            Sleef functions Inductor calls). Eager kernels always use torch's functions: a
+            rational function as separate eager ops would be slower than one ``torch.tanh``.
     """
 
-    _compiled: dict[str, Callable[..., Any]] | None = None
+    _compiled: ClassVar[dict[tuple[str, bool], Callable[..., Any]]] = {}
     _failed = False
+    _eager: ClassVar[dict[str, Callable[..., Any]]] = {
+        "forward": _cell_forward,
+        "infer": _cell_infer,
+        "infer_h32": _cell_infer_h32,
+        "backward": _cell_backward,
+    }
 
-    def __init__(self, compile: bool) -> None:
+    def __init__(self, compile: bool, fast_math: bool = True) -> None:
         self.compile = compile and not CellKernels._failed
-        self._eager: dict[str, Callable[..., Any]] = {
-            "forward": _cell_forward,
-            "infer": _cell_infer,
-            "infer_head": _cell_infer_head,
-            "backward": _cell_backward,
-        }
+        self.fast_math = fast_math
 
     def _get(self, name: str) -> Callable[..., Any]:
         if not self.compile or CellKernels._failed:
             return self._eager[name]
-        if CellKernels._compiled is None:
-            # dynamic=True: one kernel for every batch size (the last batch of an epoch, any
-            # prediction batch); elementwise loops lose nothing by taking sizes as arguments.
-            CellKernels._compiled = {}
-        if name not in CellKernels._compiled:  # compiled on first use: a few seconds each
-            CellKernels._compiled[name] = torch.compile(self._eager[name], dynamic=True)
-        return CellKernels._compiled[name]
+        key = (name, self.fast_math)
+        if key not in CellKernels._compiled:  # compiled on first use: a few seconds each
+            # dynamic=None: compiled for the first shapes seen, recompiled once with the batch
+            # dimension symbolic when it changes. The hidden size stays a constant: with it
+            # symbolic (dynamic=True) Inductor no longer fuses the step into one loop.
+            fn = functools.partial(self._eager[name], fast=self.fast_math)
+            CellKernels._compiled[key] = torch.compile(fn, dynamic=None)
+        return CellKernels._compiled[key]
 
     def __call__(self, name: str, *args: Tensor) -> Any:
-        """Run kernel ``name`` (``"forward"``, ``"infer"``, ``"infer_head"`` or ``"backward"``)."""
+        """Run kernel ``name`` (``"forward"``, ``"infer"``, ``"infer_h32"`` or ``"backward"``)."""
         fn = self._get(name)
         if fn is self._eager[name]:
             return fn(*args)
@@ -266,22 +326,23 @@ def _stacked_weight(w_ih: Tensor, w_hh: Tensor, bias: Tensor, dtype: torch.dtype
     return W
 
 
-def _operand_buffer(xx: Tensor, H: int, dtype: torch.dtype, acc: torch.dtype, pooled: bool) -> Tensor:
+def _operand_buffer(xx: Tensor, H: int, dtype: torch.dtype, acc: torch.dtype, time_major: bool) -> Tensor:
     """The stacked operand ``A`` ``(D, T + 1, n, K)``: input features of every step, ``h_{-1} = 0``.
 
-    Pooled buffers (inference) are time-major underneath (``A`` is a transposed view), so that
-    each step's operand ``A[:, t]`` is contiguous; the others are member-major, so that the
-    backward pass reads all steps of a member as one ``(T n, K)`` matrix.
+    Always a pooled buffer. Time-major underneath (``A`` is a transposed view) for inference,
+    so that each step's operand ``A[:, t]`` is contiguous; member-major for training, so that
+    the backward pass reads all ``T + 1`` blocks of a member as one contiguous ``((T + 1) n, K)``
+    matrix (whose transpose the weight-gradient matmul takes without a copy).
     """
     D, T, n, n_in = xx.shape
     split = _split(dtype, acc)
     K = _width(H, n_in, split)
-    if pooled:
+    if time_major:
         A = POOL.get((T + 1, D, n, K), dtype, xx.device).transpose(0, 1)
     else:
-        A = xx.new_empty(D, T + 1, n, K, dtype=dtype)
+        A = POOL.get((D, T + 1, n, K), dtype, xx.device)
     A[:, 0, :, :H] = 0
-    A[:, T, :, H:] = 0  # never read by a matmul, but keeps the buffer free of garbage
+    A[:, T, :, H:] = 0  # only read by the weight gradient, against zero gradients
     x = xx.detach().to(acc)
     one = torch.ones((), dtype=dtype, device=xx.device).expand(D, T, n, 1)
     if split:
@@ -296,47 +357,12 @@ def _operand_buffer(xx: Tensor, H: int, dtype: torch.dtype, acc: torch.dtype, po
     return A
 
 
-def _run(
-    xx: Tensor,
-    w_ih: Tensor,
-    w_hh: Tensor,
-    bias: Tensor,
-    dtype: torch.dtype,
-    kernels: CellKernels,
-    keep: bool,
-    W: Tensor | None = None,
-) -> tuple[Tensor, ...]:
-    """The recurrence over ``T`` steps; returns ``A`` and ``W`` (and ``act``, ``cbuf`` when ``keep``).
-
-    ``A[:, t + 1, :, :H]`` is ``h_t`` (in ``dtype``). ``act`` ``(T, D, n, 4H)`` and ``cbuf``
-    ``(T + 1, D, n, H)`` (``cbuf[t + 1] = c_t``, ``cbuf[0] = 0``) are time-major, so that each
-    step reads and writes one contiguous block. With ``keep`` the buffers come from
-    :data:`POOL`, and the caller hands them back.
-    """
-    D, T, n, _ = xx.shape
-    H = w_hh.shape[-1]
-    acc = _acc_dtype(xx)
-    if W is None:
-        W = stacked_weight(w_ih, w_hh, bias, dtype)
-    A = _operand_buffer(xx, H, dtype, acc, pooled=False)  # the states returned are a view of it
-    g = POOL.get((D, n, 4 * H), dtype, xx.device)
-    if keep:
-        # Activations in [-1, 1] kept for the backward pass: in the compute dtype when that is
-        # bf16 (they are read once, by a backward whose matmuls are bf16 anyway).
-        act = POOL.get((T, D, n, 4 * H), dtype if _split(dtype, acc) else acc, xx.device)
-        cbuf = POOL.get((T + 1, D, n, H), acc, xx.device)
-        cbuf[0] = 0
-        for t in range(T):
-            torch.bmm(A[:, t], W, out=g)
-            kernels("forward", g, cbuf[t], A[:, t + 1, :, :H], cbuf[t + 1], act[t])
-        POOL.put(g)
-        return A, W, act, cbuf
-    c = xx.new_zeros(D, n, H, dtype=acc)
-    for t in range(T):
-        torch.bmm(A[:, t], W, out=g)
-        kernels("infer", g, c, A[:, t + 1, :, :H])
-    POOL.put(g)
-    return A, W
+def _directions(x: Tensor, D: int) -> Tensor:
+    """``(D, T, n, I)`` inputs of the ``D = 2 E`` directions: the backward ones time-reversed."""
+    E = D // 2
+    _, T, n, n_in = x.shape
+    xx = torch.stack([x, x.flip(1)], dim=1)  # (E or 1, 2, T, n, I)
+    return xx.expand(E, 2, T, n, n_in).reshape(D, T, n, n_in)
 
 
 def stacked_weight(w_ih: Tensor, w_hh: Tensor, bias: Tensor, dtype: torch.dtype) -> Tensor:
@@ -344,48 +370,54 @@ def stacked_weight(w_ih: Tensor, w_hh: Tensor, bias: Tensor, dtype: torch.dtype)
     return _stacked_weight(w_ih, w_hh, bias, dtype, _acc_dtype(w_ih))
 
 
-def bilstm_head(
-    x: Tensor,
-    W: Tensor,
-    head_w: Tensor,
-    H: int,
-    dtype: torch.dtype,
-    kernels: CellKernels,
+def _infer(
+    xx: Tensor, W: Tensor, H: int, dtype: torch.dtype, kernels: CellKernels, head_w: Tensor | None
 ) -> Tensor:
-    """Inference only: :func:`bilstm` followed by a per-direction linear head, fused per step.
+    """Inference over the ``D`` directions' inputs ``xx``: the head's outputs, or the states.
 
-    Args:
-        x: Inputs ``(E or 1, T, n, I)`` as in :func:`bilstm`.
-        W: :func:`stacked_weight` of the ``2E`` directions.
-        head_w: ``(2E, H, C)``.
-        H: Hidden size.
-        dtype: Compute dtype of the stacked matmul.
-        kernels: The elementwise cell kernels.
-
-    Returns:
-        ``(2E, T, n, C)`` fp32 in processing order: ``out[2e + 1, t]`` belongs to keypoint
-        ``T - 1 - t``. The head reads the fp32 ``h`` before it is rounded to ``dtype``, and the
-        hidden states of all steps are never stored.
+    Returns ``(T, D, n, C)`` fp32 head outputs when ``head_w`` is given (the head reads the fp32
+    ``h`` before it is rounded to ``dtype``; no states are stored), else the states ``(T, D, n,
+    H)`` in ``dtype``.
     """
-    D = W.shape[0]
-    E = D // 2
-    _, T, n, n_in = x.shape
-    xx = torch.stack([x, x.flip(1)], dim=1).expand(E, 2, T, n, n_in).reshape(D, T, n, n_in)
-    acc = _acc_dtype(x)
-    A = _operand_buffer(xx, H, dtype, acc, pooled=True)
-    g = POOL.get((D, n, 4 * H), dtype, x.device)
-    c = x.new_zeros(D, n, H, dtype=acc)
-    y = x.new_empty(D, T, n, head_w.shape[-1], dtype=acc)
-    hw = head_w.to(acc)
+    D, T, n, _ = xx.shape
+    acc = _acc_dtype(xx)
+    A = _operand_buffer(xx, H, dtype, acc, time_major=True)
+    g = POOL.get((D, n, 4 * H), dtype, xx.device)
+    c = xx.new_zeros(D, n, H, dtype=acc)
+    if head_w is None:
+        for t in range(T):
+            torch.bmm(A[:, t], W, out=g)
+            kernels("infer", g, c, A[:, t + 1, :, :H])
+        POOL.put(g)
+        return A[:, 1:, :, :H].transpose(0, 1)  # a view of a buffer never handed back
+    h32 = POOL.get((D, n, H), acc, xx.device)
+    y = xx.new_empty(T, D, n, head_w.shape[-1], dtype=acc)
+    hw = head_w.detach().to(acc)
     for t in range(T):
         torch.bmm(A[:, t], W, out=g)
-        kernels("infer_head", g, c, A[:, t + 1, :, :H], hw, y[:, t])
-    POOL.put(A.transpose(0, 1), g)
+        kernels("infer_h32", g, c, A[:, t + 1, :, :H], h32)
+        # The head as its own small fp32 bmm: fused into the compiled cell kernel, it made
+        # Inductor split the step into several loops, costing more than this extra pass.
+        torch.bmm(h32, hw, out=y[t])
+    POOL.put(A.transpose(0, 1), g, h32)
     return y
 
 
-class _Recurrence(torch.autograd.Function):
-    """LSTM recurrence with a hand-written backward pass through time (see the module docstring)."""
+class _RecurrenceHead(torch.autograd.Function):
+    """The recurrence and the per-direction linear head, with a hand-written backward through time.
+
+    Forward: per step one ``bmm`` for the gates, the fused cell kernel (which also writes the
+    fp32 ``h``) and the head's small fp32 ``bmm``; the states are never returned, only the
+    head's ``C`` outputs, so no ``(T, D, n, H)`` tensor is copied or converted for the head.
+
+    Backward: the head's gradient ``dh_t = dy_t W_head^T`` is ``C`` multiply-adds per element
+    inside the backward cell kernel (as a ``bmm`` with contraction 4 it cost more than all the
+    other matmuls together). One ``bmm`` per step gives ``dh_{t-1}``, and one ``bmm`` over all
+    steps gives the gradients of the stacked weight and of the head together: ``dGY`` holds the
+    gate gradients of step ``t`` in row block ``t`` and ``dy_{t-1}`` in the extra columns of row
+    block ``t``, so ``A^T dGY`` pairs ``[h_{t-1}, x_t, 1]`` with the gates of step ``t`` and
+    ``h_{t-1}`` with its head output.
+    """
 
     @staticmethod
     def forward(  # type: ignore[override]
@@ -394,63 +426,95 @@ class _Recurrence(torch.autograd.Function):
         w_ih: Tensor,
         w_hh: Tensor,
         bias: Tensor,
+        head_w: Tensor,
         dtype: torch.dtype,
         kernels: CellKernels,
     ) -> Tensor:
-        A, W, act, cbuf = _run(xx, w_ih, w_hh, bias, dtype, kernels, keep=True)
-        ctx.save_for_backward(w_ih, w_hh)
-        ctx.A, ctx.W, ctx.act, ctx.cbuf = A, W, act, cbuf
-        # The activations go back to the pool when the graph is freed (not after backward:
-        # retain_graph, and gradcheck, run backward more than once). A is not reused: the
-        # states returned are a view of it.
-        weakref.finalize(ctx, POOL.put, act, cbuf)
-        ctx.dtype, ctx.kernels, ctx.x_dtype = dtype, kernels, xx.dtype
+        D, T, n, _ = xx.shape
         H = w_hh.shape[-1]
-        # A time-major view of the buffer, not a copy; nothing writes to it afterwards.
-        return A[:, 1:, :, :H].transpose(0, 1)
+        acc = _acc_dtype(xx)
+        W = stacked_weight(w_ih, w_hh, bias, dtype)
+        A = _operand_buffer(xx, H, dtype, acc, time_major=False)
+        g = POOL.get((D, n, 4 * H), dtype, xx.device)
+        h32 = POOL.get((D, n, H), acc, xx.device)
+        # Activations in [-1, 1] kept for the backward pass: in the compute dtype when that is
+        # bf16 (they are read once, by a backward whose matmuls are bf16 anyway).
+        act = POOL.get((T, D, n, 4 * H), dtype if _split(dtype, acc) else acc, xx.device)
+        cbuf = POOL.get((T + 1, D, n, H), acc, xx.device)
+        cbuf[0] = 0
+        y = xx.new_empty(T, D, n, head_w.shape[-1], dtype=acc)
+        hw = head_w.detach().to(acc)
+        for t in range(T):
+            torch.bmm(A[:, t], W, out=g)
+            kernels("forward", g, cbuf[t], A[:, t + 1, :, :H], cbuf[t + 1], act[t], h32)
+            torch.bmm(h32, hw, out=y[t])
+        POOL.put(g, h32)
+        ctx.save_for_backward(w_ih, w_hh, head_w)
+        ctx.A, ctx.act, ctx.cbuf = A, act, cbuf
+        # The buffers go back to the pool when the graph is freed (not after backward:
+        # retain_graph, and gradcheck, run backward more than once).
+        weakref.finalize(ctx, POOL.put, A, act, cbuf)
+        ctx.dtype, ctx.kernels, ctx.x_dtype = dtype, kernels, xx.dtype
+        return y
 
     @staticmethod
-    def backward(ctx: Any, dHs: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
-        w_ih, w_hh = ctx.saved_tensors
+    def backward(ctx: Any, dy: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        w_ih, w_hh, head_w = ctx.saved_tensors
         A, act, cbuf, dtype, kernels = ctx.A, ctx.act, ctx.cbuf, ctx.dtype, ctx.kernels
         T, D, n, H4 = act.shape
-        H = H4 // 4
-        n_in = w_ih.shape[-1]
+        H, C, n_in, K = H4 // 4, head_w.shape[-1], w_ih.shape[-1], A.shape[-1]
+        acc = cbuf.dtype
+        dy = dy.to(acc).contiguous()
+        N = -(-(H4 + C) // _K_ALIGN) * _K_ALIGN
+        dGY = POOL.get((D, T + 1, n, N), dtype, act.device)
+        dGY[:, T, :, :H4] = 0
+        dGY[:, 0, :, H4:] = 0
+        dGY[:, 1:, :, H4 : H4 + C] = dy.transpose(0, 1)
+        dGY[:, 1:, :, H4 + C :] = 0
+        hwT = head_w.detach().to(acc).transpose(1, 2).contiguous()  # (D, C, H)
         Wh = w_hh.detach().to(dtype)  # (D, 4H, H): dgates @ W_hh gives dh_{t-1}
-        dG = POOL.get((D, T, n, H4), dtype, act.device)  # member-major: one bmm over all steps below
+        dg = POOL.get((D, n, H4), dtype, act.device)  # contiguous copy of the step's gates for the bmm
         dh_rec = act.new_zeros(D, n, H, dtype=dtype)
         dc = cbuf.new_zeros(D, n, H)
         for t in reversed(range(T)):
-            kernels("backward", dHs[t], dh_rec, dc, act[t], cbuf[t + 1], cbuf[t], dG[:, t])
+            kernels("backward", dy[t], hwT, dh_rec, dc, act[t], cbuf[t + 1], cbuf[t], dGY[:, t, :, :H4], dg)
             if t > 0:
-                dh_rec = torch.bmm(dG[:, t], Wh)
-        # d[W_hh^T; W_ih^T; b] = sum_t A_t^T dgates_t: one bmm over all T * n rows.
-        K = A.shape[-1]
-        dW = torch.bmm(A[:, :T].reshape(D, T * n, K).transpose(1, 2), dG.view(D, T * n, H4)).to(w_hh.dtype)
-        d_whh = dW[:, :H].transpose(1, 2)
-        if _split(dtype, cbuf.dtype):
-            d_wih = dW[:, H : H + n_in] + dW[:, H + n_in : H + 2 * n_in]
-            d_b = dW[:, H + 3 * n_in]
+                torch.bmm(dg, Wh, out=dh_rec)
+        # A^T copied into a contiguous buffer first: the matmul on the transposed view ran 1.4x
+        # slower than copy plus matmul (oneDNN, bf16, this shape).
+        At = POOL.get((D, K, (T + 1) * n), dtype, act.device)
+        At.copy_(A.view(D, (T + 1) * n, K).transpose(1, 2))
+        dWY = torch.bmm(At, dGY.view(D, (T + 1) * n, N)).to(w_hh.dtype)
+        d_whh = dWY[:, :H, :H4].transpose(1, 2)
+        if _split(dtype, acc):
+            d_wih = dWY[:, H : H + n_in, :H4] + dWY[:, H + n_in : H + 2 * n_in, :H4]
+            d_b = dWY[:, H + 3 * n_in, :H4]
         else:
-            d_wih = dW[:, H : H + n_in]
-            d_b = dW[:, H + n_in]
+            d_wih = dWY[:, H : H + n_in, :H4]
+            d_b = dWY[:, H + n_in, :H4]
+        d_head = dWY[:, :H, H4 : H4 + C].to(head_w.dtype)
         dx = None
         if ctx.needs_input_grad[0]:
-            dx = torch.bmm(dG.view(D, T * n, H4).to(w_ih.dtype), w_ih).view(D, T, n, n_in).to(ctx.x_dtype)
-        POOL.put(dG)
-        return dx, d_wih.transpose(1, 2).to(w_ih.dtype), d_whh, d_b, None, None
+            dG = dGY[:, :T, :, :H4].reshape(D, T * n, H4).to(w_ih.dtype)
+            dx = torch.bmm(dG, w_ih).view(D, T, n, n_in).to(ctx.x_dtype)
+        POOL.put(dGY, dg, At)
+        return dx, d_wih.transpose(1, 2).to(w_ih.dtype), d_whh, d_b, d_head, None, None
 
 
-def bilstm(
+def bilstm_head(
     x: Tensor,
     w_ih: Tensor,
     w_hh: Tensor,
     bias: Tensor,
+    head_w: Tensor,
     dtype: torch.dtype,
     kernels: CellKernels,
-    natural_order: bool = True,
+    W: Tensor | None = None,
 ) -> Tensor:
-    """Bidirectional LSTMs of ``E`` members over ``T`` steps in one pass.
+    """Bidirectional LSTMs of ``E`` members over ``T`` steps and a per-direction linear head, in one pass.
+
+    Differentiable (through :class:`_RecurrenceHead`) when gradients are enabled and any weight or
+    input requires them; otherwise the inference loop, which stores no states.
 
     Args:
         x: Inputs ``(E, T, n, I)`` (each member its own batch) or ``(1, T, n, I)`` (one batch
@@ -458,31 +522,50 @@ def bilstm(
         w_ih: ``(2E, 4H, I)``: pair ``2e`` forward, ``2e + 1`` backward direction of member ``e``.
         w_hh: ``(2E, 4H, H)``.
         bias: ``(2E, 4H)``, PyTorch's ``b_ih + b_hh``.
+        head_w: ``(2E, H, C)``: ``y = h @ head_w`` per direction (no bias).
         dtype: Compute dtype of the stacked matmul (``torch.bfloat16`` or ``torch.float32``).
         kernels: The elementwise cell kernels.
-        natural_order: Put the backward direction's states back in keypoint order. ``False``
-            leaves them in processing order (``out[t, 2e + 1]`` belongs to keypoint ``T - 1 - t``),
-            which saves a copy when a caller can flip something smaller (the ensemble flips its
-            4-channel head output instead).
+        W: :func:`stacked_weight` of the weights, if already built (inference only).
 
     Returns:
-        Hidden states ``(T, 2E, n, H)`` in ``dtype``; with ``natural_order``, ``out[t, 2e + 1]``
-        is the backward direction's state at keypoint ``t``. Without it the result is a
-        time-major view of a member-major buffer (``out.transpose(0, 1)`` is contiguous in its
-        rows), which is what the ensemble's head reads.
+        ``(2E, T, n, C)`` fp32 (float64 for float64 inputs) in processing order: ``out[2e + 1, t]``
+        belongs to keypoint ``T - 1 - t``. The head reads the fp32 ``h``, before it is rounded
+        to ``dtype``.
+    """
+    D = w_ih.shape[0]
+    xx = _directions(x, D)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (xx, w_ih, w_hh, bias, head_w)):
+        y = _RecurrenceHead.apply(xx, w_ih, w_hh, bias, head_w, dtype, kernels)
+    else:
+        if W is None:
+            W = stacked_weight(w_ih, w_hh, bias, dtype)
+        y = _infer(xx, W, w_hh.shape[-1], dtype, kernels, head_w)
+    return y.transpose(0, 1)
+
+
+@torch.no_grad()
+def bilstm(
+    x: Tensor, w_ih: Tensor, w_hh: Tensor, bias: Tensor, dtype: torch.dtype, kernels: CellKernels
+) -> Tensor:
+    """The hidden states of :func:`bilstm_head`'s LSTMs, in keypoint order (inference only, no gradient).
+
+    Args:
+        x: Inputs, as in :func:`bilstm_head`.
+        w_ih: As in :func:`bilstm_head`.
+        w_hh: As in :func:`bilstm_head`.
+        bias: As in :func:`bilstm_head`.
+        dtype: Compute dtype of the stacked matmul.
+        kernels: The elementwise cell kernels.
+
+    Returns:
+        ``(T, 2E, n, H)`` in ``dtype``: ``out[t, 2e + 1]`` is the backward direction's state at
+        keypoint ``t``.
     """
     D = w_ih.shape[0]
     E = D // 2
-    _, T, n, n_in = x.shape
-    # Backward direction: reversed inputs, so both directions share one loop.
-    xx = torch.stack([x, x.flip(1)], dim=1)  # (E or 1, 2, T, n, I)
-    xx = xx.expand(E, 2, T, n, n_in).reshape(D, T, n, n_in)
-    H = w_hh.shape[-1]
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (xx, w_ih, w_hh, bias)):
-        Hs = _Recurrence.apply(xx, w_ih, w_hh, bias, dtype, kernels)
-    else:
-        Hs = _run(xx, w_ih, w_hh, bias, dtype, kernels, keep=False)[0][:, 1:, :, :H].transpose(0, 1)
-    if not natural_order:
-        return Hs
-    Hs = Hs.reshape(T, E, 2, n, -1)
-    return torch.stack([Hs[:, :, 0], Hs[:, :, 1].flip(0)], dim=2).view(T, D, n, -1)
+    T = x.shape[1]
+    Hs = _infer(
+        _directions(x, D), stacked_weight(w_ih, w_hh, bias, dtype), w_hh.shape[-1], dtype, kernels, None
+    )
+    Hs = Hs.reshape(T, E, 2, Hs.shape[2], -1)
+    return torch.stack([Hs[:, :, 0], Hs[:, :, 1].flip(0)], dim=2).view(T, D, Hs.shape[3], -1)
