@@ -319,14 +319,21 @@ class EnsembleMLP(nn.Module):
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             if detach:
                 w, b = w.detach(), b.detach()
-            if i < last or not torch.is_autocast_enabled(h.device.type):
-                h = torch.baddbmm(b, F.relu(h) if i else h, w)
+            if i < last:
+                # Bias and ReLU in place on the matmul's output. baddbmm first copies the
+                # broadcast bias into a fresh output, and an out-of-place ReLU writes another:
+                # at batch 256 x width 256 those two passes cost 0.2-0.3 ms each inside an
+                # update (cache-cold fresh memory); in place about 20 us. A/B on one thread,
+                # interleaved with SB3: 1.25 -> 1.36 times SB3's updates per second.
+                h = torch.bmm(h, w).add_(b).relu_()
+            elif not torch.is_autocast_enabled(h.device.type):
+                h = torch.baddbmm(b, h, w)
             else:
                 # The output layer (width 1 for Q, 2 act_dim for the policy) stays float32 under
                 # bf16 autocast: its outputs keep float32 precision, and at these widths the
                 # bf16 kernels are slower than float32 anyway (no AMX tile to fill).
                 with torch.autocast(h.device.type, enabled=False):
-                    h = torch.baddbmm(b, F.relu(h).float(), w)
+                    h = torch.baddbmm(b, h.float(), w)
         return h
 
 
