@@ -26,6 +26,7 @@ import os
 import platform
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import torch
 from torch import nn
@@ -138,7 +139,7 @@ def main() -> None:
             rate = _rate(fn, args.seconds)
             best[name] = max(best[name], rate)
             print(f"round {r}: {name} {rate:.3f} calls/s", flush=True)
-    result = {
+    result: dict[str, object] = {
         "predict_speedup": round(best["ours_predict"] / best["naive_predict"], 3),
         "train_speedup": round(best["ours_train"] / best["naive_train"], 3),
         "predict_states_per_s": round(best["ours_predict"] * N),
@@ -160,7 +161,42 @@ def main() -> None:
         "torch": torch.__version__,
         "python": platform.python_version(),
     }
+    if model.compute_dtype != torch.float32:
+        result.update(_accuracy(model))
     print(json.dumps(result))
+
+
+def _accuracy(model: Ensemble) -> dict[str, object]:
+    """The benchmarked model against an fp32 copy with exact (eager) activations, same weights.
+
+    Predictions on 1024 random states (normalised mean and log-variance), and the relative
+    error of each weight's gradient for one training batch of 256 per member.
+    """
+    ref = Ensemble(replace(model.config, precision="fp32", compile=False))
+    ref.load_state_dict(model.state_dict())
+    g = torch.Generator().manual_seed(1)
+    X = (torch.randn(1024, 13, 2, generator=g) * 0.1).to(model.device)
+    dr = (torch.randn(1024, 6, generator=g) * 0.01).to(model.device)
+    with torch.no_grad():
+        diff = torch.cat(
+            [(a - b).flatten().cpu() for a, b in zip(model(X, dr), ref(X, dr), strict=True)]
+        ).abs()
+    E = model.n_members
+    batch = [
+        torch.randn(E, 256, *s, generator=g) * k for s, k in (((13, 2), 0.1), ((6,), 0.01), ((13, 2), 0.01))
+    ]
+    for m in (model, ref):
+        m.zero_grad()
+        m.loss(*(b.to(m.device) for b in batch))[0].backward()
+    grads = {}
+    for (name, p), (_, q) in zip(model.named_parameters(), ref.named_parameters(), strict=True):
+        if name in ("w_ih", "w_hh", "bias", "head_w") and p.grad is not None and q.grad is not None:
+            grads[name] = float((p.grad - q.grad).norm() / q.grad.norm())
+    return {
+        "pred_max_abs_err_vs_fp32": float(f"{diff.max():.3g}"),
+        "pred_median_abs_err_vs_fp32": float(f"{diff.median():.3g}"),
+        "grad_rel_err_vs_fp32": {k: float(f"{v:.3g}") for k, v in grads.items()},
+    }
 
 
 if __name__ == "__main__":
