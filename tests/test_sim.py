@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import mujoco
@@ -334,17 +335,26 @@ def test_batched_rules_agree_with_one_state_at_a_time() -> None:
     assert terms2["milestone"].sum() == 0
 
 
-def test_a_diverging_step_is_resimulated_finer_and_never_corrupts_the_clock() -> None:
+def test_a_diverging_step_is_resimulated_finer_and_never_corrupts_the_clock(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture[str]
+) -> None:
     # Both grippers pulling a straight DLO apart: near that singular configuration the coarse
     # step diverges (MuJoCo resets it and warns); the env re-simulates it at dt/4.
     from dlotk.sim.env import VecDLOEnv
 
+    monkeypatch.chdir(tmp_path)
     venv = VecDLOEnv(1, EnvConfig(), nthread=1)
     venv.reset_one(0, seed=230, goal="initial")
     t0 = venv.sim.time(0)
     dr = np.array([[[-0.0098, 0.0003, 0.0414], [0.0099, -0.002, 0.0425]]])
+    before = mujoco.MjLogConfig.get()
     _, _, term, _, infos = venv.step(dr, np.array([0]))
     assert venv.sim.retries == 1 and not venv.sim.unstable[0]
+    # MuJoCo's own warning is muted while dlotk steps (no console line, no MUJOCO_LOG.TXT),
+    # and its log settings are restored afterwards.
+    assert "unstable" not in capfd.readouterr().out and not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    after = mujoco.MjLogConfig.get()
+    assert (after.logto_console, after.logto_file) == (before.logto_console, before.logto_file)
     assert venv.sim.time(0) == pytest.approx(t0 + 0.2)
     assert np.isfinite(venv.sim.state).all() and np.isfinite(venv.X).all()
     assert term[0] and infos[0]["end_reason"] == "overstretch"

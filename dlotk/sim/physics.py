@@ -10,7 +10,10 @@ one code path, so they produce bit-identical trajectories.
 from __future__ import annotations
 
 import itertools
+import logging
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from typing import Any
 
 import mujoco
@@ -34,6 +37,29 @@ def yaw_quat(yaw: np.ndarray) -> np.ndarray:
     q[..., 0] = np.cos(half)
     q[..., 3] = np.sin(half)
     return q
+
+
+logger = logging.getLogger(__name__)
+
+
+@contextmanager
+def _mujoco_log_muted() -> Iterator[None]:
+    """MuJoCo's log off (console and ``MUJOCO_LOG.TXT``) while dlotk steps, restored afterwards.
+
+    A diverging step makes MuJoCo print "Nan, Inf or huge value in QACC ... The simulation is
+    unstable" and append it to ``MUJOCO_LOG.TXT`` in the working directory. :class:`BatchSim`
+    detects that step itself, re-simulates it and reports what it could not save as the failure
+    ``sim_unstable``, so the raw message only broke progress bars and left a stray file behind.
+    """
+    cfg = mujoco.MjLogConfig.get()
+    console, to_file = cfg.logto_console, cfg.logto_file
+    cfg.logto_console, cfg.logto_file = False, False
+    cfg.set()
+    try:
+        yield
+    finally:
+        cfg.logto_console, cfg.logto_file = console, to_file
+        cfg.set()
 
 
 class BatchSim:
@@ -167,13 +193,14 @@ class BatchSim:
                 sensordata=self._sensor_out[a:b],
             )
 
-        if self._pool is None or len(chunks) == 1:
-            for chunk in chunks:
-                run(chunk)
-        else:
-            # One contiguous chunk per thread, each a serial rollout that releases the GIL;
-            # measured a little faster here than mujoco.rollout's own pool with many small chunks.
-            list(self._pool.map(run, chunks))
+        with _mujoco_log_muted():
+            if self._pool is None or len(chunks) == 1:
+                for chunk in chunks:
+                    run(chunk)
+            else:
+                # One contiguous chunk per thread, each a serial rollout that releases the GIL;
+                # measured a little faster here than mujoco.rollout's own pool with many small chunks.
+                list(self._pool.map(run, chunks))
         final = self._state_out[:k, -1]
         dt = self.model.opt.timestep
         # MuJoCo resets a diverged simulation to its initial state (time 0) and warns; that
@@ -183,7 +210,9 @@ class BatchSim:
         )
         self.unstable[ids] = False
         for j in np.flatnonzero(bad):
-            final[j] = self._step_fine(init[j], start[j], dr[j], int(ids[j]))
+            logger.debug("simulation %d diverged at t=%.2f s; re-simulating the step", ids[j], init[j, 0])
+            with _mujoco_log_muted():
+                final[j] = self._step_fine(init[j], start[j], dr[j], int(ids[j]))
         self.state[ids] = final
         self.pose[ids] = np.where(self.unstable[ids][:, None, None], start, start + dr)
         return self.keypoints(ids)
