@@ -1,0 +1,320 @@
+"""Self-curriculum goal selection (paper Section IV-C, Algorithm 1): the pieces, batched.
+
+At the start of an epoch the self-curriculum
+
+1. samples ``M`` candidate goals from shapes reached in the real buffer;
+2. evaluates every candidate in imagination: ``K`` trajectories from the epoch's initial state
+   ``X_ini`` through the elite-mean model (:class:`~dlotk.models.model_env.ModelEnv` in
+   ``"elite_mean"`` mode), actions from the current (stochastic) policy conditioned on the
+   candidate; each trajectory's minimum shape error, averaged over the ``K`` into ``e_min``,
+   and the elites' prediction variance along the trajectories, averaged into ``sigma^2``
+   (:func:`imagined_evaluation`: all ``M K`` trajectories are one batch, never a loop over
+   candidates);
+3. keeps the candidates of intermediate difficulty, ``eps_RL < e_min < eps_upper``
+   (:func:`intermediate_pool`);
+4. picks ``N_g`` of them by weighted farthest point sampling (:func:`weighted_fps`), which
+   the epoch's interaction goals are then drawn from at random.
+
+:func:`select_goals` runs steps 3 and 4 for each variant of the paper's ablation: ``full``
+(both), ``no-difficulty`` (weighted FPS over all candidates), ``no-diversity`` (the
+intermediate set itself, no FPS).
+
+**Fewer than ``N_g`` candidates in the band** (early epochs, when the policy reaches almost
+nothing): the pool is topped up to ``N_g`` with the candidates nearest to the band, by the
+distance of ``e_min`` to ``[eps_RL, eps_upper]``, so a weak policy practises the goals it
+comes closest to and a strong one the least easy of those it already reaches. The number that
+came from the band itself is reported with every selection. With fewer than ``N_g``
+candidates at all, every candidate is in the pool.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from dlotk.constants import ACTION_DIM, N_KEYPOINTS
+from dlotk.errors import DlotkError
+from dlotk.models.model_env import ElitePredictor, ModelEnv
+from dlotk.sim.config import EnvConfig
+
+VARIANTS = ("full", "no-difficulty", "no-diversity")
+"""Curriculum variants that choose goals by imagined evaluation (``none`` is the uniform generator)."""
+
+Policy = Callable[[Tensor], "Tensor | np.ndarray"]
+"""Actions ``(B, 6)`` in env units for observations ``(B, 58)`` (float32, on the model's device)."""
+
+
+@dataclass(frozen=True)
+class CurriculumConfig:
+    """Parameters of the self-curriculum (paper defaults).
+
+    Attributes:
+        n_candidates: ``M``, candidate goals sampled from the real buffer per epoch.
+        n_rollouts: ``K``, imagined trajectories per candidate.
+        horizon: Imagined steps per trajectory. 20 by default: a step moves the keypoints by up
+            to about 10 mm RMS (the 10 mm per-gripper bound), so 20 steps can cover the
+            distances between reached shapes and the start (up to about 220 mm for the
+            straight start), while ``M K H`` = 500k elite-mean predictions per epoch keep
+            the evaluation within a minute on two cores.
+        eps_rl: Lower bound of the intermediate band (the task's success threshold), m.
+        eps_upper: Upper bound of the band, m.
+        alpha: Weight of diversity against uncertainty in weighted FPS, in ``[0, 1]``.
+        n_goals: ``N_g``, goals chosen per epoch.
+        variant: One of :data:`VARIANTS`.
+    """
+
+    n_candidates: int = 5000
+    n_rollouts: int = 5
+    horizon: int = 20
+    eps_rl: float = 0.020
+    eps_upper: float = 0.030
+    alpha: float = 0.8
+    n_goals: int = 20
+    variant: str = "full"
+
+    def __post_init__(self) -> None:
+        for name in ("n_candidates", "n_rollouts", "horizon", "n_goals"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if not 0 < self.eps_rl < self.eps_upper:
+            raise ValueError(
+                f"need 0 < eps_rl < eps_upper, got eps_rl={self.eps_rl}, eps_upper={self.eps_upper}"
+            )
+        if not 0.0 <= self.alpha <= 1.0:
+            raise ValueError(f"alpha={self.alpha} must be in [0, 1]")
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant {self.variant!r} is not one of {', '.join(VARIANTS)}")
+
+
+def weighted_fps(
+    points: np.ndarray, uncertainty: np.ndarray, n: int, alpha: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Weighted farthest point sampling, exactly as the paper's Algorithm 1.
+
+    Weights are the uncertainties divided by their maximum (so, like the distance term, they
+    lie in ``[0, 1]`` with a maximum of 1; all zero if every uncertainty is zero). The first
+    pick is uniform at random; then, ``n - 1`` times: update each point's distance to the
+    nearest pick, score ``alpha d_min / max d_min + (1 - alpha) w`` and take the best point
+    not yet picked (ties: the lowest index).
+
+    Args:
+        points: ``(P, D)`` points (flattened shapes), or ``(P, 13, 2)``.
+        uncertainty: ``(P,)`` non-negative uncertainties (``sigma^2``).
+        n: How many to pick; ``min(n, P)`` are returned.
+        alpha: Weight of the distance term, in ``[0, 1]``.
+        rng: Draws the first pick.
+
+    Returns:
+        Indices into ``points`` in the order picked, ``(min(n, P),)``.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    P = len(pts)
+    pts = pts.reshape(P, int(np.prod(pts.shape[1:])))
+    u = np.asarray(uncertainty, dtype=np.float64).reshape(-1)
+    if len(u) != P:
+        raise DlotkError(f"{P} points but {len(u)} uncertainties")
+    if not (np.isfinite(pts).all() and np.isfinite(u).all()) or (u < 0).any():
+        raise DlotkError("points and uncertainties must be finite, uncertainties >= 0")
+    if P == 0 or n < 1:
+        return np.zeros(0, dtype=np.int64)
+    top = u.max()
+    w = u / top if top > 0 else np.zeros(P)
+    picked = [int(rng.integers(P))]
+    chosen = np.zeros(P, dtype=bool)
+    chosen[picked[0]] = True
+    d_min = np.full(P, np.inf)
+    for _ in range(1, min(n, P)):
+        d_min = np.minimum(d_min, np.linalg.norm(pts - pts[picked[-1]], axis=1))
+        far = d_min.max()
+        # All remaining points coincide with picks (far == 0): the distance term is 0 for all.
+        score = alpha * (d_min / far if far > 0 else np.zeros(P)) + (1 - alpha) * w
+        score[chosen] = -np.inf
+        j = int(np.argmax(score))
+        picked.append(j)
+        chosen[j] = True
+    return np.array(picked, dtype=np.int64)
+
+
+def band_distance(e_min: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Distance of each ``e_min`` to the band: 0 strictly inside ``(lo, hi)``, else to its nearer edge."""
+    e = np.asarray(e_min, dtype=np.float64)
+    inside = (e > lo) & (e < hi)
+    return np.where(inside, 0.0, np.minimum(np.abs(e - lo), np.abs(e - hi)))
+
+
+def intermediate_pool(
+    e_min: np.ndarray, eps_rl: float, eps_upper: float, n_goals: int
+) -> tuple[np.ndarray, int]:
+    """The candidates of intermediate difficulty, topped up to ``n_goals`` (module docstring).
+
+    Args:
+        e_min: ``(M,)`` mean minimum errors, m.
+        eps_rl: Lower bound of the band (exclusive).
+        eps_upper: Upper bound of the band (exclusive).
+        n_goals: The smallest pool wanted.
+
+    Returns:
+        ``(indices, n_in_band)``: the pool (every in-band candidate, then the nearest others
+        until there are ``n_goals``, in that order) and how many of it are in the band.
+    """
+    e = np.asarray(e_min, dtype=np.float64).reshape(-1)
+    if not np.isfinite(e).all():
+        raise DlotkError("e_min holds NaN or infinite values")
+    in_band = np.flatnonzero((e > eps_rl) & (e < eps_upper))
+    if len(in_band) >= n_goals:
+        return in_band, len(in_band)
+    rest = np.setdiff1d(np.arange(len(e)), in_band)
+    # Stable sort: equally near candidates keep their sampling order.
+    nearest = rest[np.argsort(band_distance(e[rest], eps_rl, eps_upper), kind="stable")]
+    return np.concatenate([in_band, nearest[: n_goals - len(in_band)]]).astype(np.int64), len(in_band)
+
+
+@dataclass
+class Selection:
+    """One epoch's goal selection, for the trainer and the run's record.
+
+    Attributes:
+        pool: Indices (into the candidates) of the set selection chose from: the
+            intermediate set (topped up) or, for ``no-difficulty``, every candidate.
+        chosen: Indices (into the candidates) of the interaction goals ``G_interact``.
+        n_in_band: Candidates with ``eps_RL < e_min < eps_upper``.
+    """
+
+    pool: np.ndarray
+    chosen: np.ndarray
+    n_in_band: int
+
+    def stats(self, e_min: np.ndarray, sigma2: np.ndarray) -> dict[str, float]:
+        """Numbers for the epoch's metrics line."""
+        return {
+            "curriculum_in_band": float(self.n_in_band),
+            "curriculum_pool": float(len(self.pool)),
+            "curriculum_goals": float(len(self.chosen)),
+            "curriculum_goal_e_min_mm": float(np.mean(e_min[self.chosen]) * 1e3)
+            if len(self.chosen)
+            else np.nan,
+            "curriculum_goal_sigma2": float(np.mean(sigma2[self.chosen])) if len(self.chosen) else np.nan,
+        }
+
+
+def select_goals(
+    candidates: np.ndarray,
+    e_min: np.ndarray,
+    sigma2: np.ndarray,
+    config: CurriculumConfig,
+    rng: np.random.Generator,
+) -> Selection:
+    """Steps 3 and 4 of the curriculum for ``config.variant`` (see the module docstring).
+
+    Args:
+        candidates: ``(M, 13, 2)`` candidate goals.
+        e_min: ``(M,)`` their mean minimum errors from :func:`imagined_evaluation`, m.
+        sigma2: ``(M,)`` their mean prediction variances, m^2.
+        config: The curriculum's parameters and variant.
+        rng: Draws weighted FPS's first pick.
+
+    Returns:
+        The pool, the chosen goals and the number in the band.
+    """
+    M = len(candidates)
+    if len(e_min) != M or len(sigma2) != M:
+        raise DlotkError(f"{M} candidates but {len(e_min)} e_min and {len(sigma2)} sigma2 values")
+    n_in_band = int(np.count_nonzero((e_min > config.eps_rl) & (e_min < config.eps_upper)))
+    if config.variant == "no-difficulty":
+        pool = np.arange(M, dtype=np.int64)
+    else:
+        pool, n_in_band = intermediate_pool(e_min, config.eps_rl, config.eps_upper, config.n_goals)
+    if config.variant == "no-diversity":
+        return Selection(pool, pool.copy(), n_in_band)
+    pick = weighted_fps(candidates[pool], sigma2[pool], config.n_goals, config.alpha, rng)
+    return Selection(pool, pool[pick], n_in_band)
+
+
+@torch.no_grad()
+def imagined_evaluation(
+    model: ElitePredictor,
+    policy: Policy,
+    env_config: EnvConfig,
+    goals: np.ndarray,
+    init_X: np.ndarray,
+    init_r: np.ndarray,
+    n_rollouts: int,
+    horizon: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``e_min`` and ``sigma^2`` of every candidate goal, all ``M K`` trajectories in one batch.
+
+    Trajectory ``k`` of goal ``m`` is sample ``m K + k`` of one :class:`ModelEnv` batch in
+    ``"elite_mean"`` mode. Each step is one policy call and one ensemble pass for the whole
+    batch. The initial error counts (a candidate equal to ``X_ini`` has ``e_min = 0``). A
+    trajectory that ends (success, a safety rule, the time limit) keeps the statistics it had
+    at its end; the model keeps stepping it, which costs the same as masking it out.
+
+    Args:
+        model: The ensemble (elites).
+        policy: Actions for observations, see :data:`Policy`; stochastic, so the ``K``
+            trajectories of a goal differ (the elite-mean model is deterministic).
+        env_config: The simulator's rules (bounds, boxes, success threshold, time limit).
+        goals: ``(M, 13, 2)`` candidate goals.
+        init_X: ``(13, 2)`` the epoch's initial shape, or ``(M * K, 13, 2)`` one per trajectory
+            (diverse initial states).
+        init_r: ``(2, 3)`` or ``(M * K, 2, 3)`` the matching gripper poses.
+        n_rollouts: ``K``.
+        horizon: Imagined steps.
+
+    Returns:
+        ``(e_min (M,), sigma2 (M,))`` float64: the mean over the ``K`` trajectories of each
+        one's minimum error (m), and the mean over them of the per-step elite variance (m^2,
+        :class:`ModelEnv`'s ``info["variance"]``) over the steps each trajectory ran.
+    """
+    g = np.asarray(goals, dtype=np.float64)
+    if g.ndim != 3 or g.shape[1:] != (N_KEYPOINTS, 2):
+        raise DlotkError(f"goals have shape {g.shape}; expected (M, {N_KEYPOINTS}, 2)")
+    if not np.isfinite(g).all():
+        raise DlotkError("goals hold NaN or infinite values")
+    M, K = len(g), n_rollouts
+    B = M * K
+    X0 = np.broadcast_to(
+        np.asarray(init_X, dtype=np.float64).reshape(-1, N_KEYPOINTS, 2), (B, N_KEYPOINTS, 2)
+    )
+    r0 = np.broadcast_to(np.asarray(init_r, dtype=np.float64).reshape(-1, 2, 3), (B, 2, 3))
+    obs = np.concatenate(
+        [X0.reshape(B, -1), r0.reshape(B, -1), np.repeat(g, K, axis=0).reshape(B, -1)], axis=1
+    )
+    env = ModelEnv(model, env_config, mode="elite_mean")
+    o = env.reset(obs)
+    dev = env.device
+    e_min = torch.sqrt(((env.X - env.goal) ** 2).sum(-1).mean(-1))
+    var_sum = torch.zeros(B, dtype=torch.float64, device=dev)
+    n_steps = torch.zeros(B, dtype=torch.float64, device=dev)
+    alive = torch.ones(B, dtype=torch.bool, device=dev)
+    for _ in range(horizon):
+        a = policy(o)
+        a = torch.as_tensor(np.asarray(a) if not isinstance(a, Tensor) else a, device=dev).reshape(
+            B, ACTION_DIM
+        )
+        o, _, terminated, truncated, info = env.step(a)
+        e_min = torch.where(alive, torch.minimum(e_min, info["error"]), e_min)
+        var_sum += torch.where(alive, info["variance"], 0.0)
+        n_steps += alive.double()
+        alive &= ~(terminated | truncated)
+        if not alive.any():
+            break
+    sigma2 = var_sum / n_steps.clamp(min=1.0)
+    return (
+        e_min.reshape(M, K).mean(1).cpu().numpy(),
+        sigma2.reshape(M, K).mean(1).cpu().numpy(),
+    )
+
+
+def sac_policy(agent: Any) -> Policy:
+    """:data:`Policy` of a :class:`~dlotk.rl.sac.SAC` agent: its stochastic actions."""
+
+    def act(obs: Tensor) -> np.ndarray:
+        return np.asarray(agent.act(obs.cpu().numpy(), deterministic=False))
+
+    return act

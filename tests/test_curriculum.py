@@ -1,0 +1,220 @@
+"""Self-curriculum pieces: weighted FPS, the difficulty band, variants, batched imagined evaluation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import Tensor
+
+from dlotk.errors import DlotkError
+from dlotk.rl.curriculum import (
+    CurriculumConfig,
+    band_distance,
+    imagined_evaluation,
+    intermediate_pool,
+    select_goals,
+    weighted_fps,
+)
+from dlotk.sim.config import EnvConfig
+from dlotk.sim.shapes import straight_shape
+
+
+class FirstPick:
+    """Stands in for a generator whose first draw is known: ``integers`` returns ``i``."""
+
+    def __init__(self, i: int) -> None:
+        self.i = i
+
+    def integers(self, n: int) -> int:
+        assert 0 <= self.i < n
+        return self.i
+
+
+def fps(points: list[float], u: list[float], n: int, alpha: float, first: int = 0) -> list[int]:
+    pts = np.array(points, dtype=float).reshape(-1, 1)
+    return weighted_fps(pts, np.array(u, dtype=float), n, alpha, FirstPick(first)).tolist()  # type: ignore[arg-type]
+
+
+# -- weighted farthest point sampling ------------------------------------------------------------
+
+
+def test_alpha_one_is_plain_farthest_point_sampling() -> None:
+    # From 0: the farthest is 11; then 2 (distance 2 to both picks); then 1 and 10 tie at
+    # distance 1 and the lower index wins. Uncertainties play no part at alpha = 1.
+    pts = [0, 1, 2, 10, 11]
+    assert fps(pts, [5, 0, 0, 9, 0], 4, alpha=1.0) == [0, 4, 2, 1]
+    assert fps(pts, [5, 0, 0, 9, 0], 5, alpha=1.0, first=3) == [3, 0, 2, 1, 4]
+
+
+def test_alpha_zero_picks_by_weight() -> None:
+    assert fps([0, 1, 2, 3, 4], [0.1, 0.5, 0.2, 0.9, 0.3], 5, alpha=0.0) == [0, 3, 1, 4, 2]
+
+
+def test_scores_mix_normalised_distance_and_weight_as_in_algorithm_1() -> None:
+    # After picking 0: d_min = [0, 1, 10] / 10, w = [0, 1, 0]. alpha = 0.5: 1 scores 0.55 and
+    # 2 scores 0.5 (uncertainty wins); alpha = 0.8: 0.28 against 0.8 (distance wins).
+    assert fps([0, 1, 10], [0, 2, 0], 2, alpha=0.5) == [0, 1]
+    assert fps([0, 1, 10], [0, 2, 0], 2, alpha=0.8) == [0, 2]
+    # Weights are uncertainties over their maximum: scaling them changes nothing.
+    assert fps([0, 1, 10], [0, 2e-9, 0], 2, alpha=0.5) == [0, 1]
+
+
+def test_fps_sizes_and_bad_input() -> None:
+    rng = np.random.default_rng(0)
+    assert weighted_fps(np.zeros((0, 26)), np.zeros(0), 5, 0.8, rng).shape == (0,)
+    got = weighted_fps(np.random.default_rng(1).normal(size=(3, 13, 2)), np.ones(3), 20, 0.8, rng)
+    assert sorted(got.tolist()) == [0, 1, 2]  # fewer points than asked: all of them, once
+    # Coincident points: the distance term vanishes and the weights decide, without NaN.
+    assert sorted(weighted_fps(np.zeros((4, 2)), np.array([0, 3, 2, 1.0]), 4, 0.8, rng).tolist()) == [
+        0,
+        1,
+        2,
+        3,
+    ]
+    with pytest.raises(DlotkError, match="finite"):
+        weighted_fps(np.array([[0.0], [np.nan]]), np.ones(2), 2, 0.8, rng)
+    with pytest.raises(DlotkError, match="uncertainties"):
+        weighted_fps(np.zeros((2, 1)), np.ones(3), 2, 0.8, rng)
+
+
+def test_fps_is_reproducible_with_a_seed() -> None:
+    pts = np.random.default_rng(2).normal(size=(200, 26))
+    u = np.random.default_rng(3).random(200)
+    a = weighted_fps(pts, u, 20, 0.8, np.random.default_rng(7))
+    b = weighted_fps(pts, u, 20, 0.8, np.random.default_rng(7))
+    np.testing.assert_array_equal(a, b)
+    assert len(set(a.tolist())) == 20
+
+
+# -- the difficulty band ---------------------------------------------------------------------------
+
+
+def test_band_bounds_are_exclusive() -> None:
+    e = np.array([0.02, 0.0200001, 0.0299999, 0.03, 0.025])
+    pool, n_in = intermediate_pool(e, 0.02, 0.03, n_goals=2)
+    assert pool.tolist() == [1, 2, 4] and n_in == 3
+    np.testing.assert_allclose(band_distance(e, 0.02, 0.03), [0, 0, 0, 0, 0], atol=1e-12)
+    assert band_distance(np.array([0.01, 0.05]), 0.02, 0.03).tolist() == pytest.approx([0.01, 0.02])
+
+
+def test_short_and_empty_bands_are_topped_up_with_the_nearest_candidates() -> None:
+    e = np.array([0.02, 0.0200001, 0.0299999, 0.03, 0.025])
+    pool, n_in = intermediate_pool(e, 0.02, 0.03, n_goals=5)
+    assert pool.tolist() == [1, 2, 4, 0, 3] and n_in == 3
+    # Nothing in the band (an early epoch): the candidates nearest to it, nearest first.
+    pool, n_in = intermediate_pool(np.array([0.1, 0.05, 0.2, 0.001]), 0.02, 0.03, n_goals=2)
+    assert pool.tolist() == [3, 1] and n_in == 0
+    # Fewer candidates than goals: all of them.
+    pool, n_in = intermediate_pool(np.array([0.5, 0.01]), 0.02, 0.03, n_goals=20)
+    assert sorted(pool.tolist()) == [0, 1] and n_in == 0
+    with pytest.raises(DlotkError, match="NaN"):
+        intermediate_pool(np.array([np.nan]), 0.02, 0.03, 1)
+
+
+def test_variants_choose_from_the_sets_the_paper_describes() -> None:
+    rng = np.random.default_rng(0)
+    M = 300
+    cands = rng.normal(0, 0.05, (M, 13, 2))
+    e_min = rng.uniform(0.0, 0.08, M)
+    sigma2 = rng.random(M) * 1e-6
+    in_band = set(np.flatnonzero((e_min > 0.02) & (e_min < 0.03)).tolist())
+    assert len(in_band) > 20
+    full = select_goals(cands, e_min, sigma2, CurriculumConfig(variant="full"), np.random.default_rng(1))
+    assert len(full.chosen) == 20 and set(full.chosen.tolist()) <= in_band and full.n_in_band == len(in_band)
+    nodiv = select_goals(
+        cands, e_min, sigma2, CurriculumConfig(variant="no-diversity"), np.random.default_rng(1)
+    )
+    assert set(nodiv.chosen.tolist()) == in_band
+    nodiff = select_goals(
+        cands, e_min, sigma2, CurriculumConfig(variant="no-difficulty"), np.random.default_rng(1)
+    )
+    assert len(nodiff.pool) == M and len(nodiff.chosen) == 20
+    assert not set(nodiff.chosen.tolist()) <= in_band  # FPS over everything reaches outside the band
+    again = select_goals(cands, e_min, sigma2, CurriculumConfig(variant="full"), np.random.default_rng(1))
+    np.testing.assert_array_equal(full.chosen, again.chosen)
+    stats = full.stats(e_min, sigma2)
+    assert stats["curriculum_goals"] == 20 and 20 < stats["curriculum_goal_e_min_mm"] < 30
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="variant"):
+        CurriculumConfig(variant="none")
+    with pytest.raises(ValueError, match="eps_rl"):
+        CurriculumConfig(eps_rl=0.03, eps_upper=0.02)
+    with pytest.raises(ValueError, match="alpha"):
+        CurriculumConfig(alpha=1.5)
+    with pytest.raises(ValueError, match="horizon"):
+        CurriculumConfig(horizon=0)
+
+
+# -- imagined evaluation -------------------------------------------------------------------------------
+
+
+class TranslatingElites:
+    """Five elites that translate the whole shape by the left gripper's (dx, dy).
+
+    Elite ``e`` adds ``(e - 2) * 1e-4`` to the x increments: their mean is the exact
+    translation, and the variance across them is 2e-8 m^2 on the 13 x coordinates and 0 on the
+    y ones, so ``info["variance"]`` (the mean over the 26 coordinates) is 1e-8 every step.
+    """
+
+    device = torch.device("cpu")
+
+    def predict_elites(self, X: Tensor, dr: Tensor) -> tuple[Tensor, Tensor]:
+        n = X.shape[0]
+        d = dr.reshape(n, 6)[:, None, 0:2].expand(n, 13, 2)
+        offs = (torch.arange(5, dtype=X.dtype) - 2) * 1e-4
+        mean = d.unsqueeze(0).repeat(5, 1, 1, 1)
+        mean[..., 0] += offs[:, None, None]
+        return mean, torch.full_like(mean, 1e-8)
+
+
+def toward_goal(obs: Tensor) -> Tensor:
+    """Both grippers translate by the goal's offset from the shape (clipped later to 10 mm)."""
+    X, goal = obs[:, :26].reshape(-1, 13, 2), obs[:, 32:].reshape(-1, 13, 2)
+    d = (goal - X).mean(1)
+    return torch.cat([d, torch.zeros(len(d), 1), d, torch.zeros(len(d), 1)], 1)
+
+
+START = straight_shape(0.5)
+POSE = np.array([[-0.25, 0.0, 0.0], [0.25, 0.0, 0.0]])
+
+
+def test_imagined_evaluation_known_answers_and_termination() -> None:
+    goals = np.stack([START + np.array([0.045, 0.0]), START + np.array([0.2, 0.0]), START])
+    e_min, sigma2 = imagined_evaluation(
+        TranslatingElites(), toward_goal, EnvConfig(), goals, START, POSE, 3, 5
+    )
+    # Goal 0: errors 35, 25, 15 mm; 15 < eps_RL ends the trajectory, so the statistics freeze
+    # there (stepping on would reach 0). Goal 1: 190 ... 150 mm over the 5 steps. Goal 2 is
+    # the start itself: the initial error 0 counts.
+    np.testing.assert_allclose(e_min, [0.015, 0.15, 0.0], atol=1e-9)
+    np.testing.assert_allclose(sigma2, [1e-8, 1e-8, 1e-8], rtol=1e-4)  # the model sees float32 states
+
+
+def test_batched_evaluation_equals_one_candidate_at_a_time() -> None:
+    rng = np.random.default_rng(4)
+    goals = START[None] + rng.uniform(-0.06, 0.06, (6, 1, 2))
+    init_X = np.repeat(START[None], 6 * 2, axis=0) + rng.uniform(-0.01, 0.01, (12, 1, 2))  # diverse X_ini
+    init_r = np.repeat(POSE[None], 12, axis=0)
+    e_all, s_all = imagined_evaluation(
+        TranslatingElites(), toward_goal, EnvConfig(), goals, init_X, init_r, 2, 8
+    )
+    for m in range(6):
+        rows = slice(2 * m, 2 * m + 2)
+        e, s = imagined_evaluation(
+            TranslatingElites(), toward_goal, EnvConfig(), goals[m : m + 1], init_X[rows], init_r[rows], 2, 8
+        )
+        assert e[0] == pytest.approx(e_all[m], abs=1e-12) and s[0] == pytest.approx(s_all[m], rel=1e-9)
+
+
+def test_imagined_evaluation_rejects_bad_goals() -> None:
+    with pytest.raises(DlotkError, match="shape"):
+        imagined_evaluation(
+            TranslatingElites(), toward_goal, EnvConfig(), np.zeros((3, 12, 2)), START, POSE, 1, 2
+        )
+    bad = np.stack([START, START])
+    bad[1, 3, 0] = np.nan
+    with pytest.raises(DlotkError, match="NaN"):
+        imagined_evaluation(TranslatingElites(), toward_goal, EnvConfig(), bad, START, POSE, 1, 2)
