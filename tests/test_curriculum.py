@@ -218,3 +218,80 @@ def test_imagined_evaluation_rejects_bad_goals() -> None:
     bad[1, 3, 0] = np.nan
     with pytest.raises(DlotkError, match="NaN"):
         imagined_evaluation(TranslatingElites(), toward_goal, EnvConfig(), bad, START, POSE, 1, 2)
+
+
+# -- the generator behind the trainer's interface ---------------------------------------------------
+
+
+def _context(epoch: int, model: object, seed: int = 0) -> object:
+    from dlotk.rl.buffers import ReplayBuffer
+    from dlotk.rl.goals import GoalContext
+    from dlotk.rl.sac import SAC, SACConfig
+    from dlotk.sim.env import Scenario, make_observation
+
+    rng = np.random.default_rng(5)
+    n = 120
+    X = START[None] + rng.uniform(-0.08, 0.08, (n, 1, 2))
+    r = np.repeat(POSE[None], n, axis=0)
+    obs = make_observation(np.repeat(START[None], n, 0), r, X)
+    nxt = make_observation(X, r, X)
+    real = ReplayBuffer(1000)
+    real.add(obs, np.zeros((n, 6)), np.zeros(n), nxt, np.zeros(n, bool), np.zeros(n, bool))
+    cfg = EnvConfig()
+    scenario = Scenario(cfg)
+    agent = SAC(SACConfig(hidden=(8, 8), seed=seed))
+    return GoalContext(
+        epoch, real, agent, model, cfg, np.random.default_rng(seed),  # type: ignore[arg-type]
+        lambda k, g: scenario.initial_states("straight", k, g),
+    )  # fmt: skip
+
+
+def test_generator_chooses_reached_shapes_and_resumes_with_them() -> None:
+    from dlotk.rl.goals import make_goal_generator, reached_shapes
+
+    cfg = CurriculumConfig(n_candidates=50, n_rollouts=2, horizon=3, n_goals=5)
+    ctx = _context(0, TranslatingElites())
+    gen = make_goal_generator("full", cfg)
+    stats = gen.begin_epoch(ctx)  # type: ignore[arg-type]
+    assert stats["curriculum_candidates"] == 50 and stats["curriculum_goals"] == 5
+    goals = gen.goals  # type: ignore[attr-defined]
+    reached = reached_shapes(ctx.real)  # type: ignore[attr-defined]
+    assert goals.shape == (5, 13, 2)
+    assert all(np.isclose(reached, g).all(axis=(1, 2)).any() for g in goals)  # every goal was reached
+    record = gen.record  # type: ignore[attr-defined]
+    assert record["e_min"].shape == (50,) and record["init_X"].shape == (50, 13, 2)
+    drawn = gen.sample(ctx.real, np.random.default_rng(0))  # type: ignore[attr-defined]
+    assert np.isclose(goals, drawn).all(axis=(1, 2)).any()
+    # Same seeds, same curriculum.
+    gen2 = make_goal_generator("full", cfg)
+    gen2.begin_epoch(_context(0, TranslatingElites()))  # type: ignore[arg-type]
+    np.testing.assert_array_equal(gen2.goals, goals)  # type: ignore[attr-defined]
+    # A resumed run keeps the epoch's goals; another generator's checkpoint is refused.
+    fresh = make_goal_generator("full", cfg)
+    fresh.load_state_dict(gen.state_dict())
+    np.testing.assert_array_equal(fresh.goals, goals)  # type: ignore[attr-defined]
+    with pytest.raises(DlotkError, match="no-diversity"):
+        make_goal_generator("no-diversity", cfg).load_state_dict(gen.state_dict())
+
+
+def test_generator_before_the_first_epoch_and_without_a_model() -> None:
+    from dlotk.rl.goals import make_goal_generator, reached_shapes
+
+    gen = make_goal_generator("full", CurriculumConfig(n_candidates=10, n_rollouts=1, horizon=2))
+    ctx = _context(-1, TranslatingElites())
+    assert gen.begin_epoch(ctx) == {"curriculum_candidates": 0.0}  # type: ignore[arg-type]
+    g = gen.sample(ctx.real, np.random.default_rng(0))  # type: ignore[attr-defined]
+    assert np.isclose(reached_shapes(ctx.real), g).all(axis=(1, 2)).any()  # type: ignore[attr-defined]
+    with pytest.raises(DlotkError, match="dynamics model"):
+        gen.begin_epoch(_context(0, None))  # type: ignore[arg-type]
+
+
+def test_model_free_training_refuses_a_curriculum(tmp_path: object) -> None:
+    from dlotk.rl.trainer import TrainRunConfig
+
+    with pytest.raises(ValueError, match="model-free"):
+        TrainRunConfig.from_profile("sac", "cpu", tmp_path, goal_generator="full")  # type: ignore[arg-type]
+    assert (
+        TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, goal_generator="no-diversity").goal_generator
+        == "no-diversity"
+    )  # type: ignore[arg-type]

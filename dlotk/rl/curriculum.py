@@ -318,3 +318,83 @@ def sac_policy(agent: Any) -> Policy:
         return np.asarray(agent.act(obs.cpu().numpy(), deterministic=False))
 
     return act
+
+
+class SelfCurriculumGoals:
+    """The paper's self-curriculum as a :class:`~dlotk.rl.goals.GoalGenerator` (MBPO only).
+
+    :meth:`begin_epoch` runs the whole selection for the epoch about to start (with the model
+    just trained on all real data): ``M`` candidates drawn without replacement from the shapes
+    reached in the real buffer, ``X_ini`` per trajectory from the context's initial states,
+    imagined evaluation with the current policy, then :func:`select_goals`. :meth:`sample`
+    draws the epoch's interaction goals uniformly from the chosen set. Before the first epoch
+    (the random-policy phase), or with nothing chosen, goals come uniformly from the buffer as
+    in the ``none`` variant. The last selection is kept in :attr:`record` for the run's log.
+
+    Args:
+        config: The curriculum's parameters; its ``variant`` names the generator.
+    """
+
+    def __init__(self, config: CurriculumConfig) -> None:
+        self.config = config
+        self.name = config.variant
+        self.goals = np.zeros((0, N_KEYPOINTS, 2))
+        self.record: dict[str, np.ndarray] | None = None
+
+    def begin_epoch(self, context: Any) -> dict[str, float]:
+        """Choose this epoch's goals by imagined evaluation; returns the selection's statistics."""
+        from dlotk.rl.goals import reached_shapes
+
+        if context.model is None:
+            raise DlotkError(
+                f"curriculum {self.name!r} evaluates goals with the dynamics model: use it with "
+                "`dlotk train mbpo`, or train model-free SAC with the uniform goals (--curriculum none)"
+            )
+        shapes = reached_shapes(context.real)
+        if context.epoch < 0 or len(shapes) == 0:
+            self.goals, self.record = np.zeros((0, N_KEYPOINTS, 2)), None
+            return {"curriculum_candidates": 0.0}
+        cfg, rng = self.config, context.rng
+        M = min(cfg.n_candidates, len(shapes))
+        idx = np.sort(rng.choice(len(shapes), size=M, replace=False))
+        cands = np.array(shapes[idx], dtype=np.float64)
+        X0, r0 = context.initial_states(M * cfg.n_rollouts, rng)
+        e_min, sigma2 = imagined_evaluation(
+            context.model,
+            sac_policy(context.agent),
+            context.env_config,
+            cands,
+            X0,
+            r0,
+            cfg.n_rollouts,
+            cfg.horizon,
+        )
+        sel = select_goals(cands, e_min, sigma2, cfg, rng)
+        self.goals = cands[sel.chosen]
+        self.record = {
+            "candidates": cands,
+            "e_min": e_min,
+            "sigma2": sigma2,
+            "pool": sel.pool,
+            "chosen": sel.chosen,
+            "init_X": X0[:: cfg.n_rollouts],
+        }
+        return {"curriculum_candidates": float(M)} | sel.stats(e_min, sigma2)
+
+    def sample(self, real: Any, rng: np.random.Generator) -> np.ndarray | None:
+        """A goal drawn uniformly from the epoch's chosen set (uniform from ``real`` if none)."""
+        if len(self.goals) == 0:
+            from dlotk.rl.goals import UniformBufferGoals
+
+            return UniformBufferGoals().sample(real, rng)
+        return np.array(self.goals[int(rng.integers(len(self.goals)))], dtype=np.float64)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The chosen goals, so that a run resumed mid-epoch keeps the epoch's curriculum."""
+        return {"name": self.name, "goals": self.goals.tolist()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` (refusing one written by another kind of generator)."""
+        if state.get("name") != self.name:
+            raise DlotkError(f"checkpoint holds goal generator {state.get('name')!r}, not {self.name!r}")
+        self.goals = np.asarray(state["goals"], dtype=np.float64).reshape(-1, N_KEYPOINTS, 2)

@@ -12,7 +12,8 @@ DLO shape reached in an earlier real transition, drawn uniformly from the real b
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
@@ -23,6 +24,7 @@ from dlotk.errors import DlotkError
 if TYPE_CHECKING:
     from dlotk.models.ensemble import Ensemble
     from dlotk.rl.buffers import ReplayBuffer
+    from dlotk.rl.curriculum import CurriculumConfig
     from dlotk.rl.sac import SAC
     from dlotk.sim.config import EnvConfig
 
@@ -38,6 +40,8 @@ class GoalContext:
         model: The dynamics ensemble (MBPO), ``None`` for model-free training.
         env_config: The environment's configuration (rules, thresholds).
         rng: The trainer's generator; draws made through it are reproducible and resumable.
+        initial_states: ``(n, rng) -> (X (n, 13, 2), r (n, 2, 3))``: ``n`` initial states
+            as the environment starts its episodes (straight, or drawn from the bank).
     """
 
     epoch: int
@@ -46,6 +50,7 @@ class GoalContext:
     model: Ensemble | None
     env_config: EnvConfig
     rng: np.random.Generator
+    initial_states: Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]]
 
 
 class GoalGenerator(Protocol):
@@ -109,11 +114,23 @@ class UniformBufferGoals:
             raise DlotkError(f"checkpoint holds goal generator {state.get('name')!r}, not {self.name!r}")
 
 
-GENERATORS = ("uniform",)
+GENERATORS = ("uniform", "full", "no-difficulty", "no-diversity")
+"""Goal generators by name: ``uniform`` (the paper's "no curriculum") and the self-curriculum's variants."""
 
 
-def make_goal_generator(name: str) -> UniformBufferGoals:
-    """The generator called ``name`` (one of :data:`GENERATORS`)."""
+def make_goal_generator(name: str, curriculum: CurriculumConfig | None = None) -> GoalGenerator:
+    """The generator called ``name`` (one of :data:`GENERATORS`).
+
+    Args:
+        name: ``"uniform"`` or a variant of :data:`dlotk.rl.curriculum.VARIANTS`.
+        curriculum: The self-curriculum's parameters (paper defaults when ``None``); its
+            ``variant`` is replaced by ``name``.
+    """
     if name == "uniform":
         return UniformBufferGoals()
+    if name in GENERATORS:
+        from dlotk.rl.curriculum import CurriculumConfig, SelfCurriculumGoals
+
+        base = curriculum or CurriculumConfig()
+        return SelfCurriculumGoals(replace(base, variant=name))
     raise ValueError(f"goal generator {name!r} is not one of {', '.join(GENERATORS)}")

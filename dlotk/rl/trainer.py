@@ -185,6 +185,11 @@ class TrainRunConfig:
             raise ValueError(f"--init {self.init!r} is not one of straight, diverse")
         if self.goal_generator not in GENERATORS:
             raise ValueError(f"goal generator {self.goal_generator!r} is not one of {', '.join(GENERATORS)}")
+        if self.algo == "sac" and self.goal_generator != "uniform":
+            raise ValueError(
+                f"the {self.goal_generator!r} curriculum evaluates goals with the dynamics model, which "
+                "model-free SAC does not have: use `dlotk train mbpo`, or uniform goals with sac"
+            )
         ranges: tuple[tuple[str, int, int, int], ...] = (
             ("epochs", self.epochs, 1, 1_000_000),
             ("seed", self.seed, 0, 2**31 - 1),
@@ -810,14 +815,24 @@ class Trainer:
         return TrainSummary(self.root, self.state, resumed, interrupted, self.lost)
 
     def _context(self, epoch: int) -> GoalContext:
-        return GoalContext(epoch, self.real, self.agent, self.model, self.env_config, self.rng)
+        scenario, init = self.venv.scenario, self.env_config.init
+        return GoalContext(
+            epoch,
+            self.real,
+            self.agent,
+            self.model,
+            self.env_config,
+            self.rng,
+            lambda n, rng: scenario.initial_states(init, n, rng),
+        )
 
     def _run_epoch(self, stop: Any) -> None:
         cfg, st = self.config, self.state
-        if st.epoch_step == 0:
-            self._epoch_log |= {"goals": self.goals.begin_epoch(self._context(st.epoch))}
         if self.model is not None and st.model_epoch < st.epoch:
             self._train_model()
+        if st.epoch_step == 0:
+            # After the model round: the self-curriculum judges goals with this epoch's model.
+            self._epoch_log |= {"goals": self.goals.begin_epoch(self._context(st.epoch))}
         if self.synthetic is not None and len(self.synthetic) == 0:
             self._rollout()
         while st.epoch_step < cfg.epoch_steps and not stop.requested:

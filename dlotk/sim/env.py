@@ -242,6 +242,21 @@ class Scenario:
             return index
         raise DlotkError(f"init={init!r} is not one of 'straight', 'diverse'")
 
+    def initial_states(self, init: str, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` initial states ``(X (n, 13, 2), r (n, 2, 3))`` as :meth:`place` would start them.
+
+        Straight: the straight shape and pose, repeated. Diverse: ``n`` independent draws from
+        the bank (the self-curriculum's ``X_ini`` per imagined trajectory).
+        """
+        length = self.config.material.length
+        if init == "straight":
+            X = np.repeat(straight_shape(length)[None], n, axis=0)
+            return X, np.repeat(straight_pose(length)[None], n, axis=0)
+        if init == "diverse":
+            idx = rng.integers(len(self.bank), size=n)
+            return np.array(self.bank.X[idx], dtype=np.float64), np.array(self.bank.r[idx], dtype=np.float64)
+        raise DlotkError(f"init={init!r} is not one of 'straight', 'diverse'")
+
     def goal(
         self, goal: np.ndarray | str | None, init: str, X: np.ndarray, rng: np.random.Generator
     ) -> np.ndarray:
