@@ -1,0 +1,111 @@
+"""Self-curriculum speed: one epoch's goal selection at the paper's M = 5000, K = 5.
+
+Run: ``python benchmarks/bench_curriculum.py [--candidates 5000] [--rollouts 5] [--horizon 20]``.
+
+* batched: :func:`dlotk.rl.curriculum.imagined_evaluation` over all ``M K`` trajectories at
+  once (one policy call and one elite-mean ensemble pass per step), then
+  :func:`~dlotk.rl.curriculum.select_goals` (difficulty band and weighted FPS, ``N_g = 20``).
+* one at a time: the same evaluation called for one candidate (its ``K`` trajectories) after
+  another, timed on the first ``--baseline-candidates`` candidates and scaled to ``M``.
+
+The ensemble (7 members, 5 elites, hidden 256) and the SAC policy (256 x 256) have random
+weights: the cost does not depend on what they learned, except through trajectories that end
+early, which are stepped to the horizon anyway. Candidates are reached-looking shapes (the
+straight shape bent and shifted at random), ``X_ini`` the straight start. The last line printed
+is a JSON object with ``seconds_per_epoch`` (target <= 60 on two cores) and ``batched_speedup``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import numpy as np
+import torch
+
+from dlotk.models import Ensemble, EnsembleConfig
+from dlotk.rl import SAC, SACConfig
+from dlotk.rl.curriculum import CurriculumConfig, imagined_evaluation, sac_policy, select_goals
+from dlotk.sim.config import EnvConfig
+from dlotk.sim.env import straight_pose
+from dlotk.sim.shapes import straight_shape
+
+
+def _candidates(M: int, length: float, rng: np.random.Generator) -> np.ndarray:
+    """Straight shapes bent by a random parabola and shifted: plausible reached states."""
+    X = straight_shape(length)
+    s = np.linspace(-1.0, 1.0, len(X))
+    bend = rng.uniform(-0.1, 0.1, (M, 1)) * (1 - s**2)[None]
+    out = np.repeat(X[None], M, axis=0)
+    out[..., 1] += bend
+    return out + rng.uniform(-0.05, 0.05, (M, 1, 2))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--candidates", type=int, default=5000, help="M")
+    p.add_argument("--rollouts", type=int, default=5, help="K")
+    p.add_argument("--horizon", type=int, default=CurriculumConfig().horizon, help="imagined steps")
+    p.add_argument("--baseline-candidates", type=int, default=20, help="candidates timed one at a time")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--device", default="auto")
+    args = p.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    env = EnvConfig()
+    model = Ensemble(EnsembleConfig(device=args.device))
+    agent = SAC(SACConfig(hidden=(256, 256), device=str(model.device), seed=0))
+    policy = sac_policy(agent)
+    cfg = CurriculumConfig(n_candidates=args.candidates, n_rollouts=args.rollouts, horizon=args.horizon)
+    rng = np.random.default_rng(0)
+    length = env.material.length
+    cands = _candidates(cfg.n_candidates, length, rng)
+    X0, r0 = straight_shape(length), straight_pose(length)
+
+    # Warm-up: compiles the cell kernels for the batch sizes both variants use.
+    imagined_evaluation(model, policy, env, cands[:8], X0, r0, cfg.n_rollouts, 2)
+    imagined_evaluation(model, policy, env, cands[:1], X0, r0, cfg.n_rollouts, 2)
+
+    t0 = time.perf_counter()
+    e_min, sigma2 = imagined_evaluation(model, policy, env, cands, X0, r0, cfg.n_rollouts, cfg.horizon)
+    t_eval = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    sel = select_goals(cands, e_min, sigma2, cfg, rng)
+    t_select = time.perf_counter() - t1
+    batched = t_eval + t_select
+
+    n_base = min(args.baseline_candidates, cfg.n_candidates)
+    t2 = time.perf_counter()
+    for m in range(n_base):
+        imagined_evaluation(model, policy, env, cands[m : m + 1], X0, r0, cfg.n_rollouts, cfg.horizon)
+    one_at_a_time = (time.perf_counter() - t2) / n_base * cfg.n_candidates + t_select
+
+    result = {
+        "seconds_per_epoch": round(batched, 2),
+        "batched_speedup": round(one_at_a_time / batched, 1),
+        "evaluation_s": round(t_eval, 2),
+        "selection_s": round(t_select, 3),
+        "one_at_a_time_s_extrapolated": round(one_at_a_time, 1),
+        "baseline_candidates_timed": n_base,
+        "candidates": cfg.n_candidates,
+        "rollouts": cfg.n_rollouts,
+        "horizon": cfg.horizon,
+        "trajectories": cfg.n_candidates * cfg.n_rollouts,
+        "imagined_states_per_s": round(cfg.n_candidates * cfg.n_rollouts * cfg.horizon / t_eval),
+        "in_band": sel.n_in_band,
+        "dtype": str(model.compute_dtype).replace("torch.", ""),
+        "threads": torch.get_num_threads(),
+        "device": str(model.device),
+        "load_avg_1min": round(os.getloadavg()[0], 2),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+    }
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
