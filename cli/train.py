@@ -18,6 +18,7 @@ from rich.progress import (
 )
 
 from dlotk.cli.common import one_line_errors
+from dlotk.errors import DlotkError
 
 app = typer.Typer(
     help="Train the dynamics ensemble (model), MBPO policies (mbpo), model-free SAC (sac); plot curves (plot).",
@@ -154,6 +155,7 @@ def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
                 ("q_loss", "q {:.3g}"),
                 ("alpha", "alpha {:.3g}"),
                 ("model_nll", "model nll {:.3f}"),
+                ("goals_in_band", "{:.0f} goals in band"),
             ):
                 if key in live:
                     shown.append(fmt.format(live[key]))
@@ -229,17 +231,36 @@ def mbpo(
     model_max_epochs: int | None = typer.Option(
         None, "--model-max-epochs", help="Cap on model epochs a round."
     ),
+    curriculum: str = typer.Option(
+        "none",
+        "--curriculum",
+        help="Interaction goals: full (self-curriculum) | no-difficulty | no-diversity | none (uniform from the buffer).",
+    ),
+    curriculum_candidates: int | None = typer.Option(
+        None, "--curriculum-candidates", help="Self-curriculum M: candidate goals per epoch."
+    ),
+    curriculum_rollouts: int | None = typer.Option(
+        None, "--curriculum-rollouts", help="Self-curriculum K: imagined trajectories per candidate."
+    ),
+    curriculum_horizon: int | None = typer.Option(
+        None, "--curriculum-horizon", help="Imagined steps per trajectory."
+    ),
     eval_every: int | None = _EVAL_EVERY,
     max_episode_steps: int | None = _MAX_EP,
     quiet: bool = _QUIET,
 ) -> None:
     """Train with MBPO (see RUN_HELP)."""
+    if curriculum not in ("full", "no-difficulty", "no-diversity", "none"):
+        raise DlotkError(f"--curriculum {curriculum!r} is not one of full, no-difficulty, no-diversity, none")
     _run(
         "mbpo", run_dir, quiet, profile=profile, init=init, epochs=epochs, seed=seed, device=device,
         threads=threads, epoch_steps=epoch_steps, random_steps=random_steps, init_dataset=init_dataset,
         updates_per_step=updates_per_step, rollout_batch=rollout_batch, rollout_length=rollout_length,
         rollout_every=rollout_every, model_time_limit_s=model_time_limit, model_max_epochs=model_max_epochs,
         eval_every=eval_every, max_episode_steps=max_episode_steps,
+        goal_generator="uniform" if curriculum == "none" else curriculum,
+        curriculum_candidates=curriculum_candidates, curriculum_rollouts=curriculum_rollouts,
+        curriculum_horizon=curriculum_horizon,
     )  # fmt: skip
 
 

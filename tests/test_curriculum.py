@@ -295,3 +295,39 @@ def test_model_free_training_refuses_a_curriculum(tmp_path: object) -> None:
         TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, goal_generator="no-diversity").goal_generator
         == "no-diversity"
     )  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("variant", ["full", "no-difficulty", "no-diversity"])
+def test_each_variant_trains_end_to_end_through_the_cli(tmp_path: object, variant: str) -> None:
+    import json
+    from pathlib import Path
+
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    run = Path(str(tmp_path)) / variant
+    args = [
+        "train", "mbpo", "--run-dir", str(run), "--epochs", "2", "--epoch-steps", "30",
+        "--random-steps", "40", "--max-episode-steps", "20", "--eval-every", "0", "--device", "cpu",
+        "--quiet", "--rollout-batch", "64", "--rollout-every", "15", "--model-max-epochs", "2",
+        "--updates-per-step", "1", "--curriculum", variant, "--curriculum-candidates", "30",
+        "--curriculum-rollouts", "2", "--curriculum-horizon", "3",
+    ]  # fmt: skip
+    result = CliRunner().invoke(app, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    lines = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
+    goals = lines[-1]["goals"]
+    assert goals["curriculum_candidates"] == 30 and goals["goal_selection_s"] > 0
+    assert goals["curriculum_goals"] == (goals["curriculum_pool"] if variant == "no-diversity" else 20)
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["run"]["goal_generator"] == variant and cfg["run"]["curriculum_horizon"] == 3
+
+
+def test_curriculum_option_is_checked() -> None:
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    result = CliRunner().invoke(app, ["train", "mbpo", "--run-dir", "x", "--curriculum", "easy", "--quiet"])
+    assert result.exit_code == 2 and "--curriculum 'easy' is not one of" in result.output

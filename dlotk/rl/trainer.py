@@ -50,6 +50,7 @@ import torch
 from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DlotkError
 from dlotk.rl.buffers import ReplayBuffer, sample_mixed
+from dlotk.rl.curriculum import VARIANTS, CurriculumConfig
 from dlotk.rl.evaluate import EvalResult, EvalTargets, evaluate_policy, initial_errors, periodic_targets
 from dlotk.rl.goals import GENERATORS, GoalContext, make_goal_generator
 from dlotk.rl.sac import SAC, SACConfig
@@ -78,6 +79,7 @@ PROFILES: dict[str, dict[str, Any]] = {
         "model_max_epochs": 200,
         "model_time_limit_s": None,
         "eval_every": 1,
+        "curriculum_candidates": 5000,  # the paper's M = 5000, K = 5
     },
     # Two CPU cores: a third of the epoch, 4x fewer updates per step, 40x fewer but 5x longer
     # rollouts (20k imagined steps per epoch instead of 1.2M), the model's training capped at
@@ -95,6 +97,9 @@ PROFILES: dict[str, dict[str, Any]] = {
         "model_time_limit_s": 30.0,
         # An evaluation is up to 50 x 250 simulated steps, about 40 s on one core.
         "eval_every": 2,
+        # M = 1000 candidates (the paper's 5000 would cost about 2 min an epoch on one core,
+        # as much as the epoch's interaction and updates together); K = 5 as in the paper.
+        "curriculum_candidates": 1000,
     },
 }
 # Model-free SAC keeps the usual one update per environment step in both profiles.
@@ -135,7 +140,12 @@ class TrainRunConfig:
         model_hidden: LSTM hidden units.
         model_max_epochs: Cap on the passes over the data per model round.
         model_time_limit_s: Cap on a model round's time (``None``: none).
-        goal_generator: Where training goals come from (``"uniform"``: states of the real buffer).
+        goal_generator: Where training goals come from: ``"uniform"`` (states of the real
+            buffer, the paper's "no curriculum") or a self-curriculum variant, ``"full"``,
+            ``"no-difficulty"``, ``"no-diversity"`` (MBPO only; :mod:`dlotk.rl.curriculum`).
+        curriculum_candidates: The self-curriculum's M (candidate goals per epoch).
+        curriculum_rollouts: Its K (imagined trajectories per candidate).
+        curriculum_horizon: Imagined steps per trajectory.
         eval_every: Evaluate every this many epochs (and before the first); 0 disables it.
         eval_targets: Size of the periodic evaluation set.
         eval_envs: Evaluation episodes in flight.
@@ -169,6 +179,9 @@ class TrainRunConfig:
     model_max_epochs: int = 50
     model_time_limit_s: float | None = 30.0
     goal_generator: str = "uniform"
+    curriculum_candidates: int = 1000
+    curriculum_rollouts: int = 5
+    curriculum_horizon: int = 20
     eval_every: int = 1
     eval_targets: int = 50
     eval_envs: int = 16
@@ -210,6 +223,9 @@ class TrainRunConfig:
             ("eval_targets", self.eval_targets, 1, 100_000),
             ("eval_envs", self.eval_envs, 1, 1024),
             ("max_episode_steps", self.max_episode_steps, 1, 100_000),
+            ("curriculum_candidates", self.curriculum_candidates, 1, 10_000_000),
+            ("curriculum_rollouts", self.curriculum_rollouts, 1, 1000),
+            ("curriculum_horizon", self.curriculum_horizon, 1, 100_000),
         )
         for name, v, lo, hi in ranges:
             if not lo <= v <= hi:
@@ -224,6 +240,20 @@ class TrainRunConfig:
             raise ValueError(f"checkpoint_every_s={self.checkpoint_every_s} must be positive")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"hidden={self.hidden} must be positive layer widths")
+
+    def curriculum_config(self, env_config: EnvConfig) -> CurriculumConfig:
+        """The self-curriculum's parameters: M, K and the horizon from here, ``eps_RL`` the env's.
+
+        ``eps_upper``, ``alpha`` and ``N_g`` are the paper's (30 mm, 0.8, 20). The variant is
+        :attr:`goal_generator` (``"full"`` stands in for ``"uniform"``, which uses none of it).
+        """
+        return CurriculumConfig(
+            n_candidates=self.curriculum_candidates,
+            n_rollouts=self.curriculum_rollouts,
+            horizon=self.curriculum_horizon,
+            eps_rl=env_config.reward.success_threshold,
+            variant=self.goal_generator if self.goal_generator in VARIANTS else "full",
+        )
 
     @classmethod
     def from_profile(cls, algo: Algo, profile: Profile, run_dir: Path, **overrides: Any) -> TrainRunConfig:
@@ -429,7 +459,7 @@ class Trainer:
                 cfg.rollout_length, cfg.rollout_batch * rounds, cfg.retain_epochs, device=self.agent.device
             )
             self.model_gen = torch.Generator(device=self.model.device).manual_seed(cfg.seed)
-        self.goals = make_goal_generator(cfg.goal_generator)
+        self.goals = make_goal_generator(cfg.goal_generator, cfg.curriculum_config(self.env_config))
         self.real = ReplayBuffer(
             max(4096, cfg.random_steps + cfg.epoch_steps), grow=True, device=self.agent.device
         )
@@ -832,7 +862,13 @@ class Trainer:
             self._train_model()
         if st.epoch_step == 0:
             # After the model round: the self-curriculum judges goals with this epoch's model.
-            self._epoch_log |= {"goals": self.goals.begin_epoch(self._context(st.epoch))}
+            if self.goals.name != "uniform":
+                self._report("curriculum")
+            t0 = time.perf_counter()
+            stats = self.goals.begin_epoch(self._context(st.epoch))
+            self._epoch_log |= {"goals": stats | {"goal_selection_s": time.perf_counter() - t0}}
+            if "curriculum_in_band" in stats:
+                self._live["goals_in_band"] = stats["curriculum_in_band"]
         if self.synthetic is not None and len(self.synthetic) == 0:
             self._rollout()
         while st.epoch_step < cfg.epoch_steps and not stop.requested:
