@@ -342,7 +342,16 @@ def plot(
     typer.echo(f"wrote {out.with_suffix('.png')}, {out.with_suffix('.md')}, {out.with_suffix('.csv')}")
 
 
-HELP = {"model": MODEL_HELP, "mbpo": RUN_HELP.format(how="with MBPO: model rollouts from the Bi-LSTM ensemble", algo="mbpo"),
+MBPO_EXTRA = """
+  dlotk train mbpo --curriculum full --run-dir runs/mbpo-curriculum-s0
+
+Interaction goals (--curriculum): full, the self-curriculum (M candidates from the real buffer,
+K imagined trajectories each through the elite-mean model, the 20-30 mm difficulty band,
+weighted farthest point sampling of 20 goals); no-difficulty and no-diversity, its ablations;
+none, uniform from the buffer.
+"""
+
+HELP = {"model": MODEL_HELP, "mbpo": RUN_HELP.format(how="with MBPO: model rollouts from the Bi-LSTM ensemble", algo="mbpo") + MBPO_EXTRA,
         "sac": RUN_HELP.format(how="model-free, on real transitions only (the baseline)", algo="sac"), "plot": PLOT_HELP}  # fmt: skip
 app.command("model", help=HELP["model"])(model)
 app.command("mbpo", help=HELP["mbpo"])(mbpo)
