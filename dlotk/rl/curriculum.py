@@ -252,7 +252,7 @@ def imagined_evaluation(
     ``"elite_mean"`` mode. Each step is one policy call and one ensemble pass for the whole
     batch. The initial error counts (a candidate equal to ``X_ini`` has ``e_min = 0``). A
     trajectory that ends (success, a safety rule, the time limit) keeps the statistics it had
-    at its end; the model keeps stepping it, which costs the same as masking it out.
+    at its end and leaves the batch, so easy goals (reached early) and failures cost less.
 
     Args:
         model: The ensemble (elites).
@@ -291,19 +291,28 @@ def imagined_evaluation(
     e_min = torch.sqrt(((env.X - env.goal) ** 2).sum(-1).mean(-1))
     var_sum = torch.zeros(B, dtype=torch.float64, device=dev)
     n_steps = torch.zeros(B, dtype=torch.float64, device=dev)
-    alive = torch.ones(B, dtype=torch.bool, device=dev)
+    rows = torch.arange(B, device=dev)  # the trajectory each sample of the env batch belongs to
     for _ in range(horizon):
         a = policy(o)
-        a = torch.as_tensor(np.asarray(a) if not isinstance(a, Tensor) else a, device=dev).reshape(
-            B, ACTION_DIM
-        )
-        o, _, terminated, truncated, info = env.step(a)
-        e_min = torch.where(alive, torch.minimum(e_min, info["error"]), e_min)
-        var_sum += torch.where(alive, info["variance"], 0.0)
-        n_steps += alive.double()
-        alive &= ~(terminated | truncated)
-        if not alive.any():
+        a = torch.as_tensor(np.asarray(a) if not isinstance(a, Tensor) else a, device=dev)
+        o, _, terminated, truncated, info = env.step(a.reshape(len(rows), ACTION_DIM))
+        e_min[rows] = torch.minimum(e_min[rows], info["error"])
+        var_sum[rows] += info["variance"]
+        n_steps[rows] += 1.0
+        keep = ~(terminated | truncated)
+        if not keep.any():
             break
+        if not keep.all():
+            # Ended trajectories leave the batch: later steps cost only what is still running.
+            # The state is carried over in float64 (the observations are float32).
+            k = keep.nonzero().squeeze(1)
+            kn = k.cpu().numpy()
+            n = len(k)
+            state = torch.cat(
+                [env.X[k].reshape(n, -1), env.r[k].reshape(n, -1), env.goal[k].reshape(n, -1)], 1
+            )
+            o = env.reset(state, steps=env.steps[kn], passed=env.passed[kn])
+            rows = rows[k]
     sigma2 = var_sum / n_steps.clamp(min=1.0)
     return (
         e_min.reshape(M, K).mean(1).cpu().numpy(),
