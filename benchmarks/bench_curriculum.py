@@ -6,11 +6,11 @@ Run: ``python benchmarks/bench_curriculum.py [--candidates 5000] [--rollouts 5] 
   once (one policy call and one elite-mean ensemble pass per step), then
   :func:`~dlotk.rl.curriculum.select_goals` (difficulty band and weighted FPS, ``N_g = 20``).
 * one at a time: the same evaluation called for one candidate (its ``K`` trajectories) after
-  another, timed on the first ``--baseline-candidates`` candidates and scaled to ``M``.
+  another, timed on ``--baseline-candidates`` candidates (after four untimed ones) and scaled to ``M``.
 
 The ensemble (7 members, 5 elites, hidden 256) and the SAC policy (256 x 256) have random
 weights: the cost does not depend on what they learned, except through trajectories that end
-early, which are stepped to the horizon anyway. Candidates are reached-looking shapes (the
+early, which leave the batch (an untrained policy ends few trajectories early). Candidates are reached-looking shapes (the
 straight shape bent and shifted at random), ``X_ini`` the straight start. The last line printed
 is a JSON object with ``seconds_per_epoch`` (target <= 60 on two cores) and ``batched_speedup``.
 """
@@ -66,9 +66,13 @@ def main() -> None:
     cands = _candidates(cfg.n_candidates, length, rng)
     X0, r0 = straight_shape(length), straight_pose(length)
 
-    # Warm-up: compiles the cell kernels for the batch sizes both variants use.
-    imagined_evaluation(model, policy, env, cands[:8], X0, r0, cfg.n_rollouts, 2)
-    imagined_evaluation(model, policy, env, cands[:1], X0, r0, cfg.n_rollouts, 2)
+    # Warm-up: the cell kernels compile for the first batch sizes they see (then once more
+    # with the batch dimension symbolic); small batches as the one-at-a-time loop makes them.
+    t_w = time.perf_counter()
+    imagined_evaluation(model, policy, env, cands[:64], X0, r0, cfg.n_rollouts, 3)
+    for m in range(4):
+        imagined_evaluation(model, policy, env, cands[m : m + 1], X0, r0, cfg.n_rollouts, cfg.horizon)
+    warmup_s = time.perf_counter() - t_w
 
     t0 = time.perf_counter()
     e_min, sigma2 = imagined_evaluation(model, policy, env, cands, X0, r0, cfg.n_rollouts, cfg.horizon)
@@ -78,9 +82,9 @@ def main() -> None:
     t_select = time.perf_counter() - t1
     batched = t_eval + t_select
 
-    n_base = min(args.baseline_candidates, cfg.n_candidates)
+    n_base = min(args.baseline_candidates, cfg.n_candidates - 4)
     t2 = time.perf_counter()
-    for m in range(n_base):
+    for m in range(4, 4 + n_base):
         imagined_evaluation(model, policy, env, cands[m : m + 1], X0, r0, cfg.n_rollouts, cfg.horizon)
     one_at_a_time = (time.perf_counter() - t2) / n_base * cfg.n_candidates + t_select
 
@@ -95,7 +99,7 @@ def main() -> None:
         "rollouts": cfg.n_rollouts,
         "horizon": cfg.horizon,
         "trajectories": cfg.n_candidates * cfg.n_rollouts,
-        "imagined_states_per_s": round(cfg.n_candidates * cfg.n_rollouts * cfg.horizon / t_eval),
+        "warmup_s": round(warmup_s, 1),
         "in_band": sel.n_in_band,
         "dtype": str(model.compute_dtype).replace("torch.", ""),
         "threads": torch.get_num_threads(),
