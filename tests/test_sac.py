@@ -483,3 +483,30 @@ def test_q_bounds_clamp_the_target_and_grad_norm_is_clipped() -> None:
         SACConfig(q_bounds=(1.0, -1.0))
     with pytest.raises(ValueError, match="max_grad_norm"):
         SACConfig(max_grad_norm=0.0)
+
+
+def test_bf16_autocast_keeps_the_losses_and_q_of_float32() -> None:
+    # Same seed, same weights, same batch: under bf16 autocast (hidden layers in bf16, output
+    # layers and losses in float32) the first update's losses, which are computed before any
+    # weight moves, and the critics' Q stay within about 1 % of float32's. (Later updates drift
+    # apart by design: Adam's first steps are sign-like, and bf16 noise flips the sign of
+    # near-zero gradient elements.)
+    rng = np.random.default_rng(0)
+    n = 512
+    buf = ReplayBuffer(n)
+    buf.add(
+        rng.normal(size=(n, OBS_DIM)), rng.uniform(-0.01, 0.01, (n, 6)), rng.normal(size=n),
+        rng.normal(size=(n, OBS_DIM)), np.zeros(n, bool), np.zeros(n, bool),
+    )  # fmt: skip
+    first = []
+    for bf16 in (False, True):
+        agent = SAC(SACConfig(hidden=(64, 64), bf16=bf16, seed=0))
+        first.append(agent.update(buf.sample(128, np.random.default_rng(1))))
+    for key in ("q_loss", "policy_loss", "q_mean", "entropy"):
+        assert first[1][key] == pytest.approx(first[0][key], rel=1e-2, abs=1e-3), key
+    x = torch.as_tensor(rng.normal(size=(64, OBS_DIM + 6)), dtype=torch.float32)
+    with torch.no_grad():
+        q32 = agent.critic(x).float()
+        with agent._autocast():
+            q16 = agent.critic(x).float()
+    assert (q16 - q32).abs().median() <= 1e-2 * q32.abs().median()
