@@ -259,7 +259,7 @@ def test_generator_chooses_reached_shapes_and_resumes_with_them() -> None:
     assert goals.shape == (5, 13, 2)
     assert all(np.isclose(reached, g).all(axis=(1, 2)).any() for g in goals)  # every goal was reached
     record = gen.record  # type: ignore[attr-defined]
-    assert record["e_min"].shape == (50,) and record["init_X"].shape == (50, 13, 2)
+    assert record.e_min.shape == (50,) and record.init_X.shape == (50, 13, 2) and record.epoch == 0
     drawn = gen.sample(ctx.real, np.random.default_rng(0))  # type: ignore[attr-defined]
     assert np.isclose(goals, drawn).all(axis=(1, 2)).any()
     # Same seeds, same curriculum.
@@ -322,6 +322,14 @@ def test_each_variant_trains_end_to_end_through_the_cli(tmp_path: object, varian
     assert goals["curriculum_goals"] == (goals["curriculum_pool"] if variant == "no-diversity" else 20)
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["run"]["goal_generator"] == variant and cfg["run"]["curriculum_horizon"] == 3
+    # One record per epoch, with what was chosen.
+    from dlotk.logs.curriculum import read_curriculum_epoch
+
+    files = sorted((run / "curriculum").glob("epoch-*.mcap"))
+    assert [f.name for f in files] == ["epoch-0000.mcap", "epoch-0001.mcap"]
+    rec = read_curriculum_epoch(files[-1])
+    assert rec.epoch == 1 and rec.variant == variant and len(rec.e_min) == 30
+    assert len(rec.chosen) == goals["curriculum_goals"]
 
 
 def test_curriculum_option_is_checked() -> None:
@@ -331,3 +339,70 @@ def test_curriculum_option_is_checked() -> None:
 
     result = CliRunner().invoke(app, ["train", "mbpo", "--run-dir", "x", "--curriculum", "easy", "--quiet"])
     assert result.exit_code == 2 and "--curriculum 'easy' is not one of" in result.output
+
+
+# -- the record: one MCAP file per epoch -------------------------------------------------------------
+
+
+def _record(M: int = 40, seed: int = 0) -> object:
+    from dlotk.logs.curriculum import CurriculumRecord
+
+    rng = np.random.default_rng(seed)
+    cands = START[None] + rng.normal(0, 0.03, (M, 13, 2))
+    return CurriculumRecord(
+        epoch=3, variant="full", n_rollouts=5, horizon=20, eps_rl=0.02, eps_upper=0.03, alpha=0.8,
+        candidates=cands, e_min=rng.uniform(0, 0.06, M), sigma2=rng.random(M) * 1e-6,
+        pool=np.arange(0, M, 2), chosen=np.array([4, 0, 10]), init_X=np.repeat(START[None], M, 0),
+    )  # fmt: skip
+
+
+def test_curriculum_record_round_trips_bit_exactly_and_rerun_reads_it(tmp_path: object) -> None:
+    import os
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from dlotk.logs.curriculum import epoch_path, read_curriculum_epoch, write_curriculum_epoch
+
+    rec = _record()
+    path = write_curriculum_epoch(epoch_path(Path(str(tmp_path)), 3), rec)
+    assert path.name == "epoch-0003.mcap" and not list(path.parent.glob("*.partial"))
+    back = read_curriculum_epoch(path)
+    for name in ("candidates", "e_min", "sigma2", "pool", "chosen", "init_X"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(rec, name))
+    assert (back.epoch, back.variant, back.horizon, back.alpha) == (3, "full", 20, 0.8)
+    exe = Path(sys.executable).parent / "rerun"
+    rerun = str(exe) if exe.exists() else shutil.which("rerun")
+    if rerun is None:
+        pytest.skip("rerun executable not installed")
+    chk = subprocess.run(
+        [rerun, "mcap", "check", str(path)], capture_output=True, text=True, check=False,
+        env=dict(os.environ, RERUN_ANALYTICS="off"),
+    )  # fmt: skip
+    assert chk.returncode == 0, chk.stderr
+    rows = {
+        ln.split()[-2]: ln.split()[0]
+        for ln in chk.stdout.splitlines()
+        if ln.startswith(("ok", "warn", "err"))
+    }
+    assert {"/dlotk/curriculum", "/curriculum/candidates", "/curriculum/chosen"} <= set(rows), chk.stdout
+    assert all(status == "ok" for status in rows.values()), chk.stdout
+
+
+def test_bad_curriculum_files_give_one_line_errors(tmp_path: object) -> None:
+    from pathlib import Path
+
+    from dlotk.logs.curriculum import read_curriculum_epoch, write_curriculum_epoch
+
+    root = Path(str(tmp_path))
+    path = write_curriculum_epoch(root / "epoch-0001.mcap", _record())
+    data = path.read_bytes()
+    (root / "cut.mcap").write_bytes(data[: len(data) // 2])
+    with pytest.raises(DlotkError, match=r"cut\.mcap: truncated"):
+        read_curriculum_epoch(root / "cut.mcap")
+    (root / "junk.mcap").write_bytes(b"not an mcap file at all")
+    with pytest.raises(DlotkError, match=r"junk\.mcap: not an MCAP file"):
+        read_curriculum_epoch(root / "junk.mcap")
+    with pytest.raises(DlotkError, match="no such curriculum file"):
+        read_curriculum_epoch(root / "missing.mcap")

@@ -39,6 +39,7 @@ from torch import Tensor
 
 from dlotk.constants import ACTION_DIM, N_KEYPOINTS
 from dlotk.errors import DlotkError
+from dlotk.logs.curriculum import CurriculumRecord
 from dlotk.models.model_env import ElitePredictor, ModelEnv
 from dlotk.sim.config import EnvConfig
 
@@ -338,7 +339,8 @@ class SelfCurriculumGoals:
     imagined evaluation with the current policy, then :func:`select_goals`. :meth:`sample`
     draws the epoch's interaction goals uniformly from the chosen set. Before the first epoch
     (the random-policy phase), or with nothing chosen, goals come uniformly from the buffer as
-    in the ``none`` variant. The last selection is kept in :attr:`record` for the run's log.
+    in the ``none`` variant. The last selection is kept in :attr:`record` (a
+    :class:`~dlotk.logs.curriculum.CurriculumRecord`) for the run's log.
 
     Args:
         config: The curriculum's parameters; its ``variant`` names the generator.
@@ -348,7 +350,7 @@ class SelfCurriculumGoals:
         self.config = config
         self.name = config.variant
         self.goals = np.zeros((0, N_KEYPOINTS, 2))
-        self.record: dict[str, np.ndarray] | None = None
+        self.record: CurriculumRecord | None = None
 
     def begin_epoch(self, context: Any) -> dict[str, float]:
         """Choose this epoch's goals by imagined evaluation; returns the selection's statistics."""
@@ -380,14 +382,21 @@ class SelfCurriculumGoals:
         )
         sel = select_goals(cands, e_min, sigma2, cfg, rng)
         self.goals = cands[sel.chosen]
-        self.record = {
-            "candidates": cands,
-            "e_min": e_min,
-            "sigma2": sigma2,
-            "pool": sel.pool,
-            "chosen": sel.chosen,
-            "init_X": X0[:: cfg.n_rollouts],
-        }
+        self.record = CurriculumRecord(
+            epoch=context.epoch,
+            variant=cfg.variant,
+            n_rollouts=cfg.n_rollouts,
+            horizon=cfg.horizon,
+            eps_rl=cfg.eps_rl,
+            eps_upper=cfg.eps_upper,
+            alpha=cfg.alpha,
+            candidates=cands,
+            e_min=e_min,
+            sigma2=sigma2,
+            pool=sel.pool,
+            chosen=sel.chosen,
+            init_X=X0[:: cfg.n_rollouts],
+        )
         return {"curriculum_candidates": float(M)} | sel.stats(e_min, sigma2)
 
     def sample(self, real: Any, rng: np.random.Generator) -> np.ndarray | None:

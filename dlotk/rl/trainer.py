@@ -49,6 +49,7 @@ import torch
 
 from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DlotkError
+from dlotk.logs.curriculum import epoch_path, write_curriculum_epoch
 from dlotk.rl.buffers import ReplayBuffer, sample_mixed
 from dlotk.rl.curriculum import VARIANTS, CurriculumConfig
 from dlotk.rl.evaluate import EvalResult, EvalTargets, evaluate_policy, initial_errors, periodic_targets
@@ -869,6 +870,9 @@ class Trainer:
             self._epoch_log |= {"goals": stats | {"goal_selection_s": time.perf_counter() - t0}}
             if "curriculum_in_band" in stats:
                 self._live["goals_in_band"] = stats["curriculum_in_band"]
+            record = getattr(self.goals, "record", None)
+            if record is not None:
+                write_curriculum_epoch(epoch_path(self.root, st.epoch), record)
         if self.synthetic is not None and len(self.synthetic) == 0:
             self._rollout()
         while st.epoch_step < cfg.epoch_steps and not stop.requested:
