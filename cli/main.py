@@ -16,12 +16,13 @@ app = typer.Typer(
 def _register() -> None:
     # Imported here so that `dlotk --help` stays fast and one broken optional module
     # cannot take the whole command down at import time.
-    from dlotk.cli import collect, dataset, replay, train
+    from dlotk.cli import collect, dataset, plot, replay, train
 
     app.command("collect", help=collect.HELP)(collect.collect)
     app.command("replay", help=replay.HELP)(replay.replay)
     app.add_typer(dataset.app, name="dataset")
     app.add_typer(train.app, name="train")
+    app.add_typer(plot.app, name="plot")
 
 
 _register()

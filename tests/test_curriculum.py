@@ -406,3 +406,48 @@ def test_bad_curriculum_files_give_one_line_errors(tmp_path: object) -> None:
         read_curriculum_epoch(root / "junk.mcap")
     with pytest.raises(DlotkError, match="no such curriculum file"):
         read_curriculum_epoch(root / "missing.mcap")
+
+
+def test_plot_curriculum_draws_the_epochs_and_tabulates_them(tmp_path: object) -> None:
+    from pathlib import Path
+
+    from typer.testing import CliRunner
+
+    from cli.main import app
+    from dlotk.logs.curriculum import epoch_path, write_curriculum_epoch
+
+    run = Path(str(tmp_path)) / "run"
+    for epoch in range(5):
+        rec = _record(seed=epoch)
+        rec.epoch = epoch  # type: ignore[attr-defined]
+        write_curriculum_epoch(epoch_path(run, epoch), rec)  # type: ignore[arg-type]
+    result = CliRunner().invoke(
+        app, ["plot", "curriculum", str(run), "--panels", "3"], catch_exceptions=False
+    )
+    assert result.exit_code == 0, result.output
+    png = run / "curriculum.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    rows = (run / "curriculum.csv").read_text().splitlines()
+    assert rows[0].startswith("epoch,candidates,in_band,goals,goal_distance_mm") and len(rows) == 6
+    assert "| epoch | candidates |" in result.output
+    # Nothing to plot: one line saying what to run.
+    empty = Path(str(tmp_path)) / "empty"
+    empty.mkdir()
+    bad = CliRunner().invoke(app, ["plot", "curriculum", str(empty)])
+    assert bad.exit_code == 2 and "--curriculum full" in bad.output and "Traceback" not in bad.output
+    bad = CliRunner().invoke(app, ["plot", "curriculum", str(run), "--panels", "0"])
+    assert bad.exit_code == 2 and "--panels 0" in bad.output
+
+
+@pytest.mark.parametrize("command", [["plot", "curriculum"], ["plot", "curves"]])
+def test_plot_commands_have_help_with_examples(command: list[str]) -> None:
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    result = CliRunner().invoke(app, [*command, "--help"])
+    assert (
+        result.exit_code == 0
+        and "Examples" in result.output
+        and f"dlotk {' '.join(command)}" in result.output
+    )

@@ -6,6 +6,7 @@ import csv
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -101,3 +102,131 @@ def steps_to_reach(rows: Sequence[Mapping[str, float]], success_rate: float) -> 
         if r["success_rate"] >= success_rate - 1e-12:
             return float(r["env_steps"])
     return None
+
+
+CURRICULUM_COLUMNS = (
+    "epoch",
+    "candidates",
+    "in_band",
+    "goals",
+    "goal_distance_mm",
+    "goal_e_min_mm",
+    "goal_sigma2_mm2",
+)
+
+
+def curriculum_rows(records: Sequence[Any]) -> list[dict[str, float]]:
+    """One row per epoch: how many candidates fell in the band, and where the chosen goals lie.
+
+    ``goal_distance_mm`` is the mean shape error (RMS over keypoints) of the chosen goals from
+    the initial shape their first imagined trajectory started from, the paper's Fig. 6 measure.
+    """
+    from dlotk.sim.shapes import shape_error
+
+    rows = []
+    for rec in sorted(records, key=lambda r: r.epoch):
+        ch = np.asarray(rec.chosen, dtype=np.int64)
+        band = (rec.e_min > rec.eps_rl) & (rec.e_min < rec.eps_upper)
+        dist = shape_error(rec.candidates[ch], rec.init_X[ch]) if len(ch) else np.array([np.nan])
+        rows.append(
+            {
+                "epoch": float(rec.epoch),
+                "candidates": float(len(rec.e_min)),
+                "in_band": float(np.count_nonzero(band)),
+                "goals": float(len(ch)),
+                "goal_distance_mm": float(np.mean(dist) * 1e3),
+                "goal_e_min_mm": float(np.mean(rec.e_min[ch]) * 1e3) if len(ch) else np.nan,
+                "goal_sigma2_mm2": float(np.mean(rec.sigma2[ch]) * 1e6) if len(ch) else np.nan,
+            }
+        )
+    return rows
+
+
+def write_curriculum_table(rows: Sequence[Mapping[str, float]], stem: Path) -> tuple[Path, Path]:
+    """``stem.csv`` and ``stem.md`` of :func:`curriculum_rows` (atomically)."""
+    stem = Path(stem)
+    csv_path, md_path = stem.with_suffix(".csv"), stem.with_suffix(".md")
+    tmp = csv_path.with_name(csv_path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CURRICULUM_COLUMNS)
+        w.writeheader()
+        for row in rows:
+            w.writerow({k: row[k] for k in CURRICULUM_COLUMNS})
+    os.replace(tmp, csv_path)
+    lines = ["| " + " | ".join(CURRICULUM_COLUMNS) + " |", "|" + " --- |" * len(CURRICULUM_COLUMNS)]
+    lines += ["| " + " | ".join(_fmt(row[k]) for k in CURRICULUM_COLUMNS) + " |" for row in rows]
+    tmp = md_path.with_name(md_path.name + ".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, md_path)
+    return csv_path, md_path
+
+
+def plot_curriculum(records: Sequence[Any], path: Path, panels: int = 4, title: str = "") -> Path:
+    """A PNG like the paper's Fig. 6: the chosen goals over the initial shape, and their distance.
+
+    The top row draws the chosen goals over the initial shape at a few epochs; the bottom plot
+    gives, per epoch, the goals' mean distance from the initial shape and their imagined
+    ``e_min``, with the number of candidates in the difficulty band as bars.
+
+    Args:
+        records: :class:`~dlotk.logs.curriculum.CurriculumRecord` of a run, any order.
+        path: The PNG to write.
+        panels: How many epochs to draw (evenly spread from the first to the last).
+        title: Figure title.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only; never a window
+    import matplotlib.pyplot as plt
+
+    recs = sorted(records, key=lambda r: r.epoch)
+    if not recs:
+        raise ValueError("no curriculum records to plot")
+    pick = sorted({round(float(i)) for i in np.linspace(0, len(recs) - 1, min(panels, len(recs)))})
+    fig = plt.figure(figsize=(3.2 * len(pick), 6.2), constrained_layout=True)
+    grid = fig.add_gridspec(2, len(pick), height_ratios=[1.2, 1])
+    for k, i in enumerate(pick):
+        rec = recs[i]
+        ax = fig.add_subplot(grid[0, k])
+        ch = np.asarray(rec.chosen, dtype=np.int64)
+        for X in np.unique(rec.init_X[ch] if len(ch) else rec.init_X[:1], axis=0)[:5]:
+            ax.plot(X[:, 0], X[:, 1], color="black", lw=2.5, label="initial")
+        for j, g in enumerate(rec.candidates[ch]):
+            ax.plot(g[:, 0], g[:, 1], color="tab:orange", lw=1, alpha=0.8, label="goals" if j == 0 else None)
+        ax.set_title(f"epoch {rec.epoch}: {len(ch)} goals")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x (m)")
+        if k == 0:
+            ax.set_ylabel("y (m)")
+            handles, labels = ax.get_legend_handles_labels()
+            uniq = dict(zip(labels, handles, strict=False))
+            ax.legend(uniq.values(), uniq.keys(), loc="best", fontsize=8)
+    rows = curriculum_rows(recs)
+    ax = fig.add_subplot(grid[1, :])
+    ep = [r["epoch"] for r in rows]
+    ax.plot(
+        ep,
+        [r["goal_distance_mm"] for r in rows],
+        "o-",
+        color="tab:orange",
+        label="goals' distance from start",
+    )
+    ax.plot(ep, [r["goal_e_min_mm"] for r in rows], "s--", color="tab:green", label="goals' imagined e_min")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("mm")
+    ax.grid(alpha=0.3)
+    ax2 = ax.twinx()
+    ax2.bar(ep, [r["in_band"] for r in rows], alpha=0.15, color="tab:blue", label="candidates in band")
+    ax2.set_ylabel("candidates in band")
+    lines = ax.get_legend_handles_labels()
+    bars = ax2.get_legend_handles_labels()
+    ax.legend(lines[0] + bars[0], lines[1] + bars[1], loc="upper left", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,80 @@
+"""``dlotk plot``: pictures of runs (the self-curriculum's evolution, learning curves)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from dlotk.cli.common import one_line_errors
+from dlotk.errors import DlotkError
+
+app = typer.Typer(
+    help="Plots of training runs: curriculum (Fig. 6), learning curves (Fig. 5).", no_args_is_help=True
+)
+
+CURRICULUM_HELP = """The self-curriculum of a run, like the paper's Fig. 6 (PNG), and its table (Markdown, CSV).
+
+Reads RUN/curriculum/epoch-*.mcap (written by `dlotk train mbpo --curriculum full|no-difficulty|
+no-diversity`): the chosen goals over the initial shape at a few epochs, and per epoch the
+goals' mean distance from the initial shape, their imagined e_min and the number of candidates
+in the difficulty band. Writes OUT.png, OUT.md and OUT.csv (default RUN/curriculum).
+
+Examples:
+
+  dlotk plot curriculum runs/mbpo-curriculum-s0
+
+  dlotk plot curriculum runs/mbpo-curriculum-s0 --panels 6 --out docs/curriculum_straight
+"""
+
+CURVES_HELP = """Overlay the learning curves of several runs (Fig. 5): PNG, Markdown and CSV.
+
+The same as `dlotk train plot`: success rate and mean minimum error against environment steps
+and wall-clock, and the steps each run needs to reach the first run's final success rate.
+
+Examples:
+
+  dlotk plot curves runs/sac-s0 runs/mbpo-s0 runs/mbpo-curriculum-s0 --out runs/fig5
+"""
+
+
+@one_line_errors
+def curriculum(
+    run: Path = typer.Argument(..., help="Run directory of a curriculum run."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Output stem (default RUN/curriculum)."),
+    panels: int = typer.Option(4, "--panels", help="Epochs drawn as goal panels (1-12)."),
+    title: str = typer.Option("", "--title", help="Figure title."),
+) -> None:
+    """Plot a run's curriculum (see CURRICULUM_HELP)."""
+    from dlotk.logs.curriculum import read_curriculum_epoch
+    from dlotk.rl.curves import curriculum_rows, plot_curriculum, write_curriculum_table
+
+    if not 1 <= panels <= 12:
+        raise DlotkError(f"--panels {panels} is out of range [1, 12]")
+    files = sorted((run / "curriculum").glob("epoch-*.mcap"))
+    if not files:
+        raise DlotkError(
+            f"{run}: no curriculum records in {run / 'curriculum'}; train with "
+            "`dlotk train mbpo --curriculum full` (or another curriculum variant) first"
+        )
+    records = [read_curriculum_epoch(f) for f in files]
+    stem = out if out is not None else run / "curriculum"
+    png = plot_curriculum(records, stem.with_suffix(".png"), panels=panels, title=title)
+    csv_path, md_path = write_curriculum_table(curriculum_rows(records), stem)
+    print(md_path.read_text(), end="")
+    print(f"wrote {png}, {md_path}, {csv_path}")
+
+
+def curves(
+    runs: list[Path] = typer.Argument(..., help="Run directories; the first is the baseline."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output stem: OUT.png, OUT.md, OUT.csv."),
+    title: str = typer.Option("", "--title", help="Figure title."),
+) -> None:
+    """Compare learning curves (see CURVES_HELP)."""
+    from dlotk.cli.train import plot
+
+    plot(runs, out, title)
+
+
+app.command("curriculum", help=CURRICULUM_HELP)(curriculum)
+app.command("curves", help=CURVES_HELP)(curves)  # train.plot handles errors itself
