@@ -16,7 +16,7 @@ from dlotk.logs.types import EpisodeData
 # paragraph is one line and the examples keep their layout.
 HELP = """Replay episodes in the rerun viewer.
 
-PATH is a dataset folder (every episode, or those named by --episode) or a single .mcap episode file. All episodes go into one recording, each under episodes/<id>/, with a ready-made layout: the scene in the table frame (x right, y up), the shape error e in mm of all episodes overlaid, the reward terms, the acting stage and the configuration.
+PATH is a dataset folder (every episode, or those named by --episode), a single .mcap episode file, or a training run's curriculum folder (RUN/curriculum, from `dlotk train mbpo --curriculum ...`), which replays the self-curriculum on an epoch timeline: candidates coloured by difficulty, the chosen goals, the initial shape. All episodes go into one recording, each under episodes/<id>/, with a ready-made layout: the scene in the table frame (x right, y up), the shape error e in mm of all episodes overlaid, the reward terms, the acting stage and the configuration.
 
 Without --out or --spawn the recording is written to <PATH stem>.rrd next to PATH (or in the current folder if that one is not writable).
 
@@ -25,6 +25,7 @@ Examples:
   dlotk replay runs/sweep                # writes runs/sweep.rrd
   dlotk replay runs/sweep -e ep-000003 -e ep-000007 --out cmp.rrd
   dlotk replay runs/sweep/episodes/ep-000003.mcap --spawn
+  dlotk replay runs/mbpo-curriculum-s0/curriculum   # writes runs/mbpo-curriculum-s0/curriculum.rrd
   rerun runs/sweep.rrd                   # open it again later
 """
 
@@ -103,6 +104,31 @@ def default_output(path: Path) -> Path:
     return parent / f"{_stem(path)}.rrd"
 
 
+def _is_curriculum(path: Path) -> bool:
+    """A run's ``curriculum/`` folder (``epoch-NNNN.mcap`` records) or one such file."""
+    if path.is_dir():
+        return any(path.glob("epoch-*.mcap")) and not (path / "index.jsonl").exists()
+    return path.is_file() and path.name.startswith("epoch-") and path.suffix == ".mcap"
+
+
+def _replay_curriculum(path: Path, out: Path | None, spawn: bool) -> None:
+    import subprocess
+
+    from dlotk.logs.curriculum import read_curriculum_epoch
+    from dlotk.viz.curriculum import curriculum_to_recording
+    from dlotk.viz.replay import viewer_command
+
+    files = sorted(path.glob("epoch-*.mcap")) if path.is_dir() else [path]
+    records = [read_curriculum_epoch(f) for f in files]
+    written = curriculum_to_recording(records, out or default_output(path), recording_name=_stem(path))
+    if spawn:
+        subprocess.Popen(viewer_command(written))
+    n = len(records)
+    typer.echo(
+        f"wrote {written} ({n} curriculum epoch{'s' if n != 1 else ''}); open it with: rerun {written}"
+    )
+
+
 @one_line_errors
 def replay(
     path: Annotated[
@@ -128,6 +154,9 @@ def replay(
     spawn: Annotated[bool, typer.Option("--spawn", help="Open a rerun viewer on the recording.")] = False,
 ) -> None:
     """Replay episodes in the rerun viewer (see HELP)."""
+    if _is_curriculum(path):
+        _replay_curriculum(path, out, spawn)
+        return
     from dlotk.viz.replay import episodes_to_recording
 
     episodes = load_episodes(path, episode)

@@ -451,3 +451,30 @@ def test_plot_commands_have_help_with_examples(command: list[str]) -> None:
         and "Examples" in result.output
         and f"dlotk {' '.join(command)}" in result.output
     )
+
+
+def test_replay_of_a_curriculum_folder_is_a_valid_rerun_recording(tmp_path: object) -> None:
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from typer.testing import CliRunner
+
+    from cli.main import app
+    from dlotk.logs.curriculum import epoch_path, write_curriculum_epoch
+
+    run = Path(str(tmp_path)) / "run"
+    for epoch in range(3):
+        rec = _record(seed=epoch)
+        rec.epoch = epoch  # type: ignore[attr-defined]
+        write_curriculum_epoch(epoch_path(run, epoch), rec)  # type: ignore[arg-type]
+    result = CliRunner().invoke(app, ["replay", str(run / "curriculum")], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    rrd = run / "curriculum.rrd"
+    assert "3 curriculum epochs" in result.output and rrd.stat().st_size > 1000
+    chk = subprocess.run(
+        [sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)], capture_output=True, text=True, check=False,
+        env=dict(os.environ, RERUN_ANALYTICS="off"),
+    )  # fmt: skip
+    assert chk.returncode == 0, chk.stdout + chk.stderr
