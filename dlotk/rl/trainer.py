@@ -98,9 +98,9 @@ PROFILES: dict[str, dict[str, Any]] = {
         "model_time_limit_s": 30.0,
         # An evaluation is up to 50 x 250 simulated steps, about 40 s on one core.
         "eval_every": 2,
-        # M = 1000 candidates (the paper's 5000 would cost about 2 min an epoch on one core,
-        # as much as the epoch's interaction and updates together); K = 5 as in the paper.
-        "curriculum_candidates": 1000,
+        # The paper's M = 5000 and K = 5: one epoch's selection takes 22 s on two threads and
+        # 37 s on one (benchmarks/bench_curriculum.py), against about 130 s for the epoch.
+        "curriculum_candidates": 5000,
     },
 }
 # Model-free SAC keeps the usual one update per environment step in both profiles.
@@ -180,7 +180,7 @@ class TrainRunConfig:
     model_max_epochs: int = 50
     model_time_limit_s: float | None = 30.0
     goal_generator: str = "uniform"
-    curriculum_candidates: int = 1000
+    curriculum_candidates: int = 5000
     curriculum_rollouts: int = 5
     curriculum_horizon: int = 20
     eval_every: int = 1
