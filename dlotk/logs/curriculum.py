@@ -26,7 +26,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
@@ -42,6 +41,7 @@ import dlotk
 from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DataError
 from dlotk.logs import schema
+from dlotk.logs.writer import point_cloud
 
 CURRICULUM_SCHEMA = "dlotk.CurriculumEpoch"
 CURRICULUM_VERSION = 1
@@ -56,7 +56,6 @@ _BAND_RGBA = (40, 180, 60, 220)
 _HARD_RGBA = (220, 60, 50, 120)
 _CHOSEN_RGBA = (255, 170, 0, 255)
 _INITIAL_RGBA = (30, 30, 30, 255)
-_POINT_DTYPE = np.dtype([("xyz", "<f4", 3), ("rgba", "u1", 4)])
 
 
 @dataclass
@@ -140,21 +139,6 @@ def epoch_path(run_dir: Path | str, epoch: int) -> Path:
     return Path(run_dir) / "curriculum" / f"epoch-{epoch:04d}.mcap"
 
 
-def _points(ns: int, xy: np.ndarray, rgba: np.ndarray) -> bytes:
-    pc = PointCloud(frame_id=schema.WORLD_FRAME, point_stride=_POINT_DTYPE.itemsize)
-    pc.pose.orientation.w = 1.0
-    pc.timestamp.FromNanoseconds(ns)
-    for i, name in enumerate("xyz"):
-        pc.fields.add(name=name, offset=4 * i, type=PackedElementField.FLOAT32)
-    for i, name in enumerate(("red", "green", "blue", "alpha")):
-        pc.fields.add(name=name, offset=12 + i, type=PackedElementField.UINT8)
-    pts = np.zeros(len(xy), dtype=_POINT_DTYPE)
-    pts["xyz"][:, :2] = xy
-    pts["rgba"] = rgba
-    pc.data = pts.tobytes()
-    return pc.SerializeToString()
-
-
 def _chosen_scene(ns: int, goals: np.ndarray) -> bytes:
     scene = SceneUpdate()
     for i, g in enumerate(goals):
@@ -225,8 +209,8 @@ def write_curriculum_epoch(path: Path | str, rec: CurriculumRecord) -> Path:
                                             "schema_version": str(CURRICULUM_VERSION)})  # fmt: skip
         data = {
             TOPIC_CURRICULUM: msg.SerializeToString(),
-            TOPIC_CANDIDATES: _points(ns, cand.reshape(-1, 2), np.repeat(colour, N_KEYPOINTS, axis=0)),
-            TOPIC_INITIAL: _points(ns, np.asarray(rec.init_X).reshape(-1, 2), np.array(_INITIAL_RGBA)),
+            TOPIC_CANDIDATES: point_cloud(ns, cand.reshape(-1, 2), np.repeat(colour, N_KEYPOINTS, axis=0)),
+            TOPIC_INITIAL: point_cloud(ns, np.asarray(rec.init_X).reshape(-1, 2), np.array(_INITIAL_RGBA)),
             TOPIC_CHOSEN: _chosen_scene(ns, cand[np.asarray(rec.chosen, dtype=np.int64)]),
         }
         for topic, payload in data.items():

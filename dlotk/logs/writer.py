@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable, Mapping
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
+from functools import cache
 from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO, Literal
@@ -143,6 +144,37 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+@cache
+def _point_cloud_template() -> PointCloud:
+    """The fields of every dlotk point cloud (copied per message, never modified)."""
+    pc = PointCloud(frame_id=schema.WORLD_FRAME, point_stride=_POINT_DTYPE.itemsize)
+    pc.pose.orientation.w = 1.0
+    for i, name in enumerate("xyz"):
+        pc.fields.add(name=name, offset=4 * i, type=PackedElementField.FLOAT32)
+    for i, name in enumerate(("red", "green", "blue", "alpha")):
+        pc.fields.add(name=name, offset=12 + i, type=PackedElementField.UINT8)
+    return pc
+
+
+def point_cloud(ns: int, xy: np.ndarray, rgba: tuple[int, int, int, int] | np.ndarray) -> bytes:
+    """A serialized ``foxglove.PointCloud`` of table-plane points (z = 0) in the world frame.
+
+    Args:
+        ns: Timestamp (ns).
+        xy: ``(n, 2)`` points.
+        rgba: One colour for all points, or ``(n, 4)`` uint8 colours.
+    """
+    pts = np.zeros(len(xy), dtype=_POINT_DTYPE)
+    with np.errstate(over="ignore"):  # a diverged sim shows as points at infinity, not a warning
+        pts["xyz"][:, :2] = xy
+    pts["rgba"] = rgba
+    pc = PointCloud()
+    pc.CopyFrom(_point_cloud_template())
+    pc.timestamp.FromNanoseconds(ns)
+    pc.data = pts.tobytes()
+    return pc.SerializeToString()
+
+
 class EpisodeWriter:
     """Writes one episode as it happens: observation 0 at :meth:`reset`, one record per :meth:`step`.
 
@@ -240,7 +272,6 @@ class EpisodeWriter:
         self._closed = False
         self._reward_terms = tuple(types.REWARD_TERMS)
         self._term_set = frozenset(self._reward_terms)
-        self._pc_template = self._point_cloud_template()
 
     # ------------------------------------------------------------------ public API
 
@@ -516,32 +547,12 @@ class EpisodeWriter:
 
     # --- Foxglove topics: float32 points are plenty for viewing; the record is /dlotk/step.
 
-    def _point_cloud_template(self) -> PointCloud:
-        pc = PointCloud(frame_id=schema.WORLD_FRAME, point_stride=_POINT_DTYPE.itemsize)
-        pc.pose.orientation.w = 1.0
-        for i, name in enumerate("xyz"):
-            pc.fields.add(name=name, offset=4 * i, type=PackedElementField.FLOAT32)
-        for i, name in enumerate(("red", "green", "blue", "alpha")):
-            pc.fields.add(name=name, offset=12 + i, type=PackedElementField.UINT8)
-        return pc
-
-    def _points(self, ns: int, xy: np.ndarray, rgba: tuple[int, int, int, int]) -> bytes:
-        pts = np.zeros(len(xy), dtype=_POINT_DTYPE)
-        with np.errstate(over="ignore"):  # a diverged sim shows as points at infinity, not a warning
-            pts["xyz"][:, :2] = xy
-        pts["rgba"] = rgba
-        pc = PointCloud()
-        pc.CopyFrom(self._pc_template)
-        pc.timestamp.FromNanoseconds(ns)
-        pc.data = pts.tobytes()
-        return pc.SerializeToString()
-
     def _write_visuals(self, ns: int, X: np.ndarray, r: np.ndarray, goal: np.ndarray) -> None:
-        self._add(schema.TOPIC_SHAPE, ns, self._points(ns, X, _CABLE_RGBA))
-        self._add(schema.TOPIC_GRIPPERS, ns, self._points(ns, r[:, :2], _GRIPPER_RGBA))
+        self._add(schema.TOPIC_SHAPE, ns, point_cloud(ns, X, _CABLE_RGBA))
+        self._add(schema.TOPIC_GRIPPERS, ns, point_cloud(ns, r[:, :2], _GRIPPER_RGBA))
         goal_changed = self._last_goal is None or not np.array_equal(goal, self._last_goal)
         if goal_changed:
-            self._add(schema.TOPIC_TARGET, ns, self._points(ns, goal, _TARGET_RGBA))
+            self._add(schema.TOPIC_TARGET, ns, point_cloud(ns, goal, _TARGET_RGBA))
             self._last_goal = goal.copy()
 
         tfs = FrameTransforms()
