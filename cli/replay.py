@@ -112,21 +112,20 @@ def _is_curriculum(path: Path) -> bool:
 
 
 def _replay_curriculum(path: Path, out: Path | None, spawn: bool) -> None:
-    import subprocess
-
     from dlotk.logs.curriculum import read_curriculum_epoch
     from dlotk.viz.curriculum import curriculum_to_recording
-    from dlotk.viz.replay import viewer_command
 
     files = sorted(path.glob("epoch-*.mcap")) if path.is_dir() else [path]
     records = [read_curriculum_epoch(f) for f in files]
-    written = curriculum_to_recording(records, out or default_output(path), recording_name=_stem(path))
-    if spawn:
-        subprocess.Popen(viewer_command(written))
+    if out is None and not spawn:
+        out = default_output(path)
+    written = curriculum_to_recording(records, out, spawn=spawn, recording_name=_stem(path))
     n = len(records)
-    typer.echo(
-        f"wrote {written} ({n} curriculum epoch{'s' if n != 1 else ''}); open it with: rerun {written}"
-    )
+    summary = f"{n} curriculum epoch{'s' if n != 1 else ''}"
+    if written is not None:
+        typer.echo(f"wrote {written} ({summary}); open it with: rerun {written}")
+    else:
+        typer.echo(f"sent {summary} to a new rerun viewer")
 
 
 @one_line_errors

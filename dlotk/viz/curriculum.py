@@ -17,7 +17,7 @@ import rerun.blueprint as rrb
 
 from dlotk.logs.curriculum import CurriculumRecord
 from dlotk.rl.curves import curriculum_rows
-from dlotk.viz.replay import APPLICATION_ID, to_view
+from dlotk.viz.replay import to_view, write_recording
 
 EPOCH = "epoch"
 """The timeline: the epoch each record chose goals for."""
@@ -69,28 +69,29 @@ def log_curriculum(rec: rr.RecordingStream, records: Sequence[CurriculumRecord])
 
 
 def curriculum_to_recording(
-    records: Sequence[CurriculumRecord], out: Path, recording_name: str | None = None
-) -> Path:
-    """Write a rerun recording of a run's curriculum to ``out`` (``.rrd``), laid out.
+    records: Sequence[CurriculumRecord],
+    out: Path | None,
+    spawn: bool = False,
+    recording_name: str | None = None,
+) -> Path | None:
+    """A laid-out rerun recording of a run's curriculum, saved to ``out`` and/or shown in a viewer.
+
+    Returns:
+        ``out`` once written, or ``None`` if only a viewer was spawned.
 
     Raises:
-        ValueError: No records, or ``out`` does not end in ``.rrd``.
+        ValueError: No records, neither ``out`` nor ``spawn``, or ``out`` not ending in ``.rrd``.
     """
     if not records:
         raise ValueError("no curriculum records to replay")
-    if out.suffix != ".rrd":
+    if out is None and not spawn:
+        raise ValueError("give an output .rrd path, ask to spawn a viewer, or both")
+    if out is not None and out.suffix != ".rrd":
         raise ValueError(f"the output file must end in .rrd, got {out}")
-    rec = rr.RecordingStream(application_id=APPLICATION_ID)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    rec.save(out, default_blueprint=_blueprint())
-    if recording_name:
-        rec.send_recording_name(recording_name)
-    try:
-        log_curriculum(rec, records)
-    except BaseException:
-        rec.disconnect()
-        out.unlink(missing_ok=True)
-        raise
-    rec.flush()
-    rec.disconnect()
-    return out
+    return write_recording(
+        _blueprint(),
+        lambda rec: log_curriculum(rec, records),
+        out=out,
+        spawn=spawn,
+        recording_name=recording_name,
+    )

@@ -26,7 +26,7 @@ import math
 import subprocess
 import sys
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -537,6 +537,34 @@ def episodes_to_recording(
         validate_episode(ep)
     blueprint = blueprint_for(episodes)
 
+    return write_recording(
+        blueprint,
+        lambda rec: log_episodes(rec, episodes),
+        out=out,
+        spawn=spawn,
+        recording_name=recording_name,
+        recording_id=recording_id,
+    )
+
+
+def write_recording(
+    blueprint: rrb.Blueprint,
+    log: Callable[[rr.RecordingStream], None],
+    *,
+    out: Path | None,
+    spawn: bool,
+    recording_name: str | None = None,
+    recording_id: str | None = None,
+) -> Path | None:
+    """Run ``log`` into a new recording saved to ``out`` and/or shown in a spawned viewer.
+
+    The sink is attached before anything is logged (``blueprint`` as its default layout); if
+    ``log`` raises, a half-written ``out`` is deleted. With both ``out`` and ``spawn`` the
+    viewer opens the finished file and outlives this process.
+
+    Returns:
+        ``out`` once fully written (footer included), or ``None`` if only a viewer was spawned.
+    """
     rec = rr.RecordingStream(application_id=APPLICATION_ID, recording_id=recording_id)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -547,7 +575,7 @@ def episodes_to_recording(
     if recording_name:
         rec.send_recording_name(recording_name)
     try:
-        log_episodes(rec, episodes)
+        log(rec)
     except BaseException:
         rec.disconnect()
         if out is not None:
