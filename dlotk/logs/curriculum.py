@@ -28,8 +28,7 @@ from typing import Any
 import numpy as np
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-from google.protobuf.message import Message
+from google.protobuf import descriptor_pb2
 from mcap.exceptions import EndOfFile, InvalidMagic, RecordLengthLimitExceeded
 from mcap.records import Channel, Schema
 from mcap.records import Message as McapMessage
@@ -127,13 +126,6 @@ def _schema_data() -> bytes:
     return fds.SerializeToString()
 
 
-@cache
-def _epoch_class() -> type[Message]:
-    pool = descriptor_pool.DescriptorPool()
-    pool.Add(_file_descriptor())
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(CURRICULUM_SCHEMA))
-
-
 def epoch_path(run_dir: Path | str, epoch: int) -> Path:
     """``RUN/curriculum/epoch-NNNN.mcap``."""
     return Path(run_dir) / "curriculum" / f"epoch-{epoch:04d}.mcap"
@@ -166,7 +158,7 @@ def write_curriculum_epoch(path: Path | str, rec: CurriculumRecord) -> Path:
     p = Path(path)
     M = len(rec.candidates)
     cand = np.asarray(rec.candidates, dtype=np.float64).reshape(M, N_KEYPOINTS, 2)
-    msg: Any = _epoch_class()(
+    msg: Any = schema.class_from_schema(CURRICULUM_SCHEMA, _schema_data())(
         schema_version=CURRICULUM_VERSION,
         epoch=rec.epoch,
         variant=rec.variant,
