@@ -10,9 +10,13 @@ Run: ``python benchmarks/bench_curriculum.py [--candidates 5000] [--rollouts 5] 
 
 The ensemble (7 members, 5 elites, hidden 256) and the SAC policy (256 x 256) have random
 weights: the cost does not depend on what they learned, except through trajectories that end
-early, which leave the batch (an untrained policy ends few trajectories early). Candidates are reached-looking shapes (the
-straight shape bent and shifted at random), ``X_ini`` the straight start. The last line printed
-is a JSON object with ``seconds_per_epoch`` (target <= 60 on two cores) and ``batched_speedup``.
+early, which leave the batch. A random policy's full-size actions overstretch the cable or leave
+the boxes within a few steps, which a trained policy rarely does, so by default its actions are
+scaled by ``--action-scale 0.1``: then (almost) every trajectory runs the whole horizon, the
+worst case, as in a real run. ``steps_run_fraction`` reports the share of the ``M K H``
+trajectory-steps that ran. Candidates are reached-looking shapes (the straight shape bent and
+shifted at random), ``X_ini`` the straight start. The last line printed is a JSON object with
+``seconds_per_epoch`` (target <= 60 on two cores) and ``batched_speedup``.
 """
 
 from __future__ import annotations
@@ -52,6 +56,9 @@ def main() -> None:
     p.add_argument("--baseline-candidates", type=int, default=20, help="candidates timed one at a time")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--device", default="auto")
+    p.add_argument(
+        "--action-scale", type=float, default=0.1, help="scale on the random policy's actions (1: unscaled)"
+    )
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -59,7 +66,13 @@ def main() -> None:
     env = EnvConfig()
     model = Ensemble(EnsembleConfig(device=args.device))
     agent = SAC(SACConfig(hidden=(256, 256), device=str(model.device), seed=0))
-    policy = sac_policy(agent)
+    acting = sac_policy(agent)
+    steps_run = [0]
+
+    def policy(obs: torch.Tensor) -> np.ndarray:
+        steps_run[0] += len(obs)  # one row per trajectory still running
+        return acting(obs) * args.action_scale
+
     cfg = CurriculumConfig(n_candidates=args.candidates, n_rollouts=args.rollouts, horizon=args.horizon)
     rng = np.random.default_rng(0)
     length = env.material.length
@@ -74,9 +87,11 @@ def main() -> None:
         imagined_evaluation(model, policy, env, cands[m : m + 1], X0, r0, cfg.n_rollouts, cfg.horizon)
     warmup_s = time.perf_counter() - t_w
 
+    steps_run[0] = 0
     t0 = time.perf_counter()
     e_min, sigma2 = imagined_evaluation(model, policy, env, cands, X0, r0, cfg.n_rollouts, cfg.horizon)
     t_eval = time.perf_counter() - t0
+    steps_fraction = steps_run[0] / (cfg.n_candidates * cfg.n_rollouts * cfg.horizon)
     t1 = time.perf_counter()
     sel = select_goals(cands, e_min, sigma2, cfg, rng)
     t_select = time.perf_counter() - t1
@@ -99,6 +114,8 @@ def main() -> None:
         "rollouts": cfg.n_rollouts,
         "horizon": cfg.horizon,
         "trajectories": cfg.n_candidates * cfg.n_rollouts,
+        "steps_run_fraction": round(steps_fraction, 3),
+        "action_scale": args.action_scale,
         "warmup_s": round(warmup_s, 1),
         "in_band": sel.n_in_band,
         "dtype": str(model.compute_dtype).replace("torch.", ""),

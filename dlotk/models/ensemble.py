@@ -117,7 +117,8 @@ class EnsembleConfig:
         max_logvar_init: Initial upper log-variance bound (normalised units).
         logvar_bound_weight: Weight of the penalty ``sum(max) - sum(min)`` on the bounds.
         predict_chunk: Samples per chunk in :meth:`Ensemble.predict`, which bounds the memory
-            of the input projections of all 13 steps (and keeps them in cache).
+            of the input projections of all 13 steps. 1024: on two CPU cores, the fastest of 512-4096 for the
+            curriculum's 25,000-sample batches, though by less than this machine's noise.
         seed: Seed of the weight initialisation.
     """
 
@@ -130,7 +131,7 @@ class EnsembleConfig:
     min_logvar_init: float = -10.0
     max_logvar_init: float = 0.5
     logvar_bound_weight: float = 0.01
-    predict_chunk: int = 512
+    predict_chunk: int = 1024
     seed: int = 0
 
     def __post_init__(self) -> None:
