@@ -27,14 +27,18 @@ Examples:
   dlotk plot curriculum runs/mbpo-curriculum-s0 --panels 6 --out docs/curriculum_straight
 """
 
-CURVES_HELP = """Overlay the learning curves of several runs (Fig. 5): PNG, Markdown and CSV.
+CURVES_HELP = """Compare runs at one step budget (Fig. 5): PNG, Markdown and CSV.
 
-The same as `dlotk train plot`: success rate and mean minimum error against environment steps
-and wall-clock, and the steps each run needs to reach the first run's final success rate.
+The same as `dlotk train plot`: runs grouped by initial condition and method (model-free SAC,
+or MBPO with its --curriculum), seeds averaged with their range shaded, read at one
+environment-step budget (--budget; default, the most every run has reached): success rate,
+best success, mean minimum error, wall-clock, and the steps to reach the first run's method.
 
 Examples:
 
   dlotk plot curves runs/sac-s0 runs/mbpo-s0 runs/mbpo-curriculum-s0 --out runs/fig5
+
+  dlotk plot curves runs/*-s0 runs/*-s1 --budget 20000 --out docs/ablation
 """
 
 
@@ -66,14 +70,17 @@ def curriculum(
 
 
 def curves(
-    runs: list[Path] = typer.Argument(..., help="Run directories; the first is the baseline."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output stem: OUT.png, OUT.md, OUT.csv."),
+    runs: list[Path] = typer.Argument(..., help="Run directories; the first names the baseline method."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output stem: OUT.png, OUT.md, OUT.csv, OUT-*.csv."),
+    budget: int | None = typer.Option(
+        None, "--budget", help="Environment steps to compare at (default: the most every run has reached)."
+    ),
     title: str = typer.Option("", "--title", help="Figure title."),
 ) -> None:
     """Compare learning curves (see CURVES_HELP)."""
     from dlotk.cli.train import plot
 
-    plot(runs, out, title)
+    plot(runs, out, budget, title)
 
 
 app.command("curriculum", help=CURRICULUM_HELP)(curriculum)

@@ -56,14 +56,21 @@ Examples:
   dlotk train {algo} --epochs 2 --epoch-steps 200 --random-steps 200 --run-dir runs/tiny
 """
 
-PLOT_HELP = """Overlay the learning curves of several runs (PNG) and tabulate them (Markdown and CSV).
+PLOT_HELP = """Compare runs at one step budget (Fig. 5): PNG, Markdown and CSV.
 
-Also prints, for each run, the environment steps at which it first reached the final success
-rate of the first run (the baseline).
+Runs are grouped by initial condition and method (model-free SAC, or MBPO with its
+--curriculum); seeds of a group are averaged, their range shaded. Every curve is read at one
+environment-step budget (--budget; default, the most every run has reached). The table gives
+each group's success rate (eps_RL = 20 mm), best success, mean minimum error and training
+wall-clock at the budget, and the steps it needs to reach the success of the first run's
+method (the baseline) under the same initial condition. Also writes OUT-runs.csv (per run) and
+OUT-curves.csv (each group's mean curve).
 
 Examples:
 
   dlotk train plot runs/sac-s0 runs/mbpo-s0 --out runs/compare
+
+  dlotk train plot runs/sac-s* runs/mbpo-s* runs/mbpo-full-s* --budget 20000 --out runs/fig5
 """
 
 
@@ -290,56 +297,22 @@ def sac(
 
 
 @one_line_errors
+@one_line_errors
 def plot(
-    runs: list[Path] = typer.Argument(..., help="Run directories; the first is the baseline."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output stem: OUT.png, OUT.md, OUT.csv."),
+    runs: list[Path] = typer.Argument(..., help="Run directories; the first names the baseline method."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output stem: OUT.png, OUT.md, OUT.csv, OUT-*.csv."),
+    budget: int | None = typer.Option(
+        None, "--budget", help="Environment steps to compare at (default: the most every run has reached)."
+    ),
     title: str = typer.Option("", "--title", help="Figure title."),
 ) -> None:
     """Compare learning curves (see PLOT_HELP)."""
-    from dlotk.rl.curves import plot_curves, steps_to_reach
-    from dlotk.rl.trainer import load_run_config, read_curve
+    from dlotk.rl.compare import compare_runs, load_run_curve, write_comparison
 
-    curves: dict[str, list[dict[str, float]]] = {}
-    for r in runs:
-        run = load_run_config(r)["run"]
-        label = f"{run['algo']} seed {run['seed']} ({r.name})"
-        curves[label] = read_curve(r)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    plot_curves(curves, out.with_suffix(".png"), title=title)
-    labels = list(curves)
-    base = curves[labels[0]]
-    target = base[-1]["success_rate"] if base else 0.0
-    base_steps = steps_to_reach(base, target)
-    cols = [
-        "run",
-        "final env_steps",
-        "final success",
-        "best success",
-        "final min err (mm)",
-        "wall (min)",
-        f"steps to {target:.0%}",
-        "speed-up",
-    ]
-    rows = []
-    for label, c in curves.items():
-        if not c:
-            continue
-        s = steps_to_reach(c, target)
-        speed = f"{base_steps / s:.2f}" if s and base_steps else "-"
-        rows.append([
-            label, f"{int(c[-1]['env_steps'])}", f"{c[-1]['success_rate']:.0%}",
-            f"{max(x['success_rate'] for x in c):.0%}", f"{c[-1]['mean_min_error_mm']:.1f}",
-            f"{c[-1]['wall_s'] / 60:.1f}", f"{int(s)}" if s is not None else "never", speed,
-        ])  # fmt: skip
-    md = ["| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)] + [
-        "| " + " | ".join(r) + " |" for r in rows
-    ]
-    out.with_suffix(".md").write_text("\n".join(md) + "\n")
-    out.with_suffix(".csv").write_text(
-        "\n".join(",".join(x.replace(",", ";") for x in r) for r in [cols, *rows]) + "\n"
-    )
-    typer.echo("\n".join(md))
-    typer.echo(f"wrote {out.with_suffix('.png')}, {out.with_suffix('.md')}, {out.with_suffix('.csv')}")
+    comp = compare_runs([load_run_curve(r) for r in runs], budget)
+    paths = write_comparison(comp, out, title)
+    typer.echo(paths[1].read_text(), nl=False)
+    typer.echo("wrote " + ", ".join(str(p) for p in paths))
 
 
 MBPO_EXTRA = """
