@@ -510,3 +510,30 @@ def test_bf16_autocast_keeps_the_losses_and_q_of_float32() -> None:
         with agent._autocast():
             q16 = agent.critic(x).float()
     assert (q16 - q32).abs().median() <= 1e-2 * q32.abs().median()
+
+
+def test_critic_pair_matches_two_passes_and_keeps_the_policy_pass_off_the_weights() -> None:
+    from dlotk.rl.sac import EnsembleMLP
+
+    gen = torch.Generator().manual_seed(0)
+    net = EnsembleMLP(2, OBS_DIM + 6, (32, 16), 1, gen)
+    x = torch.randn(20, OBS_DIM, generator=gen)
+    y = torch.randn(20, 6, generator=gen)
+    y_pi = torch.randn(20, 6, generator=gen, requires_grad=True)
+    q, q_pi = net.forward_pair(x, y, y_pi)
+    torch.testing.assert_close(q, net(torch.cat([x, y], 1)), rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(q_pi, net(torch.cat([x, y_pi], 1)), rtol=1e-6, atol=1e-6)
+    # The policy's pass: a gradient for its actions, none for any weight.
+    q_pi.sum().backward()
+    assert y_pi.grad is not None and y_pi.grad.abs().sum() > 0
+    assert all(p.grad is None for p in net.parameters())
+    y_ref = y_pi.detach().clone().requires_grad_(True)
+    net(torch.cat([x, y_ref], 1), detach=True).sum().backward()
+    torch.testing.assert_close(y_pi.grad, y_ref.grad, rtol=1e-5, atol=1e-6)
+    # The buffer's pass trains every weight, exactly as one forward of the concatenation.
+    q.sum().backward()
+    grads = [torch.zeros(0) if p.grad is None else p.grad.clone() for p in net.parameters()]
+    net.zero_grad(set_to_none=True)
+    net(torch.cat([x, y], 1)).sum().backward()
+    for g, p in zip(grads, net.parameters(), strict=True):
+        torch.testing.assert_close(g, p.grad, rtol=1e-5, atol=1e-6)

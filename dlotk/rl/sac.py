@@ -314,9 +314,13 @@ class EnsembleMLP(nn.Module):
             detach: Use detached weights, so gradients reach ``x`` but not the parameters
                 (the actor loss backpropagates through the critics without touching them).
         """
-        h = x.expand(self.members, *x.shape)
+        return self._layers(x.expand(self.members, *x.shape), 0, detach)
+
+    def _layers(self, h: torch.Tensor, start: int, detach: bool) -> torch.Tensor:
+        """Layers ``start, start + 1, ...`` on ``h`` ``(members, B, width)``."""
         last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+        for i in range(start, last + 1):
+            w, b = self.weights[i], self.biases[i]
             if detach:
                 w, b = w.detach(), b.detach()
             if i < last:
@@ -335,6 +339,36 @@ class EnsembleMLP(nn.Module):
                 with torch.autocast(h.device.type, enabled=False):
                     h = torch.baddbmm(b, h.float(), w)
         return h
+
+    def forward_pair(
+        self, x: torch.Tensor, y: torch.Tensor, y_pi: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``forward(cat[x, y])`` and ``forward(cat[x, y_pi], detach=True)``, sharing ``x``'s product.
+
+        The critic loss scores the buffer's actions and the policy loss the policy's, on the same
+        observations. The first layer splits into ``x W_x + y W_y``, and ``x W_x`` (58 of the 64
+        input rows) is computed once for both: the policy's pass adds only ``y_pi W_y`` to its
+        detached value, so that, as in :meth:`forward` with ``detach=True``, its gradient reaches
+        ``y_pi`` and no weight. That saves a first-layer matmul and both concatenations.
+
+        Args:
+            x: ``(B, dx)`` shared input (observations), no gradient needed.
+            y: ``(B, dy)`` second input of the weight-training pass (buffer actions).
+            y_pi: ``(B, dy)`` second input of the detached pass (policy actions).
+
+        Returns:
+            ``(out, out_pi)``, each ``(members, B, out)``.
+        """
+        if len(self.weights) < 2:
+            raise ValueError("forward_pair needs a hidden layer")
+        dx = x.shape[-1]
+        w, b = self.weights[0], self.biases[0]
+        shared = torch.bmm(x.expand(self.members, *x.shape), w[:, :dx])
+        h = torch.baddbmm(shared, y.expand(self.members, *y.shape), w[:, dx:]).add_(b).relu_()
+        y_pi = y_pi.to(shared.dtype)
+        h_pi = torch.baddbmm(shared.detach(), y_pi.expand(self.members, *y_pi.shape), w[:, dx:].detach())
+        h_pi = h_pi.add_(b.detach()).relu_()
+        return self._layers(h, 1, False), self._layers(h_pi, 1, True)
 
 
 class Actor(nn.Module):
@@ -462,10 +496,11 @@ class SAC:
         obs = self._norm_obs(batch.obs)
         alpha = self.log_alpha.exp().detach()
         with self._autocast():
-            q = self.critic(torch.cat([obs, self._norm_act(batch.action)], 1)).float().squeeze(-1)
             a, logp = self.actor.sample(obs, self.generator)
-            # Detached critic weights: the policy gradient flows through Q into the actor only.
-            q_pi = self.critic(torch.cat([obs, a.to(obs.dtype)], 1), detach=True).float()
+            # Q of the buffer's actions, and Q of the policy's with detached critic weights (the
+            # policy gradient flows through Q into the actor only), sharing the observations' part.
+            q, q_pi = self.critic.forward_pair(obs, self._norm_act(batch.action), a)
+            q, q_pi = q.float().squeeze(-1), q_pi.float()
         q_loss = (q - target).square().mean(1).sum()  # each twin's MSE, summed
         policy_loss = (alpha * logp - q_pi.min(0).values.squeeze(-1)).mean()
         # logp detached: the temperature loss must not push the policy.
