@@ -4,6 +4,7 @@ buffer layout and mixing, and learning a small goal-reaching task."""
 from __future__ import annotations
 
 import itertools
+import math
 from pathlib import Path
 from typing import Any
 
@@ -470,8 +471,12 @@ def test_q_bounds_clamp_the_target_and_grad_norm_is_clipped() -> None:
         torch.randn(n, 58, generator=g), torch.zeros(n, 6), torch.full((n,), 1e6), torch.randn(n, 58, generator=g),
         torch.zeros(n),
     )  # fmt: skip
-    agent = SAC(SACConfig(q_bounds=(-100.0, 50.0), max_grad_norm=1e-3, obs_norm="none"))
-    assert torch.all(agent.td_target(batch) == 50.0)
+    agent = SAC(SACConfig(q_bounds=(-100.0, 50.0), max_grad_norm=1e-3, obs_norm="none", init_alpha=0.01))
+    # The upper bound leaves room for the entropy bonus: alpha 6 log 2 per future step.
+    allowance = 0.01 * 6 * math.log(2.0) * 0.99 / 0.01
+    torch.testing.assert_close(agent.td_target(batch), torch.full((n,), 50.0 + allowance))
+    low = TransitionBatch(batch.obs, batch.action, torch.full((n,), -1e6), batch.next_obs, batch.terminated)
+    assert torch.all(agent.td_target(low) == -100.0)
     before = [p.detach().clone() for p in agent.critic.parameters()]
     agent.update(batch)
     # Adam's first step moves each weight by about lr whatever the gradient's size, so the

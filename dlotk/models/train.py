@@ -63,7 +63,11 @@ class TrainConfig:
         patience: Epochs without holdout improvement after which a member is done.
         holdout_fraction: Fraction of transitions held out for early stopping and elites.
         holdout_metric: ``"nll"`` (default) or ``"mse"``: the score for early stopping and elites.
-        time_limit_s: Cap on the round's training time in seconds (``None``: no cap).
+        time_limit_s: Cap on the round's training time in seconds (``None``: no cap). The
+            clock starts after the first training batch: the first calls of a process compile
+            the cell kernels (on one busy CPU core: 23 s with Inductor's disk cache warm,
+            99 s cold), which a 30 s cap would otherwise spend whole, leaving the first model
+            of a run one epoch (seen in training).
         seed: Seed of the split, bootstraps and shuffles.
         weight_decay: Decoupled weight decay (AdamW) on the network weights; the log-variance
             bounds are not decayed (their own penalty keeps them tight).
@@ -208,7 +212,7 @@ def fit(
         DlotkError: Data of the wrong shape, non-finite, or too little of it to split.
     """
     config = config or TrainConfig()
-    t0 = time.perf_counter()
+    t0 = t_limit = time.perf_counter()
     X, dr, X_next = _arrays(data)
     n = len(X)
     if n < 2:
@@ -260,7 +264,9 @@ def fit(
             loss.backward()
             opt.step()
             nll_sum += nll.double().cpu()
-            if config.time_limit_s is not None and time.perf_counter() - t0 > config.time_limit_s:
+            if epoch == 1 and b == 0:
+                t_limit = time.perf_counter()  # compilation done (see TrainConfig.time_limit_s)
+            if config.time_limit_s is not None and time.perf_counter() - t_limit > config.time_limit_s:
                 timed_out = True
                 break
         train_hist.append((nll_sum / (b + 1)).tolist())

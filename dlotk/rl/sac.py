@@ -67,9 +67,12 @@ class SACConfig:
         obs_clip: Normalised observations are clipped to ``[-obs_clip, obs_clip]``.
         obs_min_std: Floor of the normaliser's standard deviation (units of the observation:
             m and rad), so a coordinate that barely varies is not blown up.
-        q_bounds: Clamp of the soft Bellman target to ``(low, high)``, e.g. the range that the
-            reward's bounds allow (``r_min / (1 - gamma)``, ``r_max / (1 - gamma)``): no true
-            value lies outside, and a target outside is the start of a divergence feeding itself.
+        q_bounds: ``(low, high)`` bounds of the discounted return of the rewards alone, e.g.
+            ``r_min / (1 - gamma)`` and the most reward an episode can collect. The soft
+            Bellman target is clamped to ``[low, high + alpha H_max gamma / (1 - gamma)]``, the
+            second term the most the entropy bonus can add (``H_max = act_dim log 2``, the
+            entropy of the uniform action on ``[-1, 1]^act_dim``): no true soft value lies
+            outside, and a target outside is the start of a divergence feeding itself.
         max_grad_norm: Clip the critics' gradient norm to this (``None``: no clipping).
         bf16: Run the network matmuls under bfloat16 autocast (CPU AMX or CUDA); losses,
             log-probabilities, alpha and optimiser state stay float32.
@@ -469,7 +472,14 @@ class SAC:
         # (1 - terminated), never (1 - done): a time-limit truncation is not terminal and bootstraps.
         target = batch.reward + self.config.gamma * (1.0 - batch.terminated) * v_next
         if self.config.q_bounds is not None:
-            target = target.clamp(*self.config.q_bounds)
+            low, high = self.config.q_bounds
+            gamma = self.config.gamma
+            # The entropy bonus is part of the soft value: allow its most (alpha H_max per
+            # future step), so that the clamp bounds the divergence and not the bonus.
+            bonus = self.log_alpha.detach().exp() * (
+                self.config.act_dim * math.log(2.0) * gamma / (1 - gamma)
+            )
+            target = torch.minimum(target.clamp(min=low), high + bonus)
         return target
 
     def update(self, batch: TransitionBatch) -> dict[str, float]:

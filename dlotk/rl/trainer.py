@@ -282,18 +282,25 @@ class TrainRunConfig:
     def sac_config(self) -> SACConfig:
         """The agent's configuration.
 
-        Two guards against a critic divergence (seen in an MBPO run on the CPU profile, where
-        Q grew to 5e4 within two epochs): the Bellman target is clamped to the values the
-        reward's bounds allow, and the critics' gradient norm is clipped at 20 (on this task it
-        is 4.5 at the median and below 9 in 200 updates of a healthy run).
+        Two guards against a critic divergence (seen in MBPO runs on the CPU profile, where
+        Q grew to 5e4 within two epochs, or to 1e3 against a looser bound): the Bellman
+        target is clamped to the values the reward allows, and the critics' gradient norm is
+        clipped at 20 (on this task it is 4.5 at the median and below 9 in 200 updates of a
+        healthy run).
+
+        The bounds: per step at worst ``-error_weight x 1 m`` (no shape in the workspace is
+        1 m RMS from another), discounted forever; at best every milestone and the success
+        bonus, which an episode pays once each, so that no return exceeds their sum (SAC adds
+        the entropy bonus's share, see :class:`~dlotk.rl.sac.SACConfig`). The first bound
+        used here, the per-step best over ``1 - gamma``, was 100 times looser: two runs'
+        critics drifted to Q = 1000 under it, against a true value below 14 + the entropy
+        term.
         """
         env = self.env_config()
         rc = env.reward
         gamma = SACConfig.gamma
-        # Per step: at worst -error_weight x 1 m (no shape in the workspace is 1 m RMS from
-        # another); at best every milestone and the success bonus at once.
         r_min = -rc.error_weight * 1.0
-        r_max = rc.milestone_bonus * len(rc.milestones) + rc.success_bonus
+        episode_max = rc.milestone_bonus * len(rc.milestones) + rc.success_bonus
         high = (env.max_step_pos, env.max_step_pos, env.max_step_yaw) * 2
         return SACConfig(
             action_high=high,
@@ -301,7 +308,7 @@ class TrainRunConfig:
             batch_size=self.batch_size,
             device=self.device,
             seed=self.seed,
-            q_bounds=(r_min / (1 - gamma), r_max / (1 - gamma)),
+            q_bounds=(r_min / (1 - gamma), episode_max),
             max_grad_norm=20.0,
         )
 
