@@ -445,3 +445,25 @@ def test_elite_mean_variance_and_rules_match_the_simulator_rules() -> None:
         if t == 4:
             assert bool(trunc[0]) and not bool(term[0])
     assert info["done"].tolist() == [False, True, True, True]
+
+
+def test_scratch_pool_reuses_storage_across_shapes_and_stays_bounded() -> None:
+    from dlotk.models.lstm import _Pool
+
+    pool = _Pool(keep=3)
+    a = pool.get((4, 100), torch.float32, torch.device("cpu"))
+    ptr = a.data_ptr()
+    pool.put(a.transpose(0, 1))  # a view of the storage goes back whole
+    b = pool.get((7, 50), torch.float32, torch.device("cpu"))  # smaller, another shape: reused
+    assert b.shape == (7, 50) and b.is_contiguous() and b.data_ptr() == ptr
+    assert pool.get((4, 100), torch.float32, torch.device("cpu")).data_ptr() != ptr  # b is still out
+    pool.put(b, b)  # handed back twice: kept once
+    # Batches that shrink call after call (the curriculum, MBPO rollouts) once kept one buffer
+    # per size, without bound (10+ GB in a run); now at most `keep` storages per dtype.
+    for n in range(1, 40):
+        pool.put(pool.get((n, 10), torch.float32, torch.device("cpu")), torch.empty(n * 10 + 1000))
+    free = pool._free[(torch.float32, torch.device("cpu"))]
+    assert len(free) == 3
+    assert pool.get((2, 3), torch.float64, torch.device("cpu")).dtype == torch.float64
+    pool.put(torch.empty(3, 3))  # not a flat storage: not kept
+    assert len(pool._free[(torch.float32, torch.device("cpu"))]) == 3

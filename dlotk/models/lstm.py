@@ -247,7 +247,7 @@ def compile_available(device: torch.device) -> bool:
 
 
 class _Pool:
-    """Reused scratch buffers, keyed by shape, dtype and device.
+    """Reused scratch buffers: flat storages by dtype and device, viewed in any smaller shape.
 
     The recurrence's buffers are tens to hundreds of MB (training: the activations of all
     steps). Allocations that large are fresh ``mmap`` pages every time, and first-touch page
@@ -255,23 +255,40 @@ class _Pool:
     2 GB/s). A buffer is taken with :meth:`get` and handed back with :meth:`put` once nothing
     reads it any more (after the backward pass for training buffers); a buffer never handed
     back is simply freed by Python, so reuse is an optimisation, never a requirement.
+
+    Any free storage large enough serves a request (the smallest such): batches whose size
+    changes from call to call (the last chunk of a prediction, the curriculum's batch as
+    trajectories end) reuse the buffers of the full-size chunks instead of faulting in fresh
+    pages for every new size.
     """
 
-    def __init__(self, keep: int = 2) -> None:
+    def __init__(self, keep: int = 8) -> None:
         self.keep = keep
-        self._free: dict[tuple[Any, ...], list[Tensor]] = {}
+        self._free: dict[tuple[torch.dtype, torch.device], list[Tensor]] = {}
 
     def get(self, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> Tensor:
-        free = self._free.get((shape, dtype, device))
+        n = 1
+        for d in shape:
+            n *= d
+        free = self._free.get((dtype, torch.device(device)))
         if free:
-            return free.pop()
-        return torch.empty(shape, dtype=dtype, device=device)
+            fits = [k for k, f in enumerate(free) if f.numel() >= n]
+            if fits:
+                flat = free.pop(min(fits, key=lambda k: free[k].numel()))
+                return flat[:n].view(shape)
+        return torch.empty(n, dtype=dtype, device=device).view(shape)
 
     def put(self, *tensors: Tensor) -> None:
         for t in tensors:
-            free = self._free.setdefault((tuple(t.shape), t.dtype, t.device), [])
-            if len(free) < self.keep:
-                free.append(t)
+            flat = t if t._base is None else t._base  # the storage a get() viewed
+            if flat.dim() != 1 or not flat.is_contiguous():
+                continue  # not one of ours: let Python free it
+            free = self._free.setdefault((flat.dtype, flat.device), [])
+            if any(f.data_ptr() == flat.data_ptr() for f in free):
+                continue
+            free.append(flat)
+            if len(free) > self.keep:
+                del free[min(range(len(free)), key=lambda k: free[k].numel())]
 
     def clear(self) -> None:
         self._free.clear()
@@ -326,21 +343,17 @@ def _stacked_weight(w_ih: Tensor, w_hh: Tensor, bias: Tensor, dtype: torch.dtype
     return W
 
 
-def _operand_buffer(xx: Tensor, H: int, dtype: torch.dtype, acc: torch.dtype, time_major: bool) -> Tensor:
-    """The stacked operand ``A`` ``(D, T + 1, n, K)``: input features of every step, ``h_{-1} = 0``.
+def _operand_buffer(xx: Tensor, H: int, dtype: torch.dtype, acc: torch.dtype) -> Tensor:
+    """The stacked operand ``A`` ``(D, T + 1, n, K)`` for training: input features of every step, ``h_{-1} = 0``.
 
-    Always a pooled buffer. Time-major underneath (``A`` is a transposed view) for inference,
-    so that each step's operand ``A[:, t]`` is contiguous; member-major for training, so that
-    the backward pass reads all ``T + 1`` blocks of a member as one contiguous ``((T + 1) n, K)``
-    matrix (whose transpose the weight-gradient matmul takes without a copy).
+    A pooled buffer, member-major, so that the backward pass reads all ``T + 1`` blocks of a
+    member as one contiguous ``((T + 1) n, K)`` matrix. Inference builds its own, time-major
+    (:func:`_infer_operand`), so that each step's operand ``A[:, t]`` is contiguous.
     """
     D, T, n, n_in = xx.shape
     split = _split(dtype, acc)
     K = _width(H, n_in, split)
-    if time_major:
-        A = POOL.get((T + 1, D, n, K), dtype, xx.device).transpose(0, 1)
-    else:
-        A = POOL.get((D, T + 1, n, K), dtype, xx.device)
+    A = POOL.get((D, T + 1, n, K), dtype, xx.device)
     A[:, 0, :, :H] = 0
     A[:, T, :, H:] = 0  # only read by the weight gradient, against zero gradients
     x = xx.detach().to(acc)
@@ -354,6 +367,35 @@ def _operand_buffer(xx: Tensor, H: int, dtype: torch.dtype, acc: torch.dtype, ti
     if H + used < K:
         parts.append(one.new_zeros(D, T, n, K - H - used))
     A[:, :T, :, H:] = torch.cat(parts, dim=-1)
+    return A
+
+
+def _infer_operand(x: Tensor, D: int, H: int, dtype: torch.dtype, acc: torch.dtype) -> Tensor:
+    """:func:`_operand_buffer` (time-major) for inference, straight from the inputs ``x``.
+
+    The input features of a direction are the same for every member when ``x`` is shared
+    (``(1, T, n, I)``, as in prediction): they are converted once per direction and broadcast
+    into the members' blocks of ``A``, instead of being expanded to all ``D`` directions first
+    (one copy of ``D`` blocks, then the casts and the concatenation over all of them). The
+    last step's input block, which only the weight gradient reads, is left unset.
+    """
+    E_in, T, n, n_in = x.shape
+    E = D // 2
+    split = _split(dtype, acc)
+    K = _width(H, n_in, split)
+    A = POOL.get((T + 1, D, n, K), dtype, x.device).transpose(0, 1)
+    A[:, 0, :, :H] = 0
+    pairs = torch.stack([x, x.flip(1)], dim=1).detach().to(acc)  # (E_in, 2, T, n, I)
+    one = torch.ones((), dtype=dtype, device=x.device).expand(E_in, 2, T, n, 1)
+    if split:
+        x_hi, x_lo = _hi_lo(pairs, dtype)
+        parts = [x_hi, x_lo, x_hi, one, one]
+    else:
+        parts = [pairs.to(dtype), one]
+    used = sum(p.shape[-1] for p in parts)
+    if H + used < K:
+        parts.append(one.new_zeros(E_in, 2, T, n, K - H - used))
+    A.unflatten(0, (E, 2))[:, :, :T, :, H:] = torch.cat(parts, dim=-1)  # broadcast over members
     return A
 
 
@@ -371,27 +413,28 @@ def stacked_weight(w_ih: Tensor, w_hh: Tensor, bias: Tensor, dtype: torch.dtype)
 
 
 def _infer(
-    xx: Tensor, W: Tensor, H: int, dtype: torch.dtype, kernels: CellKernels, head_w: Tensor | None
+    x: Tensor, W: Tensor, H: int, dtype: torch.dtype, kernels: CellKernels, head_w: Tensor | None
 ) -> Tensor:
-    """Inference over the ``D`` directions' inputs ``xx``: the head's outputs, or the states.
+    """Inference over the inputs ``x`` (as in :func:`bilstm_head`): the head's outputs, or the states.
 
     Returns ``(T, D, n, C)`` fp32 head outputs when ``head_w`` is given (the head reads the fp32
     ``h`` before it is rounded to ``dtype``; no states are stored), else the states ``(T, D, n,
     H)`` in ``dtype``.
     """
-    D, T, n, _ = xx.shape
-    acc = _acc_dtype(xx)
-    A = _operand_buffer(xx, H, dtype, acc, time_major=True)
-    g = POOL.get((D, n, 4 * H), dtype, xx.device)
-    c = xx.new_zeros(D, n, H, dtype=acc)
+    D = W.shape[0]
+    _, T, n, _ = x.shape
+    acc = _acc_dtype(x)
+    A = _infer_operand(x, D, H, dtype, acc)
+    g = POOL.get((D, n, 4 * H), dtype, x.device)
+    c = POOL.get((D, n, H), acc, x.device).zero_()
     if head_w is None:
         for t in range(T):
             torch.bmm(A[:, t], W, out=g)
             kernels("infer", g, c, A[:, t + 1, :, :H])
-        POOL.put(g)
+        POOL.put(g, c)
         return A[:, 1:, :, :H].transpose(0, 1)  # a view of a buffer never handed back
-    h32 = POOL.get((D, n, H), acc, xx.device)
-    y = xx.new_empty(T, D, n, head_w.shape[-1], dtype=acc)
+    h32 = POOL.get((D, n, H), acc, x.device)
+    y = x.new_empty(T, D, n, head_w.shape[-1], dtype=acc)
     hw = head_w.detach().to(acc)
     for t in range(T):
         torch.bmm(A[:, t], W, out=g)
@@ -399,7 +442,7 @@ def _infer(
         # The head as its own small fp32 bmm: fused into the compiled cell kernel, it made
         # Inductor split the step into several loops, costing more than this extra pass.
         torch.bmm(h32, hw, out=y[t])
-    POOL.put(A.transpose(0, 1), g, h32)
+    POOL.put(A, g, h32, c)
     return y
 
 
@@ -434,7 +477,7 @@ class _RecurrenceHead(torch.autograd.Function):
         H = w_hh.shape[-1]
         acc = _acc_dtype(xx)
         W = stacked_weight(w_ih, w_hh, bias, dtype)
-        A = _operand_buffer(xx, H, dtype, acc, time_major=False)
+        A = _operand_buffer(xx, H, dtype, acc)
         g = POOL.get((D, n, 4 * H), dtype, xx.device)
         h32 = POOL.get((D, n, H), acc, xx.device)
         # Activations in [-1, 1] kept for the backward pass: in the compute dtype when that is
@@ -533,13 +576,12 @@ def bilstm_head(
         to ``dtype``.
     """
     D = w_ih.shape[0]
-    xx = _directions(x, D)
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (xx, w_ih, w_hh, bias, head_w)):
-        y = _RecurrenceHead.apply(xx, w_ih, w_hh, bias, head_w, dtype, kernels)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (x, w_ih, w_hh, bias, head_w)):
+        y = _RecurrenceHead.apply(_directions(x, D), w_ih, w_hh, bias, head_w, dtype, kernels)
     else:
         if W is None:
             W = stacked_weight(w_ih, w_hh, bias, dtype)
-        y = _infer(xx, W, w_hh.shape[-1], dtype, kernels, head_w)
+        y = _infer(x, W, w_hh.shape[-1], dtype, kernels, head_w)
     return y.transpose(0, 1)
 
 
@@ -564,8 +606,6 @@ def bilstm(
     D = w_ih.shape[0]
     E = D // 2
     T = x.shape[1]
-    Hs = _infer(
-        _directions(x, D), stacked_weight(w_ih, w_hh, bias, dtype), w_hh.shape[-1], dtype, kernels, None
-    )
+    Hs = _infer(x, stacked_weight(w_ih, w_hh, bias, dtype), w_hh.shape[-1], dtype, kernels, None)
     Hs = Hs.reshape(T, E, 2, Hs.shape[2], -1)
     return torch.stack([Hs[:, :, 0], Hs[:, :, 1].flip(0)], dim=2).view(T, D, Hs.shape[3], -1)

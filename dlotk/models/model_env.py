@@ -168,20 +168,21 @@ class ModelEnv:
         dr_np = self.rules.clip(a.reshape(B, 2, 3))
         dr = torch.from_numpy(dr_np).to(self.device)
 
+        # The elites' outputs stay float32 (as predicted) until reduced or gathered to one per
+        # sample: converting all of them to float64 first copied five times what is needed.
         mean, var = self.model.predict_elites(self.X.float(), dr.float())
-        mean, var = mean.double(), var.double()
         n_elites = mean.shape[0]
-        variance = mean.var(dim=0, unbiased=False).mean(dim=(1, 2))
+        variance = mean.var(dim=0, unbiased=False).mean(dim=(1, 2)).double()
         rows = torch.arange(B, device=self.device)
         if self.mode == "random_elite":
             member = torch.randint(n_elites, (B,), generator=self.generator, device=self.device)
             noise = torch.randn(
-                mean.shape[1:], generator=self.generator, device=self.device, dtype=mean.dtype
+                mean.shape[1:], generator=self.generator, device=self.device, dtype=torch.float64
             )
-            dX = mean[member, rows] + var[member, rows].sqrt() * noise
+            dX = mean[member, rows].double() + var[member, rows].double().sqrt() * noise
         else:
             member = torch.full((B,), -1, dtype=torch.long, device=self.device)
-            dX = mean.mean(dim=0)
+            dX = mean.mean(dim=0).double()
 
         self.X = self.X + dX
         self.r = self.r + dr
