@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -467,3 +468,19 @@ def test_scratch_pool_reuses_storage_across_shapes_and_stays_bounded() -> None:
     assert pool.get((2, 3), torch.float64, torch.device("cpu")).dtype == torch.float64
     pool.put(torch.empty(3, 3))  # not a flat storage: not kept
     assert len(pool._free[(torch.float32, torch.device("cpu"))]) == 3
+
+
+@pytest.mark.skipif(not compile_available(torch.device("cpu")), reason="torch.compile needs a C++ compiler")
+def test_compiled_kernels_never_exhaust_the_recompilation_budget(caplog: pytest.LogCaptureFixture) -> None:
+    # Training rounds and predictions of many batch sizes: every kernel's shape variants
+    # (static, then a symbolic batch, offset and 0/1 specialisations). A compiled partial
+    # shared one budget among all kernels, and past it Dynamo ran them eagerly, silently.
+    model = Ensemble(small(n_members=3, n_elites=2, compile=True))
+    rng = np.random.default_rng(0)
+    with caplog.at_level(logging.WARNING, logger="torch._dynamo"):
+        for n in (200, 330):
+            X, dr = rng.normal(size=(n, 13, 2)) * 0.1, rng.normal(size=(n, 2, 3)) * 0.01
+            fit(model, (X, dr, X + 1e-3), TrainConfig(max_epochs=2, batch_size=64))
+            for b in (1, 2, 7, 100, 333):
+                model.predict_elites(X[: min(b, n)], dr[: min(b, n)])
+    assert not [r for r in caplog.records if "recompile_limit" in r.getMessage()]

@@ -215,8 +215,12 @@ class CellKernels:
             # dynamic=None: compiled for the first shapes seen, recompiled once with the batch
             # dimension symbolic when it changes. The hidden size stays a constant: with it
             # symbolic (dynamic=True) Inductor no longer fuses the step into one loop.
-            fn = functools.partial(self._eager[name], fast=self.fast_math)
-            CellKernels._compiled[key] = torch.compile(fn, dynamic=None)
+            # The kernel function itself is compiled, with ``fast`` bound after: a compiled
+            # ``functools.partial`` runs through one wrapper shared by every kernel, whose
+            # recompilation budget (8) the four kernels' shape variants then exhausted, and
+            # past it Dynamo silently runs the kernel eagerly (seen in training runs).
+            compiled = torch.compile(self._eager[name], dynamic=None)
+            CellKernels._compiled[key] = functools.partial(compiled, fast=self.fast_math)
         return CellKernels._compiled[key]
 
     def __call__(self, name: str, *args: Tensor) -> Any:
