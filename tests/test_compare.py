@@ -109,3 +109,19 @@ def test_plot_curves_cli_writes_png_and_tables(tmp_path: Path) -> None:
     ):
         bad = CliRunner().invoke(app, ["plot", "curves", str(r1), *args, "--out", str(out)])
         assert bad.exit_code == 2 and bad.output.count("error: ") == 1 and needle in bad.output, bad.output
+
+
+def test_evaluations_a_few_steps_past_their_point_still_line_up(tmp_path: Path) -> None:
+    # A resumed run counts one more step per resume: its evaluations land at 1001, 3001, ...
+    a = load_run_curve(_run(tmp_path, "a", "mbpo", "uniform", 0, [0.0, 0.2, 0.4]))
+    b_dir = _run(tmp_path, "b", "mbpo", "uniform", 1, [0.0, 0.4, 0.6])
+    with open(b_dir / "curves.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        r["env_steps"] = str(int(r["env_steps"]) + 2)
+    write_curve_table([{k: float(v) for k, v in r.items()} for r in rows], b_dir / "curves")
+    comp = compare_runs([a, load_run_curve(b_dir)])
+    assert comp.budget == 5000
+    (row,) = comp.summary
+    assert row["success"] == pytest.approx(0.5) and row["success_per_seed"] == "40%/60%"
+    assert [c["env_steps"] for c in comp.curves] == [1000, 3000, 5000]

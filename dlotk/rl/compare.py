@@ -62,6 +62,12 @@ CURVE_COLUMNS = ("init", "method", "env_steps", "seeds", "success_mean", "succes
                  "min_error_mm_mean", "wall_min_mean")  # fmt: skip
 
 
+SLACK = 0.01
+"""Evaluations this close (relative) to a step count count as at it: a run's evaluation can land
+a few steps past the nominal point (a resumed run counts one more step per resume), and two
+runs' evaluations of the same epoch are then still compared with each other."""
+
+
 def method_of(run: Mapping[str, Any]) -> str:
     """The method label of a run's ``config.json["run"]`` (see :data:`METHODS`)."""
     if run.get("algo") == "sac":
@@ -89,8 +95,8 @@ class RunCurve:
     rows: tuple[Mapping[str, float], ...]
 
     def until(self, budget: float) -> list[Mapping[str, float]]:
-        """The evaluations at or below ``budget`` environment steps."""
-        return [r for r in self.rows if r["env_steps"] <= budget + 1e-9]
+        """The evaluations at or below ``budget`` environment steps (within :data:`SLACK`)."""
+        return [r for r in self.rows if r["env_steps"] <= budget * (1 + SLACK)]
 
 
 def load_run_curve(run_dir: Path) -> RunCurve:
@@ -131,14 +137,28 @@ class Comparison:
 
 
 def _mean_curve(group: Group, budget: float) -> dict[str, np.ndarray]:
-    """The group's curve at the evaluation steps all its runs share (up to the budget)."""
-    common = set.intersection(*({r["env_steps"] for r in run.until(budget)} for run in group.runs))
-    steps = np.array(sorted(common))
-    at = [{r["env_steps"]: r for r in run.until(budget)} for run in group.runs]
-    succ = np.array([[a[s]["success_rate"] for s in steps] for a in at]).reshape(len(at), len(steps))
-    err = np.array([[a[s]["mean_min_error_mm"] for s in steps] for a in at]).reshape(len(at), len(steps))
-    wall = np.array([[a[s]["wall_s"] for s in steps] for a in at]).reshape(len(at), len(steps))
-    return {"steps": steps, "succ": succ, "err": err, "wall": wall}
+    """The group's curve at the evaluation steps all its runs share, within :data:`SLACK` (up to the budget).
+
+    The steps are the first run's; each other run contributes its evaluation nearest to each.
+    """
+    per_run = [run.until(budget) for run in group.runs]
+    steps, rows = [], []
+    for ref in per_run[0]:
+        s = ref["env_steps"]
+        match = [min(rs, key=lambda r: abs(r["env_steps"] - s)) for rs in per_run]
+        if all(abs(m["env_steps"] - s) <= SLACK * s for m in match):
+            steps.append(s)
+            rows.append(match)
+
+    def col(key: str) -> np.ndarray:
+        return np.array([[m[key] for m in match] for match in rows]).reshape(len(rows), len(per_run)).T
+
+    return {
+        "steps": np.array(steps),
+        "succ": col("success_rate"),
+        "err": col("mean_min_error_mm"),
+        "wall": col("wall_s"),
+    }
 
 
 def compare_runs(runs: Sequence[RunCurve], budget: float | None = None) -> Comparison:
@@ -164,7 +184,7 @@ def compare_runs(runs: Sequence[RunCurve], budget: float | None = None) -> Compa
     if b <= 0:
         raise DlotkError(f"--budget {budget} must be a positive number of environment steps")
     for r in uniq:
-        if r.rows[-1]["env_steps"] < b - 1e-9:
+        if r.rows[-1]["env_steps"] * (1 + SLACK) < b:
             raise DlotkError(
                 f"{r.path} has reached only {int(r.rows[-1]['env_steps'])} env steps, short of the budget "
                 f"{int(b)}: lower --budget (at most {int(reached)} for these runs), leave it out, or train it on"
@@ -338,6 +358,7 @@ def plot_comparison(comp: Comparison, path: Path, title: str = "") -> Path:
 
 __all__ = [
     "METHODS",
+    "SLACK",
     "Comparison",
     "Group",
     "RunCurve",
