@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from dlotk.cli.common import one_line_errors
+from dlotk.cli.train import plot as train_plot
 from dlotk.errors import DlotkError
 
 app = typer.Typer(
@@ -69,19 +70,5 @@ def curriculum(
     print(f"wrote {png}, {md_path}, {csv_path}")
 
 
-def curves(
-    runs: list[Path] = typer.Argument(..., help="Run directories; the first names the baseline method."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output stem: OUT.png, OUT.md, OUT.csv, OUT-*.csv."),
-    budget: int | None = typer.Option(
-        None, "--budget", help="Environment steps to compare at (default: the most every run has reached)."
-    ),
-    title: str = typer.Option("", "--title", help="Figure title."),
-) -> None:
-    """Compare learning curves (see CURVES_HELP)."""
-    from dlotk.cli.train import plot
-
-    plot(runs, out, budget, title)
-
-
 app.command("curriculum", help=CURRICULUM_HELP)(curriculum)
-app.command("curves", help=CURVES_HELP)(curves)  # train.plot handles errors itself
+app.command("curves", help=CURVES_HELP)(train_plot)  # one command under two names

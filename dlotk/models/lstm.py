@@ -360,18 +360,26 @@ def _operand_buffer(xx: Tensor, H: int, dtype: torch.dtype, acc: torch.dtype) ->
     A = POOL.get((D, T + 1, n, K), dtype, xx.device)
     A[:, 0, :, :H] = 0
     A[:, T, :, H:] = 0  # only read by the weight gradient, against zero gradients
-    x = xx.detach().to(acc)
-    one = torch.ones((), dtype=dtype, device=xx.device).expand(D, T, n, 1)
-    if split:
-        x_hi, x_lo = _hi_lo(x, dtype)
+    A[:, :T, :, H:] = _input_columns(xx, K - H, dtype, acc)
+    return A
+
+
+def _input_columns(x: Tensor, width: int, dtype: torch.dtype, acc: torch.dtype) -> Tensor:
+    """The input part ``[x, 1]`` of the stacked operand (hi/lo split in bf16), zero-padded to ``width``.
+
+    ``x`` is ``(..., I)``; the result ``(..., width)`` in ``dtype``.
+    """
+    xa = x.detach().to(acc)
+    one = torch.ones((), dtype=dtype, device=x.device).expand(*x.shape[:-1], 1)
+    if _split(dtype, acc):
+        x_hi, x_lo = _hi_lo(xa, dtype)
         parts = [x_hi, x_lo, x_hi, one, one]
     else:
-        parts = [x.to(dtype), one]
+        parts = [xa.to(dtype), one]
     used = sum(p.shape[-1] for p in parts)
-    if H + used < K:
-        parts.append(one.new_zeros(D, T, n, K - H - used))
-    A[:, :T, :, H:] = torch.cat(parts, dim=-1)
-    return A
+    if used < width:
+        parts.append(one.new_zeros(*x.shape[:-1], width - used))
+    return torch.cat(parts, dim=-1)
 
 
 def _infer_operand(x: Tensor, D: int, H: int, dtype: torch.dtype, acc: torch.dtype) -> Tensor:
@@ -383,23 +391,13 @@ def _infer_operand(x: Tensor, D: int, H: int, dtype: torch.dtype, acc: torch.dty
     (one copy of ``D`` blocks, then the casts and the concatenation over all of them). The
     last step's input block, which only the weight gradient reads, is left unset.
     """
-    E_in, T, n, n_in = x.shape
-    E = D // 2
-    split = _split(dtype, acc)
-    K = _width(H, n_in, split)
+    _, T, n, n_in = x.shape
+    K = _width(H, n_in, _split(dtype, acc))
     A = POOL.get((T + 1, D, n, K), dtype, x.device).transpose(0, 1)
     A[:, 0, :, :H] = 0
-    pairs = torch.stack([x, x.flip(1)], dim=1).detach().to(acc)  # (E_in, 2, T, n, I)
-    one = torch.ones((), dtype=dtype, device=x.device).expand(E_in, 2, T, n, 1)
-    if split:
-        x_hi, x_lo = _hi_lo(pairs, dtype)
-        parts = [x_hi, x_lo, x_hi, one, one]
-    else:
-        parts = [pairs.to(dtype), one]
-    used = sum(p.shape[-1] for p in parts)
-    if H + used < K:
-        parts.append(one.new_zeros(E_in, 2, T, n, K - H - used))
-    A.unflatten(0, (E, 2))[:, :, :T, :, H:] = torch.cat(parts, dim=-1)  # broadcast over members
+    pairs = torch.stack([x, x.flip(1)], dim=1)  # (E_in, 2, T, n, I), E_in = 1 or E
+    columns = _input_columns(pairs, K - H, dtype, acc)
+    A.unflatten(0, (D // 2, 2))[:, :, :T, :, H:] = columns  # broadcast over the members
     return A
 
 

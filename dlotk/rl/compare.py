@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from dlotk.errors import DlotkError
-from dlotk.rl.curves import steps_to_reach
+from dlotk.rl.curves import save_figure, steps_to_reach
 
 METHODS = {
     "sac": "model-free SAC",
@@ -348,12 +348,7 @@ def plot_comparison(comp: Comparison, path: Path, title: str = "") -> Path:
         title or f"learning curves to {comp.budget:.0f} environment steps (mean over seeds, range shaded)"
     )
     fig.tight_layout()
-    path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path)
 
 
 __all__ = [

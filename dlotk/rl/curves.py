@@ -88,8 +88,16 @@ def plot_curves(runs: Mapping[str, Sequence[Mapping[str, float]]], path: Path, t
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def save_figure(fig: Any, path: Path) -> Path:
+    """Write a matplotlib figure to ``path`` (PNG) atomically and close it."""
+    import matplotlib.pyplot as plt
+
     path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp.png")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.png")  # savefig picks the format from the suffix
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
     os.replace(tmp, path)
@@ -223,10 +231,4 @@ def plot_curriculum(records: Sequence[Any], path: Path, panels: int = 4, title: 
     ax.legend(lines[0] + bars[0], lines[1] + bars[1], loc="upper left", fontsize=8)
     if title:
         fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path)
