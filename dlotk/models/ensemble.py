@@ -117,8 +117,8 @@ class EnsembleConfig:
         max_logvar_init: Initial upper log-variance bound (normalised units).
         logvar_bound_weight: Weight of the penalty ``sum(max) - sum(min)`` on the bounds.
         predict_chunk: Samples per chunk in :meth:`Ensemble.predict`, which bounds the memory
-            of the input projections of all 13 steps. 1024: on two CPU cores, the fastest of 512-4096 for the
-            curriculum's 25,000-sample batches, though by less than this machine's noise.
+            of the input projections of all 13 steps. 1024: for the curriculum's 25,000-sample
+            batches, chunk sizes 512-4096 ran within this machine's noise of each other.
         seed: Seed of the weight initialisation.
     """
 
