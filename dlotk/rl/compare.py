@@ -118,11 +118,15 @@ def load_run_curve(run_dir: Path) -> RunCurve:
 
 @dataclass
 class Group:
-    """The runs (seeds) of one method under one initial condition."""
+    """The runs (seeds) of one method under one initial condition, and their mean curve.
+
+    ``mean`` (``steps``, ``succ``, ``err``, ``wall``) is filled in by :func:`compare_runs`.
+    """
 
     init: str
     method: str
     runs: list[RunCurve] = field(default_factory=list)
+    mean: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -235,7 +239,7 @@ def compare_runs(runs: Sequence[RunCurve], budget: float | None = None) -> Compa
                 "success": x["success_rate"], "best_success": max(y["success_rate"] for y in run.until(b)),
                 "min_error_mm": x["mean_min_error_mm"], "wall_min": x["wall_s"] / 60,
             })  # fmt: skip
-        c = _mean_curve(g, b)
+        c = g.mean = _mean_curve(g, b)
         for j, s in enumerate(c["steps"]):
             curve_rows.append({
                 "init": g.init, "method": g.method, "env_steps": int(s), "seeds": len(g.runs),
@@ -322,7 +326,7 @@ def plot_comparison(comp: Comparison, path: Path, title: str = "") -> Path:
     colours = {m: f"C{i}" for i, m in enumerate(dict.fromkeys(g.method for g in comp.groups))}
     for g in comp.groups:
         ax = axes[inits.index(g.init)]
-        c = _mean_curve(g, comp.budget)
+        c = g.mean  # computed once, by compare_runs
         k, col = c["steps"] / 1e3, colours[g.method]
         label = f"{g.method} ({len(g.runs)} seed{'s' if len(g.runs) > 1 else ''})"
         succ = c["succ"] * 100
