@@ -436,16 +436,18 @@ def _infer(
         POOL.put(g, c)
         return A[:, 1:, :, :H].transpose(0, 1)  # a view of a buffer never handed back
     h32 = POOL.get((D, n, H), acc, x.device)
-    y = x.new_empty(T, D, n, head_w.shape[-1], dtype=acc)
-    hw = head_w.detach().to(acc)
+    yT = x.new_empty(T, D, head_w.shape[-1], n, dtype=acc)
+    hwT = head_w.detach().to(acc).transpose(1, 2).contiguous()  # (D, C, H)
     for t in range(T):
         torch.bmm(A[:, t], W, out=g)
         kernels("infer_h32", g, c, A[:, t + 1, :, :H], h32)
         # The head as its own small fp32 bmm: fused into the compiled cell kernel, it made
         # Inductor split the step into several loops, costing more than this extra pass.
-        torch.bmm(h32, hw, out=y[t])
+        # Computed transposed, (C, H) @ h^T, so that the n samples are the matmul's wide
+        # output dimension: h @ (H, C), with an output only C = 4 wide, ran about 1.5x slower.
+        torch.bmm(hwT, h32.transpose(1, 2), out=yT[t])
     POOL.put(A, g, h32, c)
-    return y
+    return yT.transpose(-1, -2)
 
 
 class _RecurrenceHead(torch.autograd.Function):
