@@ -212,6 +212,9 @@ _UPDATES = typer.Option(None, "--updates-per-step", help="SAC updates per enviro
 _EVAL_EVERY = typer.Option(None, "--eval-every", help="Evaluate every N epochs (0: never).")
 _MAX_EP = typer.Option(None, "--max-episode-steps", help="Step limit per episode (default 250).")
 _QUIET = typer.Option(False, "--quiet", "-q", help="No progress bar.")
+_CKPT_EVERY = typer.Option(
+    None, "--checkpoint-every", help="Least seconds between checkpoints at episode ends (default 60)."
+)
 
 
 @one_line_errors
@@ -254,6 +257,7 @@ def mbpo(
     ),
     eval_every: int | None = _EVAL_EVERY,
     max_episode_steps: int | None = _MAX_EP,
+    checkpoint_every: float | None = _CKPT_EVERY,
     quiet: bool = _QUIET,
 ) -> None:
     """Train with MBPO (see RUN_HELP)."""
@@ -264,7 +268,7 @@ def mbpo(
         threads=threads, epoch_steps=epoch_steps, random_steps=random_steps, init_dataset=init_dataset,
         updates_per_step=updates_per_step, rollout_batch=rollout_batch, rollout_length=rollout_length,
         rollout_every=rollout_every, model_time_limit_s=model_time_limit, model_max_epochs=model_max_epochs,
-        eval_every=eval_every, max_episode_steps=max_episode_steps,
+        eval_every=eval_every, max_episode_steps=max_episode_steps, checkpoint_every_s=checkpoint_every,
         goal_generator="uniform" if curriculum == "none" else curriculum,
         curriculum_candidates=curriculum_candidates, curriculum_rollouts=curriculum_rollouts,
         curriculum_horizon=curriculum_horizon,
@@ -286,6 +290,7 @@ def sac(
     updates_per_step: int | None = _UPDATES,
     eval_every: int | None = _EVAL_EVERY,
     max_episode_steps: int | None = _MAX_EP,
+    checkpoint_every: float | None = _CKPT_EVERY,
     quiet: bool = _QUIET,
 ) -> None:
     """Train model-free SAC on real transitions only (see RUN_HELP)."""
@@ -293,6 +298,7 @@ def sac(
         "sac", run_dir, quiet, profile=profile, init=init, epochs=epochs, seed=seed, device=device,
         threads=threads, epoch_steps=epoch_steps, random_steps=random_steps, init_dataset=init_dataset,
         updates_per_step=updates_per_step, eval_every=eval_every, max_episode_steps=max_episode_steps,
+        checkpoint_every_s=checkpoint_every,
     )  # fmt: skip
 
 

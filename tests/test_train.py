@@ -248,7 +248,12 @@ def _in_background(args: list[str]) -> subprocess.Popen[str]:
 
 def test_resume_after_sigkill_loses_at_most_the_episode_in_flight(tmp_path: Path) -> None:
     run = tmp_path / "killed"
-    args = _sac_args(run, epochs=4, epoch_steps=60, random_steps=40, max_episode_steps=15)
+    # Checkpoints at (almost) every episode end, so the kill lands after one taken mid-epoch.
+    args = [
+        *_sac_args(run, epochs=4, epoch_steps=60, random_steps=40, max_episode_steps=15),
+        "--checkpoint-every",
+        "0.001",
+    ]
     proc = _in_background(args)
     ckpt = run / "checkpoints" / "latest.pt"
     deadline = time.monotonic() + 180
@@ -256,7 +261,7 @@ def test_resume_after_sigkill_loses_at_most_the_episode_in_flight(tmp_path: Path
     while time.monotonic() < deadline and proc.poll() is None:
         if ckpt.exists():
             state = torch.load(ckpt, weights_only=True)["state"]
-            if state["random_done"] and state["env_steps"] >= 70:  # in the first epoch, past the random phase
+            if state["random_done"] and state["epoch_step"] > 0:  # mid-epoch, past the random phase
                 proc.send_signal(signal.SIGKILL)
                 killed_at = state["env_steps"]
                 break
@@ -276,7 +281,9 @@ def test_resume_after_sigkill_loses_at_most_the_episode_in_flight(tmp_path: Path
     # Nothing logged before the kill was dropped, and every epoch got its steps.
     n = len(ds.transitions())
     assert n >= logged and n >= 40 + 4 * 60 - 15
-    assert blob["state"]["env_steps"] >= 40 + 4 * 60
+    # Exactly the budget: the checkpoint the run resumed from counted its last step in the
+    # epoch too (one taken in env_steps but not in epoch_step ran one step more per resume).
+    assert blob["state"]["env_steps"] == 40 + 4 * 60 and blob["state"]["epoch_step"] == 0
 
 
 def test_ctrl_c_closes_the_episode_in_flight_and_the_run_resumes(tmp_path: Path) -> None:

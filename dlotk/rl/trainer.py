@@ -388,6 +388,7 @@ class Trainer:
         self._ep_return = 0.0
         self._ep_stage = "random"
         self._last_ckpt = 0.0
+        self._episode_ended = False  # set by _env_step, read by _maybe_checkpoint
         self._mark = 0.0
         self._epoch_log: dict[str, Any] = {}
 
@@ -628,8 +629,18 @@ class Trainer:
             log["successes"] = log.get("successes", 0) + int(info["is_success"])
             self._live["return"] = self._ep_return
             self._live["train_success"] = log["successes"] / log["episodes"]
-            if time.perf_counter() - self._last_ckpt > self.config.checkpoint_every_s:
-                self._checkpoint()
+            self._episode_ended = True
+
+    def _maybe_checkpoint(self) -> None:
+        """The periodic checkpoint, taken between episodes once a whole step is accounted for.
+
+        Called after a step's counters (``epoch_step``) and updates, never from inside
+        :meth:`_env_step`: a checkpoint taken there recorded the step in ``env_steps`` but not
+        yet in ``epoch_step``, and each resume then ran one step more than the epoch's budget.
+        """
+        if self._episode_ended and time.perf_counter() - self._last_ckpt > self.config.checkpoint_every_s:
+            self._checkpoint()
+        self._episode_ended = False
 
     def _close_in_flight(self, keep: bool) -> None:
         """End the episode in flight.
@@ -828,6 +839,7 @@ class Trainer:
                         self._start_episode()
                     a, _ = explorer.act(self._obs)
                     self._env_step(np.asarray(a), "random")
+                    self._maybe_checkpoint()
                     if self.state.env_steps % 50 == 0:
                         self._report("random")
                 if not stop.requested:
@@ -890,6 +902,7 @@ class Trainer:
             self._env_step(self.agent.act(self._obs), "rl")
             self._updates(cfg.updates_per_step)
             st.epoch_step += 1
+            self._maybe_checkpoint()
             if st.epoch_step % 25 == 0:
                 self._tick()
                 self._live["steps_per_s"] = st.env_steps / max(st.wall_s, 1e-9)
