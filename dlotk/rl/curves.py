@@ -186,6 +186,7 @@ def plot_curriculum(records: Sequence[Any], path: Path, panels: int = 4, title: 
 
     matplotlib.use("Agg")  # files only; never a window
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     recs = sorted(records, key=lambda r: r.epoch)
     if not recs:
@@ -222,6 +223,7 @@ def plot_curriculum(records: Sequence[Any], path: Path, panels: int = 4, title: 
     ax.plot(ep, [r["goal_e_min_mm"] for r in rows], "s--", color="tab:green", label="goals' imagined e_min")
     ax.set_xlabel("epoch")
     ax.set_ylabel("mm")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # epochs are whole numbers
     ax.grid(alpha=0.3)
     ax2 = ax.twinx()
     ax2.bar(ep, [r["in_band"] for r in rows], alpha=0.15, color="tab:blue", label="candidates in band")
