@@ -241,10 +241,10 @@ def mbpo(
     model_max_epochs: int | None = typer.Option(
         None, "--model-max-epochs", help="Cap on model epochs a round."
     ),
-    curriculum: str = typer.Option(
-        "none",
+    curriculum: str | None = typer.Option(
+        None,
         "--curriculum",
-        help="Interaction goals: full (self-curriculum) | no-difficulty | no-diversity | none (uniform from the buffer).",
+        help="Interaction goals: full (self-curriculum, the profiles' default) | no-difficulty | no-diversity | none (uniform from the buffer).",
     ),
     curriculum_candidates: int | None = typer.Option(
         None, "--curriculum-candidates", help="Self-curriculum M: candidate goals per epoch."
@@ -261,7 +261,7 @@ def mbpo(
     quiet: bool = _QUIET,
 ) -> None:
     """Train with MBPO (see RUN_HELP)."""
-    if curriculum not in ("full", "no-difficulty", "no-diversity", "none"):
+    if curriculum not in (None, "full", "no-difficulty", "no-diversity", "none"):
         raise DlotkError(f"--curriculum {curriculum!r} is not one of full, no-difficulty, no-diversity, none")
     _run(
         "mbpo", run_dir, quiet, profile=profile, init=init, epochs=epochs, seed=seed, device=device,
@@ -269,7 +269,7 @@ def mbpo(
         updates_per_step=updates_per_step, rollout_batch=rollout_batch, rollout_length=rollout_length,
         rollout_every=rollout_every, model_time_limit_s=model_time_limit, model_max_epochs=model_max_epochs,
         eval_every=eval_every, max_episode_steps=max_episode_steps, checkpoint_every_s=checkpoint_every,
-        goal_generator="uniform" if curriculum == "none" else curriculum,
+        goal_generator="uniform" if curriculum == "none" else curriculum,  # None: the profile's
         curriculum_candidates=curriculum_candidates, curriculum_rollouts=curriculum_rollouts,
         curriculum_horizon=curriculum_horizon,
     )  # fmt: skip
@@ -322,12 +322,12 @@ def plot(
 
 
 MBPO_EXTRA = """
-  dlotk train mbpo --curriculum full --run-dir runs/mbpo-curriculum-s0
+  dlotk train mbpo --curriculum none --run-dir runs/mbpo-uniform-s0
 
-Interaction goals (--curriculum): full, the self-curriculum (M candidates from the real buffer,
-K imagined trajectories each through the elite-mean model, the 20-30 mm difficulty band,
-weighted farthest point sampling of 20 goals); no-difficulty and no-diversity, its ablations;
-none, uniform from the buffer.
+Interaction goals (--curriculum): full, the self-curriculum and the default (M candidates from
+the real buffer, K imagined trajectories each through the elite-mean model, the 20-30 mm
+difficulty band, weighted farthest point sampling of 20 goals); no-difficulty and no-diversity,
+its ablations; none, uniform from the buffer.
 """
 
 HELP = {"model": MODEL_HELP, "mbpo": RUN_HELP.format(how="with MBPO: model rollouts from the Bi-LSTM ensemble", algo="mbpo") + MBPO_EXTRA,

@@ -117,6 +117,8 @@ def test_run_config_validation_and_profiles(tmp_path: Path) -> None:
     sac = TrainRunConfig.from_profile("sac", "cpu", tmp_path)
     assert (cpu.epoch_steps, paper.epoch_steps) == (1000, 3000)
     assert paper.updates_per_step == 20 and sac.updates_per_step == 1
+    # MBPO's goals come from the self-curriculum by default; model-free SAC's from the buffer.
+    assert cpu.goal_generator == paper.goal_generator == "full" and sac.goal_generator == "uniform"
     assert TrainRunConfig.from_profile("sac", "cpu", tmp_path, updates_per_step=3).updates_per_step == 3
     for bad, needle in (
         ({"epochs": 0}, "epochs"),

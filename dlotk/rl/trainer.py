@@ -80,6 +80,7 @@ PROFILES: dict[str, dict[str, Any]] = {
         "model_max_epochs": 200,
         "model_time_limit_s": None,
         "eval_every": 1,
+        "goal_generator": "full",  # the paper's self-curriculum (MBPO; model-free SAC: uniform)
         "curriculum_candidates": 5000,  # the paper's M = 5000, K = 5
     },
     # Two CPU cores: a third of the epoch, 4x fewer updates per step, 40x fewer but 5x longer
@@ -98,13 +99,17 @@ PROFILES: dict[str, dict[str, Any]] = {
         "model_time_limit_s": 30.0,
         # An evaluation is up to 50 x 250 simulated steps, about 40 s on one core.
         "eval_every": 2,
-        # The paper's M = 5000 and K = 5: one epoch's selection takes 22 s on two threads and
-        # 37 s on one (benchmarks/bench_curriculum.py), against about 130 s for the epoch.
+        # The self-curriculum: ahead of uniform goals under the diverse initial condition and
+        # level with them from the straight start in the 21k-step ablation (README). The
+        # paper's M = 5000 and K = 5: one epoch's selection takes about 50 s on two threads
+        # (benchmarks/bench_curriculum.py), against about 130 s for the rest of the epoch.
+        "goal_generator": "full",
         "curriculum_candidates": 5000,
     },
 }
-# Model-free SAC keeps the usual one update per environment step in both profiles.
-SAC_OVERRIDES: dict[str, Any] = {"updates_per_step": 1}
+# Model-free SAC keeps the usual one update per environment step in both profiles, and uniform
+# goals (the self-curriculum needs the dynamics model).
+SAC_OVERRIDES: dict[str, Any] = {"updates_per_step": 1, "goal_generator": "uniform"}
 RESUMABLE_CHANGES = ("epochs", "device", "threads", "checkpoint_every_s", "eval_envs")
 """Settings a resumed run may change; any other difference means another run."""
 
