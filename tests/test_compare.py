@@ -76,6 +76,16 @@ def test_groups_seeds_reads_one_budget_and_times_against_the_baseline(tmp_path: 
         compare_runs(curves, budget=0)
 
 
+def test_a_baseline_at_zero_success_defines_no_speedup(tmp_path: Path) -> None:
+    base = load_run_curve(_run(tmp_path, "sac", "sac", "uniform", 0, [0.02, 0.0, 0.0], init="diverse"))
+    full = load_run_curve(_run(tmp_path, "full", "mbpo", "full", 0, [0.0, 0.1, 0.2], init="diverse"))
+    by = {r["method"]: r for r in compare_runs([base, full]).summary}
+    # Every run "reaches" 0 % at its first evaluation: no steps or speed-up, not a 1.00.
+    assert by["model-free SAC"]["steps_to_baseline"] == "-" and by["model-free SAC"]["speedup"] == "-"
+    assert by["MBPO + self-curriculum"]["steps_to_baseline"] == "-"
+    assert by["MBPO + self-curriculum"]["speedup"] == "-"
+
+
 def test_baseline_never_reached_is_reported(tmp_path: Path) -> None:
     a = load_run_curve(_run(tmp_path, "a", "mbpo", "full", 0, [0.1, 0.5]))
     b = load_run_curve(_run(tmp_path, "b", "sac", "uniform", 0, [0.0, 0.1]))

@@ -216,7 +216,11 @@ def compare_runs(runs: Sequence[RunCurve], budget: float | None = None) -> Compa
         if first:
             baseline[g.init] = (target, mean_steps)
         base_steps = baseline[g.init][1]
-        if mean_steps is None:
+        if target <= 0.0:
+            # A baseline that ends at 0 % is "reached" by every run at its first evaluation:
+            # no steps-to-baseline or speed-up is defined.
+            steps_txt, mean_steps = "-", None
+        elif mean_steps is None:
             steps_txt = "never"
         elif len(got) < len(reach):
             steps_txt = f"{mean_steps:.0f} ({len(got)} of {len(reach)} seeds)"
@@ -287,7 +291,8 @@ def write_comparison(comp: Comparison, stem: Path, title: str = "") -> list[Path
     lines = [
         f"Success rate (eps_RL = 20 mm) at {comp.budget:.0f} environment steps, mean over seeds; "
         "`steps_to_baseline`: steps to reach the first method's success under the same initial "
-        "condition (" + ", ".join(f"{k}: {v:.0%}" for k, v in targets.items()) + "); wall-clock "
+        "condition (" + ", ".join(f"{k}: {v:.0%}" for k, v in targets.items()) + "; `-` where that "
+        "success is 0 %, which every run has at its first evaluation); wall-clock "
         "is training time (evaluation excluded) to the budget.",
         "",
         *_markdown(comp.summary, SUMMARY_COLUMNS),
