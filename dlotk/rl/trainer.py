@@ -101,7 +101,7 @@ PROFILES: dict[str, dict[str, Any]] = {
         "eval_every": 2,
         # The self-curriculum: ahead of uniform goals under the diverse initial condition and
         # level with them from the straight start in the 21k-step ablation (README). The
-        # paper's M = 5000 and K = 5: one epoch's selection takes about 50 s on two threads
+        # paper's M = 5000 and K = 5: one epoch's selection takes about 57 s on two threads
         # (benchmarks/bench_curriculum.py), against about 130 s for the rest of the epoch.
         "goal_generator": "full",
         "curriculum_candidates": 5000,
