@@ -393,7 +393,6 @@ class Trainer:
         self._ep_return = 0.0
         self._ep_stage = "random"
         self._last_ckpt = 0.0
-        self._episode_ended = False  # set by _env_step, read by _maybe_checkpoint
         self._mark = 0.0
         self._epoch_log: dict[str, Any] = {}
 
@@ -634,7 +633,6 @@ class Trainer:
             log["successes"] = log.get("successes", 0) + int(info["is_success"])
             self._live["return"] = self._ep_return
             self._live["train_success"] = log["successes"] / log["episodes"]
-            self._episode_ended = True
 
     def _maybe_checkpoint(self) -> None:
         """The periodic checkpoint, taken between episodes once a whole step is accounted for.
@@ -643,9 +641,9 @@ class Trainer:
         :meth:`_env_step`: a checkpoint taken there recorded the step in ``env_steps`` but not
         yet in ``epoch_step``, and each resume then ran one step more than the epoch's budget.
         """
-        if self._episode_ended and time.perf_counter() - self._last_ckpt > self.config.checkpoint_every_s:
+        between_episodes = self._writer is None  # the step just taken ended its episode
+        if between_episodes and time.perf_counter() - self._last_ckpt > self.config.checkpoint_every_s:
             self._checkpoint()
-        self._episode_ended = False
 
     def _close_in_flight(self, keep: bool) -> None:
         """End the episode in flight.
