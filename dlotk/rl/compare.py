@@ -64,7 +64,7 @@ CURVE_COLUMNS = ("init", "method", "env_steps", "seeds", "success_mean", "succes
 
 SLACK = 0.01
 """Evaluations this close (relative) to a step count count as at it: a run's evaluation can land
-a few steps past the nominal point (a resumed run counts one more step per resume), and two
+a few steps past the nominal point (runs resumed before 9477780 counted one more step per resume), and two
 runs' evaluations of the same epoch are then still compared with each other."""
 
 
