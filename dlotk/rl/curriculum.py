@@ -61,7 +61,7 @@ class CurriculumConfig:
             to about 10 mm RMS (the 10 mm per-gripper bound), so 20 steps can cover the
             distances between reached shapes and the start (up to about 220 mm for the
             straight start), while the ``M K`` = 25k trajectories of 20 steps take about
-            57 s an epoch on two cores even when almost none ends early
+            60 s an epoch on two cores even when almost none ends early
             (``benchmarks/bench_curriculum.py``; ended ones leave the batch).
         eps_rl: Lower bound of the intermediate band (the task's success threshold), m.
         eps_upper: Upper bound of the band, m.
