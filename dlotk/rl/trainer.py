@@ -99,9 +99,9 @@ PROFILES: dict[str, dict[str, Any]] = {
         "model_time_limit_s": 30.0,
         # An evaluation is up to 50 x 250 simulated steps, about 40 s on one core.
         "eval_every": 2,
-        # The self-curriculum: ahead of uniform goals under the diverse initial condition and
-        # level with them from the straight start in the 21k-step ablation (README). The
-        # paper's M = 5000 and K = 5: one epoch's selection takes about 57 s on two threads
+        # The self-curriculum: ahead of every ablation under both initial conditions on the
+        # two-seed mean of the 21k-step ablation (README; from the straight start within the
+        # seeds' spread). The paper's M = 5000 and K = 5: one epoch's selection takes about 60 s on two threads
         # (benchmarks/bench_curriculum.py), against about 130 s for the rest of the epoch.
         "goal_generator": "full",
         "curriculum_candidates": 5000,
