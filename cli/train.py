@@ -211,6 +211,9 @@ _INIT_DATASET = typer.Option(
 _UPDATES = typer.Option(None, "--updates-per-step", help="SAC updates per environment step (G).")
 _EVAL_EVERY = typer.Option(None, "--eval-every", help="Evaluate every N epochs (0: never).")
 _MAX_EP = typer.Option(None, "--max-episode-steps", help="Step limit per episode (default 250).")
+_EPS_RL = typer.Option(
+    None, "--eps-rl", help="Success threshold eps_RL in m (default 0.02; the paper's RL-only baseline: 0.003)."
+)
 _QUIET = typer.Option(False, "--quiet", "-q", help="No progress bar.")
 _CKPT_EVERY = typer.Option(
     None, "--checkpoint-every", help="Least seconds between checkpoints at episode ends (default 60)."
@@ -257,6 +260,7 @@ def mbpo(
     ),
     eval_every: int | None = _EVAL_EVERY,
     max_episode_steps: int | None = _MAX_EP,
+    eps_rl: float | None = _EPS_RL,
     checkpoint_every: float | None = _CKPT_EVERY,
     quiet: bool = _QUIET,
 ) -> None:
@@ -269,7 +273,7 @@ def mbpo(
         updates_per_step=updates_per_step, rollout_batch=rollout_batch, rollout_length=rollout_length,
         rollout_every=rollout_every, model_time_limit_s=model_time_limit, model_max_epochs=model_max_epochs,
         eval_every=eval_every, max_episode_steps=max_episode_steps, checkpoint_every_s=checkpoint_every,
-        goal_generator="uniform" if curriculum == "none" else curriculum,  # None: the profile's
+        eps_rl=eps_rl, goal_generator="uniform" if curriculum == "none" else curriculum,  # None: the profile's
         curriculum_candidates=curriculum_candidates, curriculum_rollouts=curriculum_rollouts,
         curriculum_horizon=curriculum_horizon,
     )  # fmt: skip
@@ -290,6 +294,7 @@ def sac(
     updates_per_step: int | None = _UPDATES,
     eval_every: int | None = _EVAL_EVERY,
     max_episode_steps: int | None = _MAX_EP,
+    eps_rl: float | None = _EPS_RL,
     checkpoint_every: float | None = _CKPT_EVERY,
     quiet: bool = _QUIET,
 ) -> None:
@@ -298,7 +303,7 @@ def sac(
         "sac", run_dir, quiet, profile=profile, init=init, epochs=epochs, seed=seed, device=device,
         threads=threads, epoch_steps=epoch_steps, random_steps=random_steps, init_dataset=init_dataset,
         updates_per_step=updates_per_step, eval_every=eval_every, max_episode_steps=max_episode_steps,
-        checkpoint_every_s=checkpoint_every,
+        checkpoint_every_s=checkpoint_every, eps_rl=eps_rl,
     )  # fmt: skip
 
 

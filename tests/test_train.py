@@ -126,11 +126,17 @@ def test_run_config_validation_and_profiles(tmp_path: Path) -> None:
         ({"model_elites": 9}, "model_elites"),
         ({"init": "curly"}, "--init"),
         ({"model_time_limit_s": -1.0}, "model_time_limit_s"),
+        ({"eps_rl": 0.03}, "--eps-rl"),
+        ({"eps_rl": float("nan")}, "--eps-rl"),
     ):
         with pytest.raises(ValueError, match=needle):
             TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, **bad)
     with pytest.raises(ValueError, match="--profile"):
         TrainRunConfig.from_profile("mbpo", "gpu", tmp_path)  # type: ignore[arg-type]
+    # eps_RL is the env's success threshold and the curriculum band's lower end.
+    fine = TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, eps_rl=0.003)
+    assert fine.env_config().reward.success_threshold == 0.003 == fine.curriculum_config(fine.env_config()).eps_rl
+    assert cpu.env_config().reward.success_threshold == 0.02
 
 
 def _check_run(run: Path, epochs: int) -> dict:  # type: ignore[type-arg]
@@ -184,6 +190,13 @@ def test_sac_end_to_end_and_plot(tmp_path: Path) -> None:
     # A different run in the same directory is refused, not mixed in.
     result = _invoke("train", "sac", "--run-dir", str(run), *TINY, "--seed", "3")
     _one_line_error(result, "holds another run")
+    _one_line_error(_invoke("train", "sac", "--run-dir", str(run), *TINY, "--eps-rl", "0.003"), "eps_rl")
+    # A run written before a setting existed resumes as if it had the setting's default.
+    cfg = json.loads((run / "config.json").read_text())
+    del cfg["run"]["eps_rl"]
+    (run / "config.json").write_text(json.dumps(cfg))
+    result = _invoke("train", "sac", "--run-dir", str(run), *TINY, "--epochs", "3")
+    assert result.exit_code == 0 and "resumed sac to epoch 3/3" in result.output, result.output
     result = _invoke("train", "plot", str(run), str(run), "--out", str(tmp_path / "cmp"))
     assert result.exit_code == 0, result.output
     assert (tmp_path / "cmp.png").exists() and "| run |" in (tmp_path / "cmp.md").read_text()
@@ -214,6 +227,7 @@ def test_train_model_reports_members_and_elites(tmp_path: Path) -> None:
         (["--profile", "fast"], "--profile"),
         (["--init", "curly"], "--init"),
         (["--init-dataset", "/nonexistent/ds"], "/nonexistent/ds"),
+        (["--eps-rl", "0.5"], "--eps-rl"),
     ],
 )
 def test_train_rejects_bad_options(tmp_path: Path, args: list[str], needle: str) -> None:

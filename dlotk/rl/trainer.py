@@ -55,7 +55,7 @@ from dlotk.rl.curriculum import VARIANTS, CurriculumConfig
 from dlotk.rl.evaluate import EvalResult, EvalTargets, evaluate_policy, initial_errors, periodic_targets
 from dlotk.rl.goals import GENERATORS, GoalContext, make_goal_generator
 from dlotk.rl.sac import SAC, SACConfig
-from dlotk.sim.config import EnvConfig, InitMode
+from dlotk.sim.config import EnvConfig, InitMode, RewardConfig
 from dlotk.sim.env import VecDLOEnv
 from dlotk.sim.explore import Explorer
 
@@ -156,6 +156,9 @@ class TrainRunConfig:
         eval_targets: Size of the periodic evaluation set.
         eval_envs: Evaluation episodes in flight.
         max_episode_steps: Step limit of an episode.
+        eps_rl: The task's success threshold eps_RL (m): an episode succeeds and ends below it,
+            and the self-curriculum's difficulty band starts there. 20 mm (the paper's
+            policy for the two-stage controller); the paper's RL-only baseline uses 3 mm.
         checkpoint_every_s: Least time between checkpoints at episode ends.
         visuals: Also log the viewer topics in training episodes (larger files).
     """
@@ -192,6 +195,7 @@ class TrainRunConfig:
     eval_targets: int = 50
     eval_envs: int = 16
     max_episode_steps: int = 250
+    eps_rl: float = 0.02
     checkpoint_every_s: float = 60.0
     visuals: bool = False
 
@@ -236,6 +240,11 @@ class TrainRunConfig:
         for name, v, lo, hi in ranges:
             if not lo <= v <= hi:
                 raise ValueError(f"{name}={v} is out of range [{lo}, {hi}]")
+        if not (math.isfinite(self.eps_rl) and 1e-4 <= self.eps_rl < 0.03):
+            raise ValueError(
+                f"--eps-rl {self.eps_rl} is out of range [0.0001, 0.03) m (it must stay below the "
+                "curriculum band's upper end, 30 mm)"
+            )
         if not 0.0 <= self.synthetic_fraction <= 1.0:
             raise ValueError(f"synthetic_fraction={self.synthetic_fraction} must be in [0, 1]")
         if self.model_time_limit_s is not None and not (
@@ -282,7 +291,12 @@ class TrainRunConfig:
 
     def env_config(self) -> EnvConfig:
         """The environment every training and evaluation episode runs in."""
-        return EnvConfig(init=self.init, max_steps=self.max_episode_steps, terminate_on_success=True)
+        return EnvConfig(
+            init=self.init,
+            max_steps=self.max_episode_steps,
+            terminate_on_success=True,
+            reward=RewardConfig(success_threshold=self.eps_rl),
+        )
 
     def sac_config(self) -> SACConfig:
         """The agent's configuration.
@@ -426,6 +440,9 @@ class Trainer:
             resolved["provenance"] = previous.get("provenance", resolved["provenance"])
             resolved["resumed_with"] = [*previous.get("resumed_with", []), provenance()]
             new = cfg.to_dict()
+            # A setting added after the run was written counts at its default.
+            defaults = {f.name: f.default for f in fields(TrainRunConfig)}
+            old = {k: old.get(k, defaults.get(k)) for k in new}
             diff = sorted(k for k in new if k not in RESUMABLE_CHANGES and old.get(k) != new[k])
             if diff:
                 shown = ", ".join(f"{k}: {old.get(k)!r} -> {new[k]!r}" for k in diff[:4])
