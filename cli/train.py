@@ -212,7 +212,9 @@ _UPDATES = typer.Option(None, "--updates-per-step", help="SAC updates per enviro
 _EVAL_EVERY = typer.Option(None, "--eval-every", help="Evaluate every N epochs (0: never).")
 _MAX_EP = typer.Option(None, "--max-episode-steps", help="Step limit per episode (default 250).")
 _EPS_RL = typer.Option(
-    None, "--eps-rl", help="Success threshold eps_RL in m (default 0.02; the paper's RL-only baseline: 0.003)."
+    None,
+    "--eps-rl",
+    help="Success threshold eps_RL in m (default 0.02; the paper's RL-only baseline: 0.003).",
 )
 _QUIET = typer.Option(False, "--quiet", "-q", help="No progress bar.")
 _CKPT_EVERY = typer.Option(

@@ -135,7 +135,11 @@ def test_run_config_validation_and_profiles(tmp_path: Path) -> None:
         TrainRunConfig.from_profile("mbpo", "gpu", tmp_path)  # type: ignore[arg-type]
     # eps_RL is the env's success threshold and the curriculum band's lower end.
     fine = TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, eps_rl=0.003)
-    assert fine.env_config().reward.success_threshold == 0.003 == fine.curriculum_config(fine.env_config()).eps_rl
+    assert (
+        fine.env_config().reward.success_threshold
+        == 0.003
+        == fine.curriculum_config(fine.env_config()).eps_rl
+    )
     assert cpu.env_config().reward.success_threshold == 0.02
 
 
