@@ -152,3 +152,50 @@ def check(path: PathArg) -> None:
         typer.echo(f"{name}: {reason}")
     typer.echo(f"{len(report.problems)} of {report.checked} files are bad", err=True)
     raise typer.Exit(1)
+
+
+SUITE_HELP = """Generate an evaluation suite: cases (initial state, target) reachable by construction, each logged as the simulated episode that reached its target.
+
+straight: targets reached from the straight DLO by a scripted exploration of 15-60 steps, at least --min-error from the start. diverse: an initial state reached from straight, then a target reached from it; every fourth case is driven to bend the other way, and every case whose bend changes sign is tagged opposite_curvature. The manifest (OUT/suite.json) lists every case; `dlotk eval --suite OUT` runs it. The shipped suites were made with the seeds in datasets/README.md.
+
+Examples:
+
+  dlotk dataset suite --kind straight --cases 50 --seed 20261213 --out datasets/eval_straight
+
+  dlotk dataset suite --kind diverse --cases 50 --seed 20261214 --out datasets/eval_diverse
+
+  dlotk dataset suite --kind diverse --cases 10 --seed 7 --out runs/my-suite
+"""
+
+
+@app.command("suite", help=SUITE_HELP)
+@one_line_errors
+def suite(
+    out: Path = typer.Option(..., "--out", "-o", help="Suite folder to create."),
+    kind: str = typer.Option("straight", "--kind", help="straight | diverse."),
+    cases: int = typer.Option(50, "--cases", "-n", help="Number of cases."),
+    seed: int = typer.Option(0, "--seed", help="Seed; case j uses (seed, j, attempt)."),
+    min_error: float = typer.Option(0.04, "--min-error", help="Least initial error of a case (m)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Generate an evaluation suite (see SUITE_HELP)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from dlotk.eval.suites import SuiteConfig, generate_suite
+
+    cfg = SuiteConfig(out=out, kind=kind, cases=cases, seed=seed, min_error=min_error)  # type: ignore[arg-type]
+    t0 = time.perf_counter()
+    with Progress(
+        TextColumn("[bold]suite"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[live]}"),
+        TimeElapsedColumn(), console=Console(stderr=True), disable=quiet,
+    ) as bar:  # fmt: skip
+        task = bar.add_task("suite", total=cases, live="")
+        s = generate_suite(
+            cfg, lambda done, attempts: bar.update(task, completed=done, live=f"{attempts} draws")
+        )
+    n_opp = sum("opposite_curvature" in c.tags for c in s.cases)
+    errs = sorted(c.initial_error * 1e3 for c in s.cases)
+    typer.echo(
+        f"wrote {len(s)} {kind} cases ({n_opp} opposite-curvature; initial error median {errs[len(errs) // 2]:.0f} mm, "
+        f"{errs[0]:.0f}-{errs[-1]:.0f} mm) to {out} in {time.perf_counter() - t0:.1f} s"
+    )

@@ -6,7 +6,7 @@ import typer
 
 app = typer.Typer(
     name="dlotk",
-    help="Shape control of deformable linear objects: collect, log, replay and inspect episodes; train policies.",
+    help="Shape control of deformable linear objects: collect, log, replay and inspect episodes; train policies; evaluate controllers (start with `dlotk demo`).",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -16,10 +16,12 @@ app = typer.Typer(
 def _register() -> None:
     # Imported here so that `dlotk --help` stays fast and one broken optional module
     # cannot take the whole command down at import time.
-    from dlotk.cli import collect, dataset, plot, replay, train
+    from dlotk.cli import collect, dataset, evaluate, plot, replay, train
 
+    app.command("demo", help=evaluate.DEMO_HELP)(evaluate.demo)
     app.command("collect", help=collect.HELP)(collect.collect)
     app.command("replay", help=replay.HELP)(replay.replay)
+    app.command("eval", help=evaluate.HELP)(evaluate.eval_command)
     app.add_typer(dataset.app, name="dataset")
     app.add_typer(train.app, name="train")
     app.add_typer(plot.app, name="plot")

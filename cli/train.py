@@ -310,7 +310,6 @@ def sac(
 
 
 @one_line_errors
-@one_line_errors
 def plot(
     runs: list[Path] = typer.Argument(..., help="Run directories; the first names the baseline method."),
     out: Path = typer.Option(..., "--out", "-o", help="Output stem: OUT.png, OUT.md, OUT.csv, OUT-*.csv."),
@@ -337,9 +336,37 @@ difficulty band, weighted farthest point sampling of 20 goals); no-difficulty an
 its ablations; none, uniform from the buffer.
 """
 
+EXPORT_HELP = """Export a run's policy (or, with --model, the best member of its dynamics model) as a small file to share or ship.
+
+Beside FILE it writes FILE.json: the command that trains the run again, its configuration, seed, environment steps, wall-clock, final evaluation and code revision. `dlotk eval --policy FILE` (or --model FILE for mpc) uses it.
+
+Examples:
+
+  dlotk train export runs/mbpo-s0 --out policies/mbpo-s0.pt
+
+  dlotk train export runs/mbpo-s0 --model --out policies/mbpo-s0-model.pt
+"""
+
+
+@one_line_errors
+def export(
+    run: Path = typer.Argument(..., help="Run directory of `dlotk train`."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output file (.pt); FILE.json is written beside it."),
+    model: bool = typer.Option(
+        False, "--model", help="Export the best ensemble member (for mpc) instead of the policy."
+    ),
+) -> None:
+    """Export a policy or model (see EXPORT_HELP)."""
+    from dlotk.rl.export import export_run
+
+    path, side = export_run(run, out, model)
+    typer.echo(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB) and {side}")
+
+
 HELP = {"model": MODEL_HELP, "mbpo": RUN_HELP.format(how="with MBPO: model rollouts from the Bi-LSTM ensemble", algo="mbpo") + MBPO_EXTRA,
         "sac": RUN_HELP.format(how="model-free, on real transitions only (the baseline)", algo="sac"), "plot": PLOT_HELP}  # fmt: skip
 app.command("model", help=HELP["model"])(model)
 app.command("mbpo", help=HELP["mbpo"])(mbpo)
 app.command("sac", help=HELP["sac"])(sac)
 app.command("plot", help=HELP["plot"])(plot)
+app.command("export", help=EXPORT_HELP)(export)

@@ -26,7 +26,7 @@ A constant feature (std below 1e-8, e.g. yaw never used) gets std 1.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -240,6 +240,31 @@ class Ensemble(nn.Module):
         if idx.min() < 0 or idx.max() >= self.n_members:
             raise DlotkError(f"elites {idx.tolist()} must lie in [0, {self.n_members})")
         self.elites.copy_(idx.to(self.device))
+
+    def members(self, members: list[int]) -> Ensemble:
+        """A new ensemble of the given members only (all of them its elites), e.g. one member for MPC.
+
+        Predictions of the new ensemble equal those of the selected members here.
+        """
+        idx = [int(m) for m in members]
+        if not idx or len(set(idx)) != len(idx) or min(idx) < 0 or max(idx) >= self.n_members:
+            raise DlotkError(f"members {idx} must be distinct indices in [0, {self.n_members})")
+        cfg = replace(self.config, n_members=len(idx), n_elites=len(idx))
+        out = Ensemble(cfg, device=self.device)
+        pairs = [d for m in idx for d in (2 * m, 2 * m + 1)]
+        state = self.state_dict()
+        new = {}
+        for k, v in state.items():
+            if k in ("w_ih", "w_hh", "bias", "head_w"):
+                new[k] = v[pairs].clone()
+            elif k in ("head_b", "min_logvar", "max_logvar"):
+                new[k] = v[idx].clone()
+            elif k == "elites":
+                new[k] = torch.arange(len(idx), device=v.device)
+            else:
+                new[k] = v.clone()
+        out.load_state_dict(new)
+        return out
 
     # -- normalisation --------------------------------------------------------------------
     def fit_normalizer(self, X: ArrayLike, dr: ArrayLike, dX: ArrayLike) -> None:

@@ -21,6 +21,7 @@ averaging, automatic entropy tuning, tanh-squashed Gaussian policy), with these 
 from __future__ import annotations
 
 import itertools
+import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -627,6 +628,8 @@ class SACPolicyController:
         deterministic: Act with the policy mean (evaluation); ``False`` samples.
     """
 
+    name = "rl"
+
     def __init__(self, agent: SAC, deterministic: bool = True) -> None:
         self.agent = agent
         self.deterministic = deterministic
@@ -651,3 +654,64 @@ class SACPolicyController:
             obs[-2 * N_KEYPOINTS :] = self.goal.reshape(-1)
         dr = self.agent.act(obs, deterministic=self.deterministic)
         return dr.reshape(2, 3), {"stage": "rl"}
+
+
+POLICY_FORMAT = "dlotk-policy"
+POLICY_VERSION = 1
+
+
+def save_policy(agent: SAC, path: str | Path, meta: dict[str, Any] | None = None) -> Path:
+    """Write the acting part of an agent (config, actor, observation normaliser) as a small file.
+
+    A training checkpoint also holds the critics, their targets and the optimiser state (10 times
+    the size); a shipped or shared policy needs none of them. ``meta`` (the training command,
+    seed, steps, wall-clock, ...) is stored beside the weights and returned by :func:`load_policy`.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    blob = {
+        "format": POLICY_FORMAT,
+        "version": POLICY_VERSION,
+        "config": agent.config.to_dict(),
+        "actor": {k: v.detach().cpu() for k, v in agent.actor.state_dict().items()},
+        "normalizer": {k: v.detach().cpu() for k, v in agent.normalizer.state_dict().items()},
+        "meta": json.dumps(meta or {}, sort_keys=True, default=str),
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_policy(path: str | Path, device: str = "cpu") -> tuple[SAC, dict[str, Any]]:
+    """Read :func:`save_policy`'s file (or a full training checkpoint ``agent.pt``).
+
+    Returns:
+        ``(agent, meta)``: an agent whose actor acts like the saved one (its critics are fresh
+        and unused) and the stored metadata.
+
+    Raises:
+        DlotkError: Missing, unreadable or not a dlotk policy.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise DlotkError(
+            f"policy {p} does not exist; give a file from `dlotk train` (checkpoints/agent.pt) or datasets/policies/"
+        )
+    try:
+        blob = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise DlotkError(f"policy {p} cannot be read ({exc}); is it a dlotk policy file?") from None
+    if not isinstance(blob, dict):
+        raise DlotkError(f"{p} is not a dlotk policy (written by save_policy or `dlotk train`)")
+    if blob.get("format") != POLICY_FORMAT:
+        if "actor" in blob and "critic" in blob:  # a training checkpoint
+            return SAC.load(p, device=device), {"source": str(p)}
+        raise DlotkError(f"{p} is not a dlotk policy (written by save_policy or `dlotk train`)")
+    if int(blob.get("version", 0)) > POLICY_VERSION:
+        raise DlotkError(f"policy {p} has format version {blob['version']}; upgrade dlotk to read it")
+    d = dict(blob["config"]) | {"device": device}
+    agent = SAC(SACConfig.from_dict(d))
+    agent.actor.load_state_dict(blob["actor"])
+    agent.normalizer.load_state_dict(blob["normalizer"])
+    return agent, json.loads(blob.get("meta") or "{}")

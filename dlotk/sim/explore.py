@@ -19,6 +19,7 @@ import numpy as np
 
 from dlotk.constants import N_KEYPOINTS
 from dlotk.sim.config import EnvConfig
+from dlotk.sim.safety import safe_increment
 
 ExploreMode = Literal["random", "scripted"]
 
@@ -69,36 +70,16 @@ class Explorer:
         a = self.smoothness
         dr = np.clip(a * self._prev + np.sqrt(1 - a * a) * noise * 1.5, -self.bound, self.bound)
         X = np.asarray(observation)[: 2 * N_KEYPOINTS].reshape(N_KEYPOINTS, 2)
-        dr = self._shield(
-            r, dr, taut=bool(np.linalg.norm(X[-1] - r[1, :2]) > 0.25 * self.config.max_clamp_gap)
-        )
+        dr = self._shield(r, dr, X)
         self._prev = dr
         return dr, {"stage": "scripted"}
 
-    def _shield(self, r: np.ndarray, dr: np.ndarray, taut: bool = False) -> np.ndarray:
+    def _shield(self, r: np.ndarray, dr: np.ndarray, X: np.ndarray | None = None) -> np.ndarray:
         """Reverse the parts of ``dr`` that would leave a box or overstretch the DLO.
 
-        The box check keeps a one-step margin; the stretch check (the grippers close to the
-        stretch limit, or the DLO already ``taut``) removes the separating part of the
-        relative motion and pushes the grippers slightly together.
+        :func:`~dlotk.sim.safety.safe_increment` in ``"reflect"`` mode: the box check keeps a
+        one-step margin; near the stretch limit, or with the DLO already taut (``X`` given),
+        the separating part of the relative motion is removed and the grippers pushed
+        slightly together.
         """
-        dr = dr.copy()
-        for m, box in enumerate(self.config.boxes):
-            for k, (lo, hi) in enumerate((box.x, box.y, box.yaw)):
-                margin = self.bound[m, k]
-                nxt = r[m, k] + dr[m, k]
-                if nxt < lo + margin or nxt > hi - margin:
-                    dr[m, k] = abs(dr[m, k]) if nxt < lo + margin else -abs(dr[m, k])
-        length = self.config.material.length
-        limit = self.config.stretch_limit * length
-        sep = r[1, :2] - r[0, :2]
-        # "taut": the DLO's end already lags its clamp, i.e. the span is as long as the bent
-        # DLO can bridge, so any further separation would overstretch it.
-        if taut or np.linalg.norm(sep + dr[1, :2] - dr[0, :2]) > min(0.99 * limit, self.max_span * length):
-            # Remove the separating part of the relative motion and push slightly inward.
-            u = sep / max(np.linalg.norm(sep), 1e-9)
-            rel = dr[1, :2] - dr[0, :2]
-            excess = max(float(rel @ u), 0.0) + 0.25 * self.config.max_step_pos
-            dr[0, :2] += 0.5 * excess * u
-            dr[1, :2] -= 0.5 * excess * u
-        return np.clip(dr, -self.bound, self.bound)
+        return safe_increment(self.config, r, dr, X, mode="reflect", max_span=self.max_span)

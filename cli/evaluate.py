@@ -1,0 +1,177 @@
+"""``dlotk eval`` and ``dlotk demo``: controllers on the evaluation suites, and the embedded main job."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from dlotk.cli.common import one_line_errors
+
+HELP = """Evaluate controllers on the fixed evaluation suites (the paper's Table I and Fig. 7).
+
+Each case runs up to --max-steps steps (0.2 s each) from its initial state; success is an error below 10 mm. Every episode is logged to OUT/episodes (MCAP); the comparison table (average minimum error, successes, average minimum error and time to 10 mm over the successes) is printed and saved as OUT/results.md and OUT/results.csv; OUT/curves/ holds one error-curve PNG per case and OUT/replay.rrd the rerun recording. Several --controller options give one comparison table. Without --policy the shipped policies in datasets/policies/ are used (the one trained from the suite's initial condition).
+
+Suites: straight (50 targets from the straight DLO), diverse (50 initial shapes and targets, opposite-curvature cases tagged), a suite folder from `dlotk dataset suite`, or your own target file (.npy (N,13,2) or .csv, 26 numbers a line; each target from the straight start; a target the grippers cannot hold is refused with the reason).
+
+Examples:
+
+  dlotk eval --controller two-stage --controller servo --suite straight --out runs/eval-straight
+
+  dlotk eval -c two-stage -c rl -c servo -c mpc --suite straight --suite diverse --workers 2 --out runs/table1
+
+  dlotk eval -c two-stage --suite diverse --stiffness-scale 10 --out runs/stiff
+
+  dlotk eval -c servo --suite my_targets.csv --cases 5 --out runs/mine
+"""
+
+
+def _progress_bar(console: Console, quiet: bool) -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[live]}"),
+        TimeElapsedColumn(),
+        console=console,
+        disable=quiet,
+    )
+
+
+def _run(cfg: object, quiet: bool, suites: object = None) -> object:
+    from dlotk.eval.evaluate import evaluate, prepare
+
+    plan = prepare(cfg, suites)  # type: ignore[arg-type]  # every input checked before the bar opens
+    total = plan.n_episodes
+    console = Console(stderr=True)
+    counts = {"done": 0, "ok": 0}
+    with _progress_bar(console, quiet) as bar:
+        task = bar.add_task("eval", total=total, live="")
+
+        def progress(label: str, r: object) -> None:
+            counts["done"] += 1
+            counts["ok"] += int(r.success)  # type: ignore[attr-defined]
+            bar.update(
+                task,
+                advance=1,
+                live=f"{label}: {r.case_id} min {r.min_error * 1e3:.1f} mm ({r.end_reason})  "  # type: ignore[attr-defined]
+                f"{counts['ok']}/{counts['done']} below 10 mm",
+            )
+
+        return evaluate(plan, progress)
+
+
+@one_line_errors
+def eval_command(
+    controller: list[str] = typer.Option(
+        ["two-stage"], "--controller", "-c", help="two-stage | mpc | servo | rl; repeat to compare."
+    ),
+    suite: list[str] = typer.Option(
+        ["straight"], "--suite", "-s", help="straight | diverse | a suite folder | a target file; repeatable."
+    ),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (created)."),
+    stiffness_scale: list[float] = typer.Option(
+        [1.0], "--stiffness-scale", help="Bending-stiffness multiplier; repeat for several (e.g. 1 and 10)."
+    ),
+    policy: Path | None = typer.Option(
+        None, "--policy", help="Policy of two-stage (and rl); default: shipped."
+    ),
+    rl_policy: Path | None = typer.Option(
+        None, "--rl-policy", help="Policy of rl; default: the shipped RL-only one."
+    ),
+    model: Path | None = typer.Option(None, "--model", help="Ensemble of mpc; default: the shipped one."),
+    workers: int = typer.Option(2, "--workers", "-w", help="Processes the cases run in."),
+    cases: int | None = typer.Option(None, "--cases", help="Only the first N cases of each suite."),
+    max_steps: int = typer.Option(250, "--max-steps", help="Step limit per case (0.2 s each)."),
+    shield: bool = typer.Option(
+        True,
+        "--shield/--no-shield",
+        help="The rig's safety layer on every command (--no-shield: the paper's raw commands).",
+    ),
+    plots: bool = typer.Option(True, "--plots/--no-plots", help="Per-case error-curve PNGs."),
+    replay: bool = typer.Option(True, "--replay/--no-replay", help="The rerun recording OUT/replay.rrd."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Evaluate controllers (see HELP)."""
+    from dlotk.eval.evaluate import EvalConfig
+
+    cfg = EvalConfig(
+        out=out, controllers=tuple(controller), suites=tuple(suite), stiffness_scales=tuple(stiffness_scale),
+        policy=policy, rl_policy=rl_policy, model=model, workers=workers, cases=cases, max_steps=max_steps,
+        shield=shield, plots=plots, replay=replay,
+    )  # fmt: skip
+    t0 = time.perf_counter()
+    report = _run(cfg, quiet)
+    typer.echo(report.markdown)  # type: ignore[attr-defined]
+    typer.echo(
+        f"wrote {out}/results.md, results.csv, episodes/, curves/ and replay.rrd in {time.perf_counter() - t0:.0f} s"
+    )
+
+
+DEMO_HELP = """The main job in one command: the two-stage controller (shipped policies) against the servo alone.
+
+Runs both on a handful of shipped cases, straight-start targets and opposite-curvature cases of the diverse suite, prints the comparison table, and writes MCAP logs (OUT/episodes), a rerun recording (OUT/replay.rrd) and error-curve PNGs (OUT/curves/). About a minute on two cores.
+
+Examples:
+
+  dlotk demo
+
+  dlotk demo --out runs/my-demo --cases 2
+
+  rerun runs/demo/replay.rrd
+"""
+
+
+@one_line_errors
+def demo(
+    out: Path = typer.Option(
+        Path("runs/demo"),
+        "--out",
+        "-o",
+        help="Output folder (created; replaced if it holds an earlier demo).",
+    ),
+    cases: int = typer.Option(3, "--cases", help="Cases of each kind (straight, opposite-curvature)."),
+    workers: int = typer.Option(2, "--workers", "-w", help="Processes the cases run in."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Run the demo (see DEMO_HELP)."""
+    import shutil
+
+    from dlotk.errors import DlotkError
+    from dlotk.eval.evaluate import EvalConfig
+    from dlotk.eval.suites import EvalSuite, resolve_suite
+
+    if not 1 <= cases <= 50:
+        raise DlotkError(f"--cases {cases} is out of range [1, 50]")
+    straight = resolve_suite("straight").subset(cases)
+    diverse = resolve_suite("diverse")
+    opposite = [c for c in diverse.cases if "opposite_curvature" in c.tags][:cases]
+    suites = [straight, EvalSuite("diverse-opposite", "diverse", opposite, diverse.meta, diverse.source)]
+    if (out / "eval.json").exists() and json_command(out) == "dlotk demo":
+        shutil.rmtree(out)  # only an earlier demo's folder is replaced
+    cfg = EvalConfig(
+        out=out, controllers=("two-stage", "servo"), suites=("straight", "diverse"), workers=workers
+    )
+    t0 = time.perf_counter()
+    report = _run(cfg, quiet, suites)
+    (out / "eval.json").write_text(
+        (out / "eval.json").read_text().replace('"command": "dlotk eval"', '"command": "dlotk demo"', 1)
+    )
+    typer.echo(report.markdown)  # type: ignore[attr-defined]
+    typer.echo(
+        f"demo: wrote {out}/results.md, episodes/ (MCAP), curves/ (PNG) and replay.rrd in {time.perf_counter() - t0:.0f} s; "
+        f"open the replay with: rerun {out}/replay.rrd"
+    )
+
+
+def json_command(out: Path) -> str:
+    """The ``command`` recorded in ``out/eval.json`` ("" if unreadable)."""
+    import json
+
+    try:
+        return str(json.loads((out / "eval.json").read_text()).get("command", ""))
+    except (OSError, ValueError):
+        return ""

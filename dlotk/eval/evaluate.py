@@ -1,0 +1,249 @@
+"""``dlotk eval`` as a library call: controllers over suites, logged, tabulated, plotted, replayed.
+
+Everything goes into one output folder:
+
+* ``episodes/``: every episode (MCAP, one file each; a dataset ``dlotk replay`` and
+  ``dlotk dataset`` read), with the controller, the case and its tags in each file's config;
+* ``results.md`` / ``results.csv``: the comparison table (Table I's columns, one row per
+  controller, suite and stiffness), ``results.jsonl``: one line per episode;
+* ``curves/<suite>/<case>.png``: each case's error against time for every controller (Fig. 7);
+* ``replay.rrd``: the rerun recording of all episodes;
+* ``eval.json``: the configuration and provenance.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dlotk.errors import DlotkError
+from dlotk.eval.metrics import CaseResult
+from dlotk.eval.report import plot_case, table_rows, write_tables
+from dlotk.eval.runner import CONTROLLERS, ControllerSpec, RunConfig, run_suite, stiffer
+from dlotk.eval.suites import EvalSuite, resolve_suite
+from dlotk.sim.config import EnvConfig
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Configuration of ``dlotk eval``; validated on creation.
+
+    Attributes:
+        out: Output folder (created; must not hold an evaluation already).
+        controllers: Controllers to compare (see :data:`~dlotk.eval.runner.CONTROLLERS`).
+        suites: ``"straight"``, ``"diverse"``, a suite folder or a target file, one or more.
+        stiffness_scales: Bending-stiffness multipliers to run each suite at.
+        policy: Policy of ``two-stage`` (and of ``rl`` unless ``rl_policy``); default: shipped.
+        rl_policy: Policy of ``rl``; default: ``policy``, else the shipped RL-only policy.
+        model: Ensemble for ``mpc``; default: the shipped one.
+        workers: Processes the cases are spread over.
+        cases: Run only the first this many cases of each suite (``None``: all).
+        max_steps: Step limit per episode.
+        threshold: Success threshold (m).
+        eps: Two-stage switching threshold (m).
+        shield: Pass every command through the rig's safety layer (``False``: raw commands,
+            the paper's protocol).
+        plots: Write the per-case error-curve PNGs.
+        replay: Write the rerun recording.
+        seed: Seed of the env resets (the settling of the initial state).
+    """
+
+    out: Path
+    controllers: tuple[str, ...] = ("two-stage",)
+    suites: tuple[str, ...] = ("straight",)
+    stiffness_scales: tuple[float, ...] = (1.0,)
+    policy: Path | None = None
+    rl_policy: Path | None = None
+    model: Path | None = None
+    workers: int = 2
+    cases: int | None = None
+    max_steps: int = 250
+    threshold: float = 0.01
+    eps: float = 0.03
+    shield: bool = True
+    plots: bool = True
+    replay: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.controllers:
+            raise ValueError("give at least one --controller")
+        for c in self.controllers:
+            if c not in CONTROLLERS:
+                raise ValueError(f"--controller {c!r} is not one of {', '.join(CONTROLLERS)}")
+        if len(set(self.controllers)) != len(self.controllers):
+            raise ValueError(f"--controller lists a controller twice: {', '.join(self.controllers)}")
+        if not self.suites:
+            raise ValueError("give at least one --suite")
+        for s in self.stiffness_scales:
+            if not (math.isfinite(s) and 1e-3 <= s <= 1e3):
+                raise ValueError(f"--stiffness-scale {s} is out of range [0.001, 1000]")
+        if not 1 <= self.workers <= 256:
+            raise ValueError(f"--workers {self.workers} is out of range [1, 256]")
+        if self.cases is not None and self.cases < 1:
+            raise ValueError(f"--cases {self.cases} must be >= 1")
+        if not 1 <= self.max_steps <= 100_000:
+            raise ValueError(f"--max-steps {self.max_steps} is out of range [1, 100000]")
+        if not (math.isfinite(self.threshold) and 0 < self.threshold < 1):
+            raise ValueError(f"--threshold {self.threshold} is out of range (0, 1) m")
+        if not (math.isfinite(self.eps) and 0 < self.eps < 1):
+            raise ValueError(f"--eps {self.eps} is out of range (0, 1) m")
+
+    def spec(self, controller: str, init: str) -> ControllerSpec:
+        """The controller's recipe for a suite of initial condition ``init``."""
+        policy = {"two-stage": self.policy, "rl": self.rl_policy or self.policy, "mpc": self.model}.get(
+            controller
+        )
+        return ControllerSpec(controller, policy, self.eps).resolved(init)
+
+
+@dataclass
+class EvalReport:
+    """What an evaluation produced.
+
+    Attributes:
+        out: The output folder.
+        rows: The comparison table's rows.
+        results: Per (suite, controller, stiffness), the case results.
+        markdown: The table as Markdown.
+        files: The files written, by kind.
+    """
+
+    out: Path
+    rows: list[list[str]]
+    results: dict[tuple[str, str, float], list[CaseResult]]
+    markdown: str
+    files: dict[str, Any] = field(default_factory=dict)
+
+
+ProgressFn = Callable[[str, CaseResult], None]
+"""Called after each episode with the group's label and its result."""
+
+
+@dataclass
+class EvalPlan:
+    """An evaluation checked and ready to run: its suites and controller recipes.
+
+    Attributes:
+        config: The configuration.
+        suites: The suites, already loaded (and cut to ``config.cases``).
+        specs: The recipe of each (controller, suite name).
+    """
+
+    config: EvalConfig
+    suites: list[EvalSuite]
+    specs: dict[tuple[str, str], ControllerSpec]
+
+    @property
+    def n_episodes(self) -> int:
+        """Episodes the evaluation will run."""
+        return (
+            sum(len(s) for s in self.suites)
+            * len(self.config.controllers)
+            * len(self.config.stiffness_scales)
+        )
+
+
+def prepare(config: EvalConfig, suites: list[EvalSuite] | None = None) -> EvalPlan:
+    """Load the suites and check every input, before anything is written or simulated.
+
+    Raises:
+        DlotkError: A missing suite, policy or model, an unreachable target, an output folder
+            that already holds an evaluation.
+    """
+    if suites is None:
+        suites = [resolve_suite(s, EnvConfig()).subset(config.cases) for s in config.suites]
+    specs = {(c, s.name): config.spec(c, s.init) for s in suites for c in config.controllers}
+    for spec in specs.values():
+        spec.check()
+    if (config.out / "eval.json").exists():
+        raise DlotkError(f"{config.out} already holds an evaluation; choose another --out or delete it")
+    return EvalPlan(config, suites, specs)
+
+
+def evaluate(
+    config: EvalConfig | EvalPlan, progress: ProgressFn | None = None, suites: list[EvalSuite] | None = None
+) -> EvalReport:
+    """Run every controller on every suite (and stiffness) of ``config``; write the outputs.
+
+    Args:
+        config: What to run and where to write, or a :func:`prepare`'d plan.
+        progress: Called after every episode.
+        suites: Suites already built (e.g. the demo's selection), instead of ``config.suites``.
+    """
+    plan = config if isinstance(config, EvalPlan) else prepare(config, suites)
+    config, suites, specs = plan.config, plan.suites, plan.specs
+    from dlotk.logs.dataset import Dataset
+    from dlotk.provenance import provenance
+
+    base_env = EnvConfig()
+    config.out.mkdir(parents=True, exist_ok=True)
+    ds = Dataset.create(config.out / "episodes", meta={"created_by": "dlotk eval"}, exist_ok=True)
+    meta = {"command": "dlotk eval", **provenance()}
+    record = {
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in config.__dict__.items()},
+        "suites": [
+            {"name": s.name, "init": s.init, "cases": len(s), "source": s.source, "meta": s.meta}
+            for s in suites
+        ],
+        "controllers": {
+            f"{c}@{s}": str(spec.policy) if spec.policy else None for (c, s), spec in specs.items()
+        },
+        **meta,
+    }
+    (config.out / "eval.json").write_text(json.dumps(record, indent=1, default=str) + "\n")
+    groups: list[tuple[str, str, float, list[CaseResult], float]] = []
+    results: dict[tuple[str, str, float], list[CaseResult]] = {}
+    with (config.out / "results.jsonl").open("a") as jl:
+        for suite in suites:
+            for scale in config.stiffness_scales:
+                env = stiffer(base_env, scale)
+                for c in config.controllers:
+                    label = f"{c} on {suite.name} at {scale:g}x"
+                    run_cfg = RunConfig(env, config.max_steps, config.threshold, ds.root, config.seed,
+                                        {**meta, "suite": suite.name, "stiffness_scale": scale}, config.shield)  # fmt: skip
+
+                    def report(r: CaseResult, label: str = label) -> None:
+                        if progress is not None:
+                            progress(label, r)
+
+                    t0 = time.perf_counter()
+                    res = run_suite(specs[(c, suite.name)], suite, run_cfg, config.workers, report)
+                    wall = time.perf_counter() - t0
+                    for r in res:
+                        jl.write(
+                            json.dumps({"suite": suite.name, "stiffness_scale": scale, **r.to_json()}) + "\n"
+                        )
+                    jl.flush()
+                    results[(suite.name, c, scale)] = res
+                    groups.append((suite.name, c, scale, res, wall))
+    rows = table_rows(groups)
+    md, csv_path = write_tables(rows, config.out)
+    files: dict[str, Any] = {"table_md": md, "table_csv": csv_path, "episodes": ds.root, "plots": []}
+    if config.plots:
+        for suite in suites:
+            for scale in config.stiffness_scales:
+                for k, case in enumerate(suite.cases):
+                    per = [results[(suite.name, c, scale)][k] for c in config.controllers]
+                    tag = "" if scale == 1.0 else f"-stiff{scale:g}x"
+                    files["plots"].append(
+                        plot_case(
+                            case.case_id,
+                            per,
+                            config.out / "curves" / f"{suite.name}{tag}" / f"{case.case_id}.png",
+                            config.eps,
+                        )
+                    )
+    if config.replay:
+        from dlotk.viz.replay import episodes_to_recording
+
+        eps_ = [Dataset.open(ds.root).read(e) for e in Dataset.open(ds.root).episode_ids()]
+        files["replay"] = episodes_to_recording(
+            eps_, out=config.out / "replay.rrd", recording_name="dlotk eval"
+        )
+    return EvalReport(config.out, rows, results, md.read_text(), files)

@@ -1,0 +1,91 @@
+"""Small shareable files from a training run: the policy, or one member of the dynamics model.
+
+``dlotk train export RUN --out FILE`` writes the acting part of the run's final agent
+(:func:`~dlotk.rl.sac.save_policy`, about 0.3 MB against 4 MB for the checkpoint) or, with
+``--model``, the best elite of its ensemble alone (what the MPC baseline uses, 2 MB against
+15 MB), and beside it ``FILE.json``: the command that reproduces the run, its configuration,
+seed, environment steps, wall-clock, final periodic-evaluation success and the code revision.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+from dlotk.errors import DlotkError
+
+
+def reproduce_command(run: dict[str, Any]) -> str:
+    """The ``dlotk train`` command line that trains a run with this ``run`` config."""
+    parts = [f"dlotk train {run['algo']}"]
+    if run["algo"] == "mbpo":
+        gen = run.get("goal_generator", "full")
+        parts.append(f"--curriculum {'none' if gen == 'uniform' else gen}")
+    parts += [
+        f"--init {run['init']}",
+        f"--epochs {run['epochs']}",
+        f"--seed {run['seed']}",
+        f"--threads {run['threads']}",
+        f"--device {run['device']}",
+    ]
+    if run.get("profile", "cpu") != "cpu":
+        parts.append(f"--profile {run['profile']}")
+    if run.get("eps_rl", 0.02) != 0.02:
+        parts.append(f"--eps-rl {run['eps_rl']}")
+    parts.append(f"--run-dir runs/{Path(run['run_dir']).name}")
+    return " ".join(parts)
+
+
+def run_record(run_dir: Path) -> dict[str, Any]:
+    """What produced a run: command, configuration, steps, wall-clock, last evaluation, revision."""
+    cfg_path = run_dir / "config.json"
+    if not cfg_path.is_file():
+        raise DlotkError(
+            f"{run_dir} is not a training run (no config.json); give a --run-dir of `dlotk train`"
+        )
+    cfg = json.loads(cfg_path.read_text())
+    last: dict[str, str] = {}
+    curves = run_dir / "curves.csv"
+    if curves.is_file():
+        rows = list(csv.DictReader(curves.open()))
+        last = rows[-1] if rows else {}
+    return {
+        "command": reproduce_command(cfg["run"]),
+        "run": cfg["run"],
+        "env_steps": int(float(last["env_steps"])) if last else None,
+        "wall_clock_s": float(last["wall_s"]) if last else None,
+        "final_eval": {
+            "success_rate": float(last["success_rate"]),
+            "mean_min_error_mm": float(last["mean_min_error_mm"]),
+            "eps_rl_m": cfg["run"].get("eps_rl", 0.02),
+        }
+        if last
+        else None,
+        "provenance": cfg.get("provenance", {}),
+        "resumed_with": cfg.get("resumed_with", []),
+        "machine": "2-core CPU VM (the project's development machine)",
+    }
+
+
+def export_run(run_dir: Path, out: Path, model: bool = False) -> tuple[Path, Path]:
+    """Write the run's policy (or its best ensemble member) to ``out`` and the record to ``out.json``."""
+    record = run_record(run_dir)
+    ckpt = run_dir / "checkpoints" / ("model.pt" if model else "agent.pt")
+    if not ckpt.is_file():
+        raise DlotkError(f"{ckpt} does not exist; has the run finished an epoch?")
+    if model:
+        from dlotk.models import Ensemble
+
+        ens = Ensemble.load(ckpt, device="cpu")
+        best = int(ens.elites[0])
+        record["member"] = best
+        ens.members([best]).save(out)
+    else:
+        from dlotk.rl.sac import SAC, save_policy
+
+        save_policy(SAC.load(ckpt, device="cpu"), out, record)
+    side = out.with_name(out.name + ".json")
+    side.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
+    return out, side

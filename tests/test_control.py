@@ -1,0 +1,213 @@
+"""Controllers: the online Jacobian, the visual servo, the two-stage switch, gradient MPC."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from dlotk.control import (
+    GradientMPC,
+    JacobianConfig,
+    MPCConfig,
+    OnlineJacobian,
+    ServoConfig,
+    TwoStage,
+    TwoStageConfig,
+    VisualServo,
+)
+from dlotk.control.base import step_bound
+from dlotk.control.servo import servo_step
+from dlotk.errors import DlotkError
+from dlotk.models import Ensemble, EnsembleConfig
+from dlotk.sim.config import EnvConfig
+from dlotk.sim.env import DLOShapeEnv, make_observation, straight_pose
+from dlotk.sim.explore import Explorer
+from dlotk.sim.shapes import straight_shape
+
+CFG = EnvConfig(terminate_on_success=False)
+BOUND = step_bound(CFG)
+
+
+def test_jacobian_recovers_a_known_linear_map() -> None:
+    rng = np.random.default_rng(0)
+    J = rng.normal(size=(26, 6)) * 0.5
+    est = OnlineJacobian(BOUND)
+    assert not est.ready
+    for k in range(80):
+        dr = rng.uniform(-1, 1, 6) * BOUND
+        assert est.update(dr, J @ dr)
+        if k == 4:
+            assert not est.ready  # fewer pairs than directions
+        if k == 15:
+            assert est.ready
+    # The exact map is the fixed point of the ridge-regularised update (noise-free pairs).
+    np.testing.assert_allclose(est.jacobian(), J, atol=1e-6)
+    dr = rng.uniform(-1, 1, 6) * BOUND
+    np.testing.assert_allclose(est.predict(dr).reshape(-1), J @ dr, atol=1e-6)
+
+
+def test_jacobian_forgets_an_old_map_and_keeps_unexcited_directions() -> None:
+    rng = np.random.default_rng(1)
+    J1, J2 = rng.normal(size=(26, 6)), rng.normal(size=(26, 6))
+    est = OnlineJacobian(BOUND, JacobianConfig(window=30, forgetting=0.8, ridge=0.01))
+    for _ in range(30):
+        dr = rng.uniform(-1, 1, 6) * BOUND
+        est.update(dr, J1 @ dr)
+    for _ in range(40):  # the map changes: the window and the forgetting follow it
+        dr = rng.uniform(-1, 1, 6) * BOUND
+        est.update(dr, J2 @ dr)
+    assert np.abs(est.jacobian() - J2).max() < 1e-3 * np.abs(J2).max()
+    # Then motions along axis 0 only, for longer than the window: the five columns they no
+    # longer excite keep their estimate (the ridge) instead of decaying to noise or zero.
+    for _ in range(60):
+        dr = np.zeros(6)
+        dr[0] = rng.uniform(0.5, 1) * BOUND[0]
+        est.update(dr, J2[:, 0] * dr[0])
+    assert est.n_pairs == 30
+    assert np.abs(est.jacobian() - J2).max() < 1e-3 * np.abs(J2).max()
+
+
+def test_jacobian_skips_tiny_and_non_finite_motions() -> None:
+    est = OnlineJacobian(BOUND)
+    assert not est.update(BOUND * 0.001, np.ones(26))
+    assert not est.update(BOUND * np.nan, np.ones(26))
+    assert est.n_pairs == 0
+    with pytest.raises(ValueError, match="forgetting"):
+        JacobianConfig(forgetting=1.5)
+
+
+def test_servo_law_is_the_damped_pseudo_inverse() -> None:
+    rng = np.random.default_rng(2)
+    J = rng.normal(size=(26, 6)) * 0.01
+    e = rng.normal(size=26) * 0.01
+    u = servo_step(J, e, gain=0.05, damping=0.0)
+    np.testing.assert_allclose(u, np.clip(0.05 * np.linalg.pinv(J) @ e, -1, 1), atol=1e-9)
+    big = servo_step(J, 100 * e, gain=1.0, damping=0.0)
+    assert np.abs(big).max() == pytest.approx(1.0)  # clipped to the step bounds
+
+
+def _small_deformation_target(env: DLOShapeEnv, steps: int, seed: int) -> np.ndarray:
+    obs, _ = env.reset(seed=1)
+    ex = Explorer(CFG, "scripted", np.random.default_rng(seed))
+    for _ in range(steps):
+        obs, *_ = env.step(ex.act(obs)[0])
+    return env.X.copy()
+
+
+def test_servo_converges_on_a_small_deformation_in_the_simulator() -> None:
+    env = DLOShapeEnv(CFG)
+    target = _small_deformation_target(env, 3, seed=3)
+    servo = VisualServo(CFG)
+    obs, info = env.reset(seed=1, options={"goal": target})
+    servo.reset(target)
+    assert 0.015 < info["error"] < 0.04
+    errors, stages = [], []
+    for _ in range(150):
+        dr, ainfo = servo.act(obs)
+        assert np.all(np.abs(dr.reshape(-1)) <= BOUND + 1e-12)
+        obs, _, term, _, info = env.step(dr.reshape(-1))
+        servo.executed(info["dr"])
+        errors.append(info["error"])
+        stages.append(ainfo["stage"])
+        assert not term, info["end_reason"]
+    assert stages[0] == "probe" and stages[-1] == "servo"
+    assert min(errors) < 0.002 and errors[-1] < 0.003
+
+
+class _ScriptedPolicy:
+    """A stand-in for the RL policy: a fixed increment, recording what it was asked."""
+
+    name = "rl"
+
+    def __init__(self) -> None:
+        self.calls = 0
+        self.goal: Any = None
+
+    def reset(self, goal: Any = None) -> None:
+        self.goal = goal
+
+    def act(self, observation: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        self.calls += 1
+        return np.full((2, 3), 1e-3), {"stage": "rl"}
+
+
+def test_two_stage_switches_at_eps_with_hysteresis_and_feeds_the_jacobian() -> None:
+    L = CFG.material.length
+    goal, r = straight_shape(L), straight_pose(L)
+    policy = _ScriptedPolicy()
+    ctrl = TwoStage(policy, CFG, TwoStageConfig(eps=0.03, hysteresis=0.01))
+    ctrl.reset(goal)
+
+    def obs_at(error: float) -> np.ndarray:
+        # A uniform shift of every keypoint by `error` gives exactly that RMS error.
+        return make_observation(goal + np.array([0.0, error]), r, goal)
+
+    stages = [ctrl.act(obs_at(e))[1]["stage"] for e in (0.05, 0.031, 0.0301)]
+    assert stages == ["rl", "rl", "rl"] and policy.calls == 3
+    assert ctrl.servo.jacobian.n_pairs == 2  # every RL transition reached the estimator
+    assert ctrl.act(obs_at(0.0299))[1]["stage"] in ("servo", "probe")  # below eps: the servo
+    assert ctrl.act(obs_at(0.035))[1]["stage"] != "rl"  # inside the hysteresis band
+    assert ctrl.act(obs_at(0.041))[1]["stage"] == "rl"  # above eps + hysteresis: back to RL
+    assert ctrl.switches == 2 and policy.calls == 4
+
+
+def test_controllers_reject_bad_observations() -> None:
+    servo = VisualServo(CFG)
+    servo.reset()
+    with pytest.raises(DlotkError, match="58"):
+        servo.act(np.zeros(10))
+    bad = make_observation(straight_shape(0.5), straight_pose(0.5), straight_shape(0.5))
+    bad[3] = np.nan
+    with pytest.raises(DlotkError, match="NaN"):
+        servo.act(bad)
+    with pytest.raises(ValueError, match="gain"):
+        ServoConfig(gain=0.0)
+    with pytest.raises(ValueError, match="eps"):
+        TwoStageConfig(eps=-1.0)
+
+
+def _tiny_model() -> Ensemble:
+    torch.manual_seed(0)
+    m = Ensemble(EnsembleConfig(n_members=2, n_elites=1, hidden=16, compile=False, device="cpu"))
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(200, 13, 2)) * 0.1
+    dr = rng.uniform(-1, 1, (200, 6)) * BOUND
+    m.fit_normalizer(X, dr, rng.normal(size=(200, 13, 2)) * 0.005)
+    return m
+
+
+def test_mpc_reduces_its_cost_within_the_bounds() -> None:
+    model = _tiny_model()
+    mpc = GradientMPC(model, CFG, MPCConfig(horizon=5, iterations=25, lr=0.3))
+    L = CFG.material.length
+    X = straight_shape(L)
+    goal = X + np.array([0.0, 0.03])
+    mpc.reset(goal)
+    dr, info = mpc.act(make_observation(X, straight_pose(L), goal))
+    assert info["stage"] == "mpc" and np.all(np.abs(dr.reshape(-1)) <= BOUND + 1e-9)
+    costs = mpc.last_costs
+    assert len(costs) == 25 and min(costs) < costs[0] - 1e-4
+    assert info["predicted_cost"] == pytest.approx(min(costs))
+    # The model's own parameters collect no gradient from the optimisation.
+    assert all(p.grad is None for p in model.parameters())
+    # Warm start: the next step starts from the shifted solution, not from zero.
+    assert np.abs(mpc._z).sum() > 0
+    with pytest.raises(DlotkError, match="member"):
+        GradientMPC(model, CFG, MPCConfig(member=5))
+
+
+def test_ensemble_members_predict_like_the_selected_members() -> None:
+    model = _tiny_model()
+    one = model.members([1])
+    rng = np.random.default_rng(3)
+    X, dr = rng.normal(size=(7, 13, 2)) * 0.1, rng.uniform(-1, 1, (7, 6)) * BOUND
+    a = model.predict(X, dr, torch.tensor([1]))
+    b = one.predict(X, dr)
+    torch.testing.assert_close(a[0], b[0], rtol=0, atol=0)
+    torch.testing.assert_close(a[1], b[1], rtol=0, atol=0)
+    assert one.n_members == 1 and one.elites.tolist() == [0]
+    with pytest.raises(DlotkError, match="members"):
+        model.members([0, 0])

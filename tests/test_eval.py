@@ -1,0 +1,220 @@
+"""Evaluation: Table I's metrics, the suites, `dlotk eval` and `dlotk demo` through the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from dlotk.cli.main import app
+from dlotk.errors import GoalError
+from dlotk.eval.metrics import CaseResult, summarize
+from dlotk.eval.report import markdown_table, table_rows
+from dlotk.eval.suites import (
+    EvalSuite,
+    SuiteConfig,
+    bend,
+    check_reachable,
+    generate_suite,
+    opposite_curvature,
+    resolve_suite,
+)
+from dlotk.logs.dataset import Dataset
+from dlotk.rl.sac import SAC, SACConfig, load_policy, save_policy
+from dlotk.sim.config import EnvConfig
+from dlotk.sim.shapes import straight_shape
+
+runner = CliRunner()
+
+
+def _invoke(*args: str):  # type: ignore[no-untyped-def]
+    return runner.invoke(app, list(args))
+
+
+def _one_line_error(result, needle: str) -> None:  # type: ignore[no-untyped-def]
+    assert result.exit_code == 2, result.output
+    lines = [x for x in result.output.splitlines() if x.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], result.output
+
+
+def _result(errors_mm: list[float], end: str = "time_limit", name: str = "c") -> CaseResult:
+    e = np.asarray(errors_mm) / 1e3
+    return CaseResult(name, "x", e, ["rl"] * (len(e) - 1), end, dt=0.2, threshold=0.01)
+
+
+def test_metrics_match_hand_computed_values() -> None:
+    a = _result([50, 20, 9, 4, 6])  # first below 10 mm at observation 2: 0.4 s; minimum 4 mm
+    b = _result([30, 12, 11], end="overstretch")  # never below: a failure, unsafe
+    c = _result([8, 2, 3])  # below from the start: time 0; minimum 2 mm
+    assert a.success and a.time_to_threshold == pytest.approx(0.4) and a.min_error == pytest.approx(0.004)
+    assert not b.success and b.time_to_threshold is None
+    s = summarize([a, b, c])
+    assert (s.n, s.successes) == (3, 2)
+    assert s.mean_min_error == pytest.approx((0.004 + 0.011 + 0.002) / 3)
+    assert s.mean_min_error_success == pytest.approx(0.003)
+    assert s.mean_time_success == pytest.approx(0.2)
+    assert s.failures == {"overstretch": 1}
+    row = table_rows([("straight", "x", 1.0, [a, b, c], 12.0)])[0]
+    assert row[4:8] == ["2/3", "5.7", "3.00", "0.2"]
+    assert "| straight | x | 1x |" in markdown_table([row])
+    empty = summarize([])
+    assert empty.n == 0 and np.isnan(empty.mean_min_error)
+
+
+def test_suite_generation_is_reproducible_and_reachable(tmp_path: Path) -> None:
+    cfg = SuiteConfig(out=tmp_path / "a", kind="diverse", cases=4, seed=5, opposite_every=2)
+    suite = generate_suite(cfg)
+    again = generate_suite(SuiteConfig(out=tmp_path / "b", kind="diverse", cases=4, seed=5, opposite_every=2))
+    for x, y in zip(suite.cases, again.cases, strict=True):
+        np.testing.assert_array_equal(x.goal, y.goal)
+        np.testing.assert_array_equal(x.init_X, y.init_X)
+    loaded = EvalSuite.load(tmp_path / "a")
+    assert [c.case_id for c in loaded.cases] == [c.case_id for c in suite.cases]
+    ds = Dataset.open(tmp_path / "a")
+    assert ds.check().ok and len(ds) == 4
+    for case in loaded.cases:
+        assert case.initial_error >= 0.04
+        ep = ds.read(case.episode_id)
+        # The logged episode reaches the target, and passes through the initial state.
+        np.testing.assert_allclose(ep.X[-1], case.goal, atol=1e-6)
+        np.testing.assert_allclose(ep.X[case.init_step], case.init_X, atol=1e-6)
+        assert ("opposite_curvature" in case.tags) == opposite_curvature(case.init_X, case.goal)
+    # Cases 1 and 3 were driven to the opposite bend.
+    assert {"opposite_curvature"} <= set(loaded.cases[1].tags) | set(loaded.cases[3].tags)
+    with pytest.raises(Exception, match="already holds a suite"):
+        generate_suite(cfg)
+
+
+def test_bend_sign_and_reachability_checks() -> None:
+    X = straight_shape(0.5)
+    up = X.copy()
+    up[:, 1] = 0.05 * np.sin(np.linspace(0, np.pi, 13))
+    assert bend(X) == 0.0 and bend(up) > 0.02 and bend(up * [1, -1]) < -0.02
+    assert opposite_curvature(up, up * [1, -1]) and not opposite_curvature(up, up)
+    cfg = EnvConfig()
+    check_reachable(X, cfg)
+    with pytest.raises(GoalError, match="left end"):
+        check_reachable(X + np.array([-0.3, 0.0]), cfg)
+    with pytest.raises(GoalError, match="NaN"):
+        check_reachable(np.full((13, 2), np.nan), cfg)
+
+
+def test_shipped_suites_are_complete() -> None:
+    straight, diverse = resolve_suite("straight"), resolve_suite("diverse")
+    assert len(straight) == len(diverse) == 50 and straight.init == "straight"
+    assert all(np.allclose(c.init_X, straight_shape(0.5)) for c in straight.cases)
+    n_opp = sum("opposite_curvature" in c.tags for c in diverse.cases)
+    assert n_opp >= 12
+    assert "--seed 20261214" in diverse.meta["command"]
+
+
+def test_policy_file_round_trip(tmp_path: Path) -> None:
+    agent = SAC(SACConfig(hidden=(32, 32), seed=3))
+    path = save_policy(agent, tmp_path / "p.pt", {"command": "dlotk train sac"})
+    back, meta = load_policy(path)
+    obs = np.random.default_rng(0).normal(size=(5, 58)) * 0.1
+    np.testing.assert_array_equal(agent.act(obs, deterministic=True), back.act(obs, deterministic=True))
+    assert meta == {"command": "dlotk train sac"}
+    (tmp_path / "junk.pt").write_bytes(b"not a policy")
+    with pytest.raises(Exception, match="cannot be read"):
+        load_policy(tmp_path / "junk.pt")
+
+
+def _targets_file(tmp_path: Path) -> Path:
+    suite = resolve_suite("straight")
+    rows = [",".join(f"{v:.6f}" for v in c.goal.reshape(-1)) for c in suite.cases[:2]]
+    path = tmp_path / "targets.csv"
+    path.write_text("# two shipped targets\n" + "\n".join(rows) + "\n")
+    return path
+
+
+def test_eval_end_to_end_through_the_cli(tmp_path: Path) -> None:
+    out = tmp_path / "ev"
+    targets = _targets_file(tmp_path)
+    result = _invoke(
+        "eval", "-c", "two-stage", "-c", "servo", "--suite", str(targets), "--max-steps", "15",
+        "--workers", "1", "--out", str(out), "--quiet",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert "| targets | two-stage | 1x | 2 |" in result.output and "| targets | servo |" in result.output
+    assert (out / "results.md").exists() and (out / "results.csv").read_text().startswith("suite,controller")
+    lines = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    assert len(lines) == 4 and {x["controller"] for x in lines} == {"two-stage", "servo"}
+    ds = Dataset.open(out / "episodes")
+    assert ds.check().ok and len(ds) == 4
+    ep = ds.read(lines[0]["episode_id"])
+    assert (
+        ep.n_steps == 15
+        and ep.config["controller"] == "two-stage"
+        and set(ep.stage) <= {"rl", "servo", "probe"}
+    )
+    assert len(list((out / "curves" / "targets").glob("*.png"))) == 2
+    assert (out / "replay.rrd").stat().st_size > 0
+    # The same folder again is refused; nothing is overwritten.
+    _one_line_error(
+        _invoke("eval", "-c", "servo", "--suite", str(targets), "--out", str(out)), "already holds"
+    )
+
+
+def test_eval_runs_cases_in_two_processes(tmp_path: Path) -> None:
+    out = tmp_path / "ev2"
+    result = _invoke(
+        "eval", "-c", "servo", "--suite", "diverse", "--cases", "2", "--max-steps", "10", "--workers", "2",
+        "--stiffness-scale", "1", "--stiffness-scale", "10", "--no-replay", "--no-plots", "--out", str(out), "-q",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert "| diverse | servo | 10x | 2 |" in result.output
+    ds = Dataset.open(out / "episodes")
+    assert len(ds) == 4 and ds.check().ok
+    scales = sorted(ds.read(e).config["stiffness_scale"] for e in ds.episode_ids())
+    assert scales == [1.0, 1.0, 10.0, 10.0]
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["-c", "pid"], "--controller"),
+        (["--stiffness-scale", "0"], "--stiffness-scale"),
+        (["--suite", "/nonexistent.csv"], "/nonexistent.csv"),
+        (["-c", "two-stage", "--policy", "/nonexistent.pt"], "/nonexistent.pt"),
+    ],
+)
+def test_eval_rejects_bad_options(tmp_path: Path, args: list[str], needle: str) -> None:
+    _one_line_error(_invoke("eval", *args, "--out", str(tmp_path / "o")), needle)
+    assert not (tmp_path / "o").exists()
+
+
+def test_eval_rejects_unreachable_and_nan_targets(tmp_path: Path) -> None:
+    far = straight_shape(0.5) + np.array([0.0, 0.5])  # both ends far outside the grippers' boxes
+    (tmp_path / "far.csv").write_text(",".join(f"{v}" for v in far.reshape(-1)) + "\n")
+    _one_line_error(
+        _invoke("eval", "-c", "servo", "--suite", str(tmp_path / "far.csv"), "--out", str(tmp_path / "o")),
+        "cannot be reached",
+    )
+    np.save(tmp_path / "nan.npy", np.full((13, 2), np.nan))
+    _one_line_error(
+        _invoke("eval", "-c", "servo", "--suite", str(tmp_path / "nan.npy"), "--out", str(tmp_path / "o")),
+        "NaN",
+    )
+    assert not (tmp_path / "o").exists()
+
+
+def test_demo_end_to_end(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    result = _invoke("demo", "--out", str(out), "--cases", "1", "--workers", "1", "-q")
+    assert result.exit_code == 0, result.output
+    assert "| straight | two-stage |" in result.output and "| diverse-opposite | servo |" in result.output
+    assert (out / "replay.rrd").exists() and len(list(out.glob("curves/*/*.png"))) == 2
+    ds = Dataset.open(out / "episodes")
+    assert len(ds) == 4 and ds.check().ok
+    # Running it again replaces the earlier demo.
+    assert _invoke("demo", "--out", str(out), "--cases", "1", "--workers", "1", "-q").exit_code == 0
+
+
+@pytest.mark.parametrize("command", [["eval"], ["demo"], ["dataset", "suite"], ["train", "export"]])
+def test_commands_have_help_with_examples(command: list[str]) -> None:
+    result = _invoke(*command, "--help")
+    assert result.exit_code == 0 and "Examples" in result.output
