@@ -46,6 +46,7 @@ class EvalConfig:
         max_steps: Step limit per episode.
         threshold: Success threshold (m).
         eps: Two-stage switching threshold (m).
+        stall_steps: Two-stage stall handover (0: off, the paper's rule alone).
         shield: Pass every command through the rig's safety layer (``False``: raw commands,
             the paper's protocol).
         plots: Write the per-case error-curve PNGs.
@@ -65,6 +66,7 @@ class EvalConfig:
     max_steps: int = 250
     threshold: float = 0.01
     eps: float = 0.03
+    stall_steps: int = 20
     shield: bool = True
     plots: bool = True
     replay: bool = True
@@ -93,13 +95,15 @@ class EvalConfig:
             raise ValueError(f"--threshold {self.threshold} is out of range (0, 1) m")
         if not (math.isfinite(self.eps) and 0 < self.eps < 1):
             raise ValueError(f"--eps {self.eps} is out of range (0, 1) m")
+        if not 0 <= self.stall_steps <= 100_000:
+            raise ValueError(f"--stall-steps {self.stall_steps} is out of range [0, 100000]")
 
     def spec(self, controller: str, init: str) -> ControllerSpec:
         """The controller's recipe for a suite of initial condition ``init``."""
         policy = {"two-stage": self.policy, "rl": self.rl_policy or self.policy, "mpc": self.model}.get(
             controller
         )
-        return ControllerSpec(controller, policy, self.eps).resolved(init)
+        return ControllerSpec(controller, policy, self.eps, self.stall_steps).resolved(init)
 
 
 @dataclass

@@ -66,11 +66,14 @@ class ControllerSpec:
         name: One of :data:`CONTROLLERS`.
         policy: Policy file (``two-stage``, ``rl``) or ensemble checkpoint (``mpc``).
         eps: Two-stage switching threshold (m).
+        stall_steps: Two-stage stall handover after this many steps without progress (0: off,
+            the paper's rule alone).
     """
 
     name: str
     policy: Path | None = None
     eps: float = 0.03
+    stall_steps: int = 20
 
     def __post_init__(self) -> None:
         if self.name not in CONTROLLERS:
@@ -106,7 +109,7 @@ class ControllerSpec:
         rl = SACPolicyController(agent, deterministic=True)
         if self.name == "rl":
             return rl
-        return TwoStage(rl, env_config, TwoStageConfig(eps=self.eps))
+        return TwoStage(rl, env_config, TwoStageConfig(eps=self.eps, stall_steps=self.stall_steps))
 
 
 @dataclass(frozen=True)

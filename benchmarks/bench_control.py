@@ -1,0 +1,92 @@
+"""Per-decision latency of each controller on this CPU: p50 and p99 in milliseconds.
+
+Run: ``python benchmarks/bench_control.py [--cases 4] [--steps 120] [--mpc-steps 20] [--threads 1]``.
+
+Each controller (the shipped policies and model from ``datasets/policies/``) runs episodes on the
+first ``--cases`` cases of the shipped straight and diverse suites in the simulator, with the
+eval's safety layer, and every ``act()`` call is timed (``time.perf_counter``), which includes
+everything a decision costs on the rig: splitting the observation, the Jacobian update, the
+policy's forward pass or the servo's 6 x 6 solve, the stage logic. The simulation step is not
+timed. MPC is timed on ``--mpc-steps`` decisions per case (each is 15 gradient steps through the
+model; a full episode would take minutes). One torch thread, as on a rig next to a camera
+driver. The last line printed is a JSON object with ``two_stage_p99_ms`` (target <= 2 ms, so a
+30 Hz loop is never limited by the controller), ``mpc_p99_ms``, ``servo_p99_ms`` and ``rl_p99_ms``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import numpy as np
+import torch
+
+from dlotk.eval.runner import ControllerSpec
+from dlotk.eval.suites import resolve_suite
+from dlotk.sim.config import EnvConfig
+from dlotk.sim.env import DLOShapeEnv
+from dlotk.sim.safety import safe_increment
+
+
+def time_controller(name: str, suite_names: list[str], cases: int, steps: int) -> list[float]:
+    """Seconds per ``act()`` call over ``steps`` steps of the first ``cases`` cases of each suite."""
+    env_cfg = EnvConfig(terminate_on_success=False, max_steps=steps)
+    env = DLOShapeEnv(env_cfg)
+    times: list[float] = []
+    for sname in suite_names:
+        suite = resolve_suite(sname).subset(cases)
+        ctrl = ControllerSpec(name).resolved(suite.init).build(env_cfg)
+        for case in suite.cases:
+            obs, _ = env.reset(seed=0, options={"state": (case.init_X, case.init_r), "goal": case.goal})
+            ctrl.reset(case.goal)
+            for _ in range(steps):
+                t0 = time.perf_counter()
+                dr, _ = ctrl.act(obs)
+                times.append(time.perf_counter() - t0)
+                dr = safe_increment(env_cfg, env.r, dr, env.X)
+                obs, _, term, trunc, info = env.step(dr.reshape(-1))
+                if hasattr(ctrl, "executed"):
+                    ctrl.executed(info["dr"])
+                if term or trunc:
+                    break
+    return times
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--cases", type=int, default=4, help="cases per suite")
+    p.add_argument("--steps", type=int, default=120, help="decisions per case (two-stage, servo, rl)")
+    p.add_argument("--mpc-steps", type=int, default=20, help="decisions per case for mpc")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    suites = ["straight", "diverse"]
+    result: dict[str, object] = {}
+    for name, steps in (("two-stage", args.steps), ("servo", args.steps), ("rl", args.steps), ("mpc", args.mpc_steps)):
+        key = name.replace("-", "_")
+        try:
+            t = np.asarray(time_controller(name, suites, args.cases, steps)) * 1e3
+        except Exception as exc:  # a missing shipped file: say so, keep the others
+            result[f"{key}_error"] = str(exc)
+            continue
+        # The first decisions warm caches (and compile MPC's kernels): dropped from the percentiles.
+        t = t[min(5, len(t) - 1) :]
+        result[f"{key}_p50_ms"] = round(float(np.percentile(t, 50)), 3)
+        result[f"{key}_p99_ms"] = round(float(np.percentile(t, 99)), 3)
+        result[f"{key}_decisions"] = len(t)
+    result |= {
+        "cases_per_suite": args.cases,
+        "threads": torch.get_num_threads(),
+        "load_avg_1min": round(os.getloadavg()[0], 2),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "cpu": platform.processor() or platform.machine(),
+    }
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
