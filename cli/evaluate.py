@@ -86,6 +86,7 @@ def eval_command(
     workers: int = typer.Option(2, "--workers", "-w", help="Processes the cases run in."),
     cases: int | None = typer.Option(None, "--cases", help="Only the first N cases of each suite."),
     max_steps: int = typer.Option(250, "--max-steps", help="Step limit per case (0.2 s each)."),
+    eps: float = typer.Option(0.03, "--eps", help="Two-stage switching threshold (m)."),
     stall_steps: int = typer.Option(
         20,
         "--stall-steps",
@@ -106,7 +107,7 @@ def eval_command(
     cfg = EvalConfig(
         out=out, controllers=tuple(controller), suites=tuple(suite), stiffness_scales=tuple(stiffness_scale),
         policy=policy, rl_policy=rl_policy, model=model, workers=workers, cases=cases, max_steps=max_steps,
-        stall_steps=stall_steps, shield=shield, plots=plots, replay=replay,
+        eps=eps, stall_steps=stall_steps, shield=shield, plots=plots, replay=replay,
     )  # fmt: skip
     t0 = time.perf_counter()
     report = _run(cfg, quiet)

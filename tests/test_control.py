@@ -211,3 +211,23 @@ def test_ensemble_members_predict_like_the_selected_members() -> None:
     assert one.n_members == 1 and one.elites.tolist() == [0]
     with pytest.raises(DlotkError, match="members"):
         model.members([0, 0])
+
+
+def test_two_stage_hands_a_stalled_policy_over_to_the_servo() -> None:
+    L = CFG.material.length
+    goal, r = straight_shape(L), straight_pose(L)
+    policy = _ScriptedPolicy()
+    ctrl = TwoStage(
+        policy, CFG, TwoStageConfig(eps=0.03, hysteresis=0.01, stall_steps=5, stall_improvement=0.002)
+    )
+    ctrl.reset(goal)
+    obs = make_observation(goal + np.array([0.0, 0.06]), r, goal)  # parked at 60 mm
+    stages = [ctrl.act(obs)[1]["stage"] for _ in range(8)]
+    assert stages[:5] == ["rl"] * 5 and stages[5] != "rl" and policy.calls == 5
+    # Back to the policy only if the error rises more than the hysteresis above 60 mm.
+    assert ctrl.act(make_observation(goal + np.array([0.0, 0.065]), r, goal))[1]["stage"] != "rl"
+    assert ctrl.act(make_observation(goal + np.array([0.0, 0.075]), r, goal))[1]["stage"] == "rl"
+    # stall_steps = 0: the paper's rule alone, the policy keeps control above eps.
+    paper = TwoStage(_ScriptedPolicy(), CFG, TwoStageConfig(stall_steps=0))
+    paper.reset(goal)
+    assert {paper.act(obs)[1]["stage"] for _ in range(40)} == {"rl"}

@@ -16,9 +16,11 @@ from typer.testing import CliRunner
 
 from dlotk.cli.main import app
 from dlotk.logs.dataset import Dataset
+from dlotk.models.ensemble import Ensemble
 from dlotk.rl.buffers import ReplayBuffer
 from dlotk.rl.evaluate import EvalTargets, evaluate_policy, periodic_targets
 from dlotk.rl.goals import UniformBufferGoals
+from dlotk.rl.sac import load_policy
 from dlotk.rl.trainer import TrainRunConfig
 from dlotk.sim.bank import load_shape_bank
 from dlotk.sim.config import EnvConfig
@@ -182,6 +184,14 @@ def test_mbpo_end_to_end_through_the_cli(tmp_path: Path) -> None:
     assert "resumed mbpo to epoch 3/3: 130 env steps" in result.output
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["run"]["epochs"] == 3 and len(cfg["resumed_with"]) == 1 and cfg["provenance"]
+    # Its best ensemble member alone, for MPC: predicts exactly like that member.
+    result = _invoke("train", "export", str(run), "--model", "--out", str(tmp_path / "m.pt"))
+    assert result.exit_code == 0, result.output
+    full, one = Ensemble.load(run / "checkpoints" / "model.pt"), Ensemble.load(tmp_path / "m.pt")
+    X = np.random.default_rng(0).normal(size=(4, 13, 2)) * 0.1
+    dr = np.random.default_rng(1).normal(size=(4, 6)) * 0.005
+    best = torch.tensor([int(full.elites[0])])
+    torch.testing.assert_close(full.predict(X, dr, best)[0], one.predict(X, dr)[0], rtol=0, atol=0)
 
 
 def test_sac_end_to_end_and_plot(tmp_path: Path) -> None:
@@ -201,6 +211,17 @@ def test_sac_end_to_end_and_plot(tmp_path: Path) -> None:
     (run / "config.json").write_text(json.dumps(cfg))
     result = _invoke("train", "sac", "--run-dir", str(run), *TINY, "--epochs", "3")
     assert result.exit_code == 0 and "resumed sac to epoch 3/3" in result.output, result.output
+    # The policy exported as a small file with the record that reproduces it.
+    result = _invoke("train", "export", str(run), "--out", str(tmp_path / "p.pt"))
+    assert result.exit_code == 0, result.output
+    record = json.loads((tmp_path / "p.pt.json").read_text())
+    assert record["command"].startswith("dlotk train sac --init straight --epochs 3 --seed 0")
+    assert record["env_steps"] == 40 + 3 * 30 and record["provenance"]["git_revision"]
+    _, meta = load_policy(tmp_path / "p.pt")
+    assert meta["command"] == record["command"]
+    _one_line_error(
+        _invoke("train", "export", str(run), "--model", "--out", str(tmp_path / "m.pt")), "model.pt"
+    )
     result = _invoke("train", "plot", str(run), str(run), "--out", str(tmp_path / "cmp"))
     assert result.exit_code == 0, result.output
     assert (tmp_path / "cmp.png").exists() and "| run |" in (tmp_path / "cmp.md").read_text()
