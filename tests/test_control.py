@@ -231,3 +231,30 @@ def test_two_stage_hands_a_stalled_policy_over_to_the_servo() -> None:
     paper = TwoStage(_ScriptedPolicy(), CFG, TwoStageConfig(stall_steps=0))
     paper.reset(goal)
     assert {paper.act(obs)[1]["stage"] for _ in range(40)} == {"rl"}
+
+
+def test_safety_layer_keeps_every_command_inside_the_boxes_and_the_stretch_limit() -> None:
+    from dlotk.sim.safety import safe_increment
+
+    rng = np.random.default_rng(7)
+    L = CFG.material.length
+    limit = CFG.stretch_limit * L
+    checked = 0
+    while checked < 2000:
+        # Poses anywhere inside the boxes' one-step margins with the DLO not overstretched,
+        # requests up to 3x the step bound in any direction.
+        r = np.array([[rng.uniform(b.x[0] + 0.01, b.x[1] - 0.01), rng.uniform(b.y[0] + 0.01, b.y[1] - 0.01),
+                       rng.uniform(b.yaw[0] + 0.05, b.yaw[1] - 0.05)] for b in CFG.boxes])  # fmt: skip
+        span = np.linalg.norm(r[1, :2] - r[0, :2])
+        if span > 0.95 * L:
+            continue
+        checked += 1
+        safe = safe_increment(CFG, r, rng.uniform(-3, 3, (2, 3)) * BOUND.reshape(2, 3))
+        assert np.all(np.abs(safe) <= BOUND.reshape(2, 3) + 1e-12)
+        nxt = r + safe
+        for m, b in enumerate(CFG.boxes):
+            assert b.x[0] <= nxt[m, 0] <= b.x[1] and b.y[0] <= nxt[m, 1] <= b.y[1]
+            assert b.yaw[0] <= nxt[m, 2] <= b.yaw[1]
+        # Never past 0.95 L by more than the second-order effect of sideways motion (< 1 mm),
+        # far inside the stretch limit (1.01 L).
+        assert np.linalg.norm(nxt[1, :2] - nxt[0, :2]) < 0.95 * L + 1e-3 < limit
