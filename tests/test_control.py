@@ -258,3 +258,18 @@ def test_safety_layer_keeps_every_command_inside_the_boxes_and_the_stretch_limit
         # Never past 0.95 L by more than the second-order effect of sideways motion (< 1 mm),
         # far inside the stretch limit (1.01 L).
         assert np.linalg.norm(nxt[1, :2] - nxt[0, :2]) < 0.95 * L + 1e-3 < limit
+
+
+def test_input_gradients_through_a_frozen_model_equal_those_of_a_trainable_one() -> None:
+    model = _tiny_model()
+    frozen = model.members([0, 1]).requires_grad_(False)
+    rng = np.random.default_rng(4)
+    X0 = torch.tensor(rng.normal(size=(3, 13, 2)) * 0.1, dtype=torch.float32)
+    dr = torch.tensor(rng.uniform(-1, 1, (3, 6)) * BOUND, dtype=torch.float32)
+    grads = []
+    for m in (model, frozen):
+        X = X0.clone().requires_grad_(True)
+        (g,) = torch.autograd.grad(m(X, dr)[0].square().sum(), [X])
+        grads.append(g)
+    torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=0)
+    assert all(p.grad is None for p in model.parameters())

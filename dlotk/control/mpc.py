@@ -10,8 +10,9 @@ the rest of the sequence shifted by one.
   step bounds and the optimiser (Adam, ``lr`` on ``z``) needs no projection.
 * **Member**: the best elite (lowest holdout NLL) unless one is named.
 * **Result**: the lowest-cost sequence among the iterates (Adam is not monotone).
-* The optimisation runs on the model's device without touching the model's own gradients
-  (``torch.autograd.grad`` with respect to ``z`` only).
+* The optimisation runs on a frozen one-member copy of the model (``Ensemble.members``), on
+  the model's device, with ``torch.autograd.grad`` with respect to ``z`` only: the weights'
+  gradients are never computed.
 """
 
 from __future__ import annotations
@@ -73,13 +74,14 @@ class GradientMPC:
 
     def __init__(self, model: Ensemble, env_config: EnvConfig, config: MPCConfig | None = None) -> None:
         self.config = config or MPCConfig()
-        self.model = model
         member = int(model.elites[0]) if self.config.member is None else self.config.member
         if member >= model.n_members:
             raise DlotkError(
                 f"mpc member {member} does not exist: the ensemble has {model.n_members} members"
             )
-        self.member = torch.tensor([member], device=model.device)
+        self.member = member
+        # A private, frozen one-member copy: no per-call weight gathering, no weight gradients.
+        self.model = model.members([member]).requires_grad_(False)
         self.bound = torch.as_tensor(step_bound(env_config), dtype=torch.float32, device=model.device)
         self.goal: np.ndarray | None = None
         self._z = np.zeros((self.config.horizon, ACTION_DIM))
@@ -98,7 +100,7 @@ class GradientMPC:
         cost = X.new_zeros(())
         Xt = X
         for t in range(z.shape[0]):
-            mean, _ = m(Xt, dr[t : t + 1], self.member)
+            mean, _ = m(Xt, dr[t : t + 1])
             Xt = Xt + mean[0] * scale + shift
             # RMS keypoint distance (eq. 1); the 1e-12 keeps its gradient finite at zero error.
             cost = cost + torch.sqrt(((Xt - goal) ** 2).sum(-1).mean() + 1e-12)

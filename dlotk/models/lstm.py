@@ -527,6 +527,14 @@ class _RecurrenceHead(torch.autograd.Function):
             kernels("backward", dy[t], hwT, dh_rec, dc, act[t], cbuf[t + 1], cbuf[t], dGY[:, t, :, :H4], dg)
             if t > 0:
                 torch.bmm(dg, Wh, out=dh_rec)
+        dx = None
+        if ctx.needs_input_grad[0]:
+            dG = dGY[:, :T, :, :H4].reshape(D, T * n, H4).to(w_ih.dtype)
+            dx = torch.bmm(dG, w_ih).view(D, T, n, n_in).to(ctx.x_dtype)
+        if not any(ctx.needs_input_grad[1:5]):
+            # Gradients of the inputs only (MPC through a frozen model): no weight gradient.
+            POOL.put(dGY, dg)
+            return dx, None, None, None, None, None, None
         # A^T copied into a contiguous buffer first: the matmul on the transposed view ran 1.4x
         # slower than copy plus matmul (oneDNN, bf16, this shape).
         At = POOL.get((D, K, (T + 1) * n), dtype, act.device)
@@ -540,10 +548,6 @@ class _RecurrenceHead(torch.autograd.Function):
             d_wih = dWY[:, H : H + n_in, :H4]
             d_b = dWY[:, H + n_in, :H4]
         d_head = dWY[:, :H, H4 : H4 + C].to(head_w.dtype)
-        dx = None
-        if ctx.needs_input_grad[0]:
-            dG = dGY[:, :T, :, :H4].reshape(D, T * n, H4).to(w_ih.dtype)
-            dx = torch.bmm(dG, w_ih).view(D, T, n, n_in).to(ctx.x_dtype)
         POOL.put(dGY, dg, At)
         return dx, d_wih.transpose(1, 2).to(w_ih.dtype), d_whh, d_b, d_head, None, None
 
