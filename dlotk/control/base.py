@@ -56,4 +56,4 @@ def split_observation(observation: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
 
 def step_bound(env_config: Any) -> np.ndarray:
     """The env's per-step bound on ``|dr|`` as a ``(6,)`` vector (x, y, yaw per gripper)."""
-    return np.tile([env_config.max_step_pos, env_config.max_step_pos, env_config.max_step_yaw], 2)
+    return np.asarray(env_config.step_bounds()).reshape(-1)

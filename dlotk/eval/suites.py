@@ -351,7 +351,7 @@ def _generate_case(
     obs, _ = env.reset(seed=int(rng.integers(2**31)), options={"init": "straight", "goal": "initial"})
     length = env_cfg.material.length
     trace: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-    bound = np.tile([env_cfg.max_step_pos, env_cfg.max_step_pos, env_cfg.max_step_yaw], (2, 1))
+    bound = env_cfg.step_bounds()
 
     def run(n: int, drive: Callable[[np.ndarray], np.ndarray] | None = None) -> bool:
         nonlocal obs

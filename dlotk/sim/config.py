@@ -26,6 +26,8 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
+import numpy as np
+
 from dlotk.sim.model import MaterialParams
 
 InitMode = Literal["straight", "diverse"]
@@ -149,6 +151,10 @@ class EnvConfig:
             raise ValueError(f"init={self.init!r} is not one of 'straight', 'diverse'")
         if len(self.boxes) != 2:
             raise ValueError("boxes must hold exactly two workspace boxes (left, right)")
+
+    def step_bounds(self) -> np.ndarray:
+        """Bound on ``|dr|`` per step, ``(2, 3)``: ``(x, y, yaw)`` of each gripper."""
+        return np.tile([self.max_step_pos, self.max_step_pos, self.max_step_yaw], (2, 1))
 
     @property
     def control_period(self) -> float:

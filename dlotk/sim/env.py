@@ -77,7 +77,7 @@ class EpisodeRules:
 
     def __init__(self, config: EnvConfig) -> None:
         self.config = config
-        self.bound = np.tile([config.max_step_pos, config.max_step_pos, config.max_step_yaw], (2, 1))
+        self.bound = config.step_bounds()
         self._lo = np.array([[b.x[0], b.y[0], b.yaw[0]] for b in config.boxes])
         self._hi = np.array([[b.x[1], b.y[1], b.yaw[1]] for b in config.boxes])
         self._milestones = np.asarray(config.reward.milestones, dtype=np.float64)

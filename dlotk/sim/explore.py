@@ -54,7 +54,7 @@ class Explorer:
         self.rng = rng
         self.smoothness = smoothness
         self.max_span = max_span
-        self.bound = np.tile([config.max_step_pos, config.max_step_pos, config.max_step_yaw], (2, 1))
+        self.bound = config.step_bounds()
         self._prev = np.zeros((2, 3))
 
     def reset(self, goal: np.ndarray | None = None) -> None:

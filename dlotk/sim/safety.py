@@ -41,7 +41,7 @@ def safe_increment(
             by the gripper yaws cannot bridge the full length, and one 10 mm step from 0.97 L
             can already pull a bent DLO taut, hence the margin.
     """
-    bound = np.tile([config.max_step_pos, config.max_step_pos, config.max_step_yaw], (2, 1))
+    bound = config.step_bounds()
     r = np.asarray(r, dtype=np.float64).reshape(2, 3)
     dr = np.clip(np.asarray(dr, dtype=np.float64).reshape(2, 3), -bound, bound)
     for m, box in enumerate(config.boxes):
