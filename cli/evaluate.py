@@ -4,12 +4,18 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from dlotk.cli.common import one_line_errors
+
+if TYPE_CHECKING:
+    from dlotk.eval.evaluate import EvalConfig, EvalReport
+    from dlotk.eval.metrics import CaseResult
+    from dlotk.eval.suites import EvalSuite
 
 HELP = """Evaluate controllers on the fixed evaluation suites (the paper's Table I and Fig. 7).
 
@@ -41,23 +47,22 @@ def _progress_bar(console: Console, quiet: bool) -> Progress:
     )
 
 
-def _run(cfg: object, quiet: bool, suites: object = None) -> object:
+def _run(cfg: EvalConfig, quiet: bool, suites: list[EvalSuite] | None = None) -> EvalReport:
     from dlotk.eval.evaluate import evaluate, prepare
 
-    plan = prepare(cfg, suites)  # type: ignore[arg-type]  # every input checked before the bar opens
-    total = plan.n_episodes
+    plan = prepare(cfg, suites)  # every input is checked before the bar opens
     console = Console(stderr=True)
     counts = {"done": 0, "ok": 0}
     with _progress_bar(console, quiet) as bar:
-        task = bar.add_task("eval", total=total, live="")
+        task = bar.add_task("eval", total=plan.n_episodes, live="")
 
-        def progress(label: str, r: object) -> None:
+        def progress(label: str, r: CaseResult) -> None:
             counts["done"] += 1
-            counts["ok"] += int(r.success)  # type: ignore[attr-defined]
+            counts["ok"] += int(r.success)
             bar.update(
                 task,
                 advance=1,
-                live=f"{label}: {r.case_id} min {r.min_error * 1e3:.1f} mm ({r.end_reason})  "  # type: ignore[attr-defined]
+                live=f"{label}: {r.case_id} min {r.min_error * 1e3:.1f} mm ({r.end_reason})  "
                 f"{counts['ok']}/{counts['done']} below 10 mm",
             )
 
@@ -111,7 +116,7 @@ def eval_command(
     )  # fmt: skip
     t0 = time.perf_counter()
     report = _run(cfg, quiet)
-    typer.echo(report.markdown)  # type: ignore[attr-defined]
+    typer.echo(report.markdown)
     typer.echo(
         f"wrote {out}/results.md, results.csv, episodes/, curves/ and replay.rrd in {time.perf_counter() - t0:.0f} s"
     )
@@ -166,7 +171,7 @@ def demo(
     (out / "eval.json").write_text(
         (out / "eval.json").read_text().replace('"command": "dlotk eval"', '"command": "dlotk demo"', 1)
     )
-    typer.echo(report.markdown)  # type: ignore[attr-defined]
+    typer.echo(report.markdown)
     typer.echo(
         f"demo: wrote {out}/results.md, episodes/ (MCAP), curves/ (PNG) and replay.rrd in {time.perf_counter() - t0:.0f} s; "
         f"open the replay with: rerun {out}/replay.rrd"
