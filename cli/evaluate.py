@@ -164,13 +164,14 @@ def demo(
     if (out / "eval.json").exists() and json_command(out) == "dlotk demo":
         shutil.rmtree(out)  # only an earlier demo's folder is replaced
     cfg = EvalConfig(
-        out=out, controllers=("two-stage", "servo"), suites=("straight", "diverse"), workers=workers
+        out=out,
+        controllers=("two-stage", "servo"),
+        suites=("straight", "diverse"),
+        workers=workers,
+        command="dlotk demo",
     )
     t0 = time.perf_counter()
     report = _run(cfg, quiet, suites)
-    (out / "eval.json").write_text(
-        (out / "eval.json").read_text().replace('"command": "dlotk eval"', '"command": "dlotk demo"', 1)
-    )
     typer.echo(report.markdown)
     typer.echo(
         f"demo: wrote {out}/results.md, episodes/ (MCAP), curves/ (PNG) and replay.rrd in {time.perf_counter() - t0:.0f} s; "

@@ -52,6 +52,7 @@ class EvalConfig:
         plots: Write the per-case error-curve PNGs.
         replay: Write the rerun recording.
         seed: Seed of the env resets (the settling of the initial state).
+        command: The command recorded in ``eval.json`` and in every episode.
     """
 
     out: Path
@@ -71,6 +72,7 @@ class EvalConfig:
     plots: bool = True
     replay: bool = True
     seed: int = 0
+    command: str = "dlotk eval"
 
     def __post_init__(self) -> None:
         if not self.controllers:
@@ -188,7 +190,7 @@ def evaluate(
     base_env = EnvConfig()
     config.out.mkdir(parents=True, exist_ok=True)
     ds = Dataset.create(config.out / "episodes", meta={"created_by": "dlotk eval"}, exist_ok=True)
-    meta = {"command": "dlotk eval", **provenance()}
+    meta = {"command": config.command, **provenance()}
     record = {
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in config.__dict__.items()},
         "suites": [
@@ -246,8 +248,9 @@ def evaluate(
     if config.replay:
         from dlotk.viz.replay import episodes_to_recording
 
-        eps_ = [Dataset.open(ds.root).read(e) for e in Dataset.open(ds.root).episode_ids()]
+        logged = Dataset.open(ds.root)  # reopened once: the workers appended to its index
+        episodes = [logged.read(e) for e in logged.episode_ids()]
         files["replay"] = episodes_to_recording(
-            eps_, out=config.out / "replay.rrd", recording_name="dlotk eval"
+            episodes, out=config.out / "replay.rrd", recording_name=config.command
         )
     return EvalReport(config.out, rows, results, md.read_text(), files)

@@ -162,6 +162,10 @@ def run_case(
     )  # fmt: skip
 
 
+_BUILT: dict[tuple[ControllerSpec, EnvConfig], tuple[Any, Any]] = {}
+"""This process's envs and controllers by (recipe, env), reused across cases."""
+
+
 def _worker(
     spec: ControllerSpec, cases: list[tuple[EvalCase, str | None]], cfg: RunConfig, threads: int = 1
 ) -> list[CaseResult]:
@@ -173,8 +177,11 @@ def _worker(
 
     torch.set_num_threads(threads)
     env_cfg = replace(cfg.env, max_steps=cfg.max_steps, terminate_on_success=False)
-    env = DLOShapeEnv(env_cfg)
-    controller = spec.build(env_cfg)
+    # Built once per process and recipe, not once per case: every case resets both.
+    key = (spec, env_cfg)
+    if key not in _BUILT:
+        _BUILT[key] = (DLOShapeEnv(env_cfg), spec.build(env_cfg))
+    env, controller = _BUILT[key]
     ds = Dataset.open(cfg.dataset) if cfg.dataset is not None else None
     out = []
     for case, eid in cases:
@@ -218,7 +225,7 @@ def run_suite(
             if progress is not None:
                 progress(r)
         return results
-    # Cases k, k + W, k + 2W, ... go to worker k in chunks of one case, so the slow ones spread.
+    # One task per case: a free worker takes the next case, so slow cases do not queue behind each other.
     ctx = mp.get_context("spawn")  # fork after torch's threads start can deadlock
     by_case: dict[str, CaseResult] = {}
     with ctx.Pool(workers) as pool:

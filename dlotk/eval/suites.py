@@ -340,17 +340,17 @@ def _flip_drive(r: np.ndarray, sign: float, bound: np.ndarray) -> np.ndarray:
 
 def _generate_case(
     env: DLOShapeEnv, cfg: SuiteConfig, j: int, attempt: int, opposite: bool
-) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], int] | None:
+) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], int] | None:
     """Simulate one candidate case; ``(steps, init_step)`` or ``None`` if it fails a rule.
 
-    ``steps`` holds ``(X, r, dr, stage)`` per transition, after the initial observation.
+    ``steps`` holds ``(X, r, dr)`` per transition, after the initial observation.
     """
     env_cfg = env.config
     rng = np.random.default_rng([cfg.seed, j, attempt])
     ex = Explorer(env_cfg, "scripted", rng)
     obs, _ = env.reset(seed=int(rng.integers(2**31)), options={"init": "straight", "goal": "initial"})
     length = env_cfg.material.length
-    trace: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    trace: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     bound = env_cfg.step_bounds()
 
     def run(n: int, drive: Callable[[np.ndarray], np.ndarray] | None = None) -> bool:
@@ -362,7 +362,7 @@ def _generate_case(
                 else safe_increment(env_cfg, env.r, drive(env.r), None, mode="reflect")
             )
             obs, _, _, _, info = env.step(dr.reshape(-1))
-            trace.append((env.X.copy(), env.r.copy(), info["dr"].copy(), np.array(info["failure"] or "ok")))
+            trace.append((env.X.copy(), env.r.copy(), info["dr"].copy()))
             if info["failure"]:
                 return False
         return True
@@ -450,7 +450,7 @@ def generate_suite(cfg: SuiteConfig, progress: ProgressFn | None = None) -> Eval
         w = ds.writer(ids[j], meta, visuals=True)
         w.reset(0.0, X0, r0, goal, float(shape_error(X0, goal)))
         dt = env_cfg.control_period
-        for k, (X, r, dr, _) in enumerate(trace):
+        for k, (X, r, dr) in enumerate(trace):
             e = float(shape_error(X, goal))
             last = k == len(trace) - 1
             w.step((k + 1) * dt, X, r, goal, e, dr, 0.0, {"error": 0.0, "milestone": 0.0, "success": 0.0},
