@@ -199,6 +199,48 @@ def test_mpc_reduces_its_cost_within_the_bounds() -> None:
         GradientMPC(model, CFG, MPCConfig(member=5))
 
 
+def test_mpc_in_lockstep_decides_as_each_episode_would_alone() -> None:
+    model = _tiny_model()
+    L = CFG.material.length
+    X = straight_shape(L)
+    goals = [X + np.array([0.0, d]) for d in (0.03, -0.02, 0.05)]
+    obs = [make_observation(X, straight_pose(L), g) for g in goals]
+    together = GradientMPC(model, CFG, MPCConfig(iterations=10))
+    together.reset_batch(list(goals))
+    first, _ = together.act_batch(obs, [0, 1, 2])
+    # A later step for rows 0 and 2 only (row 1 ended) uses their own warm starts.
+    second, infos = together.act_batch([obs[0], obs[2]], [0, 2])
+    for row, g in enumerate(goals):
+        alone = GradientMPC(model, CFG, MPCConfig(iterations=10))
+        alone.reset(g)
+        dr1, _ = alone.act(obs[row])
+        np.testing.assert_allclose(first[row], dr1, atol=1e-5)
+        if row != 1:
+            dr2, info = alone.act(obs[row])
+            k = [0, 2].index(row)
+            np.testing.assert_allclose(second[k], dr2, atol=1e-5)
+            assert infos[k]["predicted_cost"] == pytest.approx(info["predicted_cost"], abs=1e-5)
+    with pytest.raises(ValueError, match="observations"):
+        together.act_batch(obs[:2], [0])
+
+
+def test_runner_runs_mpc_cases_side_by_side_with_the_same_results() -> None:
+    from dataclasses import replace
+
+    from dlotk.eval.runner import RunConfig, run_lockstep
+    from dlotk.eval.suites import resolve_suite
+
+    cases = resolve_suite("diverse").cases[:2]
+    env_cfg = replace(CFG, max_steps=4)
+    cfg = RunConfig(env=env_cfg, max_steps=4)
+    mpc = GradientMPC(_tiny_model(), env_cfg, MPCConfig(iterations=3))
+    both = run_lockstep(mpc, "mpc", cases, cfg, [DLOShapeEnv(env_cfg), DLOShapeEnv(env_cfg)], [None, None])
+    for case, r in zip(cases, both, strict=True):
+        (alone,) = run_lockstep(mpc, "mpc", [case], cfg, [DLOShapeEnv(env_cfg)], [None])
+        assert r.case_id == case.case_id and len(r.errors) == 5
+        np.testing.assert_allclose(r.errors, alone.errors, atol=1e-6)
+
+
 def test_ensemble_members_predict_like_the_selected_members() -> None:
     model = _tiny_model()
     one = model.members([1])

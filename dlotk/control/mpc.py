@@ -13,6 +13,13 @@ the rest of the sequence shifted by one.
 * The optimisation runs on a frozen one-member copy of the model (``Ensemble.members``), on
   the model's device, with ``torch.autograd.grad`` with respect to ``z`` only: the weights'
   gradients are never computed.
+* **Episodes in lockstep** (:meth:`GradientMPC.reset_batch`, :meth:`GradientMPC.act_batch`):
+  several episodes optimise together, one row each. Their costs are summed before the
+  gradient, which leaves each row's gradient its own (no row's cost depends on another's
+  ``z``), and Adam's update is elementwise, so each row follows the same iterates as it would
+  alone; the best iterate is kept per row. A batch of 25 costs about 1.5 times one episode
+  on this CPU (the model's per-call overhead dominates), which is what makes the full
+  evaluation suites affordable.
 """
 
 from __future__ import annotations
@@ -83,52 +90,98 @@ class GradientMPC:
         # A private, frozen one-member copy: no per-call weight gathering, no weight gradients.
         self.model = model.members([member]).requires_grad_(False)
         self.bound = torch.as_tensor(step_bound(env_config), dtype=torch.float32, device=model.device)
-        self.goal: np.ndarray | None = None
-        self._z = np.zeros((self.config.horizon, ACTION_DIM))
+        self._goals = np.zeros((0, N_KEYPOINTS, 2))
+        self._has_goal: list[bool] = []
+        self._z = np.zeros((0, self.config.horizon, ACTION_DIM))
+        self.reset()
         self.last_costs: list[float] = []
 
     def reset(self, goal: np.ndarray | None = None) -> None:
-        """Start an episode (the warm start is cleared)."""
-        self.goal = None if goal is None else np.asarray(goal, dtype=np.float64).reshape(-1, 2)
-        self._z = np.zeros((self.config.horizon, ACTION_DIM))
+        """Start one episode (the warm start is cleared); ``None``: aim at the observation's goal."""
+        self.reset_batch([goal])
+
+    def reset_batch(self, goals: list[np.ndarray | None]) -> None:
+        """Start ``len(goals)`` episodes run in lockstep through :meth:`act_batch`, row ``i`` aiming at ``goals[i]``."""
+        n = len(goals)
+        if n < 1:
+            raise ValueError("reset_batch needs at least one goal")
+        self._goals = np.zeros((n, N_KEYPOINTS, 2))
+        self._has_goal = [g is not None for g in goals]
+        for i, g in enumerate(goals):
+            if g is not None:
+                self._goals[i] = np.asarray(g, dtype=np.float64).reshape(N_KEYPOINTS, 2)
+        self._z = np.zeros((n, self.config.horizon, ACTION_DIM))
 
     def rollout_cost(self, X: torch.Tensor, goal: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """Predicted ``sum_t e(X_t, goal)`` over the horizon for parameters ``z`` ``(H, 6)``."""
+        """Predicted ``sum_t e(X_t, goal)`` per row: ``X``, ``goal`` ``(B, 13, 2)``, ``z`` ``(B, H, 6)`` -> ``(B,)``."""
         m = self.model
         scale, shift = m.dx_std.float(), m.dx_mean.float()
         dr = torch.tanh(z) * self.bound
-        cost = X.new_zeros(())
+        cost = X.new_zeros(X.shape[0])
         Xt = X
-        for t in range(z.shape[0]):
-            mean, _ = m(Xt, dr[t : t + 1])
+        for t in range(z.shape[1]):
+            mean, _ = m(Xt, dr[:, t])
             Xt = Xt + mean[0] * scale + shift
             # RMS keypoint distance (eq. 1); the 1e-12 keeps its gradient finite at zero error.
-            cost = cost + torch.sqrt(((Xt - goal) ** 2).sum(-1).mean() + 1e-12)
+            cost = cost + torch.sqrt(((Xt - goal) ** 2).sum(-1).mean(-1) + 1e-12)
         return cost
 
     def act(self, observation: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-        """Optimise the horizon and return its first increment."""
-        X_np, _, obs_goal = split_observation(observation)
-        goal_np = obs_goal if self.goal is None else self.goal
+        """Optimise the horizon and return its first increment (row 0 of the batch)."""
+        drs, infos = self.act_batch([observation], [0])
+        return drs[0], infos[0]
+
+    def act_batch(
+        self, observations: list[np.ndarray], rows: list[int]
+    ) -> tuple[list[np.ndarray], list[dict[str, Any]]]:
+        """One decision for each of the episodes ``rows`` (those still running), together.
+
+        Args:
+            observations: The flat observation of each listed episode.
+            rows: Their rows in the batch started by :meth:`reset_batch`.
+
+        Returns:
+            The increment ``(2, 3)`` and the info dict of each listed episode, in order.
+        """
+        if len(observations) != len(rows) or not rows:
+            raise ValueError(f"act_batch got {len(observations)} observations for {len(rows)} rows")
+        parts = [split_observation(o) for o in observations]
+        X_np = np.stack([p[0] for p in parts])
+        goal_np = np.stack(
+            [self._goals[r] if self._has_goal[r] else p[2] for r, p in zip(rows, parts, strict=True)]
+        )
         dev = self.model.device
-        X = torch.as_tensor(X_np, dtype=torch.float32, device=dev).reshape(1, N_KEYPOINTS, 2)
-        goal = torch.as_tensor(goal_np, dtype=torch.float32, device=dev).reshape(1, N_KEYPOINTS, 2)
-        start = self._z if self.config.warm_start else np.zeros_like(self._z)
+        X = torch.as_tensor(X_np, dtype=torch.float32, device=dev)
+        goal = torch.as_tensor(goal_np, dtype=torch.float32, device=dev)
+        start = self._z[rows] if self.config.warm_start else np.zeros_like(self._z[rows])
         z = torch.tensor(start, dtype=torch.float32, device=dev, requires_grad=True)
         opt = torch.optim.Adam([z], lr=self.config.lr)
-        best_cost, best_z = math.inf, z.detach().clone()
+        best_cost = torch.full((len(rows),), math.inf, device=dev)
+        best_z = z.detach().clone()
         costs = []
         for _ in range(self.config.iterations):
             cost = self.rollout_cost(X, goal, z)
-            c = float(cost.detach())
-            costs.append(c)
-            if c < best_cost:
-                best_cost, best_z = c, z.detach().clone()
-            (grad,) = torch.autograd.grad(cost, [z])
+            c = cost.detach()
+            costs.append(float(c.mean()))
+            better = c < best_cost
+            best_cost = torch.where(better, c, best_cost)
+            best_z[better] = z.detach()[better]
+            # Summed: each row's gradient is that row's own (rows do not interact).
+            (grad,) = torch.autograd.grad(cost.sum(), [z])
             z.grad = grad
             opt.step()
         self.last_costs = costs
         zb = best_z.cpu().numpy().astype(np.float64)
-        self._z = np.concatenate([zb[1:], zb[-1:]], axis=0)
-        dr = (np.tanh(zb[0]) * self.bound.cpu().numpy()).reshape(2, 3)
-        return dr, {"stage": "mpc", "error": float(shape_error(X_np, goal_np)), "predicted_cost": best_cost}
+        self._z[rows] = np.concatenate([zb[:, 1:], zb[:, -1:]], axis=1)
+        bound = self.bound.cpu().numpy()
+        best = best_cost.cpu().numpy()
+        drs = [(np.tanh(zb[i, 0]) * bound).reshape(2, 3) for i in range(len(rows))]
+        infos = [
+            {
+                "stage": "mpc",
+                "error": float(shape_error(X_np[i], goal_np[i])),
+                "predicted_cost": float(best[i]),
+            }
+            for i in range(len(rows))
+        ]
+        return drs, infos

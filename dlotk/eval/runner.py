@@ -9,7 +9,9 @@ margin inside the workspace boxes, no further separation near the stretch limit)
 ``shield`` is off, which is the paper's protocol: the controllers' raw commands. Cases are spread over
 ``workers`` processes (one torch thread each), and each worker writes its episodes straight
 into the evaluation's dataset (the dataset's lock makes that safe), so a crash keeps every
-finished episode.
+finished episode. Gradient MPC's cases run side by side instead (:func:`run_lockstep`): each
+worker takes an equal share of the suite and decides for all of its running episodes in one
+batched optimisation per step, which costs little more than one episode's.
 
 Controllers are named by :class:`ControllerSpec` (a picklable recipe, built in each worker):
 
@@ -38,6 +40,8 @@ from dlotk.sim.config import EnvConfig
 from dlotk.sim.safety import safe_increment
 
 CONTROLLERS = ("two-stage", "rl", "servo", "mpc")
+BATCHED = ("mpc",)
+"""Controllers whose cases run side by side in one process (one batched decision per step)."""
 POLICIES_DIR = "policies"
 DEFAULT_FILES = {
     ("two-stage", "straight"): "two_stage_straight.pt",
@@ -78,6 +82,11 @@ class ControllerSpec:
     def __post_init__(self) -> None:
         if self.name not in CONTROLLERS:
             raise ValueError(f"--controller {self.name!r} is not one of {', '.join(CONTROLLERS)}")
+
+    @property
+    def batched(self) -> bool:
+        """Whether this controller's cases run side by side with one batched decision per step."""
+        return self.name in BATCHED
 
     def resolved(self, init: str) -> ControllerSpec:
         """This spec with the shipped file filled in where none was given."""
@@ -129,47 +138,98 @@ def run_case(
     controller: Any, spec_name: str, case: EvalCase, cfg: RunConfig, env: Any, writer: Any = None
 ) -> CaseResult:
     """One episode of ``controller`` on ``case`` (logged through ``writer`` when given)."""
-    obs, info = env.reset(seed=cfg.seed, options={"state": (case.init_X, case.init_r), "goal": case.goal})
-    controller.reset(case.goal)
-    errors, stages, decide = [info["error"]], [], []
-    if writer is not None:
-        writer.reset(env.time, env.X, env.r, env.goal, info["error"])
-    end = "time_limit"
+    (r,) = run_lockstep(controller, spec_name, [case], cfg, [env], [writer])
+    return r
+
+
+def run_lockstep(
+    controller: Any,
+    spec_name: str,
+    cases: list[EvalCase],
+    cfg: RunConfig,
+    envs: list[Any],
+    writers: list[Any],
+) -> list[CaseResult]:
+    """Episodes of ``cases`` side by side, one env (and writer or ``None``) each.
+
+    A controller with ``act_batch`` (gradient MPC) decides for every running episode in one
+    call; any other acts on them one after another, which is the same as running them apart.
+    An episode that ends (a safety failure) drops out; the rest go on. Each decision's time
+    is the wall-clock of the call that made it, so a batched decision reports the whole
+    batch's time.
+    """
+    n = len(cases)
+    batched = hasattr(controller, "act_batch")
+    if batched:
+        controller.reset_batch([c.goal for c in cases])
     executed = getattr(controller, "executed", None)
+    if n > 1 and not batched and executed is not None:
+        raise ValueError(f"{spec_name} keeps per-episode state; run its cases one at a time")
+    obs: list[Any] = [None] * n
+    errors: list[list[float]] = [[] for _ in range(n)]
+    stages: list[list[str]] = [[] for _ in range(n)]
+    decide: list[list[float]] = [[] for _ in range(n)]
+    ends = ["time_limit"] * n
+    for i, (case, env, writer) in enumerate(zip(cases, envs, writers, strict=True)):
+        obs[i], info = env.reset(
+            seed=cfg.seed, options={"state": (case.init_X, case.init_r), "goal": case.goal}
+        )
+        errors[i].append(info["error"])
+        if writer is not None:
+            writer.reset(env.time, env.X, env.r, env.goal, info["error"])
+    if not batched:
+        controller.reset(cases[0].goal)
+    running = list(range(n))
     for _ in range(cfg.max_steps):
         t0 = time.perf_counter()
-        dr, ainfo = controller.act(obs)
-        decide.append(time.perf_counter() - t0)
-        if cfg.shield:  # the rig's drivers apply the same layer (workspace boxes, stretch limit)
-            dr = safe_increment(env.config, env.r, dr, env.X)
-        obs, reward, term, trunc, info = env.step(np.asarray(dr, dtype=np.float64).reshape(-1))
-        if executed is not None:
-            executed(info["dr"])
-        stage = str(ainfo.get("stage", spec_name))
-        errors.append(info["error"])
-        stages.append(stage)
-        if writer is not None:
-            writer.step(env.time, env.X, env.r, env.goal, info["error"], info["dr"], reward,
-                        info["reward_terms"], term, trunc, stage)  # fmt: skip
-        if term or trunc:
-            end = info["end_reason"] or "time_limit"
+        if batched:
+            drs, ainfos = controller.act_batch([obs[i] for i in running], running)
+        else:
+            dr, ainfo = controller.act(obs[running[0]])
+            drs, ainfos = [dr], [ainfo]
+        elapsed = time.perf_counter() - t0
+        still = []
+        for i, dr, ainfo in zip(running, drs, ainfos, strict=True):
+            env, writer = envs[i], writers[i]
+            decide[i].append(elapsed)
+            if cfg.shield:  # the rig's drivers apply the same layer (workspace boxes, stretch limit)
+                dr = safe_increment(env.config, env.r, dr, env.X)
+            obs[i], reward, term, trunc, info = env.step(np.asarray(dr, dtype=np.float64).reshape(-1))
+            if executed is not None:
+                executed(info["dr"])
+            stage = str(ainfo.get("stage", spec_name))
+            errors[i].append(info["error"])
+            stages[i].append(stage)
+            if writer is not None:
+                writer.step(env.time, env.X, env.r, env.goal, info["error"], info["dr"], reward,
+                            info["reward_terms"], term, trunc, stage)  # fmt: skip
+            if term or trunc:
+                ends[i] = info["end_reason"] or "time_limit"
+            else:
+                still.append(i)
+        running = still
+        if not running:
             break
-    if writer is not None:
-        writer.close(end)
-    return CaseResult(
-        case.case_id, spec_name, np.asarray(errors), stages, end, cfg.env.control_period, cfg.threshold,
-        case.tags, np.asarray(decide), writer.episode_id if writer is not None else "",
-    )  # fmt: skip
+    out = []
+    for i, case in enumerate(cases):
+        if writers[i] is not None:
+            writers[i].close(ends[i])
+        out.append(CaseResult(
+            case.case_id, spec_name, np.asarray(errors[i]), stages[i], ends[i], cfg.env.control_period,
+            cfg.threshold, case.tags, np.asarray(decide[i]),
+            writers[i].episode_id if writers[i] is not None else "",
+        ))  # fmt: skip
+    return out
 
 
-_BUILT: dict[tuple[ControllerSpec, EnvConfig], tuple[Any, Any]] = {}
-"""This process's envs and controllers by (recipe, env), reused across cases."""
+_BUILT: dict[tuple[ControllerSpec, EnvConfig], tuple[list[Any], Any]] = {}
+"""This process's envs and controller by (recipe, env), reused across cases."""
 
 
 def _worker(
     spec: ControllerSpec, cases: list[tuple[EvalCase, str | None]], cfg: RunConfig, threads: int = 1
 ) -> list[CaseResult]:
-    """Run ``cases`` (each with its episode id) in this process, in order."""
+    """Run ``cases`` (each with its episode id) in this process: side by side for a batched controller, else in order."""
     import torch
 
     from dlotk.logs.dataset import Dataset
@@ -177,26 +237,45 @@ def _worker(
 
     torch.set_num_threads(threads)
     env_cfg = replace(cfg.env, max_steps=cfg.max_steps, terminate_on_success=False)
-    # Built once per process and recipe, not once per case: every case resets both.
+    # Built once per process and recipe, not once per case: every case resets them.
     key = (spec, env_cfg)
     if key not in _BUILT:
-        _BUILT[key] = (DLOShapeEnv(env_cfg), spec.build(env_cfg))
-    env, controller = _BUILT[key]
+        _BUILT[key] = ([], spec.build(env_cfg))
+    envs, controller = _BUILT[key]
+    groups = [cases] if spec.batched else [[job] for job in cases]
+    while len(envs) < max(len(g) for g in groups):
+        envs.append(DLOShapeEnv(env_cfg))
     ds = Dataset.open(cfg.dataset) if cfg.dataset is not None else None
-    out = []
-    for case, eid in cases:
-        writer = None
-        if ds is not None and eid is not None:
-            meta = {**cfg.meta, "controller": spec.name, "policy": str(spec.policy) if spec.policy else None,
-                    "case_id": case.case_id, "tags": list(case.tags), "env": env_cfg.to_dict()}  # fmt: skip
-            writer = ds.writer(eid, meta, visuals=False)
+    out: list[CaseResult] = []
+    for group in groups:
+        writers = []
+        for case, eid in group:
+            writer = None
+            if ds is not None and eid is not None:
+                meta = {**cfg.meta, "controller": spec.name, "policy": str(spec.policy) if spec.policy else None,
+                        "case_id": case.case_id, "tags": list(case.tags), "env": env_cfg.to_dict()}  # fmt: skip
+                writer = ds.writer(eid, meta, visuals=False)
+            writers.append(writer)
         try:
-            out.append(run_case(controller, spec.name, case, replace(cfg, env=env_cfg), env, writer))
+            out.extend(run_lockstep(controller, spec.name, [c for c, _ in group], replace(cfg, env=env_cfg),
+                                    envs[: len(group)], writers))  # fmt: skip
         except BaseException:
-            if writer is not None:
-                writer.abort()
+            for writer in writers:  # finished groups are already published; this one's are dropped whole
+                if writer is not None:
+                    writer.abort()
             raise
     return out
+
+
+def _split(jobs: list[Any], parts: int) -> list[list[Any]]:
+    """``jobs`` in ``parts`` contiguous chunks of nearly equal size."""
+    k, extra = divmod(len(jobs), parts)
+    out, at = [], 0
+    for i in range(parts):
+        n = k + (1 if i < extra else 0)
+        out.append(jobs[at : at + n])
+        at += n
+    return [c for c in out if c]
 
 
 ProgressFn = Callable[[CaseResult], None]
@@ -217,24 +296,26 @@ def run_suite(
         ids = list(Dataset.open(cfg.dataset).allocate_ids(len(suite)))
     jobs = list(zip(suite.cases, ids, strict=True))
     workers = max(1, min(workers, len(jobs)))
+    # A batched controller runs its share of the cases side by side: one task per worker.
+    # Any other gets one task per case, so a free worker takes the next and slow cases do not queue.
+    tasks = _split(jobs, workers) if spec.batched else [[job] for job in jobs]
     if workers == 1:
         results = []
-        for job in jobs:  # one at a time, so the progress bar moves with every case
-            (r,) = _worker(spec, [job], cfg, threads=1)
-            results.append(r)
-            if progress is not None:
-                progress(r)
+        for task in tasks:  # in this process, so the progress bar moves with every task
+            for r in _worker(spec, task, cfg, threads=1):
+                results.append(r)
+                if progress is not None:
+                    progress(r)
         return results
-    # One task per case: a free worker takes the next case, so slow cases do not queue behind each other.
     ctx = mp.get_context("spawn")  # fork after torch's threads start can deadlock
     by_case: dict[str, CaseResult] = {}
     with ctx.Pool(workers) as pool:
-        pending = [pool.apply_async(_worker, (spec, [job], cfg)) for job in jobs]
+        pending = [pool.apply_async(_worker, (spec, task, cfg)) for task in tasks]
         for p in pending:
-            (r,) = p.get()
-            by_case[r.case_id] = r
-            if progress is not None:
-                progress(r)
+            for r in p.get():
+                by_case[r.case_id] = r
+                if progress is not None:
+                    progress(r)
     return [by_case[c.case_id] for c in suite.cases]
 
 
