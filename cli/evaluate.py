@@ -117,9 +117,8 @@ def eval_command(
     t0 = time.perf_counter()
     report = _run(cfg, quiet)
     typer.echo(report.markdown)
-    typer.echo(
-        f"wrote {out}/results.md, results.csv, episodes/, curves/ and replay.rrd in {time.perf_counter() - t0:.0f} s"
-    )
+    wrote = ["results.md, results.csv", "episodes/"] + ["curves/"] * plots + ["replay.rrd"] * replay
+    typer.echo(f"wrote {out}/{', '.join(wrote)} in {time.perf_counter() - t0:.0f} s")
 
 
 DEMO_HELP = """The main job in one command: the two-stage controller (shipped policies) against the servo alone.

@@ -302,6 +302,21 @@ def test_safety_layer_keeps_every_command_inside_the_boxes_and_the_stretch_limit
         assert np.linalg.norm(nxt[1, :2] - nxt[0, :2]) < 0.95 * L + 1e-3 < limit
 
 
+def test_safety_layer_stops_turning_the_ends_of_a_nearly_taut_dlo() -> None:
+    from dlotk.sim.safety import safe_increment
+
+    L = CFG.material.length
+    r = np.array([[-0.49 * L, 0.0, 0.1], [0.49 * L, 0.0, -0.1]])  # 0.98 L apart, ends turned
+    away = np.array([[0.0, 0.0, 0.04], [0.0, 0.0, -0.04]])  # turning further from the line
+    back = -away
+    assert np.allclose(safe_increment(CFG, r, away)[:, 2], 0.0)
+    assert np.allclose(safe_increment(CFG, r, back)[:, 2], back[:, 2])
+    # Far from the limit, and in exploration's mode, turns pass untouched.
+    near = np.array([[-0.3 * L, 0.0, 0.1], [0.3 * L, 0.0, -0.1]])
+    assert np.allclose(safe_increment(CFG, near, away)[:, 2], away[:, 2])
+    assert np.allclose(safe_increment(CFG, r, away, mode="reflect")[:, 2], away[:, 2])
+
+
 def test_input_gradients_through_a_frozen_model_equal_those_of_a_trainable_one() -> None:
     model = _tiny_model()
     frozen = model.members([0, 1]).requires_grad_(False)

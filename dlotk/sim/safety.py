@@ -7,6 +7,14 @@ episode (:class:`~dlotk.sim.env.EpisodeRules`) are enforced before the step inst
 after it. Exploration uses it with ``mode="reflect"`` (a component that would leave a box is
 turned around, so the random walk bounces off the walls); controllers with ``mode="clip"``
 (the component is cut at the margin). Either way the result is within the per-step bounds.
+
+Near the limit a controller's command also loses any yaw increment that turns a gripper
+further away from the line between the grippers (``mode="clip"`` only). A bent end needs
+more length than a straight one, so rotating the ends of a nearly taut DLO pulls it taut
+even while the grippers close in: on the development suites every overstretch the layer let
+through was two grippers turning together at 0.04-0.05 rad a step with the DLO at 0.94-0.99
+of its length. Exploration (``"reflect"``) keeps the rule it was collected with, so the
+shipped datasets and suites regenerate unchanged.
 """
 
 from __future__ import annotations
@@ -64,4 +72,12 @@ def safe_increment(
         excess = max(float(rel @ u), 0.0) + 0.25 * config.max_step_pos
         dr[0, :2] += 0.5 * excess * u
         dr[1, :2] -= 0.5 * excess * u
+        if mode == "clip":
+            # Yaw 0 at both grippers holds the DLO along +x, so each gripper's misalignment is its
+            # yaw minus the heading of the separation; only turns that reduce it pass.
+            heading = float(np.arctan2(sep[1], sep[0]))
+            for m in range(2):
+                off = float(np.angle(np.exp(1j * (r[m, 2] - heading))))
+                if dr[m, 2] * off > 0:
+                    dr[m, 2] = 0.0
     return np.clip(dr, -bound, bound)
