@@ -1,0 +1,168 @@
+"""What the rig's loop talks to: arms, cameras and frames, the same for hardware and the twin.
+
+The shapes follow LeRobot's robot and camera interfaces (``connect`` / ``disconnect``, a
+command call that returns what was actually sent after safety clipping, frames that carry
+their own capture time so freshness is explicit), cut down to what planar DLO shape control
+needs:
+
+* An :class:`Arm` holds one end of the DLO. Its pose and commands are planar
+  ``(x, y, yaw)`` in the **table frame** (metres, radians), the frame the simulator, the
+  controllers and the tracker share; a driver maps them to its robot's base frame.
+* A :class:`Camera` yields :class:`Frame` objects: a BGR image and two clocks (monotonic for
+  freshness and latency, wall-clock for the log).
+
+Hardware SDKs (``ur_rtde``, ``pyrealsense2``) are imported only inside the drivers that need
+them; see :func:`require`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from types import ModuleType, TracebackType
+from typing import Protocol, Self, runtime_checkable
+
+import numpy as np
+
+from dlotk.errors import DlotkError
+
+
+class HardwareError(DlotkError):
+    """A device that cannot be reached, refuses a command, or is misconfigured."""
+
+
+class StaleFrameError(HardwareError):
+    """The newest camera frame is older than the caller allows (or there is none yet)."""
+
+
+class SafetyStopError(HardwareError):
+    """The rig stopped both arms: tracking lost, a refused command, an exception or Ctrl-C."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera image and when it was taken.
+
+    Attributes:
+        image: ``(H, W, 3)`` uint8, BGR (OpenCV's order).
+        stamp: ``time.monotonic()`` at capture (s): freshness and latency.
+        wall_time: ``time.time()`` at capture (s): the log's clock.
+        index: Frame counter of the camera, from 0; a gap means dropped frames.
+    """
+
+    image: np.ndarray
+    stamp: float
+    wall_time: float
+    index: int
+
+
+@runtime_checkable
+class Arm(Protocol):
+    """One arm holding one end of the DLO, commanded by planar increments in the table frame."""
+
+    name: str
+
+    @property
+    def is_connected(self) -> bool:
+        """Whether :meth:`connect` succeeded and :meth:`disconnect` has not been called."""
+        ...
+
+    def connect(self) -> None:
+        """Open the connection (idempotent)."""
+        ...
+
+    def disconnect(self) -> None:
+        """Stop the arm and close the connection (idempotent, safe after a failure)."""
+        ...
+
+    def get_pose(self) -> np.ndarray:
+        """The gripper's measured pose ``(3,)`` = ``(x, y, yaw)`` in the table frame."""
+        ...
+
+    def send_action(self, dr: np.ndarray) -> np.ndarray:
+        """Move by ``dr`` ``(3,)``; returns the increment actually commanded after clipping."""
+        ...
+
+    def stop(self) -> None:
+        """Stop moving now (the watchdog's call; must not raise)."""
+        ...
+
+
+@runtime_checkable
+class Camera(Protocol):
+    """A camera above the table."""
+
+    name: str
+
+    @property
+    def is_connected(self) -> bool:
+        """Whether the camera is streaming."""
+        ...
+
+    def connect(self) -> None:
+        """Start streaming (idempotent)."""
+        ...
+
+    def disconnect(self) -> None:
+        """Stop streaming (idempotent)."""
+        ...
+
+    def read(self, timeout: float = 1.0) -> Frame:
+        """The next frame not returned before, waiting up to ``timeout`` seconds.
+
+        Raises:
+            StaleFrameError: No new frame arrived in time.
+        """
+        ...
+
+    def read_latest(self, max_age: float) -> Frame:
+        """The newest frame, if it was captured at most ``max_age`` seconds ago.
+
+        Raises:
+            StaleFrameError: The newest frame is older, or there is none.
+        """
+        ...
+
+
+class Device:
+    """Context-manager mix-in for anything with ``connect`` / ``disconnect``."""
+
+    def connect(self) -> None:  # pragma: no cover - overridden
+        """Open the device."""
+        raise NotImplementedError
+
+    def disconnect(self) -> None:  # pragma: no cover - overridden
+        """Close the device."""
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        self.connect()
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.disconnect()
+
+
+EXTRA = "hardware"
+"""The optional extra that installs the vendor SDKs: ``pip install 'dlotk[hardware]'``."""
+
+
+def require(module: str, what: str) -> ModuleType:
+    """Import a vendor SDK, or fail with one line naming the extra to install.
+
+    Args:
+        module: The import name (``"rtde_control"``, ``"pyrealsense2"``).
+        what: What needs it, for the message (``"the UR driver"``).
+
+    Raises:
+        HardwareError: The module is not installed.
+    """
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise HardwareError(
+            f"{what} needs the Python module {module!r}, which is not installed; "
+            f"install it with: pip install 'dlotk[{EXTRA}]'"
+        ) from exc

@@ -1,0 +1,69 @@
+"""Per-arm command limits applied inside every driver: the workspace box and the speed limits.
+
+:meth:`ArmLimits.clip` is the last thing a command passes before it reaches an arm, real or
+simulated, and what it returns is what is sent and logged. It never lets a command leave
+the box or exceed a speed, whatever the controller asked: the translation is scaled down as
+a vector (the direction is kept), the yaw rate is cut, and the result is then cut to the
+box. A pose already outside the box (after a collision, or a box edited mid-run) may only
+move back towards it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from dlotk.hw.base import HardwareError
+from dlotk.sim.config import WorkspaceBox
+
+
+@dataclass(frozen=True)
+class ArmLimits:
+    """Limits of one arm in the table frame.
+
+    Attributes:
+        box: Workspace box of the gripper (x, y in m, yaw in rad).
+        max_speed: Largest planar speed of the gripper (m/s).
+        max_yaw_rate: Largest yaw rate (rad/s).
+    """
+
+    box: WorkspaceBox
+    max_speed: float = 0.05
+    max_yaw_rate: float = 0.25
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.max_speed) and 0 < self.max_speed <= 1.0):
+            raise ValueError(f"max_speed={self.max_speed!r} m/s is out of range (0, 1]")
+        if not (math.isfinite(self.max_yaw_rate) and 0 < self.max_yaw_rate <= 3.2):
+            raise ValueError(f"max_yaw_rate={self.max_yaw_rate!r} rad/s is out of range (0, 3.2]")
+
+    def clip(self, pose: np.ndarray, dr: np.ndarray, dt: float) -> np.ndarray:
+        """The increment ``(3,)`` safe to command from ``pose`` ``(3,)`` over ``dt`` seconds.
+
+        Raises:
+            HardwareError: ``pose`` or ``dr`` is not three finite numbers, or ``dt`` is not positive.
+        """
+        pose = np.asarray(pose, dtype=np.float64).reshape(-1)
+        dr = np.asarray(dr, dtype=np.float64).reshape(-1)
+        if pose.shape != (3,) or dr.shape != (3,):
+            raise HardwareError(
+                f"arm pose and command must be (x, y, yaw); got {pose.size} and {dr.size} values"
+            )
+        if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(dr))):
+            raise HardwareError("arm pose or command is not finite (NaN or inf); nothing was sent")
+        if not (math.isfinite(dt) and dt > 0):
+            raise HardwareError(f"control period {dt!r} s must be positive")
+        out = dr.copy()
+        step = self.max_speed * dt
+        norm = float(np.hypot(out[0], out[1]))
+        if norm > step:
+            out[:2] *= step / norm
+        out[2] = float(np.clip(out[2], -self.max_yaw_rate * dt, self.max_yaw_rate * dt))
+        for k, (lo, hi) in enumerate((self.box.x, self.box.y, self.box.yaw)):
+            cur, nxt = pose[k], pose[k] + out[k]
+            # Inside: cut at the wall. Outside: only motion back towards the box (never further out).
+            lo_k, hi_k = min(lo, cur), max(hi, cur)
+            out[k] = float(np.clip(nxt, lo_k, hi_k)) - cur
+        return out
