@@ -26,6 +26,7 @@ PROTOBUF = "protobuf"
 
 STEP_SCHEMA = "dlotk.Step"
 END_SCHEMA = "dlotk.EpisodeEnd"
+RIG_FRAME_SCHEMA = "dlotk.RigFrame"
 
 TOPIC_STEP = "/dlotk/step"
 """``dlotk.Step``: observation 0 at reset, then one message per control step."""
@@ -43,6 +44,8 @@ TOPIC_SCENE = "/dlo/scene"
 """``foxglove.SceneUpdate``: cable and target as line strips, grippers as cubes with arrows."""
 TOPIC_IMAGE = "/camera/image"
 """``foxglove.CompressedImage``: optional camera frames."""
+TOPIC_RIG_FRAME = "/rig/frame"
+"""``dlotk.RigFrame``: hardware and twin runs only, one per camera frame (tracking, commands, timing)."""
 
 WORLD_FRAME = "world"
 GRIPPER_FRAMES = ("gripper_left", "gripper_right")
@@ -51,6 +54,8 @@ METADATA_NAME = "dlotk.episode"
 """MCAP metadata record holding the episode's identity and full configuration."""
 CONFIG_ATTACHMENT = "config.json"
 """The same configuration as an attachment, for tools that show attachments but not metadata."""
+CALIBRATION_ATTACHMENT = "calibration.json"
+"""Hardware and twin runs: the camera-to-table and table-to-robot calibration in force."""
 
 PROFILE = ""
 LIBRARY = "dlotk"
@@ -106,6 +111,30 @@ def build_file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     _field(step, "truncated", 12, _D.TYPE_BOOL)
     _field(step, "stage", 13, _D.TYPE_STRING)
 
+    # Added with the hardware runs; a new message, so files without it are unchanged and
+    # SCHEMA_VERSION stays 1.
+    rig = fdp.message_type.add(name="RigFrame")
+    _field(rig, "schema_version", 1, _D.TYPE_UINT32)
+    _field(rig, "step", 2, _D.TYPE_UINT32)  # the decision this frame belongs to (0-based)
+    _field(rig, "t", 3, _D.TYPE_DOUBLE)  # episode clock (s): wall-clock on the rig, sim time in the twin
+    _field(rig, "wall_time", 4, _D.TYPE_DOUBLE)  # time.time() at capture (s)
+    _field(rig, "frame_index", 5, _D.TYPE_UINT64)  # the camera's counter; a gap is dropped frames
+    _field(rig, "X", 6, _D.TYPE_DOUBLE, repeated=True)  # 13 x 2 tracked keypoints, table frame
+    _field(rig, "visible", 7, _D.TYPE_BOOL, repeated=True)  # 13: marker seen in this frame
+    _field(rig, "pixels", 8, _D.TYPE_DOUBLE, repeated=True)  # 13 x 2 marker centroids (u, v)
+    _field(rig, "lost", 9, _D.TYPE_BOOL)
+    _field(rig, "lost_reason", 10, _D.TYPE_STRING)
+    _field(rig, "r", 11, _D.TYPE_DOUBLE, repeated=True)  # 2 x 3 measured gripper poses
+    _field(rig, "requested", 12, _D.TYPE_DOUBLE, repeated=True)  # 2 x 3 this frame's share of the decision
+    _field(rig, "sent", 13, _D.TYPE_DOUBLE, repeated=True)  # 2 x 3 what the arms commanded (after limits)
+    _field(rig, "capture_s", 14, _D.TYPE_DOUBLE)  # waiting for the frame
+    _field(rig, "track_s", 15, _D.TYPE_DOUBLE)
+    _field(rig, "control_s", 16, _D.TYPE_DOUBLE)  # the controller's decision (0 between decisions)
+    _field(rig, "send_s", 17, _D.TYPE_DOUBLE)
+    _field(rig, "stage", 18, _D.TYPE_STRING)
+    _field(rig, "true_X", 19, _D.TYPE_DOUBLE, repeated=True)  # twin only: the simulator's keypoints
+    _field(rig, "dry_run", 20, _D.TYPE_BOOL)
+
     end = fdp.message_type.add(name="EpisodeEnd")
     _field(end, "schema_version", 1, _D.TYPE_UINT32)
     _field(end, "episode_id", 2, _D.TYPE_STRING)
@@ -135,6 +164,11 @@ def _own_pool() -> descriptor_pool.DescriptorPool:
 def step_class() -> type[Message]:
     """The ``dlotk.Step`` message class of this dlotk version."""
     return message_factory.GetMessageClass(_own_pool().FindMessageTypeByName(STEP_SCHEMA))
+
+
+def rig_frame_class() -> type[Message]:
+    """The ``dlotk.RigFrame`` message class of this dlotk version."""
+    return message_factory.GetMessageClass(_own_pool().FindMessageTypeByName(RIG_FRAME_SCHEMA))
 
 
 def end_class() -> type[Message]:
@@ -188,16 +222,19 @@ def foxglove_schema_data(message_class: Any) -> bytes:
 
 
 __all__ = [
+    "CALIBRATION_ATTACHMENT",
     "CONFIG_ATTACHMENT",
     "END_SCHEMA",
     "GRIPPER_FRAMES",
     "METADATA_NAME",
     "PROTOBUF",
+    "RIG_FRAME_SCHEMA",
     "SCHEMA_VERSION",
     "STEP_SCHEMA",
     "TOPIC_END",
     "TOPIC_GRIPPERS",
     "TOPIC_IMAGE",
+    "TOPIC_RIG_FRAME",
     "TOPIC_SCENE",
     "TOPIC_SHAPE",
     "TOPIC_STEP",

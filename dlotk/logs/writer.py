@@ -362,6 +362,46 @@ class EpisodeWriter:
         msg.timestamp.FromNanoseconds(ns)
         self._add(schema.TOPIC_IMAGE, ns, msg.SerializeToString())
 
+    def rig_frame(self, t: float, fields: Mapping[str, Any]) -> None:
+        """Log one camera frame of a hardware or twin run on ``/rig/frame`` (``dlotk.RigFrame``).
+
+        Args:
+            t: Episode clock (s) of the frame; never before the episode's start.
+            fields: Values by ``dlotk.RigFrame`` field name (see :mod:`dlotk.logs.schema`);
+                arrays go into the repeated fields flattened, row major.
+
+        Raises:
+            ValueError: An unknown field name.
+        """
+        self._check_open()
+        if schema.TOPIC_RIG_FRAME not in self._channels:
+            sid = self._mcap.register_schema(
+                schema.RIG_FRAME_SCHEMA, schema.PROTOBUF, schema.dlotk_schema_data()
+            )
+            self._add_channel(schema.TOPIC_RIG_FRAME, sid)
+            self._RigFrame: Any = schema.rig_frame_class()
+        msg = self._RigFrame(schema_version=self._schema_version, t=float(t))
+        for name, value in fields.items():
+            fd = msg.DESCRIPTOR.fields_by_name.get(name)
+            if fd is None:
+                raise ValueError(f"dlotk.RigFrame has no field {name!r}")
+            if fd.label == fd.LABEL_REPEATED:
+                getattr(msg, name).extend(np.asarray(value).reshape(-1).tolist())
+            else:
+                setattr(msg, name, value)
+        self._add(schema.TOPIC_RIG_FRAME, _ns(t), msg.SerializeToString())
+
+    def attach(self, name: str, media_type: str, data: bytes) -> None:
+        """Store a file in the episode (the rig's calibration, its configuration).
+
+        Args:
+            name: Attachment name, e.g. ``"calibration.json"``.
+            media_type: Its MIME type.
+            data: Its bytes.
+        """
+        self._check_open()
+        self._mcap.add_attachment(time.time_ns(), 0, name, media_type, bytes(data))
+
     def close(self, end_reason: str) -> Path:
         """Finish the episode and publish the file under its final name.
 
