@@ -21,6 +21,8 @@ GRIPPER_BODIES = ("gripper_left", "gripper_right")
 LINK_BODY = "link_{}"
 KEYPOINT_SITE = "kp_{}"
 KEYPOINT_SENSOR = "kp_pos_{}"
+MARKER_GEOM = "marker_{}"
+"""The coloured, visual-only disc on top of keypoint ``i``, which the overhead camera tracks."""
 CABLE_END_SITE = "cable_end"
 GRASP_SITES = ("grasp_left", "grasp_right")
 

@@ -30,6 +30,7 @@ from dlotk.constants import (
     KEYPOINT_SENSOR,
     KEYPOINT_SITE,
     LINK_BODY,
+    MARKER_GEOM,
     N_KEYPOINTS,
 )
 
@@ -42,6 +43,19 @@ test checks statics, which inertia cannot affect)."""
 
 WELD_SOLREF = "0.004 1"
 WELD_SOLIMP = "0.99 0.999 0.001"
+
+MARKER_RADIUS = 0.006
+"""Radius (m) of the coloured disc on top of the DLO at each keypoint, as the rig's tracked
+markers. It is wider than the default cable (5 mm radius), so the overhead camera sees a round
+blob of about 7 px across; the discs are visual only (no mass, no contacts)."""
+MARKER_THICKNESS = 0.001
+MARKER_RGBA = "1 0 0 1"
+"""Saturated red: nothing else in the scene is red (cable blue, grippers grey, table white; the
+orange keypoint sites lie inside the cable), so the tracker's colour threshold finds only the
+markers."""
+GRIPPER_CLEARANCE = 0.004
+"""Gap (m) between a gripper's visual box and the rim of the end marker it holds: the boxes sit
+outboard of the grasp points so that the overhead camera sees both end markers."""
 
 
 @dataclass(frozen=True)
@@ -111,6 +125,11 @@ def keypoint_arclengths(length: float, n: int = N_KEYPOINTS) -> np.ndarray:
     return np.linspace(0.0, length, n)
 
 
+def marker_height(material: MaterialParams) -> float:
+    """Height (m) above the table of the markers' top faces, the plane the camera measures."""
+    return material.diameter / 2 + MARKER_THICKNESS
+
+
 def build_mjcf(
     material: MaterialParams,
     timestep: float = 0.002,
@@ -143,6 +162,11 @@ def build_mjcf(
         )
         sites = "".join(
             f'<site name="{KEYPOINT_SITE.format(i)}" pos="{off:.9g} 0 0" size="{r * 0.6:.4g}" rgba="1 .5 0 1"/>'
+            # mass="0" keeps the marker out of the link's mass and inertia, so the physics
+            # are exactly those of the chain without markers.
+            f'<geom name="{MARKER_GEOM.format(i)}" type="cylinder" pos="{off:.9g} 0 {r + MARKER_THICKNESS / 2:.9g}" '
+            f'size="{MARKER_RADIUS:.9g} {MARKER_THICKNESS / 2:.9g}" mass="0" contype="0" conaffinity="0" '
+            f'rgba="{MARKER_RGBA}"/>'
             for i, off in kp_by_link.get(j, [])
         )
         if j == material.n_links - 1:
@@ -154,10 +178,20 @@ def build_mjcf(
         )
     chain = "".join(links) + "</body>" * material.n_links
     left, right = GRIPPER_BODIES
-    gripper_geom = (
-        f'<geom type="box" size="{max(2 * r, 0.012):.4g} {max(2 * r, 0.012):.4g} 0.02" pos="0 0 0.025" '
+    box = f"{max(2 * r, 0.012):.4g} {max(2 * r, 0.012):.4g} 0.02"
+    outboard = max(2 * r, 0.012) + MARKER_RADIUS + GRIPPER_CLEARANCE
+    # The visible box is the gripper's jaw, drawn outboard of the grasp point (the DLO leaves
+    # the left gripper along its +x and enters the right one along its -x) so that it does not
+    # hide the end marker from the overhead camera; it has no mass. The mass stays with a hidden
+    # box at the grasp point (group 3, which renderers leave out): a mocap body's mass does not
+    # act, but its centre of mass enters the arithmetic (MuJoCo expresses a tree's dynamics about
+    # the tree's centre of mass), and moving it changed the trajectories by rounding, then by mm.
+    gripper_geoms = [
+        f'<geom type="box" size="{box}" pos="0 0 0.025" group="3" contype="0" conaffinity="0" rgba=".3 .3 .3 .6"/>'
+        f'<geom type="box" size="{box}" pos="{sign * outboard:.4g} 0 0.025" mass="0" '
         'contype="0" conaffinity="0" rgba=".3 .3 .3 .6"/>'
-    )
+        for sign in (-1, 1)
+    ]
     weld = (
         f'<equality><weld name="right_clamp" body1="{right}" body2="{LINK_BODY.format(material.n_links - 1)}" '
         f'relpose="{-seg:.9g} 0 0 1 0 0 0" solref="{WELD_SOLREF}" solimp="{WELD_SOLIMP}"/></equality>'
@@ -179,11 +213,11 @@ def build_mjcf(
     <light pos="0 0 1.5" dir="0 0 -1"/>
     <camera name="overhead" pos="0 0 1.0" xyaxes="1 0 0 0 1 0" fovy="45"/>
     <body name="{left}" mocap="true" pos="{-half:.9g} 0 0">
-      {gripper_geom}<site name="{GRASP_SITES[0]}" size="0.002"/>
+      {gripper_geoms[0]}<site name="{GRASP_SITES[0]}" size="0.002"/>
       {chain}
     </body>
     <body name="{right}" mocap="true" pos="{half:.9g} 0 0">
-      {gripper_geom}<site name="{GRASP_SITES[1]}" size="0.002"/>
+      {gripper_geoms[1]}<site name="{GRASP_SITES[1]}" size="0.002"/>
     </body>
   </worldbody>
   {weld}
