@@ -57,13 +57,30 @@ class ArmLimits:
             raise HardwareError(f"control period {dt!r} s must be positive")
         out = dr.copy()
         step = self.max_speed * dt
-        norm = float(np.hypot(out[0], out[1]))
-        if norm > step:
-            out[:2] *= step / norm
+        # The length through the larger component: hypot of two doubles near the largest
+        # double overflows to inf, which would turn a huge request into no motion at all.
+        big = float(max(abs(out[0]), abs(out[1])))
+        if big > 0:
+            unit = out[:2] / big
+            length = float(np.hypot(unit[0], unit[1]))  # in [1, sqrt(2)]
+            if length > step / big:
+                out[:2] = unit * (step / length)
+                while float(np.hypot(out[0], out[1])) > step:  # rounding can leave it an ulp long
+                    out[:2] *= 1.0 - 2.0**-52
         out[2] = float(np.clip(out[2], -self.max_yaw_rate * dt, self.max_yaw_rate * dt))
         for k, (lo, hi) in enumerate((self.box.x, self.box.y, self.box.yaw)):
             cur, nxt = pose[k], pose[k] + out[k]
             # Inside: cut at the wall. Outside: only motion back towards the box (never further out).
             lo_k, hi_k = min(lo, cur), max(hi, cur)
-            out[k] = float(np.clip(nxt, lo_k, hi_k)) - cur
+            # Only a command that crosses a wall is changed: recomputing every one as
+            # (cur + d) - cur rounds, which altered commands within every limit and let the yaw
+            # rate exceed its limit by an ulp.
+            if nxt > hi_k:
+                out[k] = hi_k - cur
+                while pose[k] + out[k] > hi_k:  # (cur + (hi - cur)) may round past hi
+                    out[k] = np.nextafter(out[k], -np.inf)
+            elif nxt < lo_k:
+                out[k] = lo_k - cur
+                while pose[k] + out[k] < lo_k:
+                    out[k] = np.nextafter(out[k], np.inf)
         return out
