@@ -16,12 +16,13 @@ app = typer.Typer(
 def _register() -> None:
     # Imported here so that `dlotk --help` stays fast and one broken optional module
     # cannot take the whole command down at import time.
-    from dlotk.cli import collect, dataset, evaluate, plot, replay, train
+    from dlotk.cli import collect, dataset, evaluate, plot, replay, run, train
 
     app.command("demo", help=evaluate.DEMO_HELP)(evaluate.demo)
     app.command("collect", help=collect.HELP)(collect.collect)
     app.command("replay", help=replay.HELP)(replay.replay)
     app.command("eval", help=evaluate.HELP)(evaluate.eval_command)
+    app.command("run", help=run.HELP)(run.run_command)
     app.add_typer(dataset.app, name="dataset")
     app.add_typer(train.app, name="train")
     app.add_typer(plot.app, name="plot")
@@ -30,8 +31,18 @@ def _register() -> None:
 _register()
 
 
+def _terminate(signum: int, frame: object) -> None:
+    # The default SIGTERM kills this process without unwinding, so worker pools (eval,
+    # collect) were never told and went on writing into the dataset. As an exit, the `with`
+    # blocks close: pools terminate their workers and open episodes are aborted.
+    raise SystemExit(128 + signum)
+
+
 def main() -> None:
     """Console-script entry point."""
+    import signal
+
+    signal.signal(signal.SIGTERM, _terminate)
     app()
 
 

@@ -149,6 +149,9 @@ def _point_cloud_template() -> PointCloud:
     """The fields of every dlotk point cloud (copied per message, never modified)."""
     pc = PointCloud(frame_id=schema.WORLD_FRAME, point_stride=_POINT_DTYPE.itemsize)
     pc.pose.orientation.w = 1.0
+    # Present though zero: rerun's MCAP importer reads a missing position as null and its
+    # converted recording then fails `rerun rrd verify`.
+    pc.pose.position.SetInParent()
     for i, name in enumerate("xyz"):
         pc.fields.add(name=name, offset=4 * i, type=PackedElementField.FLOAT32)
     for i, name in enumerate(("red", "green", "blue", "alpha")):
@@ -385,8 +388,9 @@ class EpisodeWriter:
             fd = msg.DESCRIPTOR.fields_by_name.get(name)
             if fd is None:
                 raise ValueError(f"dlotk.RigFrame has no field {name!r}")
-            if fd.label == fd.LABEL_REPEATED:
-                getattr(msg, name).extend(np.asarray(value).reshape(-1).tolist())
+            target = getattr(msg, name)
+            if hasattr(target, "extend"):  # a repeated field
+                target.extend(np.asarray(value).reshape(-1).tolist())
             else:
                 setattr(msg, name, value)
         self._add(schema.TOPIC_RIG_FRAME, _ns(t), msg.SerializeToString())

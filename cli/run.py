@@ -1,0 +1,104 @@
+"""``dlotk run``: a controller on the real rig, or on its simulated twin."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.live import Live
+from rich.text import Text
+
+from dlotk.cli.common import one_line_errors
+
+HELP = """Run a controller on the rig (two UR arms, overhead camera) or on its simulated twin, logging every frame to MCAP.
+
+The loop runs at the camera's rate: every frame is tracked (13 coloured markers), checked by the watchdog and logged; the controller decides every 0.2 s (the simulator's control period) and its increment, made safe for both grippers (workspace boxes, stretch limit), is streamed to the arms over the frames of that period, each share clipped to the arm's box and speed limits. A target ends on success (10 mm), the step limit, an unsafe pose, or a safety stop (tracking lost, a refused command, Ctrl-C), and every way out stops both arms and saves the episode.
+
+--rig sim-twin drives the whole pipeline with no hardware: MuJoCo renders the overhead camera, the real tracker reads the image, and simulated arms move the simulated DLO; --drop, --occlude, --noise and --refuse inject faults. A rig file (TOML, see datasets/rigs/example.toml) names the robots, base frames, workspace boxes, speed limits, camera, marker colours and calibration; the UR driver and the RealSense camera need `pip install 'dlotk[hardware]'`.
+
+Targets: a target file (.npy (N,13,2) or .csv, 26 numbers a line), a suite folder, or straight / diverse (the shipped suites; in the twin each case starts from its initial state, on hardware from wherever the DLO is). OUT gets episodes/ (MCAP with camera frames, tracking, commands, timings, calibration), results.md/.csv/.jsonl, curves/ (PNG), replay.rrd and run.json (accuracy and latency budget).
+
+Examples:
+
+  dlotk run --rig sim-twin --controller two-stage --target straight --cases 3 --out runs/twin
+
+  dlotk run --rig sim-twin --target diverse --cases 2 --occlude 6 --occlude-from 30 --occlude-until 60 --out runs/twin-occl
+
+  dlotk run --rig lab.toml --controller two-stage --policy datasets/policies/two_stage_straight.pt --target my_targets.csv --dry-run --out runs/dry
+
+  dlotk run --rig lab.toml --controller servo --target my_targets.csv --out runs/rig-servo
+"""
+
+
+@one_line_errors
+def run_command(
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
+    rig: str = typer.Option("sim-twin", "--rig", help="sim-twin, or a rig TOML file."),
+    controller: str = typer.Option("two-stage", "--controller", "-c", help="two-stage, servo, rl or mpc."),
+    policy: Path | None = typer.Option(
+        None, "--policy", help="Policy (or MPC model) file; default: the shipped one."
+    ),
+    target: str = typer.Option(..., "--target", "-t", help="Target file, suite folder, straight or diverse."),
+    cases: int | None = typer.Option(None, "--cases", help="Only the first N targets."),
+    max_steps: int = typer.Option(250, "--max-steps", help="Decisions (0.2 s each) per target."),
+    stop_on_success: bool = typer.Option(
+        True, "--stop-on-success/--no-stop-on-success", help="End a target at the first decision below 10 mm."
+    ),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Print the commands instead of sending them."),
+    eps: float = typer.Option(0.03, "--eps", help="Two-stage switching threshold (m)."),
+    stall_steps: int = typer.Option(
+        20, "--stall-steps", help="Two-stage stall handover (0: the paper's rule)."
+    ),
+    image_every: int = typer.Option(
+        1, "--image-every", help="Log every N-th camera frame as JPEG (0: none)."
+    ),
+    drop: float = typer.Option(0.0, "--drop", help="Twin: probability that a camera frame is dropped."),
+    occlude: list[int] = typer.Option([], "--occlude", help="Twin: hide this marker (repeatable)."),
+    occlude_from: int = typer.Option(0, "--occlude-from", help="Twin: first frame of the occlusion."),
+    occlude_until: int | None = typer.Option(None, "--occlude-until", help="Twin: first frame after it."),
+    noise: float = typer.Option(0.0, "--noise", help="Twin: Gaussian image noise (grey levels)."),
+    refuse: list[int] = typer.Option(
+        [], "--refuse", help="Twin: the left arm refuses command N (repeatable)."
+    ),
+    plots: bool = typer.Option(True, "--plots/--no-plots", help="Error-curve PNGs."),
+    replay: bool = typer.Option(True, "--replay/--no-replay", help="The rerun recording OUT/replay.rrd."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No live status line."),
+) -> None:
+    """Run a controller on the rig or its twin (see HELP)."""
+    from dlotk.hw.session import RigRunConfig, TwinFaults, run_rig
+
+    cfg = RigRunConfig(
+        out=out, rig=rig, controller=controller, policy=policy, target=target, cases=cases, max_steps=max_steps,
+        stop_on_success=stop_on_success, dry_run=dry_run, eps=eps, stall_steps=stall_steps,
+        image_every=image_every, plots=plots, replay=replay, command=" ".join(["dlotk", *sys.argv[1:]]),
+        faults=TwinFaults(drop, tuple(occlude), occlude_from, occlude_until, noise, tuple(refuse)),
+    )  # fmt: skip
+    console = Console(stderr=True)
+    t0 = time.perf_counter()
+    line = Text("")
+    with Live(line, console=console, transient=True, auto_refresh=False) as live:
+
+        def status(s: dict[str, object]) -> None:
+            e = s["error"]
+            err = f"{float(e) * 1e3:6.1f} mm" if isinstance(e, float) and math.isfinite(e) else "   -   "
+            lost = "  [red]tracking lost[/red]" if s["lost"] else ""
+            live.update(Text.from_markup(
+                f"step {s['step']:>4}  stage {s['stage'] or '-':<6}  error {err}  frame {s['frame']}{lost}"
+            ), refresh=True)  # fmt: skip
+
+        report = run_rig(cfg, None if quiet else status, echo=lambda m: console.print(m, highlight=False))
+        live.update(Text(""), refresh=True)
+    typer.echo(report.markdown)
+    lat = report.summary["latency"]
+    extra = ""
+    if "tracking_rms_mm" in report.summary:
+        extra = f"; tracking RMS {report.summary['tracking_rms_mm']} mm against the simulator"
+    typer.echo(
+        f"{report.summary['successes']}/{report.summary['targets']} targets reached; ends {report.summary['ends']}; "
+        f"per-frame work p99 {lat.get('work_p99_ms', '-')} ms of a {lat['frame_period_ms']} ms frame{extra}"
+    )
+    typer.echo(f"wrote {out}/episodes/, results.md, run.json in {time.perf_counter() - t0:.0f} s")

@@ -1,0 +1,294 @@
+"""``dlotk run`` as a library call: a controller on the rig or its twin, every frame logged.
+
+The loop runs at the camera's rate. Every frame is tracked, checked by the watchdog and
+logged; the controller decides once per ``decision_period`` (the simulator's control period,
+0.2 s, so a policy trained there sees the steps it was trained on), and each decision's
+increment, made safe for both grippers together, is streamed to the arms in equal shares
+over the frames of that period (6 at 30 Hz), each share clipped by the arm's own limits.
+
+One episode is one MCAP file, readable like a simulated one:
+
+* ``/dlotk/step`` once per decision: the tracked keypoints, the measured poses, the target,
+  the error, the increment actually commanded over the decision, reward terms and the
+  acting stage, so ``dlotk replay``, the dataset tools and the metrics treat it like a
+  simulated episode;
+* ``/rig/frame`` once per camera frame (``dlotk.RigFrame``): tracking with visibility and
+  pixels, the command requested and sent, timings, wall-clock, and in the twin the true
+  keypoints;
+* ``/camera/image``: the frames as JPEG (every ``image_every``-th);
+* attachments: the calibration and the rig configuration.
+
+An episode ends on success (``e < threshold``, unless ``stop_on_success`` is off), on the
+step limit, on a safety rule broken by the measured poses (out of the boxes, past the
+stretch limit), on a safety stop (tracking lost, a refused command), or on Ctrl-C. Every
+way out stops both arms and closes the episode file with its reason, so nothing already
+recorded is lost.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from dlotk.errors import DlotkError
+from dlotk.eval.metrics import CaseResult
+from dlotk.eval.suites import EvalCase
+from dlotk.hw.base import HardwareError, SafetyStopError
+from dlotk.hw.rig import Rig, RigObservation, Watchdog
+from dlotk.hw.twin import TwinWorld
+from dlotk.logs import schema
+from dlotk.sim.config import EnvConfig
+from dlotk.sim.env import EpisodeRules, make_observation
+from dlotk.sim.shapes import shape_error
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """How one episode on the rig runs.
+
+    Attributes:
+        decision_period: Seconds between controller decisions (the simulator's control period).
+        frame_period: Seconds per camera frame.
+        max_steps: Decisions before the episode ends (``time_limit``).
+        threshold: Success threshold on the tracked error (m).
+        stop_on_success: End the episode at the first decision below the threshold.
+        max_lost_frames: Frames in a row without usable tracking before a safety stop.
+        frame_timeout: Seconds to wait for a frame before a safety stop.
+        image_every: Log every n-th camera frame as JPEG (0: none).
+        jpeg_quality: JPEG quality of logged frames (1-100).
+    """
+
+    decision_period: float = 0.2
+    frame_period: float = 1.0 / 30.0
+    max_steps: int = 250
+    threshold: float = 0.01
+    stop_on_success: bool = True
+    max_lost_frames: int = 5
+    frame_timeout: float = 1.0
+    image_every: int = 1
+    jpeg_quality: int = 80
+
+    def __post_init__(self) -> None:
+        for name, lo, hi in (("decision_period", 1e-3, 10.0), ("frame_period", 1e-3, 1.0),
+                             ("threshold", 1e-5, 1.0), ("frame_timeout", 1e-3, 60.0)):  # fmt: skip
+            v = getattr(self, name)
+            if not (math.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"{name}={v!r} is out of range [{lo:g}, {hi:g}]")
+        if self.frame_period > self.decision_period + 1e-9:
+            raise ValueError(
+                f"frame_period {self.frame_period:g} s is longer than decision_period {self.decision_period:g} s"
+            )
+        if not 1 <= self.max_steps <= 1_000_000:
+            raise ValueError(f"max_steps={self.max_steps} is out of range [1, 1000000]")
+        if not 0 <= self.max_lost_frames <= 10_000:
+            raise ValueError(f"max_lost_frames={self.max_lost_frames} is out of range [0, 10000]")
+        if not 0 <= self.image_every <= 10_000:
+            raise ValueError(f"image_every={self.image_every} is out of range [0, 10000]")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality={self.jpeg_quality} is out of range [1, 100]")
+
+    @property
+    def frames_per_decision(self) -> int:
+        """Camera frames per decision (at least one)."""
+        return max(1, round(self.decision_period / self.frame_period))
+
+
+@dataclass
+class RigEpisode:
+    """What one episode on the rig produced.
+
+    Attributes:
+        result: The Table I record over the tracked errors (one per decision).
+        true_errors: In the twin, the error of the simulator's true shape at each decision.
+        end_reason: Why it ended.
+        message: The safety stop's or error's message, if any.
+        frame_times: Per frame: capture, tracking, control and send time (s), ``(n, 4)``.
+        tracking_rms: In the twin, RMS distance of tracked to true keypoints per frame (m).
+        path: The episode file.
+    """
+
+    result: CaseResult
+    true_errors: np.ndarray
+    end_reason: str
+    message: str = ""
+    frame_times: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    tracking_rms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    path: Path | None = None
+
+
+StatusFn = Callable[[dict[str, Any]], None]
+"""Called every frame with ``step``, ``stage``, ``error`` (m), ``lost`` and ``frame``."""
+
+
+def run_episode(
+    rig: Rig,
+    controller: Any,
+    case: EvalCase,
+    env: EnvConfig,
+    cfg: LoopConfig,
+    writer: Any = None,
+    world: TwinWorld | None = None,
+    status: StatusFn | None = None,
+    name: str = "rig",
+) -> RigEpisode:
+    """One episode of ``controller`` towards ``case.goal`` on a connected rig.
+
+    On the twin (``world`` given) the DLO is first put in the case's initial state; on the
+    rig it starts wherever it is.
+
+    Raises:
+        DlotkError: Ctrl-C (after both arms stopped and the episode was saved).
+        Exception: Anything unexpected, after both arms stopped and the episode was saved
+            with end reason ``"error"``.
+    """
+    goal = case.goal
+    k = cfg.frames_per_decision
+    # The rules judge safety and the time limit; success is this loop's own threshold (the
+    # env's success threshold is the policy's training eps_RL).
+    rules = EpisodeRules(replace(env, terminate_on_success=False, max_steps=cfg.max_steps))
+    ep = rules.new_episode(goal)
+    watchdog = Watchdog(cfg.max_lost_frames)
+    if world is not None:
+        world.place(case.init_X, case.init_r)
+    executed = getattr(controller, "executed", None)
+    errors: list[float] = []
+    true_errors: list[float] = []
+    stages: list[str] = []
+    decide: list[float] = []
+    times: list[tuple[float, float, float, float]] = []
+    rms: list[float] = []
+    n_frames = 0
+    clock0: float | None = None
+
+    def clock(obs: RigObservation) -> float:
+        nonlocal clock0
+        now = world.time if world is not None else obs.frame.stamp
+        if clock0 is None:
+            clock0 = now
+        return max(0.0, now - clock0)
+
+    def log_frame(step: int, obs: RigObservation, requested: np.ndarray, sent: np.ndarray,
+                  control_s: float, send_s: float, stage: str) -> None:  # fmt: skip
+        nonlocal n_frames
+        tr = obs.tracking
+        t = clock(obs)
+        times.append((obs.capture_s, obs.track_s, control_s, send_s))
+        fields: dict[str, Any] = {
+            "step": step, "wall_time": obs.frame.wall_time, "frame_index": obs.frame.index, "X": tr.X,
+            "visible": tr.visible, "pixels": tr.pixels, "lost": bool(tr.lost), "lost_reason": tr.reason,
+            "r": obs.r, "requested": requested, "sent": sent, "capture_s": obs.capture_s,
+            "track_s": obs.track_s, "control_s": control_s, "send_s": send_s, "stage": stage,
+            "dry_run": rig.dry_run,
+        }  # fmt: skip
+        if world is not None:
+            fields["true_X"] = world.X
+            rms.append(float(np.sqrt(np.mean(np.sum((tr.X - world.X) ** 2, axis=1)))))
+        if writer is not None:
+            writer.rig_frame(t, fields)
+            if cfg.image_every and n_frames % cfg.image_every == 0:
+                ok, jpg = cv2.imencode(".jpg", obs.frame.image, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+                if ok:
+                    writer.image(t, jpg.tobytes())
+        n_frames += 1
+        if status is not None:
+            status({"step": step, "stage": stage, "error": errors[-1] if errors else math.nan,
+                    "lost": bool(tr.lost), "frame": obs.frame.index})  # fmt: skip
+
+    end, message = "time_limit", ""
+    obs = rig.observe(cfg.frame_timeout)
+    zero = np.zeros((2, 3))
+    try:
+        watchdog.check(obs)
+        X, r = obs.tracking.X, obs.r
+        errors.append(float(shape_error(X, goal)))
+        if world is not None:
+            true_errors.append(float(shape_error(world.X, goal)))
+        if writer is not None:
+            writer.reset(clock(obs), X, r, goal, errors[-1])
+        log_frame(0, obs, zero, zero, 0.0, 0.0, "")
+        controller.reset(goal)
+        if cfg.stop_on_success and errors[-1] < cfg.threshold:
+            end = "success"
+        for step in range(cfg.max_steps if end != "success" else 0):
+            t0 = time.perf_counter()
+            dr, ainfo = controller.act(make_observation(X, r, goal))
+            control_s = time.perf_counter() - t0
+            decide.append(control_s)
+            stage = str(ainfo.get("stage", name))
+            safe = rig.shield(r, dr)
+            share = safe / k
+            total = np.zeros((2, 3))
+            for j in range(k):
+                t1 = time.perf_counter()
+                sent = rig.send(share)
+                send_s = time.perf_counter() - t1
+                total += sent
+                obs = rig.observe(cfg.frame_timeout)
+                log_frame(step, obs, share, sent, control_s if j == 0 else 0.0, send_s, stage)
+                watchdog.check(obs)
+            if executed is not None:
+                executed(total)
+            X, r = obs.tracking.X, obs.r
+            e = float(shape_error(X, goal))
+            reward, term, trunc, infos = rules.outcomes(np.array([e]), r[None], None, [ep])
+            info = infos[0]
+            errors.append(e)
+            stages.append(stage)
+            if world is not None:
+                true_errors.append(float(shape_error(world.X, goal)))
+            if writer is not None:
+                writer.step(clock(obs), X, r, goal, e, total, float(reward[0]), info["reward_terms"],
+                            bool(term[0]), bool(trunc[0]), stage)  # fmt: skip
+            if term[0] or trunc[0]:
+                end = info["end_reason"] or "time_limit"
+                break
+            if cfg.stop_on_success and e < cfg.threshold:
+                end = "success"
+                break
+    except SafetyStopError as exc:
+        end, message = "safety_stop", str(exc)
+    except HardwareError as exc:
+        end, message = "hardware_error", str(exc)
+    except KeyboardInterrupt:
+        end, message = "interrupted", "interrupted by Ctrl-C"
+    except BaseException as exc:
+        end, message = "error", f"{type(exc).__name__}: {exc}"
+        rig.stop()
+        if writer is not None:
+            writer.close(end)
+        raise
+    finally:
+        rig.stop()
+    path = writer.close(end) if writer is not None else None
+    result = CaseResult(
+        case.case_id, name, np.asarray(errors), stages, end, cfg.decision_period, cfg.threshold,
+        case.tags, np.asarray(decide), writer.episode_id if writer is not None else "",
+    )  # fmt: skip
+    out = RigEpisode(result, np.asarray(true_errors), end, message, np.asarray(times).reshape(-1, 4),
+                     np.asarray(rms), path)  # fmt: skip
+    if end == "interrupted":
+        raise DlotkError(f"interrupted by Ctrl-C; both arms stopped and the episode was saved to {path}")
+    return out
+
+
+def calibration_bytes(calibration: Any) -> bytes:
+    """The calibration as the JSON stored in each episode."""
+    body = calibration.to_dict()
+    return json.dumps(body, indent=1, default=lambda o: np.asarray(o).tolist()).encode()
+
+
+def twin_result(ep: RigEpisode) -> CaseResult:
+    """The episode's record over the twin's true errors instead of the tracked ones."""
+    r = ep.result
+    return replace(r, errors=ep.true_errors) if len(ep.true_errors) else r
+
+
+__all__ = ["LoopConfig", "RigEpisode", "calibration_bytes", "run_episode", "schema", "twin_result"]

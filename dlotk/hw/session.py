@@ -1,0 +1,340 @@
+"""``dlotk run``: build the rig (hardware or twin), run a controller towards targets, report.
+
+Everything goes into one output folder, laid out like ``dlotk eval``'s:
+
+* ``episodes/``: one MCAP file per target (see :mod:`dlotk.hw.run` for what it holds);
+* ``results.md`` / ``results.csv`` / ``results.jsonl``: Table I's columns over the tracked
+  error (what the controller saw); in the twin also a row over the simulator's true error;
+* ``curves/<case>.png``: the error curve of each target;
+* ``replay.rrd``: the rerun recording;
+* ``run.json``: the configuration, the rig, tracking accuracy (twin) and the loop's latency
+  budget (capture, tracking, controller, command) against the camera period.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dlotk.errors import DlotkError
+from dlotk.eval.metrics import CaseResult
+from dlotk.eval.suites import EvalSuite, resolve_suite
+from dlotk.hw.config import SIM_TWIN, ArmSpec, RigConfig, load_rig_config, plain
+from dlotk.hw.rig import Rig
+from dlotk.hw.run import LoopConfig, RigEpisode, StatusFn, calibration_bytes, run_episode, twin_result
+from dlotk.hw.twin import ArmFaults, TwinWorld
+from dlotk.logs import schema
+from dlotk.sim.config import EnvConfig
+
+CONTROLLERS = ("two-stage", "servo", "rl", "mpc")
+
+TWIN_MAX_SPEED = 0.075
+"""The twin's arms' planar speed limit (m/s): a step of the simulator may move a gripper 10 mm
+in x and in y at once, 14 mm in 0.2 s, which this admits, so the twin does not slow the
+controllers down against plain simulation."""
+
+
+@dataclass(frozen=True)
+class TwinFaults:
+    """Faults injected into the twin (``--rig sim-twin`` only).
+
+    Attributes:
+        drop_prob: Probability that a camera frame is dropped.
+        occlude: Markers hidden under an opaque blob.
+        occlude_from: First frame of the occlusion.
+        occlude_until: First frame after it (``None``: to the end).
+        noise_std: Gaussian image noise (grey levels).
+        refuse_at: Command numbers the left arm refuses (a protective stop).
+    """
+
+    drop_prob: float = 0.0
+    occlude: tuple[int, ...] = ()
+    occlude_from: int = 0
+    occlude_until: int | None = None
+    noise_std: float = 0.0
+    refuse_at: tuple[int, ...] = ()
+
+    @property
+    def any(self) -> bool:
+        """Whether any fault is set."""
+        return bool(self.drop_prob or self.occlude or self.noise_std or self.refuse_at)
+
+
+@dataclass(frozen=True)
+class RigRunConfig:
+    """Configuration of ``dlotk run``; validated on creation.
+
+    Attributes:
+        out: Output folder (must not hold a run already).
+        rig: ``"sim-twin"`` or a rig TOML file.
+        controller: One of :data:`CONTROLLERS`.
+        policy: Policy (or MPC model) file; default: the shipped one for the targets' initial condition.
+        target: A target file, a suite folder, ``"straight"`` or ``"diverse"``. On hardware each
+            target starts from wherever the DLO is; in the twin from the case's initial state.
+        cases: Only the first this many targets.
+        max_steps: Decisions per target.
+        stop_on_success: End a target at the first decision below 10 mm.
+        dry_run: Print commands instead of sending them.
+        eps: Two-stage switching threshold (m).
+        stall_steps: Two-stage stall handover (0: off).
+        image_every: Log every n-th camera frame (0: none).
+        faults: Twin faults.
+        plots: Write the error-curve PNGs.
+        replay: Write the rerun recording.
+        command: The command line, recorded with every episode.
+    """
+
+    out: Path
+    rig: str = SIM_TWIN
+    controller: str = "two-stage"
+    policy: Path | None = None
+    target: str = "straight"
+    cases: int | None = None
+    max_steps: int = 250
+    stop_on_success: bool = True
+    dry_run: bool = False
+    eps: float = 0.03
+    stall_steps: int = 20
+    image_every: int = 1
+    faults: TwinFaults = field(default_factory=TwinFaults)
+    plots: bool = True
+    replay: bool = True
+    command: str = "dlotk run"
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"--controller {self.controller!r} is not one of {', '.join(CONTROLLERS)}")
+        if self.cases is not None and self.cases < 1:
+            raise ValueError(f"--cases {self.cases} must be >= 1")
+        if not 1 <= self.max_steps <= 100_000:
+            raise ValueError(f"--max-steps {self.max_steps} is out of range [1, 100000]")
+        if not (math.isfinite(self.eps) and 0.001 <= self.eps <= 0.5):
+            raise ValueError(f"--eps {self.eps} is out of range [0.001, 0.5] m")
+        if not 0 <= self.stall_steps <= 10_000:
+            raise ValueError(f"--stall-steps {self.stall_steps} is out of range [0, 10000]")
+        if self.faults.any and self.rig != SIM_TWIN:
+            raise ValueError(
+                "fault injection (--drop, --occlude, --noise, --refuse) works only with --rig sim-twin"
+            )
+
+    @property
+    def is_twin(self) -> bool:
+        """Whether the run is on the simulated twin."""
+        return self.rig == SIM_TWIN
+
+
+def sim_twin_config(faults: TwinFaults | None = None, base: EnvConfig | None = None) -> RigConfig:
+    """The twin's rig configuration: the simulator's boxes, a 640x480 camera at 30 Hz."""
+    from dlotk.hw.sim_camera import SimCameraConfig
+    from dlotk.hw.tracker import TrackerConfig
+
+    faults = faults or TwinFaults()
+    env = base or EnvConfig()
+    arms = tuple(ArmSpec("sim", box, max_speed=TWIN_MAX_SPEED) for box in env.boxes)
+    camera = SimCameraConfig(
+        fps=30.0,
+        drop_prob=faults.drop_prob,
+        occlude=faults.occlude,
+        occlude_from=faults.occlude_from,
+        occlude_until=faults.occlude_until,
+        noise_std=faults.noise_std,
+    )
+    return RigConfig(
+        name=SIM_TWIN,
+        arms=(arms[0], arms[1]),
+        camera_kind="sim",
+        camera=camera,
+        tracker=TrackerConfig(),
+        loop=LoopConfig(decision_period=env.control_period, frame_period=1.0 / camera.fps),
+        dlo_length=env.material.length,
+        stretch_limit=env.stretch_limit,
+    )
+
+
+def open_rig(
+    rig_cfg: RigConfig,
+    faults: TwinFaults | None = None,
+    dry_run: bool = False,
+    echo: Callable[[str], Any] = print,
+) -> tuple[Rig, TwinWorld | None, Any]:
+    """Build the rig's devices (not yet connected): ``(rig, twin world or None, calibration)``.
+
+    Raises:
+        DlotkError: A missing calibration, a missing vendor SDK (the ``hardware`` extra).
+    """
+    from dlotk.hw.tracker import MarkerTracker
+
+    env = rig_cfg.env()
+    period = rig_cfg.loop.frame_period
+    faults = faults or TwinFaults()
+    if rig_cfg.is_twin:
+        from dlotk.hw.sim_camera import SimCamera
+        from dlotk.hw.twin import SimArm
+
+        world = TwinWorld(env, period)
+        camera = SimCamera(world.model, world.render_data, rig_cfg.camera, name="twin_overhead")
+        calibration = camera.calibration()
+        arms = (
+            SimArm("left", 0, world, rig_cfg.arms[0].limits, period, ArmFaults(faults.refuse_at)),
+            SimArm("right", 1, world, rig_cfg.arms[1].limits, period),
+        )
+        tracker = MarkerTracker(rig_cfg.tracker, calibration, rig_cfg.dlo_length)
+        return Rig(arms, camera, tracker, env, dry_run, echo), world, calibration
+    from dlotk.hw.calibration import Calibration
+    from dlotk.hw.cameras import make_camera
+    from dlotk.hw.ur import URArm
+
+    assert rig_cfg.calibration is not None
+    calibration = Calibration.load(rig_cfg.calibration)
+    hw_camera = make_camera(rig_cfg.camera_kind, "overhead", rig_cfg.camera)  # type: ignore[arg-type]
+    ur_arms = []
+    for i, (name, spec) in enumerate(zip(("left", "right"), rig_cfg.arms, strict=True)):
+        if spec.driver != "ur":
+            raise DlotkError(f"{rig_cfg.source}: arms.{name}.driver = 'sim' needs --rig sim-twin")
+        # The calibration, not the rig file, says where each base is: it is what was measured.
+        ur_cfg = replace(spec.ur, base_pose=tuple(float(v) for v in calibration.arm_bases[i]))
+        ur_arms.append(URArm(name, ur_cfg, spec.limits, period))
+    tracker = MarkerTracker(rig_cfg.tracker, calibration, rig_cfg.dlo_length)
+    return Rig((ur_arms[0], ur_arms[1]), hw_camera, tracker, env, dry_run, echo), None, calibration
+
+
+@dataclass
+class RunReport:
+    """What ``dlotk run`` produced."""
+
+    out: Path
+    episodes: list[RigEpisode]
+    markdown: str
+    summary: dict[str, Any]
+
+
+def _latency(episodes: list[RigEpisode], frame_period: float) -> dict[str, Any]:
+    times = np.concatenate([e.frame_times for e in episodes]) if episodes else np.zeros((0, 4))
+    out: dict[str, Any] = {"frame_period_ms": round(frame_period * 1e3, 2), "frames": len(times)}
+    if not len(times):
+        return out
+    names = ("capture", "track", "control", "send")
+    for k, name in enumerate(names):
+        col = times[:, k] * 1e3
+        col = col[col > 0] if name == "control" else col
+        if len(col):
+            out[f"{name}_p50_ms"] = round(float(np.percentile(col, 50)), 3)
+            out[f"{name}_p99_ms"] = round(float(np.percentile(col, 99)), 3)
+    # The work of one frame (the camera's wait is not work): tracking + sending, plus the
+    # controller on decision frames.
+    work = (times[:, 1] + times[:, 2] + times[:, 3]) * 1e3
+    out["work_p50_ms"] = round(float(np.percentile(work, 50)), 3)
+    out["work_p99_ms"] = round(float(np.percentile(work, 99)), 3)
+    out["work_p99_fraction_of_period"] = round(float(np.percentile(work, 99)) / (frame_period * 1e3), 3)
+    return out
+
+
+def run_rig(
+    config: RigRunConfig, status: StatusFn | None = None, echo: Callable[[str], Any] = print
+) -> RunReport:
+    """Run ``config`` (see :class:`RigRunConfig`); every target is one logged episode.
+
+    Raises:
+        DlotkError: Bad input (rig file, targets, policy, output folder), checked before any
+            device is touched.
+    """
+    from dlotk.eval.report import plot_case, table_rows, write_tables
+    from dlotk.eval.runner import ControllerSpec
+    from dlotk.logs.dataset import Dataset
+    from dlotk.provenance import provenance
+
+    rig_cfg = sim_twin_config(config.faults) if config.is_twin else load_rig_config(config.rig)
+    env = rig_cfg.env()
+    suite: EvalSuite = resolve_suite(config.target, env).subset(config.cases)
+    spec = ControllerSpec(config.controller, config.policy, config.eps, config.stall_steps).resolved(
+        suite.init
+    )
+    spec.check()
+    if (config.out / "run.json").exists():
+        raise DlotkError(f"{config.out} already holds a run; choose another --out or delete it")
+    loop = replace(rig_cfg.loop, max_steps=config.max_steps, stop_on_success=config.stop_on_success,
+                   image_every=config.image_every)  # fmt: skip
+    controller = spec.build(env)
+    rig, world, calibration = open_rig(rig_cfg, config.faults, config.dry_run, echo)
+    config.out.mkdir(parents=True, exist_ok=True)
+    ds = Dataset.create(
+        config.out / "episodes", meta={"created_by": "dlotk run", "rig": rig_cfg.name}, exist_ok=True
+    )
+    meta = {"command": config.command, **provenance()}
+    record: dict[str, Any] = {
+        "config": plain(config),
+        "rig": rig_cfg.to_json(),
+        "suite": {"name": suite.name, "init": suite.init, "cases": len(suite), "source": suite.source},
+        "policy": str(spec.policy) if spec.policy else None,
+        **meta,
+    }
+    (config.out / "run.json").write_text(json.dumps(record, indent=1, default=str) + "\n")
+    episodes: list[RigEpisode] = []
+    t_start = time.perf_counter()
+    calib_json = calibration_bytes(calibration)
+    rig_json = json.dumps(rig_cfg.to_json(), indent=1, default=str).encode()
+    with rig:
+        for case, eid in zip(suite.cases, ds.allocate_ids(len(suite)), strict=True):
+            ep_meta = {**meta, "controller": spec.name, "policy": str(spec.policy) if spec.policy else None,
+                       "case_id": case.case_id, "tags": list(case.tags), "rig": rig_cfg.name,
+                       "twin": world is not None, "dry_run": config.dry_run, "env": env.to_dict()}  # fmt: skip
+            writer = ds.writer(eid, ep_meta, visuals=True)
+            writer.attach(schema.CALIBRATION_ATTACHMENT, "application/json", calib_json)
+            writer.attach("rig.json", "application/json", rig_json)
+            episodes.append(run_episode(rig, controller, case, env, loop, writer, world, status, spec.name))
+    wall = time.perf_counter() - t_start
+    results = [e.result for e in episodes]
+    groups: list[tuple[str, str, float, list[CaseResult], float]] = [
+        (suite.name, f"{spec.name} on {rig_cfg.name} (tracked)", 1.0, results, wall)
+    ]
+    if world is not None:
+        truth = [
+            replace(twin_result(e), controller=f"{spec.name} on {rig_cfg.name} (true shape)")
+            for e in episodes
+        ]
+        groups.append((suite.name, truth[0].controller, 1.0, truth, wall))
+    rows = table_rows(groups)
+    md, _ = write_tables(rows, config.out)
+    with (config.out / "results.jsonl").open("w") as jl:
+        for e in episodes:
+            line = {**e.result.to_json(), "end_reason": e.end_reason, "message": e.message}
+            if len(e.true_errors):
+                line["true_min_error_mm"] = round(float(np.min(e.true_errors)) * 1e3, 3)
+                line["tracking_rms_mm"] = round(float(np.sqrt(np.mean(e.tracking_rms**2))) * 1e3, 3)
+            jl.write(json.dumps(line) + "\n")
+    summary: dict[str, Any] = {
+        "targets": len(episodes),
+        "successes": sum(e.result.success for e in episodes),
+        "ends": {
+            r: sum(e.end_reason == r for e in episodes) for r in sorted({e.end_reason for e in episodes})
+        },
+        "wall_s": round(wall, 1),
+        "latency": _latency(episodes, loop.frame_period),
+    }
+    if world is not None:
+        rms = np.concatenate([e.tracking_rms for e in episodes])
+        summary["tracking_rms_mm"] = round(float(np.sqrt(np.mean(rms**2))) * 1e3, 3) if len(rms) else None
+        summary["tracking_max_mm"] = round(float(np.max(rms)) * 1e3, 3) if len(rms) else None
+        summary["true_successes"] = sum(twin_result(e).success for e in episodes)
+    record["summary"] = summary
+    (config.out / "run.json").write_text(json.dumps(record, indent=1, default=str) + "\n")
+    if config.plots:
+        for e in episodes:
+            per = [e.result] + (
+                [replace(twin_result(e), controller="true shape")] if world is not None else []
+            )
+            plot_case(e.result.case_id, per, config.out / "curves" / f"{e.result.case_id}.png", config.eps)
+    if config.replay:
+        from dlotk.viz.replay import episodes_to_recording
+
+        logged = Dataset.open(ds.root)
+        episodes_to_recording([logged.read(i) for i in logged.episode_ids()], out=config.out / "replay.rrd",
+                              recording_name=config.command)  # fmt: skip
+    return RunReport(config.out, episodes, md.read_text(), summary)
