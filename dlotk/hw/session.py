@@ -32,6 +32,7 @@ from dlotk.hw.run import LoopConfig, RigEpisode, StatusFn, calibration_bytes, ru
 from dlotk.hw.twin import ArmFaults, TwinWorld
 from dlotk.logs import schema
 from dlotk.sim.config import EnvConfig
+from dlotk.sim.env import make_observation
 
 CONTROLLERS = ("two-stage", "servo", "rl", "mpc")
 
@@ -262,6 +263,11 @@ def run_rig(
     loop = replace(rig_cfg.loop, max_steps=config.max_steps, stop_on_success=config.stop_on_success,
                    image_every=config.image_every)  # fmt: skip
     controller = spec.build(env)
+    # One decision before the arms are connected: torch's first call through a network takes
+    # tens of milliseconds more than the rest, which would otherwise land on the first frame.
+    first = suite.cases[0]
+    controller.reset(first.goal)
+    controller.act(make_observation(first.init_X, first.init_r, first.goal))
     rig, world, calibration = open_rig(rig_cfg, config.faults, config.dry_run, echo)
     config.out.mkdir(parents=True, exist_ok=True)
     ds = Dataset.create(
