@@ -579,8 +579,9 @@ def _exercise_ur_driver() -> list[tuple[str, tuple[Any, ...]]]:
 
 
 def test_every_rtde_call_exists_on_the_real_ur_rtde_with_that_arity() -> None:
-    rtde_control = pytest.importorskip("rtde_control")
-    rtde_receive = pytest.importorskip("rtde_receive")
+    import rtde_control  # the hardware extra is installed for the tests (.ci/run)
+    import rtde_receive
+
     classes = {"control": rtde_control.RTDEControlInterface, "receive": rtde_receive.RTDEReceiveInterface}
     calls = _exercise_ur_driver()
     seen = {name for name, _ in calls}
@@ -697,7 +698,8 @@ class FakeRS:
 
 
 def test_every_pyrealsense2_name_used_exists_on_the_real_module() -> None:
-    rs = pytest.importorskip("pyrealsense2")
+    import pyrealsense2 as rs
+
     fake = FakeRS()
     fake.push(7)
     cam = RealSenseCamera("top", CameraConfig(serial="123", auto_exposure=False, exposure=150.0), rs=fake)
