@@ -173,6 +173,31 @@ def test_eval_runs_cases_in_two_processes(tmp_path: Path) -> None:
     assert scales == [1.0, 1.0, 10.0, 10.0]
 
 
+def test_a_terminated_eval_stops_its_workers(tmp_path: Path) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "term"
+    cmd = [sys.executable, "-m", "dlotk.cli.main", "eval", "-c", "servo", "--suite", "straight", "--cases", "8",
+           "--workers", "2", "--no-plots", "--no-replay", "-q", "--out", str(out)]  # fmt: skip
+    proc = subprocess.Popen(cmd, env={**os.environ, "MUJOCO_GL": "egl"}, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip
+    episodes = out / "episodes" / "episodes"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (episodes.is_dir() and any(episodes.iterdir())):
+        time.sleep(0.2)
+    assert episodes.is_dir(), "no episode started"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+    # The workers went with it: nothing is written after the command has exited.
+    before = sorted((p.name, p.stat().st_size) for p in episodes.iterdir())
+    time.sleep(3)
+    assert sorted((p.name, p.stat().st_size) for p in episodes.iterdir()) == before
+
+
 @pytest.mark.parametrize(
     ("args", "needle"),
     [
