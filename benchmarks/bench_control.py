@@ -11,6 +11,11 @@ timed. MPC is timed on ``--mpc-steps`` decisions per case (each is 15 gradient s
 model; a full episode would take minutes). One torch thread, as on a rig next to a camera
 driver. The last line printed is a JSON object with ``two_stage_p99_ms`` (target <= 2 ms, so a
 30 Hz loop is never limited by the controller), ``mpc_p99_ms``, ``servo_p99_ms`` and ``rl_p99_ms``.
+
+MPC in lockstep (``dlotk eval`` runs a worker's share of a suite that way): one decision for
+``--mpc-batch`` episodes at once (``act_batch``, random states and goals from the suite) is
+timed against one-episode decisions (``act``) of the same controller, interleaved in the same
+run; ``mpc_batch_speedup`` is ``batch * t_one / t_batch``, the episodes' throughput gain.
 """
 
 from __future__ import annotations
@@ -55,12 +60,38 @@ def time_controller(name: str, suite_names: list[str], cases: int, steps: int) -
     return times
 
 
+def time_mpc_batch(batch: int, rounds: int) -> tuple[float, float]:
+    """Median seconds of one ``act`` (one episode) and one ``act_batch`` over ``batch`` episodes."""
+    suite = resolve_suite("diverse")
+    env_cfg = EnvConfig()
+    mpc = ControllerSpec("mpc").resolved("diverse").build(env_cfg)
+    cases = [suite.cases[i % len(suite)] for i in range(batch)]
+    obs = [np.concatenate([c.init_X.reshape(-1), c.init_r.reshape(-1), c.goal.reshape(-1)]) for c in cases]
+    mpc.reset_batch([c.goal for c in cases])
+    mpc.act_batch(obs, list(range(batch)))  # compiles the kernels for this batch size
+    mpc.reset(cases[0].goal)
+    mpc.act(obs[0])
+    one, many = [], []
+    for _ in range(rounds):  # interleaved, so drift on this shared machine hits both alike
+        mpc.reset(cases[0].goal)
+        t0 = time.perf_counter()
+        mpc.act(obs[0])
+        one.append(time.perf_counter() - t0)
+        mpc.reset_batch([c.goal for c in cases])
+        t0 = time.perf_counter()
+        mpc.act_batch(obs, list(range(batch)))
+        many.append(time.perf_counter() - t0)
+    return float(np.median(one)), float(np.median(many))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--cases", type=int, default=4, help="cases per suite")
     p.add_argument("--steps", type=int, default=120, help="decisions per case (two-stage, servo, rl)")
     p.add_argument("--mpc-steps", type=int, default=20, help="decisions per case for mpc")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--mpc-batch", type=int, default=25, help="episodes per lockstep MPC decision (0: skip)")
+    p.add_argument("--mpc-rounds", type=int, default=5, help="timed lockstep decisions")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     suites = ["straight", "diverse"]
@@ -77,6 +108,11 @@ def main() -> None:
         result[f"{key}_p50_ms"] = round(float(np.percentile(t, 50)), 3)
         result[f"{key}_p99_ms"] = round(float(np.percentile(t, 99)), 3)
         result[f"{key}_decisions"] = len(t)
+    if args.mpc_batch > 0:
+        t_one, t_batch = time_mpc_batch(args.mpc_batch, args.mpc_rounds)
+        result["mpc_one_ms"] = round(t_one * 1e3, 1)
+        result[f"mpc_batch{args.mpc_batch}_ms"] = round(t_batch * 1e3, 1)
+        result["mpc_batch_speedup"] = round(args.mpc_batch * t_one / t_batch, 2)
     result |= {
         "cases_per_suite": args.cases,
         "threads": torch.get_num_threads(),
