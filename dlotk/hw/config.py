@@ -2,7 +2,7 @@
 
 A rig is described by one TOML file (see ``datasets/rigs/example.toml``), validated on load:
 every unknown key, wrong type or out-of-range value is reported with the file and the
-field's path, e.g. ``rig.toml: arms.right.max_speed: max_speed=2.0 m/s is out of range (0, 1]``.
+field's path, e.g. ``rig.toml: arms.right: max_speed=2.0 m/s is out of range (0, 1]``.
 
 Layout::
 
@@ -229,6 +229,14 @@ def _arm(name: str, table: dict[str, Any], where: str) -> ArmSpec:
     if driver == "ur":
         from dlotk.hw.ur import URArmConfig
 
+        # Checked here, not by from_table: its list of valid keys would leave out the arm's
+        # own (driver, box, max_speed, max_yaw_rate) and so mislead whoever mistyped one.
+        valid = sorted(
+            {f.name for f in dataclasses.fields(URArmConfig)} | {"driver", "box", "max_speed", "max_yaw_rate"}
+        )
+        unknown = sorted(set(table) - set(valid))
+        if unknown:
+            raise RigConfigError(f"{where}: unknown key {unknown[0]!r}; valid keys: {', '.join(valid)}")
         ur = from_table(URArmConfig, table, where)
     elif table:
         raise RigConfigError(f"{where}: unknown key {sorted(table)[0]!r} for a simulated arm")
@@ -273,11 +281,29 @@ def load_rig_config(path: Path | str) -> RigConfig:
 
     camera = from_table(CameraConfig, cam, f"{name}: camera")
     tracker = from_table(TrackerConfig, dict(top.get("tracker", {})), f"{name}: tracker")
-    loop = from_table(LoopConfig, dict(top.get("loop", {})), f"{name}: loop")
+    loop_table = dict(top.get("loop", {}))
+    # The arms' speed limits are enforced per command as max_speed * frame_period, and a
+    # command goes out every camera frame: a frame period longer than the camera's (the
+    # default 1/30 s with a 60 Hz camera) would let the arms move at twice their limit.
+    # So the frame period is the camera's unless given, and must then agree with it.
+    camera_period = 1.0 / camera.fps
+    loop_table.setdefault("frame_period", camera_period)
+    loop = from_table(LoopConfig, loop_table, f"{name}: loop")
+    if abs(loop.frame_period - camera_period) > 1e-3 * camera_period:
+        raise RigConfigError(
+            f"{name}: loop.frame_period: {loop.frame_period:g} s does not match camera.fps = {camera.fps} "
+            f"({camera_period:g} s); leave it out to take the camera's"
+        )
     calib = top.get("calibration")
     if not isinstance(calib, str):
         raise RigConfigError(f"{name}: calibration: expected the calibration file's path, got {calib!r}")
     calib_path = (path.parent / calib).resolve()
+    # Checked on load, with the field named, rather than when the rig is opened.
+    if not calib_path.is_file():
+        raise RigConfigError(
+            f"{name}: calibration: no such file {calib_path} (relative to the rig file); "
+            "calibrate the rig first (see datasets/rigs/README.md)"
+        )
     try:
         return RigConfig(
             name=str(top.get("name", path.stem)),

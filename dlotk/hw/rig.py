@@ -166,13 +166,40 @@ class Rig:
             raise HardwareError(f"the controller asked for a non-finite command {dr.reshape(-1).tolist()}")
         return safe_increment(self.env, r, dr, None)
 
+    def within_speed(self, dr: np.ndarray) -> np.ndarray:
+        """One frame's increment ``(2, 3)`` scaled by one factor until both arms' speed limits admit it.
+
+        Each arm clips its own command to its speed limits, which on its own would scale the
+        two grippers' motions by different factors and so change their relative motion: an
+        arm held back while it closes in, beside one moving away at full speed, separates the
+        grippers although :meth:`shield` allowed no separation. With arms at 0.05 m/s (the
+        example rig's) a DLO at its stretch limit was pulled past it. One factor for both keeps
+        the relative motion's direction, and with it the stretch-limit rule.
+        """
+        factor = 1.0
+        for i, arm in enumerate(self.arms):
+            limits, period = getattr(arm, "limits", None), getattr(arm, "period", None)
+            if limits is None or period is None:
+                continue
+            planar, yaw = float(np.hypot(dr[i, 0], dr[i, 1])), abs(float(dr[i, 2]))
+            if planar > limits.max_speed * period:
+                factor = min(factor, limits.max_speed * period / planar)
+            if yaw > limits.max_yaw_rate * period:
+                factor = min(factor, limits.max_yaw_rate * period / yaw)
+        # Within rounding of the limits (the twin's yaw share is exactly its limit) the arms'
+        # own clipping takes care of the last ulp; a real cut stays a hair inside the limits,
+        # so that no measure of the length (hypot, or the arm's own) finds it an ulp long.
+        return dr * (factor * (1.0 - 1e-12)) if factor < 1.0 - 1e-9 else dr
+
     def send(self, dr: np.ndarray) -> np.ndarray:
         """Send one frame's increment ``(2, 3)`` to both arms; returns what each actually commanded.
 
-        In a dry run nothing is sent: the command is printed and returned as the one that
-        would have been (after each arm's limits are applied to the current pose).
+        Both arms' shares are first scaled by one factor so that neither arm's speed limits
+        cut its own (see :meth:`within_speed`). In a dry run nothing is sent: the command is
+        printed and returned as the one that would have been (after each arm's limits are
+        applied to the current pose).
         """
-        dr = np.asarray(dr, dtype=np.float64).reshape(2, 3)
+        dr = self.within_speed(np.asarray(dr, dtype=np.float64).reshape(2, 3))
         if self.dry_run:
             out = np.stack(
                 [

@@ -206,7 +206,6 @@ def run_episode(
     obs = rig.observe(cfg.frame_timeout)
     zero = np.zeros((2, 3))
     try:
-        watchdog.check(obs)
         X, r = obs.tracking.X, obs.r
         errors.append(float(shape_error(X, goal)))
         if world is not None:
@@ -214,6 +213,10 @@ def run_episode(
         if writer is not None:
             writer.reset(clock(obs), X, r, goal, errors[-1])
         log_frame(0, obs, zero, zero, 0.0, 0.0, "")
+        # Checked after observation 0 is logged: a stop on the first frame (max_lost_frames = 0
+        # and no tracking) left a writer with nothing to close, which raised ValueError
+        # ("close() before reset()") in place of the safety stop and kept no episode.
+        watchdog.check(obs)
         controller.reset(goal)
         if cfg.stop_on_success and errors[-1] < cfg.threshold:
             end = "success"
