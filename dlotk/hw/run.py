@@ -203,7 +203,14 @@ def run_episode(
                     "lost": bool(tr.lost), "frame": obs.frame.index})  # fmt: skip
 
     end, message = "time_limit", ""
-    obs = rig.observe(cfg.frame_timeout)
+    try:
+        obs = rig.observe(cfg.frame_timeout)
+    except BaseException:
+        # Nothing was recorded and nothing moved: drop the empty episode file, stop, re-raise.
+        rig.stop()
+        if writer is not None:
+            writer.abort(keep=False)
+        raise
     zero = np.zeros((2, 3))
     try:
         X, r = obs.tracking.X, obs.r

@@ -295,6 +295,13 @@ def run_rig(
             writer.attach(schema.CALIBRATION_ATTACHMENT, "application/json", calib_json)
             writer.attach("rig.json", "application/json", rig_json)
             episodes.append(run_episode(rig, controller, case, env, loop, writer, world, status, spec.name))
+            stop = episodes[-1].end_reason in ("safety_stop", "hardware_error")
+            if stop and world is None:
+                # On hardware a safety stop ends the run: the next target would set the arms
+                # moving again before anyone has looked at why they stopped. (The twin resets
+                # the scene for every case, so its run goes on.)
+                echo(f"{case.case_id}: {episodes[-1].message}; the run stops here (arms stopped)")
+                break
     wall = time.perf_counter() - t_start
     results = [e.result for e in episodes]
     groups: list[tuple[str, str, float, list[CaseResult], float]] = [

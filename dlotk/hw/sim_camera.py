@@ -372,6 +372,9 @@ class SimCamera(Device):
         self._index += 1
         if self._dropped(index):
             self.dropped += 1
+            # The source is called once per frame slot, dropped or not: the twin advances its
+            # physics on every call, so the scene moves on while a frame is lost, as a real one does.
+            self._source()
             return None
         stamp, wall = time.monotonic(), time.time()
         d = self._sync(self._source())
