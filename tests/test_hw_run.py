@@ -220,6 +220,8 @@ def test_run_sim_twin_end_to_end(tmp_path: Path) -> None:
     assert "two-stage on sim-twin (tracked)" in (out / "results.md").read_text()
     summary = json.loads((out / "run.json").read_text())["summary"]
     assert summary["successes"] == 2 and 0 < summary["tracking_rms_mm"] < 2.0
+    # Every frame, the second episode's first ones included (the tracker starts afresh per target).
+    assert summary["tracking_max_mm"] < 3.0
     lat = summary["latency"]
     assert lat["frames"] == sum(6 * x["steps"] + 1 for x in lines)
     assert (
@@ -253,7 +255,35 @@ def test_twin_tracks_the_simulated_dlo_like_plain_simulation(case: EvalCase) -> 
     twin.check_commands()
 
 
+def test_each_episode_tracks_afresh_after_the_cable_moved() -> None:
+    # Two targets in a row on one rig: the twin puts the second case's initial shape in place,
+    # far from where the first episode left the cable; continuity carried over from the last
+    # frame would reject those markers (and act on stale ones) for the first frames.
+    from dlotk.eval.suites import resolve_suite
+
+    twin = Twin()
+    # diverse-21 (grippers close, ends turned) then straight-04: without the per-episode reset
+    # the second episode's first frames were 109 mm off.
+    first, second = resolve_suite("diverse").cases[21], resolve_suite("straight").cases[4]
+    twin.run(_servo(twin.env), first, 1)
+    ep = twin.run(_servo(twin.env), second, 1)
+    assert np.max(ep.tracking_rms) < 0.001, ep.tracking_rms
+
+
 # -- faults --------------------------------------------------------------------------------------
+
+
+def test_the_loop_holds_still_on_a_frame_with_most_markers_hidden(case: EvalCase, tmp_path: Path) -> None:
+    # Four markers hidden on frame 6, the one decision 1 is made from: that decision holds
+    # (nothing sent), and the next ones act again.
+    twin = Twin(TwinFaults(occlude=(3, 4, 5, 6), occlude_from=6, occlude_until=7))
+    writer = _writer(tmp_path)
+    ep = twin.run(_servo(twin.env), case, 4, writer)
+    assert ep.end_reason == "time_limit" and ep.result.stages[1] == "hold"
+    assert "hold" not in ep.result.stages[2:]
+    held = [f for f in _rig_frames(ep.path) if f.step == 1]  # type: ignore[arg-type]
+    assert len(held) == 6 and all(not any(f.sent) or max(abs(v) for v in f.sent) == 0 for f in held)
+    twin.check_commands()
 
 
 def test_brief_occlusion_recovers(case: EvalCase, tmp_path: Path) -> None:
@@ -416,11 +446,22 @@ def test_dry_run_prints_clipped_commands_and_moves_nothing(case: EvalCase, tmp_p
 # -- the watchdog ------------------------------------------------------------------------------
 
 
-def _obs(index: int, lost: bool = False) -> Any:
+def _obs(index: int, lost: bool = False, seen: int = 13) -> Any:
     reason = "marker 3 unseen for 5 frames" if lost else ""
-    return SimpleNamespace(
-        frame=SimpleNamespace(index=index), tracking=SimpleNamespace(lost=lost, reason=reason)
-    )
+    visible = np.arange(13) < seen
+    tracking = SimpleNamespace(lost=lost, reason=reason, visible=visible, from_ends=np.zeros(13, dtype=bool))
+    return SimpleNamespace(frame=SimpleNamespace(index=index), tracking=tracking)
+
+
+def test_watchdog_refuses_frames_with_most_markers_unseen() -> None:
+    # Estimates of 10 unseen markers are guesses (an episode's first frames once were 109 mm
+    # off): such a frame is not usable, though the tracker has not yet called it lost.
+    dog = Watchdog(2)
+    assert dog.check(_obs(0)) and dog.check(_obs(1, seen=10))
+    assert not dog.check(_obs(2, seen=9)) and dog.lost == 1
+    assert not dog.check(_obs(3, seen=3))
+    with pytest.raises(SafetyStopError, match="only 3 markers seen"):
+        dog.check(_obs(4, seen=3))
 
 
 def test_watchdog_counts_lost_frames_in_a_row() -> None:

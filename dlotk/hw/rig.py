@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from dlotk.constants import N_KEYPOINTS
 from dlotk.hw.base import Arm, Camera, Frame, HardwareError, SafetyStopError
 from dlotk.hw.tracker import MarkerTracker, Tracking
 from dlotk.sim.config import EnvConfig
@@ -53,33 +54,47 @@ class RigObservation:
 
 
 class Watchdog:
-    """Stops the rig when tracking is lost for more than ``max_lost_frames`` frames in a row.
+    """Judges every frame usable or not, and stops the rig after too many unusable ones in a row.
 
-    A frame counts as lost when the tracker says so, or when the camera's frame counter
-    jumped (dropped frames count as lost ones).
+    A frame is unusable when the tracker calls it lost, or when fewer than ``min_visible``
+    markers were measured in it (an end marker filled from its gripper counts as measured):
+    with most markers unseen the estimates are guesses, and a controller must not act on
+    them. Frames the camera dropped (a jump in its counter) count as unusable too.
+
+    Args:
+        max_lost_frames: Unusable frames in a row before the safety stop.
+        min_visible: Markers that must be measured for a frame to be usable.
     """
 
-    def __init__(self, max_lost_frames: int) -> None:
+    def __init__(self, max_lost_frames: int, min_visible: int = N_KEYPOINTS - 3) -> None:
         if max_lost_frames < 0:
             raise ValueError(f"max_lost_frames={max_lost_frames} must be >= 0")
+        if not 1 <= min_visible <= N_KEYPOINTS:
+            raise ValueError(f"min_visible={min_visible} is out of range [1, {N_KEYPOINTS}]")
         self.max_lost_frames = max_lost_frames
+        self.min_visible = min_visible
         self.lost = 0
         self._last_index: int | None = None
 
-    def check(self, obs: RigObservation) -> None:
-        """Count this frame; raise when the limit is passed.
+    def check(self, obs: RigObservation) -> bool:
+        """Count this frame; whether it is usable.
 
         Raises:
-            SafetyStopError: Tracking lost for more than ``max_lost_frames`` frames.
+            SafetyStopError: More than ``max_lost_frames`` unusable frames in a row.
         """
+        tr = obs.tracking
         dropped = 0 if self._last_index is None else max(0, obs.frame.index - self._last_index - 1)
         self._last_index = obs.frame.index
-        self.lost = self.lost + 1 + dropped if obs.tracking.lost else (dropped if dropped else 0)
+        seen = int(np.sum(np.asarray(tr.visible, dtype=bool) | np.asarray(tr.from_ends, dtype=bool)))
+        why = tr.reason if tr.lost else (f"only {seen} markers seen" if seen < self.min_visible else "")
+        usable = not why
+        self.lost = (self.lost if not usable else 0) + (0 if usable else 1) + dropped
         if self.lost > self.max_lost_frames:
-            why = obs.tracking.reason if obs.tracking.lost else f"{dropped} frames dropped"
             raise SafetyStopError(
-                f"tracking lost for {self.lost} frames (limit {self.max_lost_frames}): {why}; both arms stopped"
+                f"tracking lost for {self.lost} frames (limit {self.max_lost_frames}): "
+                f"{why or f'{dropped} frames dropped'}; both arms stopped"
             )
+        return usable
 
 
 class Rig:

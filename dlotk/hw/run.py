@@ -158,6 +158,10 @@ def run_episode(
     watchdog = Watchdog(cfg.max_lost_frames)
     if world is not None:
         world.place(case.init_X, case.init_r)
+    # Each episode orders the markers from scratch: continuity from the last episode's final
+    # frame would reject a cable that moved in between (the twin places each case's initial
+    # state; on the rig a person may have moved it), and act on stale markers meanwhile.
+    rig.tracker.reset()
     executed = getattr(controller, "executed", None)
     errors: list[float] = []
     true_errors: list[float] = []
@@ -223,17 +227,23 @@ def run_episode(
         # Checked after observation 0 is logged: a stop on the first frame (max_lost_frames = 0
         # and no tracking) left a writer with nothing to close, which raised ValueError
         # ("close() before reset()") in place of the safety stop and kept no episode.
-        watchdog.check(obs)
+        usable = watchdog.check(obs)
         controller.reset(goal)
         if cfg.stop_on_success and errors[-1] < cfg.threshold:
             end = "success"
         for step in range(cfg.max_steps if end != "success" else 0):
             t0 = time.perf_counter()
-            dr, ainfo = controller.act(make_observation(X, r, goal))
+            if usable:
+                dr, ainfo = controller.act(make_observation(X, r, goal))
+                stage = str(ainfo.get("stage", name))
+            else:
+                # Hold still rather than act on a frame whose markers are guesses; the watchdog
+                # stops the rig if no usable frame comes in time.
+                dr, stage = np.zeros((2, 3)), "hold"
             control_s = time.perf_counter() - t0
             decide.append(control_s)
-            stage = str(ainfo.get("stage", name))
-            safe = rig.shield(r, dr)
+            # A hold sends nothing at all (the shield would add its inward push near the limit).
+            safe = rig.shield(r, dr) if stage != "hold" else np.zeros((2, 3))
             share = safe / k
             total = np.zeros((2, 3))
             for j in range(k):
@@ -243,8 +253,8 @@ def run_episode(
                 total += sent
                 obs = rig.observe(cfg.frame_timeout)
                 log_frame(step, obs, share, sent, control_s if j == 0 else 0.0, send_s, stage)
-                watchdog.check(obs)
-            if executed is not None:
+                usable = watchdog.check(obs)
+            if executed is not None and stage != "hold":
                 executed(total)
             X, r = obs.tracking.X, obs.r
             e = float(shape_error(X, goal))
