@@ -18,8 +18,8 @@ the rest of the sequence shifted by one.
   gradient, which leaves each row's gradient its own (no row's cost depends on another's
   ``z``), and Adam's update is elementwise, so each row follows the same iterates as it would
   alone; the best iterate is kept per row. A batch of 25 costs about 1.5 times one episode
-  on this CPU (the model's per-call overhead dominates), which is what makes the full
-  evaluation suites affordable.
+  on this CPU (the model's per-call overhead dominates; ``benchmarks/bench_control.py``
+  measures it), which is what makes the full evaluation suites affordable.
 """
 
 from __future__ import annotations
