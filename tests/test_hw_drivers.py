@@ -296,6 +296,9 @@ def test_get_pose_maps_the_tcp_to_the_table_frame() -> None:
         arm.get_pose()
     with arm:
         np.testing.assert_allclose(arm.get_pose(), START, atol=1e-12)
+        obs = arm.get_observation()
+        np.testing.assert_allclose(obs["pose"], START, atol=1e-12)
+        assert obs["tcp_pose"].shape == (6,) and obs["stamp"] > 0
 
 
 def test_send_action_streams_the_exact_servol_pose() -> None:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass
 from types import ModuleType, TracebackType
-from typing import Protocol, Self, runtime_checkable
+from typing import Any, Protocol, Self, runtime_checkable
 
 import numpy as np
 
@@ -77,6 +77,10 @@ class Arm(Protocol):
 
     def get_pose(self) -> np.ndarray:
         """The gripper's measured pose ``(3,)`` = ``(x, y, yaw)`` in the table frame."""
+        ...
+
+    def get_observation(self) -> dict[str, Any]:
+        """What the arm reports in one read: at least ``"pose"`` (as :meth:`get_pose`) and ``"stamp"``."""
         ...
 
     def send_action(self, dr: np.ndarray) -> np.ndarray:

@@ -20,7 +20,9 @@ which is what a UR controller does when it hits its own limits.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, replace
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -180,6 +182,10 @@ class SimArm(Device):
         """The simulated gripper's pose ``(3,)`` in the table frame."""
         self._check()
         return self.world.r[self.index].copy()
+
+    def get_observation(self) -> dict[str, Any]:
+        """``{"pose": (3,) table frame, "stamp": monotonic s}``."""
+        return {"pose": self.get_pose(), "stamp": time.monotonic()}
 
     def send_action(self, dr: np.ndarray) -> np.ndarray:
         """Clip ``dr`` to the limits and move the simulated gripper by it over the next period.

@@ -28,6 +28,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -457,6 +458,11 @@ class URArm(Device):
             HardwareError: Not connected, or the robot gives no valid pose.
         """
         return self._planar(self.get_tcp_pose())
+
+    def get_observation(self) -> dict[str, Any]:
+        """``{"pose": (3,) table frame, "tcp_pose": (6,) base frame, "stamp": monotonic s}``, one read."""
+        tcp = self.get_tcp_pose()
+        return {"pose": self._planar(tcp), "tcp_pose": tcp, "stamp": time.monotonic()}
 
     def send_action(self, dr: np.ndarray) -> np.ndarray:
         """Move by ``dr`` ``(3,)`` (table frame) over one period; returns the increment sent.
