@@ -588,6 +588,14 @@ def test_fault_options_need_the_twin(tmp_path: Path) -> None:
         RigRunConfig(out=tmp_path, rig=str(EXAMPLE), faults=TwinFaults(drop_prob=0.1))
 
 
+def test_mpc_is_refused_on_a_hardware_rig(tmp_path: Path) -> None:
+    result = _invoke(
+        "run", "--rig", str(EXAMPLE), "-c", "mpc", "--target", "straight", "--out", str(tmp_path / "o")
+    )
+    _one_line_error(result, "too slow for a hardware rig")
+    RigRunConfig(out=tmp_path, controller="mpc")  # the twin is not paced by a clock: allowed
+
+
 # -- the safety property ---------------------------------------------------------------------------
 
 

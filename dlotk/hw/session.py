@@ -120,6 +120,12 @@ class RigRunConfig:
             raise ValueError(f"--eps {self.eps} is out of range [0.001, 0.5] m")
         if not 0 <= self.stall_steps <= 10_000:
             raise ValueError(f"--stall-steps {self.stall_steps} is out of range [0, 10000]")
+        if self.controller == "mpc" and self.rig != SIM_TWIN:
+            # About 0.75 s a decision (benchmarks/bench_control.py) against a 0.2 s decision
+            # period: the camera's frames would pile up unread and the watchdog would stop the arms.
+            raise ValueError(
+                "--controller mpc is too slow for a hardware rig (about 0.75 s a decision); use --rig sim-twin"
+            )
         if self.faults.any and self.rig != SIM_TWIN:
             raise ValueError(
                 "fault injection (--drop, --occlude, --noise, --refuse) works only with --rig sim-twin"
