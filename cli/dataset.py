@@ -199,3 +199,95 @@ def suite(
         f"wrote {len(s)} {kind} cases ({n_opp} opposite-curvature; initial error median {errs[len(errs) // 2]:.0f} mm, "
         f"{errs[0]:.0f}-{errs[-1]:.0f} mm) to {out} in {time.perf_counter() - t0:.1f} s"
     )
+
+
+EXPORT_HELP = """Export a dataset in another format; --format lerobot writes a LeRobot v3.0 dataset.
+
+One frame per observation: observation.state (26 keypoint coordinates, then both gripper poses), observation.goal, action (the increment that followed; zeros with action.valid false on the last frame), next.reward, next.done, ...; every element is named in meta/info.json. Camera frames (/camera/image) become VP9 video per episode. `rerun` opens the result (rerun.experimental.LeRobotReader) and `dlotk dataset import` turns it back into the same dataset.
+
+Examples:
+
+  dlotk dataset export datasets/eval_straight --format lerobot --out runs/eval_straight_lerobot
+
+  dlotk dataset export runs/twin/episodes --format lerobot --out runs/twin_lerobot
+"""
+
+
+@app.command("export", help=EXPORT_HELP)
+@one_line_errors
+def export(
+    path: Annotated[Path, typer.Argument(help=f"A dataset folder (holding {MARKER}).", show_default=False)],
+    out: Path = typer.Option(..., "--out", "-o", help="Folder to create (must not exist or be empty)."),
+    fmt: str = typer.Option("lerobot", "--format", "-f", help="Output format: lerobot (LeRobot v3.0)."),
+    no_video: bool = typer.Option(False, "--no-video", help="Leave camera frames out."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Export a dataset (see EXPORT_HELP)."""
+    from dlotk.logs.lerobot import export_lerobot
+
+    _require(path)
+    if fmt != "lerobot":
+        raise DataError(f"unknown format {fmt!r}; the formats are: lerobot")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise DataError(f"{out}: already exists and is not empty; pick a new output folder")
+    n = len(Dataset.open(path))
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn("[bold]export"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        console=Console(stderr=True), disable=quiet or n <= 3,  # a bar only for more than a few episodes
+    ) as bar:  # fmt: skip
+        task = bar.add_task("export", total=n)
+        rep = export_lerobot(
+            path, out, video=not no_video, progress=lambda done, _n: bar.update(task, completed=done)
+        )
+    video = f"{rep.videos} videos" if rep.videos else f"no video ({rep.video_note})"
+    typer.echo(
+        f"wrote LeRobot v3.0 dataset {rep.out}: {rep.episodes} episodes, {rep.frames} frames, {video}, "
+        f"{_size(rep.bytes)}"
+    )
+
+
+IMPORT_HELP = """Import a LeRobot v3.0 dataset written by `dlotk dataset export` into a new dlotk dataset.
+
+Episodes keep their ids, configurations and end reasons, and every array comes back bit for bit (float64); video frames come back as /camera/image JPEG frames, one per observation. A LeRobot dataset made by other tools is refused (it lacks the dlotk record).
+
+Examples:
+
+  dlotk dataset import runs/eval_straight_lerobot --out runs/eval_straight_again
+
+  dlotk dataset check runs/eval_straight_again
+"""
+
+
+@app.command("import", help=IMPORT_HELP)
+@one_line_errors
+def import_(
+    path: Annotated[Path, typer.Argument(help="A LeRobot v3.0 dataset folder (holding meta/info.json).")],
+    out: Path = typer.Option(..., "--out", "-o", help="dlotk dataset folder to create (new or empty)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Import a LeRobot dataset (see IMPORT_HELP)."""
+    from dlotk.logs.lerobot import import_lerobot, read_info
+
+    _require(path)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise DataError(f"{out}: already exists and is not empty; pick a new folder for the dataset")
+    n = int(read_info(path).get("total_episodes", 0))
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn("[bold]import"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        console=Console(stderr=True), disable=quiet or n <= 3,  # a bar only for more than a few episodes
+    ) as bar:  # fmt: skip
+        task = bar.add_task("import", total=n)
+        ds = import_lerobot(path, out, progress=lambda done, _n: bar.update(task, completed=done))
+    i = ds.info()
+    typer.echo(
+        f"wrote dlotk dataset {ds.root}: {i.episodes} episodes, {i.steps} steps, {_size(i.total_bytes)}"
+    )
+
+
+from dlotk.cli.dataset_ops import register as _register_ops  # noqa: E402 - card, merge, split, filter
+
+_register_ops(app)
