@@ -228,6 +228,7 @@ def evaluate(
                     jl.flush()
                     results[(suite.name, c, scale)] = res
                     groups.append((suite.name, c, scale, res, wall))
+    ds.write_card(quiet=True)  # the workers' own card updates are rate limited
     rows = table_rows(groups)
     md, csv_path = write_tables(rows, config.out)
     files: dict[str, Any] = {"table_md": md, "table_csv": csv_path, "episodes": ds.root, "plots": []}

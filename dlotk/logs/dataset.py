@@ -16,12 +16,14 @@ replaced by hand, a torn last line), it is rebuilt from the files' MCAP summarie
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import fcntl
 import json
 import os
 import re
 import time
+import warnings
 from collections import Counter
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -31,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 import dlotk
 from dlotk.errors import DataError
 from dlotk.logs import types
+from dlotk.logs.card import CARD
 from dlotk.logs.reader import episode_info, read_episode
 from dlotk.logs.types import EpisodeData
 from dlotk.logs.writer import PARTIAL_SUFFIX, EpisodeInfo, EpisodeWriter
@@ -49,6 +52,9 @@ _VERIFIED = ".cache/verified.json"
 ID_PREFIX = "ep-"
 _ID_RE = re.compile(r"^ep-(\d+)$")
 _MAX_FLAT_KEYS = 64
+CARD_INTERVAL_S = 10.0
+"""Least time between two card rewrites while episodes are being published (see ``_append``)."""
+_DIRTY_CARDS: dict[Path, Dataset] = {}  # strong refs: a command's Dataset may be gone by exit
 UNFINISHED = (
     "unfinished episode: its writer crashed, was killed or aborted before close(); "
     "delete the file once you no longer need it"
@@ -185,6 +191,7 @@ class Dataset:
     def __init__(self, root: Path, marker: dict[str, Any]) -> None:
         self.root = root
         self.meta: dict[str, Any] = dict(marker.get("meta", {}))
+        self._marker = dict(marker)
         self._index: dict[str, dict[str, Any]] = {}
         self._bad: dict[str, str] = {}
 
@@ -224,7 +231,9 @@ class Dataset:
         tmp.write_text(json.dumps(marker, indent=2, sort_keys=True, default=str) + "\n")
         os.replace(tmp, root / MARKER)
         (root / INDEX).touch()
-        return cls.open(root)
+        ds = cls.open(root)
+        ds._card_quietly(locked=False)
+        return ds
 
     @classmethod
     def open(cls, root: Path | str) -> Dataset:
@@ -310,6 +319,69 @@ class Dataset:
         finally:
             os.close(fd)
         self._index[info.episode_id] = _entry(info, self.root)
+        # The card is rewritten from the whole index, so not on every episode: at most once per
+        # CARD_INTERVAL_S (judged by the card's mtime, so it holds across the processes writing
+        # into the dataset), and once more at exit of a process whose last update was skipped
+        # (flush_cards); commands whose episodes are published by worker processes call
+        # write_card() when their workers are done. A card is derived data: a failure to write
+        # it is a warning and never touches the episode, already published above.
+        try:
+            age = time.time() - (self.root / CARD).stat().st_mtime
+        except OSError:
+            age = CARD_INTERVAL_S
+        if age >= CARD_INTERVAL_S:
+            self._card_quietly(locked=True)
+        else:
+            _DIRTY_CARDS[self.root.resolve()] = self
+
+    # ------------------------------------------------------------------ card
+
+    def write_card(self, *, quiet: bool = False) -> Path:
+        """Rewrite the dataset card ``<root>/README.md`` from the index (see :mod:`dlotk.logs.card`).
+
+        Commands whose episodes are published by worker processes (``dlotk eval``) call it once
+        their workers are done, since the workers' own updates are rate limited.
+
+        Args:
+            quiet: A failure is a warning instead of an exception (the card is derived data).
+
+        Returns:
+            The card's path.
+        """
+        if quiet:
+            self._card_quietly(locked=False)
+            return self.root / CARD
+        self._sync_index()
+        with self._locked():
+            return self._write_card_locked()
+
+    def _write_card_locked(self) -> Path:
+        from dlotk.logs.card import build_card, render_card
+
+        entries, _ = self._read_index()  # the file, not self._index: other processes append too
+        first = None
+        if entries:
+            try:
+                first = episode_info(self.episode_path(min(entries))).config
+            except (DataError, ValueError):
+                first = None
+        card = build_card(self.root, self._marker, list(entries.values()), first)
+        text = render_card(card, str(self.meta.get("description", "")))
+        path = self.root / CARD
+        tmp = path.with_name(CARD + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+        _DIRTY_CARDS.pop(self.root.resolve(), None)
+        return path
+
+    def _card_quietly(self, *, locked: bool) -> None:
+        try:
+            if locked:
+                self._write_card_locked()
+            else:
+                self.write_card()
+        except Exception as exc:  # never let the card cost an episode or a command
+            warnings.warn(f"{self.root}: could not write the dataset card ({exc})", stacklevel=2)
 
     def allocate_ids(self, n: int) -> list[str]:
         """Reserve ``n`` new episode ids (``ep-000000`` ...), continuing after every id ever used.
@@ -559,3 +631,12 @@ class Dataset:
             problems.append((name, UNFINISHED))
         self._sync_index()
         return CheckReport(root=self.root, checked=len(files) + len(partial), problems=sorted(problems))
+
+
+def flush_cards() -> None:
+    """Rewrite the cards whose last update was skipped by the rate limit (runs at exit too)."""
+    for ds in list(_DIRTY_CARDS.values()):
+        ds._card_quietly(locked=False)
+
+
+atexit.register(flush_cards)

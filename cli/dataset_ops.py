@@ -1,0 +1,135 @@
+"""``dlotk dataset card|merge|split|filter``: dataset cards and whole-dataset copies (dlotk.logs.ops).
+
+Registered on the ``dlotk dataset`` app by :func:`register` (called at the end of cli/dataset.py).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from dlotk.cli.common import one_line_errors
+from dlotk.logs.ops import WHERE_KEYS, OpResult
+
+CARD_HELP = """Regenerate a dataset's card, <PATH>/README.md: YAML front matter (name, license, dlotk and schema versions, setup, material, counts, initial conditions, how it was produced) and a short description.
+
+dlotk writes the card when a dataset is created and keeps it current as episodes are added; this rewrites it now (e.g. after copying episode files in by hand). A description in dataset.json's meta ("description") is kept.
+
+Examples:
+
+  dlotk dataset card datasets/diverse_shapes
+
+  dlotk dataset card runs/demo
+"""
+
+MERGE_HELP = """Merge datasets into a new one: every episode file is copied (never re-simulated), the sources are not touched.
+
+The schema versions must agree, and so must the env setups (material, workspace boxes, step bounds, sim step); otherwise one line names the two datasets and the first differing field. --allow-mixed merges different setups anyway (e.g. eval episodes at several stiffnesses). Episodes keep their ids; ids already taken by an earlier source get the next free ids, and OUT/origin.json maps every episode to its source and old id.
+
+Examples:
+
+  dlotk dataset merge runs/collect-a runs/collect-b --out runs/collect-ab
+
+  dlotk dataset merge runs/eval-1x runs/eval-2x --out runs/eval-all --allow-mixed
+"""
+
+SPLIT_HELP = """Split a dataset by episode into new datasets, one per ratio (weights, normalised: 0.8,0.2 = 8,2).
+
+Episodes are shuffled with --seed (same seed, same split), then cut; the parts are disjoint, together hold every episode, keep their ids and are copied byte for byte. Give one --out per ratio, in order.
+
+Examples:
+
+  dlotk dataset split runs/demo --ratios 0.8,0.2 --out runs/demo-train --out runs/demo-val
+
+  dlotk dataset split runs/demo --ratios 8,1,1 --seed 3 --out runs/tr --out runs/va --out runs/te
+"""
+
+
+def _where_help() -> str:
+    keys = "\n\n".join(f"  {k}: {h}" for k, (h, _) in WHERE_KEYS.items())
+    return f"""Copy the episodes that match every --where condition into a new dataset (byte for byte; the source is not touched).
+
+A condition is KEY=VALUE or KEY!=VALUE; several --where are ANDed. Numbers compare as numbers, anything else as text (case-insensitive; booleans are true/false). Keys:
+
+{keys}
+
+  config.KEY: any flattened config key (`dlotk dataset info` lists them), e.g. config.env.material.young=5e6
+
+Examples:
+
+  dlotk dataset filter runs/demo --where init=diverse --out runs/demo-diverse
+
+  dlotk dataset filter runs/eval/episodes --where controller=two-stage --where success=true --out runs/ts-ok
+
+  dlotk dataset filter runs/demo --where end_reason!=time_limit --out runs/demo-failures
+"""
+
+
+def _summary(title: str, results: list[OpResult]) -> None:
+    table = Table("dataset", "episodes", "steps", "renumbered", title=title, title_justify="left")
+    for r in results:
+        table.add_row(str(r.out), str(r.episodes), str(r.steps), str(len(r.renamed)))
+    Console().print(table)
+    for r in results:
+        for new, (src, old) in sorted(r.renamed.items()):
+            typer.echo(f"  {new} <- {src}/{old}")
+
+
+def _parse_ratios(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.replace(":", ",").split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"--ratios {text!r}: expected numbers separated by commas, e.g. 0.8,0.2") from None
+
+
+def register(app: typer.Typer) -> None:
+    """Add the card, merge, split and filter commands to ``app``."""
+
+    @app.command("card", help=CARD_HELP)
+    @one_line_errors
+    def card(path: Path = typer.Argument(..., help="A dataset folder.", show_default=False)) -> None:
+        from dlotk.logs.card import read_card
+        from dlotk.logs.dataset import Dataset
+
+        written = Dataset.open(path).write_card()
+        fm = read_card(path)
+        typer.echo(
+            f"wrote {written}: {fm['episodes']} episodes, {fm['steps']} steps, schema v{fm['schema_version']}"
+        )
+
+    @app.command("merge", help=MERGE_HELP)
+    @one_line_errors
+    def merge(
+        sources: list[Path] = typer.Argument(..., help="Two or more dataset folders.", show_default=False),
+        out: Path = typer.Option(..., "--out", "-o", help="New dataset folder (must not exist)."),
+        allow_mixed: bool = typer.Option(False, "--allow-mixed", help="Merge even if the env setups differ."),
+    ) -> None:
+        from dlotk.logs.ops import merge as do_merge
+
+        _summary("merged", [do_merge(sources, out, allow_mixed=allow_mixed)])
+
+    @app.command("split", help=SPLIT_HELP)
+    @one_line_errors
+    def split(
+        path: Path = typer.Argument(..., help="A dataset folder.", show_default=False),
+        ratios: str = typer.Option(..., "--ratios", "-r", help="Comma-separated weights, e.g. 0.8,0.2."),
+        out: list[Path] = typer.Option(..., "--out", "-o", help="One new folder per ratio (repeat)."),
+        seed: int = typer.Option(0, "--seed", help="Shuffle seed."),
+    ) -> None:
+        from dlotk.logs.ops import split as do_split
+
+        _summary("split", do_split(path, _parse_ratios(ratios), out, seed=seed))
+
+    @app.command("filter", help=_where_help())
+    @one_line_errors
+    def filter_(
+        path: Path = typer.Argument(..., help="A dataset folder.", show_default=False),
+        where: list[str] = typer.Option(..., "--where", "-w", help="KEY=VALUE or KEY!=VALUE (repeat: AND)."),
+        out: Path = typer.Option(..., "--out", "-o", help="New dataset folder (must not exist)."),
+    ) -> None:
+        from dlotk.logs.ops import filter_dataset
+
+        _summary("filtered", [filter_dataset(path, where, out)])
