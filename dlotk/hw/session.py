@@ -252,10 +252,7 @@ def run_rig(
         DlotkError: Bad input (rig file, targets, policy, output folder), checked before any
             device is touched.
     """
-    from dlotk.eval.report import plot_case, table_rows, write_tables
     from dlotk.eval.runner import ControllerSpec
-    from dlotk.logs.dataset import Dataset
-    from dlotk.provenance import provenance
 
     rig_cfg = sim_twin_config(config.faults) if config.is_twin else load_rig_config(config.rig)
     env = rig_cfg.env()
@@ -275,6 +272,26 @@ def run_rig(
     controller.reset(first.goal)
     controller.act(make_observation(first.init_X, first.init_r, first.goal))
     rig, world, calibration = open_rig(rig_cfg, config.faults, config.dry_run, echo)
+    # Connected before anything is written: a camera or arm that cannot be reached fails the
+    # command with nothing left behind, so the same --out works once the hardware is there.
+    rig.connect()
+    try:
+        return _run_connected(config, rig_cfg, env, suite, spec, controller, rig, world, calibration, loop,
+                              status, echo)  # fmt: skip
+    finally:
+        rig.disconnect()
+
+
+def _run_connected(
+    config: RigRunConfig, rig_cfg: RigConfig, env: EnvConfig, suite: EvalSuite, spec: Any, controller: Any,
+    rig: Rig, world: TwinWorld | None, calibration: Any, loop: LoopConfig, status: StatusFn | None,
+    echo: Callable[[str], Any],
+) -> RunReport:  # fmt: skip
+    """The part of :func:`run_rig` that runs on a connected rig."""
+    from dlotk.eval.report import plot_case, table_rows, write_tables
+    from dlotk.logs.dataset import Dataset
+    from dlotk.provenance import provenance
+
     config.out.mkdir(parents=True, exist_ok=True)
     ds = Dataset.create(
         config.out / "episodes", meta={"created_by": "dlotk run", "rig": rig_cfg.name}, exist_ok=True
@@ -292,22 +309,21 @@ def run_rig(
     t_start = time.perf_counter()
     calib_json = calibration_bytes(calibration)
     rig_json = json.dumps(rig_cfg.to_json(), indent=1, default=str).encode()
-    with rig:
-        for case, eid in zip(suite.cases, ds.allocate_ids(len(suite)), strict=True):
-            ep_meta = {**meta, "controller": spec.name, "policy": str(spec.policy) if spec.policy else None,
-                       "case_id": case.case_id, "tags": list(case.tags), "rig": rig_cfg.name,
-                       "twin": world is not None, "dry_run": config.dry_run, "env": env.to_dict()}  # fmt: skip
-            writer = ds.writer(eid, ep_meta, visuals=True)
-            writer.attach(schema.CALIBRATION_ATTACHMENT, "application/json", calib_json)
-            writer.attach("rig.json", "application/json", rig_json)
-            episodes.append(run_episode(rig, controller, case, env, loop, writer, world, status, spec.name))
-            stop = episodes[-1].end_reason in ("safety_stop", "hardware_error")
-            if stop and world is None:
-                # On hardware a safety stop ends the run: the next target would set the arms
-                # moving again before anyone has looked at why they stopped. (The twin resets
-                # the scene for every case, so its run goes on.)
-                echo(f"{case.case_id}: {episodes[-1].message}; the run stops here (arms stopped)")
-                break
+    for case, eid in zip(suite.cases, ds.allocate_ids(len(suite)), strict=True):
+        ep_meta = {**meta, "controller": spec.name, "policy": str(spec.policy) if spec.policy else None,
+                   "case_id": case.case_id, "tags": list(case.tags), "rig": rig_cfg.name,
+                   "twin": world is not None, "dry_run": config.dry_run, "env": env.to_dict()}  # fmt: skip
+        writer = ds.writer(eid, ep_meta, visuals=True)
+        writer.attach(schema.CALIBRATION_ATTACHMENT, "application/json", calib_json)
+        writer.attach("rig.json", "application/json", rig_json)
+        episodes.append(run_episode(rig, controller, case, env, loop, writer, world, status, spec.name))
+        stop = episodes[-1].end_reason in ("safety_stop", "hardware_error")
+        if stop and world is None:
+            # On hardware a safety stop ends the run: the next target would set the arms
+            # moving again before anyone has looked at why they stopped. (The twin resets
+            # the scene for every case, so its run goes on.)
+            echo(f"{case.case_id}: {episodes[-1].message}; the run stops here (arms stopped)")
+            break
     wall = time.perf_counter() - t_start
     results = [e.result for e in episodes]
     groups: list[tuple[str, str, float, list[CaseResult], float]] = [
