@@ -21,7 +21,7 @@ from mcap.reader import make_reader
 from dlotk.errors import DataError
 from dlotk.logs import cache, schema, types
 from dlotk.logs.dataset import UNFINISHED, Dataset
-from dlotk.logs.reader import episode_info, read_episode
+from dlotk.logs.reader import check_episode, episode_info, read_episode
 from dlotk.logs.types import REWARD_TERMS, EpisodeData
 from dlotk.logs.writer import EpisodeWriter, partial_path, write_episode
 
@@ -540,3 +540,23 @@ def test_new_mtimes_alone_leave_the_index_untouched(tmp_path: Path) -> None:
     ds = Dataset.open(ds_dir)
     assert (ds_dir / "index.jsonl").read_bytes() != before
     assert ds.entries()[first.stem]["size"] == second.stat().st_size
+
+
+FIXTURES = Path(__file__).parent / "fixtures"
+
+
+@pytest.mark.parametrize("folder", sorted(p.name for p in FIXTURES.glob("schema_v*")))
+def test_reads_every_schema_version_dlotk_has_written(folder: str) -> None:
+    # One small file per kind of episode, kept as written by the dlotk of that schema version:
+    # a newer reader must open them all, unchanged.
+    version = int(folder.removeprefix("schema_v"))
+    assert version <= types.SCHEMA_VERSION
+    expected = json.loads((FIXTURES / folder / "expected.json").read_text())
+    for name, want in expected.items():
+        path = FIXTURES / folder / f"{name}.mcap"
+        ep = read_episode(path)
+        assert ep.n_steps == want["n_steps"] and ep.end_reason == want["end_reason"]
+        assert list(ep.stage) == want["stages"]
+        np.testing.assert_allclose(np.asarray(ep.X[0])[:2], want["X0"], atol=1e-9)
+        assert float(ep.error[-1]) == pytest.approx(want["error_last"], abs=1e-12)
+        assert check_episode(path) is None
