@@ -32,6 +32,8 @@ Examples:
   dlotk collect --stiffness-scale 10 --episodes 10 --out runs/stiff
 
   dlotk collect --goals my_targets.csv --episodes 10 --out runs/towards
+
+  dlotk collect --episodes 100 --backend ray --address HEAD:6379 --out /shared/explore
 """
 
 
@@ -60,6 +62,14 @@ def collect(
         "--visuals/--no-visuals",
         help="Also log the Foxglove topics viewers draw (cable, target, grippers).",
     ),
+    backend: str = typer.Option(
+        "local",
+        "--backend",
+        help="local (threads here) | ray (one Ray task per episode; pip install 'dlotk[ray]').",
+    ),
+    address: str | None = typer.Option(
+        None, "--address", help="Ray cluster address (default: a local cluster of --workers CPUs)."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Collect exploration episodes (see HELP)."""
@@ -78,6 +88,8 @@ def collect(
         shape_bank=str(shape_bank) if shape_bank is not None else None,
         goals=goals,
         visuals=visuals,
+        backend=backend,
+        address=address,
     )
     console = Console(stderr=True)
     t0 = time.perf_counter()
@@ -108,6 +120,10 @@ def collect(
             err=True,
         )
         raise typer.Exit(130)
+    if summary.retried:
+        typer.echo(
+            f"retried {len(summary.retried)} episodes whose Ray worker died: {', '.join(summary.retried)}"
+        )
     typer.echo(
         f"wrote {len(summary.episode_ids)} episodes ({summary.steps} steps; {ends}) to {summary.dataset} "
         f"in {time.perf_counter() - t0:.1f} s"

@@ -32,6 +32,8 @@ Examples:
   dlotk eval -c two-stage --suite diverse --stiffness-scale 10 --out runs/stiff
 
   dlotk eval -c servo --suite my_targets.csv --cases 5 --out runs/mine
+
+  dlotk eval -c two-stage --suite straight --backend ray --address HEAD:6379 --out runs/ray
 """
 
 
@@ -104,6 +106,12 @@ def eval_command(
     ),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Per-case error-curve PNGs."),
     replay: bool = typer.Option(True, "--replay/--no-replay", help="The rerun recording OUT/replay.rrd."),
+    backend: str = typer.Option(
+        "local", "--backend", help="local (processes here) | ray (Ray tasks; pip install 'dlotk[ray]')."
+    ),
+    address: str | None = typer.Option(
+        None, "--address", help="Ray cluster address (default: a local cluster of --workers CPUs)."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Evaluate controllers (see HELP)."""
@@ -112,11 +120,14 @@ def eval_command(
     cfg = EvalConfig(
         out=out, controllers=tuple(controller), suites=tuple(suite), stiffness_scales=tuple(stiffness_scale),
         policy=policy, rl_policy=rl_policy, model=model, workers=workers, cases=cases, max_steps=max_steps,
-        eps=eps, stall_steps=stall_steps, shield=shield, plots=plots, replay=replay,
+        eps=eps, stall_steps=stall_steps, shield=shield, plots=plots, replay=replay, backend=backend,
+        address=address,
     )  # fmt: skip
     t0 = time.perf_counter()
     report = _run(cfg, quiet)
     typer.echo(report.markdown)
+    if report.retried:
+        typer.echo(f"retried {len(report.retried)} cases whose Ray worker died: {', '.join(report.retried)}")
     wrote = ["results.md, results.csv", "episodes/"] + ["curves/"] * plots + ["replay.rrd"] * replay
     typer.echo(f"wrote {out}/{', '.join(wrote)} in {time.perf_counter() - t0:.0f} s")
 

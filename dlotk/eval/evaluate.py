@@ -26,6 +26,7 @@ from dlotk.eval.metrics import CaseResult
 from dlotk.eval.report import plot_case, table_rows, write_tables
 from dlotk.eval.runner import CONTROLLERS, ControllerSpec, RunConfig, run_suite, stiffer
 from dlotk.eval.suites import EvalSuite, resolve_suite
+from dlotk.scale import check_backend, require_ray
 from dlotk.sim.config import EnvConfig
 
 
@@ -52,6 +53,9 @@ class EvalConfig:
         plots: Write the per-case error-curve PNGs.
         replay: Write the rerun recording.
         seed: Seed of the env resets (the settling of the initial state).
+        backend: ``"local"`` (processes on this machine) or ``"ray"`` (Ray tasks, see
+            :mod:`dlotk.scale`); the results are the same.
+        address: The Ray cluster's address (``None``: a local cluster of ``workers`` CPUs).
         command: The command recorded in ``eval.json`` and in every episode.
     """
 
@@ -72,6 +76,8 @@ class EvalConfig:
     plots: bool = True
     replay: bool = True
     seed: int = 0
+    backend: str = "local"
+    address: str | None = None
     command: str = "dlotk eval"
 
     def __post_init__(self) -> None:
@@ -99,6 +105,7 @@ class EvalConfig:
             raise ValueError(f"--eps {self.eps} is out of range (0, 1) m")
         if not 0 <= self.stall_steps <= 100_000:
             raise ValueError(f"--stall-steps {self.stall_steps} is out of range [0, 100000]")
+        check_backend(self.backend, self.address)
 
     def spec(self, controller: str, init: str) -> ControllerSpec:
         """The controller's recipe for a suite of initial condition ``init``."""
@@ -118,6 +125,7 @@ class EvalReport:
         results: Per (suite, controller, stiffness), the case results.
         markdown: The table as Markdown.
         files: The files written, by kind.
+        retried: Case ids rerun because their Ray worker died (``"suite/controller/case"``).
     """
 
     out: Path
@@ -125,6 +133,7 @@ class EvalReport:
     results: dict[tuple[str, str, float], list[CaseResult]]
     markdown: str
     files: dict[str, Any] = field(default_factory=dict)
+    retried: list[str] = field(default_factory=list)
 
 
 ProgressFn = Callable[[str, CaseResult], None]
@@ -162,6 +171,8 @@ def prepare(config: EvalConfig, suites: list[EvalSuite] | None = None) -> EvalPl
         DlotkError: A missing suite, policy or model, an unreachable target, an output folder
             that already holds an evaluation.
     """
+    if config.backend == "ray":
+        require_ray()
     if suites is None:
         suites = [resolve_suite(s, EnvConfig()).subset(config.cases) for s in config.suites]
     specs = {(c, s.name): config.spec(c, s.init) for s in suites for c in config.controllers}
@@ -203,6 +214,7 @@ def evaluate(
         **meta,
     }
     (config.out / "eval.json").write_text(json.dumps(record, indent=1, default=str) + "\n")
+    retried: list[str] = []
     groups: list[tuple[str, str, float, list[CaseResult], float]] = []
     results: dict[tuple[str, str, float], list[CaseResult]] = {}
     with (config.out / "results.jsonl").open("a") as jl:
@@ -219,7 +231,10 @@ def evaluate(
                             progress(label, r)
 
                     t0 = time.perf_counter()
-                    res = run_suite(specs[(c, suite.name)], suite, run_cfg, config.workers, report)
+                    again: list[str] = []
+                    res = run_suite(specs[(c, suite.name)], suite, run_cfg, config.workers, report,
+                                    config.backend, config.address, again)  # fmt: skip
+                    retried.extend(f"{suite.name}/{c}/{case}" for case in again)
                     wall = time.perf_counter() - t0
                     for r in res:
                         jl.write(
@@ -254,4 +269,4 @@ def evaluate(
         files["replay"] = episodes_to_recording(
             episodes, out=config.out / "replay.rrd", recording_name=config.command
         )
-    return EvalReport(config.out, rows, results, md.read_text(), files)
+    return EvalReport(config.out, rows, results, md.read_text(), files, retried)

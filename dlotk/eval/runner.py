@@ -287,8 +287,16 @@ def run_suite(
     cfg: RunConfig,
     workers: int = 2,
     progress: ProgressFn | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    retried: list[str] | None = None,
 ) -> list[CaseResult]:
-    """Every case of ``suite`` with one controller, over ``workers`` processes; results in case order."""
+    """Every case of ``suite`` with one controller, over ``workers`` processes; results in case order.
+
+    With ``backend="ray"`` the same tasks run as Ray tasks (see :mod:`dlotk.scale`), at
+    ``address`` or on a local cluster of ``workers`` CPUs; the case ids of tasks rerun after
+    their worker died are appended to ``retried``.
+    """
     from dlotk.logs.dataset import Dataset
 
     ids: list[str | None] = [None] * len(suite)
@@ -299,6 +307,8 @@ def run_suite(
     # A batched controller runs its share of the cases side by side: one task per worker.
     # Any other gets one task per case, so a free worker takes the next and slow cases do not queue.
     tasks = _split(jobs, workers) if spec.batched else [[job] for job in jobs]
+    if backend == "ray":
+        return _run_ray(spec, suite, cfg, tasks, workers, progress, address, retried)
     if workers == 1:
         results = []
         for task in tasks:  # in this process, so the progress bar moves with every task
@@ -316,6 +326,50 @@ def run_suite(
                 by_case[r.case_id] = r
                 if progress is not None:
                     progress(r)
+    return [by_case[c.case_id] for c in suite.cases]
+
+
+def _run_ray(
+    spec: ControllerSpec,
+    suite: EvalSuite,
+    cfg: RunConfig,
+    tasks: list[list[tuple[EvalCase, str | None]]],
+    workers: int,
+    progress: ProgressFn | None,
+    address: str | None,
+    retried: list[str] | None,
+) -> list[CaseResult]:
+    """:func:`run_suite`'s tasks on Ray; a task whose worker died is rerun whole.
+
+    The rerun logs the task's episodes that the dead worker had not published (under their
+    ids, its ``.partial`` files removed first) and recomputes the published ones' results
+    without logging them again (the same seeds give the same episodes).
+    """
+    from dlotk.logs.dataset import Dataset
+    from dlotk.scale import remove_partials, run_ray
+
+    ds = Dataset.open(cfg.dataset) if cfg.dataset is not None else None
+    ids = {c.case_id: eid for task in tasks for c, eid in task}
+    args: list[tuple[Any, ...]] = [(spec, task, cfg) for task in tasks]
+
+    def before_retry(i: int) -> None:
+        task = args[i][1]
+        if retried is not None:
+            retried.extend(c.case_id for c, _ in task)
+        if ds is None:
+            return
+        remove_partials(ds, [eid for _, eid in task])
+        rerun = [(c, eid if eid is None or not ds.episode_path(eid).exists() else None) for c, eid in task]
+        args[i] = (spec, rerun, cfg)
+
+    def on_result(i: int, res: list[CaseResult]) -> None:
+        if progress is not None:
+            for r in res:
+                progress(r)
+
+    results, _ = run_ray(_worker, args, address=address, num_cpus=workers, on_result=on_result,
+                         before_retry=before_retry)  # fmt: skip
+    by_case = {r.case_id: replace(r, episode_id=ids[r.case_id] or "") for res in results for r in res}
     return [by_case[c.case_id] for c in suite.cases]
 
 

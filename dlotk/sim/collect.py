@@ -2,7 +2,9 @@
 
 Episodes run in a :class:`~dlotk.sim.env.VecDLOEnv` whose physics is spread over the worker
 threads. Episode ``j`` draws all its randomness from ``(seed, j)`` and the physics does
-not depend on how episodes are batched, so a collection is identical for any ``workers``.
+not depend on how episodes are batched, so a collection is identical for any ``workers``,
+and on Ray (``backend="ray"``, see :mod:`dlotk.scale`), where every episode is one Ray task
+(:func:`run_episode`) that writes its file straight into the dataset.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from dlotk.constants import OBS_DIM
+from dlotk.scale import check_backend, die_if_asked, require_ray
 from dlotk.sim.config import EnvConfig, InitMode
 from dlotk.sim.env import VecDLOEnv
 from dlotk.sim.explore import ExploreMode, Explorer
@@ -43,6 +46,8 @@ class CollectConfig:
             goal ``j mod N`` as its target, so its error and reward measure progress
             towards it. Without it the initial shape is the nominal target.
         visuals: Also log the Foxglove topics that viewers draw (about 2.3x the size).
+        backend: ``"local"`` (threads here) or ``"ray"`` (one Ray task per episode).
+        address: The Ray cluster's address (``None``: a local cluster of ``workers`` CPUs).
         env: Remaining environment settings.
     """
 
@@ -57,6 +62,8 @@ class CollectConfig:
     shape_bank: str | None = None
     goals: Path | None = None
     visuals: bool = True
+    backend: str = "local"
+    address: str | None = None
     env: EnvConfig = field(default_factory=lambda: EnvConfig(terminate_on_success=False))
 
     def __post_init__(self) -> None:
@@ -74,6 +81,7 @@ class CollectConfig:
             raise ValueError(f"--explorer {self.explorer!r} is not one of random, scripted")
         if not (math.isfinite(self.stiffness_scale) and 1e-3 <= self.stiffness_scale <= 1e3):
             raise ValueError(f"--stiffness-scale {self.stiffness_scale} is out of range [0.001, 1000]")
+        check_backend(self.backend, self.address)
 
     def env_config(self) -> EnvConfig:
         """The env configuration this collection runs with."""
@@ -92,6 +100,8 @@ class CollectSummary:
     steps: int
     end_reasons: Counter[str]
     interrupted: bool = False
+    retried: list[str] = field(default_factory=list)
+    """Episodes rerun (same id) because their Ray worker died mid-episode."""
 
 
 ProgressFn = Callable[[int, int, Counter[str]], None]
@@ -116,6 +126,8 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
     from dlotk.logs.dataset import Dataset
     from dlotk.provenance import provenance
 
+    if config.backend == "ray":
+        require_ray()
     env_cfg = config.env_config()
     # Eight envs per thread: batches that large keep both cores busy (bench_sim: 1.8x on
     # two cores with 16 envs, 1.65x with 8).
@@ -136,6 +148,8 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
         "command": "dlotk collect",
         **provenance(),
     }
+    if config.backend == "ray":
+        return _collect_ray(config, ds, ids, base_meta, progress)
     pending = list(range(config.episodes))[::-1]
     slot_ep: list[int | None] = [None] * n_slots
     writers: list[Any] = [None] * n_slots
@@ -219,6 +233,78 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
             if w is not None:
                 w.abort()
     return CollectSummary(dataset=config.out, episode_ids=ids, steps=steps_done, end_reasons=reasons)
+
+
+_EPISODE_ENVS: dict[EnvConfig, VecDLOEnv] = {}
+"""This process's one-slot env per configuration, reused across :func:`run_episode` calls."""
+
+
+def run_episode(config: CollectConfig, j: int, episode_id: str, base_meta: dict[str, Any]) -> tuple[int, str]:
+    """Episode ``j`` of a collection, alone (one Ray task), logged under ``episode_id``.
+
+    The same episode as :func:`collect`'s local loop writes: its randomness comes from
+    ``(seed, j)`` and the physics does not depend on the batch.
+
+    Returns:
+        Steps taken and the end reason.
+    """
+    from dlotk.logs.dataset import Dataset
+
+    env_cfg = config.env_config()
+    if env_cfg not in _EPISODE_ENVS:
+        _EPISODE_ENVS[env_cfg] = VecDLOEnv(1, env_cfg, nthread=1)
+    venv = _EPISODE_ENVS[env_cfg]
+    goals = load_goals(config.goals, env_cfg.material.length) if config.goals is not None else None
+    seed = episode_seed(config.seed, j)
+    o, info = venv.reset_one(0, seed=seed, goal="initial" if goals is None else goals[j % len(goals)])
+    explorer = Explorer(env_cfg, config.explorer, np.random.default_rng([config.seed, j, 1]))
+    meta = {**base_meta, "episode_index": j, "seed": seed, "bank_index": info["bank_index"]}
+    w = Dataset.open(config.out).writer(episode_id, meta, visuals=config.visuals)
+    try:
+        w.reset(venv.sim.time(0), venv.X[0], venv.sim.pose[0], venv.episodes[0].goal, info["error"])
+        obs, active, steps = o, np.array([0]), 0
+        while True:
+            a, ainfo = explorer.act(obs)
+            out, rew, term, trunc, infos = venv.step(a[None], active)
+            obs, info, steps = out[0], infos[0], steps + 1
+            w.step(venv.sim.time(0), venv.X[0], venv.sim.pose[0], venv.episodes[0].goal, info["error"],
+                   info["dr"], float(rew[0]), info["reward_terms"], bool(term[0]), bool(trunc[0]),
+                   ainfo["stage"])  # fmt: skip
+            if steps == max(1, config.steps // 2):
+                die_if_asked()  # test hook: a worker killed mid-episode
+            if term[0] or trunc[0]:
+                w.close(info["end_reason"])
+                return steps, str(info["end_reason"])
+    except BaseException:
+        w.abort()
+        raise
+
+
+def _collect_ray(
+    config: CollectConfig, ds: Any, ids: list[str], base_meta: dict[str, Any], progress: ProgressFn | None
+) -> CollectSummary:
+    """:func:`collect` with one Ray task per episode; a dead worker's episode is rerun under its id."""
+    from dlotk.scale import remove_partials, run_ray
+
+    reasons: Counter[str] = Counter()
+    count = {"done": 0, "steps": 0}
+    retried: list[str] = []
+
+    def on_result(i: int, res: tuple[int, str]) -> None:
+        count["done"] += 1
+        count["steps"] += res[0]
+        reasons[res[1]] += 1
+        if progress is not None:
+            progress(count["done"], count["steps"], reasons)
+
+    def before_retry(i: int) -> None:
+        retried.append(ids[i])
+        remove_partials(ds, [ids[i]])
+
+    tasks: list[tuple[Any, ...]] = [(config, j, ids[j], base_meta) for j in range(config.episodes)]
+    run_ray(run_episode, tasks, address=config.address, num_cpus=config.workers, on_result=on_result,
+            before_retry=before_retry)  # fmt: skip
+    return CollectSummary(config.out, ids, count["steps"], reasons, retried=retried)
 
 
 class StopOnCtrlC:
