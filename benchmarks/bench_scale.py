@@ -1,0 +1,111 @@
+"""Measured claim: how collection and evaluation scale over cores, locally and through Ray.
+
+Times the real library calls (``collect`` and ``evaluate``, every episode logged to MCAP):
+
+* ``collect_eps_per_s``: exploration episodes per second with the local backend on one core
+  (``workers=1``), on two (``workers=2``), and through Ray on this machine's two cores.
+* ``eval_cases_per_s``: evaluation cases per second (the servo, the suite's first cases), alike.
+* ``local2_speedup`` / ``ray2_speedup``: two cores (local, Ray) against one core, per workload.
+* ``ray_task_overhead_s``: what Ray adds per task, ``(2 * t_ray - t_local1) / n`` (s): the
+  two CPUs' time beyond the work itself, spread over the tasks.
+* ``noop_tasks_per_s``: empty Ray tasks per second through the driver (its ceiling).
+* ``projected_eps_per_s``: collection on N machines of 2 cores each, from the per-task cost:
+  ``min(2 N / (t_episode + overhead), noop_tasks_per_s)``.
+
+The Ray cluster (2 CPUs, 127.0.0.1, no dashboard) is started once before the timings; its
+start-up is reported apart (``ray_start_s``).
+
+Usage:
+    python benchmarks/bench_scale.py                       # 16 episodes x 25 steps, 6 cases x 20 steps
+    python benchmarks/bench_scale.py --episodes 8 --cases 4
+
+The last line printed is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from dlotk.eval.evaluate import EvalConfig, evaluate
+from dlotk.logs.dataset import flush_cards
+from dlotk.sim.collect import CollectConfig, collect
+
+
+def _noop() -> None:
+    return None
+
+
+def _time(fn: Any) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    """Run the benchmark and print its JSON."""
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", type=int, default=16)
+    ap.add_argument("--steps", type=int, default=25)
+    ap.add_argument("--cases", type=int, default=6)
+    ap.add_argument("--eval-steps", type=int, default=20)
+    args = ap.parse_args()
+    import ray
+
+    t0 = time.perf_counter()
+    ray.init(address="local", num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1",
+             log_to_driver=False)  # fmt: skip
+    ray_start = time.perf_counter() - t0
+    noop = ray.remote(num_cpus=1)(_noop)
+    ray.get([noop.remote() for _ in range(20)])  # warm the workers
+    n_noop = 200
+    noop_rate = n_noop / _time(lambda: ray.get([noop.remote() for _ in range(n_noop)]))
+    out: dict[str, Any] = {"ray_start_s": round(ray_start, 2), "noop_tasks_per_s": round(noop_rate, 1)}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        k = 0
+
+        def col(workers: int, backend: str) -> float:
+            nonlocal k
+            k += 1
+            cfg = CollectConfig(out=root / f"c{k}", episodes=args.episodes, steps=args.steps,
+                                workers=workers, backend=backend, visuals=False)  # fmt: skip
+            return _time(lambda: collect(cfg))
+
+        def ev(workers: int, backend: str) -> float:
+            nonlocal k
+            k += 1
+            cfg = EvalConfig(out=root / f"e{k}", controllers=("servo",), suites=("straight",), cases=args.cases,
+                             max_steps=args.eval_steps, workers=workers, backend=backend, plots=False,
+                             replay=False)  # fmt: skip
+            return _time(lambda: evaluate(cfg))
+
+        col(1, "ray")  # warm: the workers import dlotk and build their envs once
+        ev(2, "ray")
+        for name, run, n in (("collect", col, args.episodes), ("eval", ev, args.cases)):
+            t1, t2, tr = run(1, "local"), run(2, "local"), run(2, "ray")
+            unit = "eps" if name == "collect" else "cases"
+            out[f"{name}_{unit}_per_s"] = {"local1": round(n / t1, 3), "local2": round(n / t2, 3),
+                                           "ray2": round(n / tr, 3)}  # fmt: skip
+            out[f"{name}_local2_speedup"] = round(t1 / t2, 3)
+            out[f"{name}_ray2_speedup"] = round(t1 / tr, 3)
+            overhead = max(0.0, (2 * tr - t1) / n)
+            out[f"{name}_ray_task_overhead_s"] = round(overhead, 4)
+            if name == "collect":
+                t_ep = t1 / n
+                out["projected_eps_per_s"] = {
+                    str(m): round(min(2 * m / (t_ep + overhead), noop_rate), 1) for m in (1, 4, 16, 64)
+                }
+        flush_cards()  # the rate-limited card updates, while the folders still exist
+    ray.shutdown()
+    out["local2_speedup"] = out["collect_local2_speedup"]
+    out["ray2_speedup"] = out["collect_ray2_speedup"]
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
