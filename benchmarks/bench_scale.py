@@ -40,6 +40,31 @@ def _noop() -> None:
     return None
 
 
+def _in_loopback_namespace() -> None:
+    """Re-run this script in a network namespace whose only interface is the loopback.
+
+    Ray 2.61's GCS and raylet listen on every interface of the host whatever node IP they are
+    given; inside the namespace nothing outside the machine can reach them. Timings are the
+    same (no traffic leaves the host either way). Without ``unshare`` the script refuses to run.
+    """
+    import os
+    import shutil
+    import socket
+    import sys
+
+    if [name for _, name in socket.if_nameindex()] == ["lo"]:
+        return
+    unshare = shutil.which("unshare")
+    if unshare is None or os.environ.get("DLOTK_NETNS") == "1":
+        sys.exit("bench_scale: needs util-linux's unshare to keep the Ray cluster off the network")
+    flags = ["-n"] if os.geteuid() == 0 else ["-r", "-n"]
+    cmd = " ".join([sys.executable, *map(str, sys.argv)])
+    env = {**os.environ, "DLOTK_NETNS": "1"}
+    os.execve(
+        unshare, [unshare, *flags, "sh", "-c", f"ip link set lo up 2>/dev/null || true; exec {cmd}"], env
+    )
+
+
 def _time(fn: Any) -> float:
     t0 = time.perf_counter()
     fn()
@@ -54,6 +79,7 @@ def main() -> None:
     ap.add_argument("--cases", type=int, default=6)
     ap.add_argument("--eval-steps", type=int, default=20)
     args = ap.parse_args()
+    _in_loopback_namespace()
     import ray
 
     t0 = time.perf_counter()

@@ -74,7 +74,7 @@ def main() -> None:
                 render_s.append(time.perf_counter() - t0)
                 frames.append((frame, env.r[:, :2].copy(), env.X.copy()))
                 if k < args.frames - 1:
-                    env.step(rng.uniform(-0.25, 0.25, 6) * env.action_space.high)
+                    env.step(rng.uniform(-0.25, 0.25, 6) * env.config.step_bounds().reshape(-1))
             cases.append(frames)
         calibration = camera.calibration()
     length = env.config.material.length
@@ -123,7 +123,7 @@ def main() -> None:
     def ms(xs: list[float], q: float) -> float:
         return round(float(np.percentile(xs, q)) * 1e3, 3)
 
-    result = {
+    summary = {
         "track_p50_ms": ms(track_s, 50),
         "track_p99_ms": ms(track_s, 99),
         "render_p50_ms": ms(render_s, 50),
@@ -144,11 +144,11 @@ def main() -> None:
         "opencv": cv2.__version__,
     }
     print(
-        f"{len(render_s)} frames: render p50 {result['render_p50_ms']} ms, track p50 {result['track_p50_ms']} / "
-        f"p99 {result['track_p99_ms']} ms, RMS {result['rms_mm']} mm (max {result['max_err_mm']} mm), "
-        f"labelling whole frame {result['label_full_ms']} ms vs marker box {result['label_crop_ms']} ms"
+        f"{len(render_s)} frames: render p50 {summary['render_p50_ms']} ms, track p50 {summary['track_p50_ms']} / "
+        f"p99 {summary['track_p99_ms']} ms, RMS {summary['rms_mm']} mm (max {summary['max_err_mm']} mm), "
+        f"labelling whole frame {summary['label_full_ms']} ms vs marker box {summary['label_crop_ms']} ms"
     )
-    print(json.dumps(result))
+    print(json.dumps(summary))
 
 
 if __name__ == "__main__":

@@ -81,7 +81,10 @@ def _connect(ray: Any, address: str | None, num_cpus: int) -> bool:
     """Connect to ``address`` (or start a local cluster on loopback); True if this call started Ray."""
     if ray.is_initialized():
         return False
-    if address is None:  # a private local cluster, nothing listening beyond 127.0.0.1
+    if address is None:
+        # A private local cluster with 127.0.0.1 as its node IP. Ray 2.61's GCS and raylet still
+        # listen on every interface of the host (README, "Scale-out"): the tests and
+        # bench_scale.py run it in a loopback-only network namespace.
         ray.init(address="local", num_cpus=num_cpus, include_dashboard=False,
                  _node_ip_address="127.0.0.1", log_to_driver=False, configure_logging=False)  # fmt: skip
     else:

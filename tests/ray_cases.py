@@ -1,0 +1,136 @@
+"""``--backend ray``: evaluation and collection through a real local Ray cluster (loopback only).
+
+Not collected by pytest directly: ``tests/test_ray.py`` runs this file in a network namespace
+of its own (``unshare -n``) whose only interface is the loopback, because Ray 2.61's GCS and
+raylet bind every interface of the host whatever node IP they are given.
+
+One cluster (two CPUs, no dashboard, bound to 127.0.0.1) serves the whole module; the results
+must equal the local backend's with the same seeds, and a worker killed mid-episode costs
+only that episode, which is rerun under its id.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import ray
+from typer.testing import CliRunner
+
+from dlotk.cli.main import app
+from dlotk.eval.evaluate import EvalConfig, evaluate
+from dlotk.logs.dataset import Dataset
+from dlotk.scale import DIE_ENV
+from dlotk.sim.collect import CollectConfig, collect
+
+FIELDS = ("t", "X", "r", "goal", "error", "dr", "reward", "terminated", "truncated")
+
+
+@pytest.fixture(scope="module")
+def die_flag(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """A local Ray cluster for the module; the returned path, once created, kills one worker."""
+    flag = tmp_path_factory.mktemp("ray") / "die-once"
+    ray.init(
+        address="local",
+        num_cpus=2,
+        include_dashboard=False,
+        _node_ip_address="127.0.0.1",
+        log_to_driver=False,
+        runtime_env={"env_vars": {DIE_ENV: str(flag)}},
+    )
+    yield flag
+    ray.shutdown()
+
+
+def _listening() -> list[str]:
+    """Local addresses of every listening TCP socket in this network namespace."""
+    out = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            if state == "0A":  # LISTEN
+                out.append(local.split(":")[0])
+    return out
+
+
+def test_the_cluster_is_reachable_only_through_the_loopback(die_flag: Path) -> None:
+    import socket
+
+    assert [name for _, name in socket.if_nameindex()] == ["lo"]  # this network namespace's interfaces
+    loopback = {"0100007F", "00000000000000000000000001000000", "0000000000000000FFFF00000100007F"}
+    addresses = _listening()
+    assert addresses and set(addresses) <= loopback, addresses
+
+
+def _same_episodes(a: Path, b: Path) -> None:
+    da, db = Dataset.open(a), Dataset.open(b)
+    assert da.episode_ids() == db.episode_ids()
+    for eid in da.episode_ids():
+        ea, eb = da.read(eid), db.read(eid)
+        for name in FIELDS:
+            assert np.array_equal(getattr(ea, name), getattr(eb, name)), (eid, name)
+        assert list(ea.stage) == list(eb.stage) and ea.end_reason == eb.end_reason
+
+
+def test_eval_on_ray_equals_local(tmp_path: Path, die_flag: Path) -> None:
+    kw = dict(controllers=("two-stage", "servo"), suites=("diverse",), cases=2, max_steps=6,
+              plots=False, replay=False)  # fmt: skip
+    local = evaluate(EvalConfig(out=tmp_path / "local", workers=1, **kw))  # type: ignore[arg-type]
+    remote = evaluate(EvalConfig(out=tmp_path / "ray", workers=2, backend="ray", **kw))  # type: ignore[arg-type]
+    assert remote.retried == []
+    assert [r[:9] for r in local.rows] == [r[:9] for r in remote.rows]  # the rest are decision times
+    for key, res in local.results.items():
+        for a, b in zip(res, remote.results[key], strict=True):
+            assert (a.case_id, a.episode_id, a.end_reason, a.stages) == (
+                b.case_id,
+                b.episode_id,
+                b.end_reason,
+                b.stages,
+            )
+            assert np.array_equal(a.errors, b.errors)
+    assert Dataset.open(tmp_path / "ray" / "episodes").check().ok
+    _same_episodes(tmp_path / "local" / "episodes", tmp_path / "ray" / "episodes")
+
+
+def test_collect_on_ray_equals_local(tmp_path: Path, die_flag: Path) -> None:
+    kw = dict(episodes=3, steps=6, seed=5, visuals=False)
+    local = collect(CollectConfig(out=tmp_path / "local", workers=1, **kw))  # type: ignore[arg-type]
+    remote = collect(CollectConfig(out=tmp_path / "ray", workers=2, backend="ray", **kw))  # type: ignore[arg-type]
+    assert remote.retried == [] and remote.steps == local.steps and remote.end_reasons == local.end_reasons
+    _same_episodes(tmp_path / "local", tmp_path / "ray")
+
+
+def test_a_worker_killed_mid_episode_loses_only_that_episode(tmp_path: Path, die_flag: Path) -> None:
+    kw = dict(episodes=4, steps=8, seed=2, visuals=False)
+    local = collect(CollectConfig(out=tmp_path / "local", workers=1, **kw))  # type: ignore[arg-type]
+    die_flag.touch()  # the first worker past half an episode removes it and exits at once
+    out = tmp_path / "ray"
+    result = CliRunner().invoke(app, ["collect", "--out", str(out), "-n", "4", "--steps", "8", "--seed", "2",
+                                      "--no-visuals", "--backend", "ray", "-q"])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert not die_flag.exists(), "no worker died"
+    assert "retried 1 episodes whose Ray worker died: ep-00000" in result.output
+    ds = Dataset.open(out)
+    assert ds.check().ok and len(ds) == 4 and ds.info().unfinished == 0
+    assert local.steps == 4 * 8
+    _same_episodes(tmp_path / "local", out)
+
+
+def test_backend_ray_without_ray_names_the_extra(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    for args in (["collect", "-n", "1", "--out", str(tmp_path / "c")],
+                 ["eval", "-c", "servo", "--cases", "1", "--out", str(tmp_path / "e")]):  # fmt: skip
+        result = CliRunner().invoke(app, [*args, "--backend", "ray", "-q"])
+        assert result.exit_code == 2
+        assert result.output.strip() == "error: --backend ray needs Ray: pip install 'dlotk[ray]'"
+    assert not (tmp_path / "c").exists() and not (tmp_path / "e").exists()
+
+
+def test_backend_options_are_checked(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="--backend 'dask' is not one of local, ray"):
+        CollectConfig(out=tmp_path, backend="dask")
+    with pytest.raises(ValueError, match="--address is only used with --backend ray"):
+        EvalConfig(out=tmp_path, address="127.0.0.1:6379")
