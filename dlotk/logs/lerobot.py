@@ -68,7 +68,7 @@ from dlotk.errors import DataError
 from dlotk.logs import schema
 from dlotk.logs.dataset import Dataset
 from dlotk.logs.types import REWARD_TERMS, EpisodeData
-from dlotk.logs.writer import config_to_json
+from dlotk.logs.writer import config_to_json, write_episode
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -654,21 +654,4 @@ def _write(ds: Dataset, ep: EpisodeData, images: list[np.ndarray]) -> None:
                 w.image(float(ep.t[k]), buf.tobytes())
 
     with ds.writer(ep.episode_id, ep.config) as w:
-        w.reset(float(ep.t[0]), ep.X[0], ep.r[0], ep.goal[0], float(ep.error[0]))
-        image(0)
-        for k in range(ep.n_steps):
-            w.step(
-                float(ep.t[k + 1]),
-                ep.X[k + 1],
-                ep.r[k + 1],
-                ep.goal[k + 1],
-                float(ep.error[k + 1]),
-                ep.dr[k],
-                float(ep.reward[k]),
-                {name: float(v[k]) for name, v in ep.terms.items()},
-                bool(ep.terminated[k]),
-                bool(ep.truncated[k]),
-                ep.stage[k],
-            )
-            image(k + 1)
-        w.close(ep.end_reason)
+        write_episode(w, ep, image)

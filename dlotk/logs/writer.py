@@ -647,7 +647,9 @@ def _set_color(color: Any, rgba: tuple[int, int, int, int]) -> None:
     color.r, color.g, color.b, color.a = (c / 255.0 for c in rgba)
 
 
-def write_episode(writer: EpisodeWriter, ep: types.EpisodeData) -> Path:
+def write_episode(
+    writer: EpisodeWriter, ep: types.EpisodeData, after_observation: Callable[[int], None] | None = None
+) -> Path:
     """Log a whole in-memory episode through ``writer`` and close it with ``ep.end_reason``.
 
     Useful to re-record, convert or repair episodes, and in tests.
@@ -655,11 +657,15 @@ def write_episode(writer: EpisodeWriter, ep: types.EpisodeData) -> Path:
     Args:
         writer: A fresh writer (no :meth:`EpisodeWriter.reset` yet).
         ep: The episode; its ``end_reason`` must be set.
+        after_observation: Called with ``k`` right after observation ``k`` is logged, to add
+            what belongs to it at that time (camera frames when importing).
 
     Returns:
         The final path of the file.
     """
     writer.reset(float(ep.t[0]), ep.X[0], ep.r[0], ep.goal[0], float(ep.error[0]))
+    if after_observation is not None:
+        after_observation(0)
     for k in range(ep.n_steps):
         writer.step(
             float(ep.t[k + 1]),
@@ -674,4 +680,6 @@ def write_episode(writer: EpisodeWriter, ep: types.EpisodeData) -> Path:
             bool(ep.truncated[k]),
             ep.stage[k],
         )
+        if after_observation is not None:
+            after_observation(k + 1)
     return writer.close(ep.end_reason)
