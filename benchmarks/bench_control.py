@@ -96,7 +96,12 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     suites = ["straight", "diverse"]
     result: dict[str, object] = {}
-    for name, steps in (("two-stage", args.steps), ("servo", args.steps), ("rl", args.steps), ("mpc", args.mpc_steps)):
+    for name, steps in (
+        ("two-stage", args.steps),
+        ("servo", args.steps),
+        ("rl", args.steps),
+        ("mpc", args.mpc_steps),
+    ):
         key = name.replace("-", "_")
         try:
             t = np.asarray(time_controller(name, suites, args.cases, steps)) * 1e3

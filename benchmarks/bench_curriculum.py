@@ -69,9 +69,9 @@ def main() -> None:
     acting = sac_policy(agent)
     steps_run = [0]
 
-    def policy(obs: torch.Tensor) -> np.ndarray:
+    def policy(obs: torch.Tensor, noise: torch.Tensor) -> np.ndarray:
         steps_run[0] += len(obs)  # one row per trajectory still running
-        return acting(obs) * args.action_scale
+        return acting(obs, noise) * args.action_scale
 
     cfg = CurriculumConfig(n_candidates=args.candidates, n_rollouts=args.rollouts, horizon=args.horizon)
     rng = np.random.default_rng(0)
@@ -82,14 +82,18 @@ def main() -> None:
     # Warm-up: the cell kernels compile for the first batch sizes they see (then once more
     # with the batch dimension symbolic); small batches as the one-at-a-time loop makes them.
     t_w = time.perf_counter()
-    imagined_evaluation(model, policy, env, cands[:64], X0, r0, cfg.n_rollouts, 3)
+    imagined_evaluation(model, policy, env, cands[:64], X0, r0, cfg.n_rollouts, 3, noise_seed=0)
     for m in range(4):
-        imagined_evaluation(model, policy, env, cands[m : m + 1], X0, r0, cfg.n_rollouts, cfg.horizon)
+        imagined_evaluation(
+            model, policy, env, cands[m : m + 1], X0, r0, cfg.n_rollouts, cfg.horizon, noise_seed=0
+        )
     warmup_s = time.perf_counter() - t_w
 
     steps_run[0] = 0
     t0 = time.perf_counter()
-    e_min, sigma2 = imagined_evaluation(model, policy, env, cands, X0, r0, cfg.n_rollouts, cfg.horizon)
+    e_min, sigma2 = imagined_evaluation(
+        model, policy, env, cands, X0, r0, cfg.n_rollouts, cfg.horizon, noise_seed=0
+    )
     t_eval = time.perf_counter() - t0
     steps_fraction = steps_run[0] / (cfg.n_candidates * cfg.n_rollouts * cfg.horizon)
     t1 = time.perf_counter()
@@ -100,7 +104,9 @@ def main() -> None:
     n_base = min(args.baseline_candidates, cfg.n_candidates - 4)
     t2 = time.perf_counter()
     for m in range(4, 4 + n_base):
-        imagined_evaluation(model, policy, env, cands[m : m + 1], X0, r0, cfg.n_rollouts, cfg.horizon)
+        imagined_evaluation(
+            model, policy, env, cands[m : m + 1], X0, r0, cfg.n_rollouts, cfg.horizon, noise_seed=0
+        )
     one_at_a_time = (time.perf_counter() - t2) / n_base * cfg.n_candidates + t_select
 
     result = {

@@ -8,6 +8,12 @@ Times the real library calls (``collect`` and ``evaluate``, every episode logged
 * ``local2_speedup`` / ``ray2_speedup``: two cores (local, Ray) against one core, per workload.
 * ``ray_task_overhead_s``: what Ray adds per task, ``(2 * t_ray - t_local1) / n`` (s): the
   two CPUs' time beyond the work itself, spread over the tasks.
+* ``curriculum_candidates_per_s``: the self-curriculum's imagined evaluation (candidate goals
+  per second, ``K = 5`` trajectories of 20 steps each, the paper-size ensemble and policy with
+  random weights, shrunk policy outputs so that trajectories run the whole horizon, the worst
+  case) in this process on one torch thread, on two, and as Ray tasks of 250 candidates on the
+  two cores; ``curriculum_max_abs_diff_m``: the largest ``e_min`` difference between the Ray
+  and the local result (the same goals up to float rounding).
 * ``noop_tasks_per_s``: empty Ray tasks per second through the driver (its ceiling).
 * ``projected_eps_per_s``: collection on N machines of 2 cores each, from the per-task cost:
   ``min(2 N / (t_episode + overhead), noop_tasks_per_s)``.
@@ -16,8 +22,8 @@ The Ray cluster (2 CPUs, 127.0.0.1, no dashboard) is started once before the tim
 start-up is reported apart (``ray_start_s``).
 
 Usage:
-    python benchmarks/bench_scale.py                       # 16 episodes x 25 steps, 6 cases x 20 steps
-    python benchmarks/bench_scale.py --episodes 8 --cases 4
+    python benchmarks/bench_scale.py           # 40 episodes x 100 steps, 12 cases x 250 steps, M = 1000
+    python benchmarks/bench_scale.py --episodes 16 --steps 25 --cases 6 --eval-steps 20 --candidates 200
 
 The last line printed is one JSON object.
 """
@@ -65,6 +71,57 @@ def _in_loopback_namespace() -> None:
     )
 
 
+def _threads() -> int:
+    import torch
+
+    return int(torch.get_num_threads())
+
+
+def _curriculum(ray: Any, candidates: int, out: dict[str, Any]) -> None:
+    """Time the imagined evaluation here on 1 and 2 threads and on Ray; fills ``out``."""
+    import numpy as np
+    import torch
+
+    from dlotk.models import Ensemble, EnsembleConfig
+    from dlotk.rl import SAC, SACConfig
+    from dlotk.rl.curriculum import evaluate_candidates
+    from dlotk.sim.config import EnvConfig
+    from dlotk.sim.env import straight_pose
+    from dlotk.sim.shapes import straight_shape
+
+    env = EnvConfig()
+    model = Ensemble(EnsembleConfig(device="cpu"))
+    agent = SAC(SACConfig(hidden=(256, 256), device="cpu", seed=0))
+    with torch.no_grad():  # small, near-mean actions: no trajectory ends early (the worst case)
+        for name, param in agent.actor.named_parameters():
+            if name.endswith(".2"):
+                param.mul_(0.02)
+    rng = np.random.default_rng(0)
+    X0 = straight_shape(env.material.length)
+    goals = X0[None] + rng.uniform(-0.05, 0.05, (candidates, 1, 2))
+    r0 = straight_pose(env.material.length)
+    args = (model, agent, env, goals, X0, r0, 5, 20)
+    warm = (model, agent, env, goals[:50], X0, r0, 5, 20)  # the kernels compile, the workers start
+    evaluate_candidates(*warm, noise_seed=1)
+    evaluate_candidates(*warm, noise_seed=1, backend="ray", candidates_per_task=25)
+    times: dict[str, float] = {}
+    before = torch.get_num_threads()
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        t0 = time.perf_counter()
+        e_local, _, _ = evaluate_candidates(*args, noise_seed=7)
+        times[f"local{threads}"] = time.perf_counter() - t0
+    torch.set_num_threads(before)
+    t0 = time.perf_counter()
+    e_ray, _, _ = evaluate_candidates(*args, noise_seed=7, backend="ray")
+    times["ray2"] = time.perf_counter() - t0
+    out["curriculum_candidates_per_s"] = {k: round(candidates / v, 1) for k, v in times.items()}
+    out["curriculum_local2_speedup"] = round(times["local1"] / times["local2"], 3)
+    out["curriculum_ray2_speedup"] = round(times["local1"] / times["ray2"], 3)
+    out["curriculum_max_abs_diff_m"] = float(np.abs(e_ray - e_local).max())
+    out["ray_worker_torch_threads"] = ray.get(ray.remote(num_cpus=1)(_threads).remote())
+
+
 def _time(fn: Any) -> float:
     t0 = time.perf_counter()
     fn()
@@ -74,10 +131,11 @@ def _time(fn: Any) -> float:
 def main() -> None:
     """Run the benchmark and print its JSON."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--episodes", type=int, default=16)
-    ap.add_argument("--steps", type=int, default=25)
-    ap.add_argument("--cases", type=int, default=6)
-    ap.add_argument("--eval-steps", type=int, default=20)
+    ap.add_argument("--episodes", type=int, default=40)
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--cases", type=int, default=12)
+    ap.add_argument("--eval-steps", type=int, default=250)
+    ap.add_argument("--candidates", type=int, default=1000, help="curriculum M (0: skip that part)")
     args = ap.parse_args()
     _in_loopback_namespace()
     import ray
@@ -127,6 +185,8 @@ def main() -> None:
                     str(m): round(min(2 * m / (t_ep + overhead), noop_rate), 1) for m in (1, 4, 16, 64)
                 }
         flush_cards()  # the rate-limited card updates, while the folders still exist
+    if args.candidates:
+        _curriculum(ray, args.candidates, out)
     ray.shutdown()
     out["local2_speedup"] = out["collect_local2_speedup"]
     out["ray2_speedup"] = out["collect_ray2_speedup"]

@@ -163,6 +163,7 @@ def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
                 ("alpha", "alpha {:.3g}"),
                 ("model_nll", "model nll {:.3f}"),
                 ("goals_in_band", "{:.0f} goals in band"),
+                ("curriculum_retries", "{:.0f} Ray tasks retried"),
             ):
                 if key in live:
                     shown.append(fmt.format(live[key]))
@@ -260,6 +261,17 @@ def mbpo(
     curriculum_horizon: int | None = typer.Option(
         None, "--curriculum-horizon", help="Imagined steps per trajectory."
     ),
+    backend: str = typer.Option(
+        "local",
+        "--backend",
+        help="Where the curriculum's imagined evaluation runs: local (this process) | ray (Ray tasks; pip install 'dlotk[ray]').",
+    ),
+    address: str | None = typer.Option(
+        None, "--address", help="Ray cluster address (default: a local cluster of --threads CPUs)."
+    ),
+    task_candidates: int | None = typer.Option(
+        None, "--task-candidates", help="Candidate goals per Ray task (250; the goals do not depend on it)."
+    ),
     eval_every: int | None = _EVAL_EVERY,
     max_episode_steps: int | None = _MAX_EP,
     eps_rl: float | None = _EPS_RL,
@@ -277,7 +289,8 @@ def mbpo(
         eval_every=eval_every, max_episode_steps=max_episode_steps, checkpoint_every_s=checkpoint_every,
         eps_rl=eps_rl, goal_generator="uniform" if curriculum == "none" else curriculum,  # None: the profile's
         curriculum_candidates=curriculum_candidates, curriculum_rollouts=curriculum_rollouts,
-        curriculum_horizon=curriculum_horizon,
+        curriculum_horizon=curriculum_horizon, backend=backend, address=address,
+        task_candidates=task_candidates,
     )  # fmt: skip
 
 
@@ -334,6 +347,12 @@ Interaction goals (--curriculum): full, the self-curriculum and the default (M c
 the real buffer, K imagined trajectories each through the elite-mean model, the 20-30 mm
 difficulty band, weighted farthest point sampling of 20 goals); no-difficulty and no-diversity,
 its ablations; none, uniform from the buffer.
+
+With --backend ray the curriculum's imagined evaluation runs as Ray tasks (250 candidates a
+task, the epoch's model and policy sent once through the object store); every candidate has
+its own noise stream, so the goals are those of a local run up to float rounding:
+
+  dlotk train mbpo --backend ray --address HEAD:6379 --run-dir runs/mbpo-s0
 """
 
 EXPORT_HELP = """Export a run's policy (or, with --model, the best member of its dynamics model) as a small file to share or ship.

@@ -1,7 +1,9 @@
 """Where episodes run: local processes (the default) or Ray tasks (``--backend ray``).
 
 ``dlotk collect`` and ``dlotk eval`` hand their work to :func:`run_ray` as a list of tasks
-(one episode, or one group of evaluation cases, each); each Ray worker writes its episodes
+(one episode, or one group of evaluation cases, each), and ``dlotk train mbpo`` its
+self-curriculum's imagined evaluation (a group of candidate goals a task, with the epoch's
+model and policy shared through the object store); each Ray worker writes its episodes
 straight into the dataset, exactly as a local worker does, so the dataset folder must be
 on a file system every Ray node sees. Results equal a local run's with the same seeds:
 every episode draws its randomness from its own seed, whichever process runs it.
@@ -18,7 +20,8 @@ Ray is the optional extra ``dlotk[ray]``, imported only when ``--backend ray`` i
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -92,6 +95,26 @@ def _connect(ray: Any, address: str | None, num_cpus: int) -> bool:
     return True
 
 
+@contextmanager
+def ray_session(backend: str, address: str | None, num_cpus: int) -> Iterator[None]:
+    """Hold one Ray connection for a whole run (a no-op for the local backend).
+
+    :func:`run_ray` connects and disconnects around each call unless Ray is already
+    connected; a run that calls it once per epoch (the curriculum) connects once here instead
+    of starting a local cluster every epoch.
+    """
+    if backend != "ray":
+        yield
+        return
+    ray = require_ray()
+    started = _connect(ray, address, num_cpus)
+    try:
+        yield
+    finally:
+        if started:
+            ray.shutdown()
+
+
 def run_ray(
     fn: Callable[..., Any],
     tasks: list[tuple[Any, ...]],
@@ -100,6 +123,7 @@ def run_ray(
     num_cpus: int,
     on_result: Callable[[int, Any], None] | None = None,
     before_retry: Callable[[int], None] | None = None,
+    shared: Any = None,
 ) -> tuple[list[Any], list[Retry]]:
     """Run ``fn(*task)`` for every task as a Ray task (one CPU each); results in task order.
 
@@ -112,6 +136,9 @@ def run_ray(
         on_result: Called in completion order with (task index, result).
         before_retry: Called with the task index after its worker died, before the rerun
             (to clear what the dead worker left); it may replace ``tasks[i]``, which is rerun.
+        shared: When not ``None``, put in Ray's object store once and passed to every task
+            as its first argument, ``fn(shared, *task)`` (weights every task needs, sent to
+            each node once instead of with every task).
 
     Returns:
         The results and the retries.
@@ -123,7 +150,8 @@ def run_ray(
     started = _connect(ray, address, num_cpus)
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(fn)
-        refs: dict[Any, tuple[int, int]] = {remote.remote(*t): (i, 0) for i, t in enumerate(tasks)}
+        head: tuple[Any, ...] = () if shared is None else (ray.put(shared),)
+        refs: dict[Any, tuple[int, int]] = {remote.remote(*head, *t): (i, 0) for i, t in enumerate(tasks)}
         results: list[Any] = [None] * len(tasks)
         retries: list[Retry] = []
         while refs:
@@ -142,7 +170,7 @@ def run_ray(
                 retries.append(Retry(i, attempt, reason))
                 if before_retry is not None:
                     before_retry(i)
-                refs[remote.remote(*tasks[i])] = (i, attempt + 1)
+                refs[remote.remote(*head, *tasks[i])] = (i, attempt + 1)
                 continue
             except ray.exceptions.RayTaskError as exc:  # the task's own exception, as a local run raises it
                 cause = exc.cause if getattr(exc, "cause", None) is not None else exc

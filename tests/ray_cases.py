@@ -14,6 +14,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -122,11 +123,12 @@ def test_a_worker_killed_mid_episode_loses_only_that_episode(tmp_path: Path, die
 def test_backend_ray_without_ray_names_the_extra(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
     for args in (["collect", "-n", "1", "--out", str(tmp_path / "c")],
-                 ["eval", "-c", "servo", "--cases", "1", "--out", str(tmp_path / "e")]):  # fmt: skip
+                 ["eval", "-c", "servo", "--cases", "1", "--out", str(tmp_path / "e")],
+                 ["train", "mbpo", "--run-dir", str(tmp_path / "t")]):  # fmt: skip
         result = CliRunner().invoke(app, [*args, "--backend", "ray", "-q"])
         assert result.exit_code == 2
         assert result.output.strip() == "error: --backend ray needs Ray: pip install 'dlotk[ray]'"
-    assert not (tmp_path / "c").exists() and not (tmp_path / "e").exists()
+    assert not any((tmp_path / d).exists() for d in "cet")
 
 
 def test_backend_options_are_checked(tmp_path: Path) -> None:
@@ -134,3 +136,62 @@ def test_backend_options_are_checked(tmp_path: Path) -> None:
         CollectConfig(out=tmp_path, backend="dask")
     with pytest.raises(ValueError, match="--address is only used with --backend ray"):
         EvalConfig(out=tmp_path, address="127.0.0.1:6379")
+
+
+def _small_model_and_agent() -> tuple[Any, Any]:
+    """A small ensemble with fitted statistics and a small agent: the curriculum's two networks."""
+    from dlotk.models.ensemble import Ensemble, EnsembleConfig
+    from dlotk.rl.sac import SAC, SACConfig
+
+    model = Ensemble(EnsembleConfig(n_members=3, n_elites=2, hidden=32, device="cpu", compile=False, seed=1))
+    agent = SAC(SACConfig(hidden=(32, 32), device="cpu", seed=2))
+    return model, agent
+
+
+def test_imagined_evaluation_on_ray_equals_local_and_survives_a_dead_worker(die_flag: Path) -> None:
+    from dlotk.rl.curriculum import evaluate_candidates
+    from dlotk.sim.config import EnvConfig
+    from dlotk.sim.env import straight_pose
+    from dlotk.sim.shapes import straight_shape
+
+    model, agent = _small_model_and_agent()
+    env = EnvConfig()
+    rng = np.random.default_rng(3)
+    X0 = straight_shape(env.material.length)
+    goals = X0[None] + rng.uniform(-0.05, 0.05, (13, 1, 2))
+    args = (model, agent, env, goals, X0, straight_pose(env.material.length), 3, 6)
+    e_loc, s_loc, _ = evaluate_candidates(*args, noise_seed=11)
+    e_ray, s_ray, retries = evaluate_candidates(*args, noise_seed=11, backend="ray", candidates_per_task=4)
+    assert retries == []
+    np.testing.assert_allclose(e_ray, e_loc, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(s_ray, s_loc, rtol=1e-5, atol=1e-15)
+    die_flag.touch()  # the first task to start removes it and exits at once
+    e_die, s_die, retries = evaluate_candidates(*args, noise_seed=11, backend="ray", candidates_per_task=4)
+    assert not die_flag.exists() and len(retries) == 1 and retries[0].attempt == 0
+    np.testing.assert_allclose(e_die, e_loc, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(s_die, s_loc, rtol=1e-5, atol=1e-15)
+    e_other, _, _ = evaluate_candidates(*args, noise_seed=12, backend="ray", candidates_per_task=4)
+    assert np.abs(e_other - e_loc).max() > 1e-6  # the noise is there, and seeded
+
+
+def test_train_mbpo_curriculum_on_ray_chooses_the_local_goals(tmp_path: Path, die_flag: Path) -> None:
+    import json
+
+    from dlotk.logs.curriculum import epoch_path, read_curriculum_epoch
+
+    tiny = ["--epochs", "2", "--epoch-steps", "30", "--random-steps", "40", "--max-episode-steps", "20",
+            "--eval-every", "0", "--device", "cpu", "--quiet", "--rollout-batch", "64", "--rollout-every", "15",
+            "--model-max-epochs", "2", "--updates-per-step", "2", "--curriculum-candidates", "40",
+            "--curriculum-rollouts", "2", "--curriculum-horizon", "5"]  # fmt: skip
+    runs = {}
+    for name, extra in (("local", []), ("ray", ["--backend", "ray", "--task-candidates", "15"])):
+        runs[name] = tmp_path / name
+        result = CliRunner().invoke(app, ["train", "mbpo", "--run-dir", str(runs[name]), *tiny, *extra])
+        assert result.exit_code == 0, result.output
+    loc, rem = ([read_curriculum_epoch(epoch_path(runs[n], e)) for e in (0, 1)] for n in ("local", "ray"))
+    for a, b in zip(loc, rem, strict=True):
+        np.testing.assert_array_equal(a.candidates, b.candidates)
+        np.testing.assert_allclose(b.e_min, a.e_min, rtol=1e-6, atol=1e-9)
+        np.testing.assert_array_equal(a.chosen, b.chosen)
+    metrics = [json.loads(ln) for ln in (runs["ray"] / "metrics.jsonl").read_text().splitlines()]
+    assert [m["goals"]["curriculum_retries"] for m in metrics if "goals" in m] == [0.0, 0.0]

@@ -11,6 +11,7 @@ from dlotk.errors import DlotkError
 from dlotk.rl.curriculum import (
     CurriculumConfig,
     band_distance,
+    candidate_noise,
     imagined_evaluation,
     intermediate_pool,
     select_goals,
@@ -170,11 +171,16 @@ class TranslatingElites:
         return mean, torch.full_like(mean, 1e-8)
 
 
-def toward_goal(obs: Tensor) -> Tensor:
+def toward_goal(obs: Tensor, noise: Tensor) -> Tensor:
     """Both grippers translate by the goal's offset from the shape (clipped later to 10 mm)."""
     X, goal = obs[:, :26].reshape(-1, 13, 2), obs[:, 32:].reshape(-1, 13, 2)
     d = (goal - X).mean(1)
     return torch.cat([d, torch.zeros(len(d), 1), d, torch.zeros(len(d), 1)], 1)
+
+
+def noisy_toward_goal(obs: Tensor, noise: Tensor) -> Tensor:
+    """:func:`toward_goal` plus 2 mm of the given noise: a stochastic policy with known noise."""
+    return toward_goal(obs, noise) + 2e-3 * noise.double()
 
 
 START = straight_shape(0.5)
@@ -184,7 +190,7 @@ POSE = np.array([[-0.25, 0.0, 0.0], [0.25, 0.0, 0.0]])
 def test_imagined_evaluation_known_answers_and_termination() -> None:
     goals = np.stack([START + np.array([0.045, 0.0]), START + np.array([0.2, 0.0]), START])
     e_min, sigma2 = imagined_evaluation(
-        TranslatingElites(), toward_goal, EnvConfig(), goals, START, POSE, 3, 5
+        TranslatingElites(), toward_goal, EnvConfig(), goals, START, POSE, 3, 5, noise_seed=0
     )
     # Goal 0: errors 35, 25, 15 mm; 15 < eps_RL ends the trajectory, so the statistics freeze
     # there (stepping on would reach 0). Goal 1: 190 ... 150 mm over the 5 steps. Goal 2 is
@@ -199,25 +205,45 @@ def test_batched_evaluation_equals_one_candidate_at_a_time() -> None:
     init_X = np.repeat(START[None], 6 * 2, axis=0) + rng.uniform(-0.01, 0.01, (12, 1, 2))  # diverse X_ini
     init_r = np.repeat(POSE[None], 12, axis=0)
     e_all, s_all = imagined_evaluation(
-        TranslatingElites(), toward_goal, EnvConfig(), goals, init_X, init_r, 2, 8
+        TranslatingElites(), noisy_toward_goal, EnvConfig(), goals, init_X, init_r, 2, 8, noise_seed=9
     )
     for m in range(6):
         rows = slice(2 * m, 2 * m + 2)
         e, s = imagined_evaluation(
-            TranslatingElites(), toward_goal, EnvConfig(), goals[m : m + 1], init_X[rows], init_r[rows], 2, 8
-        )
+            TranslatingElites(), noisy_toward_goal, EnvConfig(), goals[m : m + 1], init_X[rows],
+            init_r[rows], 2, 8, noise_seed=9, candidate_ids=np.array([m]),
+        )  # fmt: skip
         assert e[0] == pytest.approx(e_all[m], abs=1e-12) and s[0] == pytest.approx(s_all[m], rel=1e-9)
+    # The noise matters: another seed, or candidate 0's stream for every goal, changes e_min.
+    e_other, _ = imagined_evaluation(
+        TranslatingElites(), noisy_toward_goal, EnvConfig(), goals, init_X, init_r, 2, 8, noise_seed=10
+    )
+    e_same, _ = imagined_evaluation(
+        TranslatingElites(), noisy_toward_goal, EnvConfig(), goals, init_X, init_r, 2, 8, noise_seed=9,
+        candidate_ids=np.zeros(6, dtype=np.int64),
+    )  # fmt: skip
+    assert np.abs(e_other - e_all).max() > 1e-5 and np.abs(e_same[1:] - e_all[1:]).max() > 1e-5
+
+
+def test_candidate_noise_streams_are_per_candidate() -> None:
+    both = candidate_noise(3, np.array([4, 7]), 2, 5)
+    assert both.shape == (5, 4, 6) and both.dtype == np.float32
+    np.testing.assert_array_equal(both[:, 2:], candidate_noise(3, np.array([7]), 2, 5))
+    assert abs(float(both.std()) - 1.0) < 0.5 and not np.allclose(both[:, :2], both[:, 2:])
 
 
 def test_imagined_evaluation_rejects_bad_goals() -> None:
     with pytest.raises(DlotkError, match="shape"):
         imagined_evaluation(
-            TranslatingElites(), toward_goal, EnvConfig(), np.zeros((3, 12, 2)), START, POSE, 1, 2
-        )
+            TranslatingElites(), toward_goal, EnvConfig(), np.zeros((3, 12, 2)), START, POSE, 1, 2,
+            noise_seed=0,
+        )  # fmt: skip
     bad = np.stack([START, START])
     bad[1, 3, 0] = np.nan
     with pytest.raises(DlotkError, match="NaN"):
-        imagined_evaluation(TranslatingElites(), toward_goal, EnvConfig(), bad, START, POSE, 1, 2)
+        imagined_evaluation(
+            TranslatingElites(), toward_goal, EnvConfig(), bad, START, POSE, 1, 2, noise_seed=0
+        )
 
 
 # -- the generator behind the trainer's interface ---------------------------------------------------

@@ -149,6 +149,7 @@ def test_collect_leaves_a_current_card(tmp_path: Path) -> None:
     assert card["episodes"] == 3 and card["steps"] == 15
     assert card["produced_by"]["commands"] == "dlotk collect"
     assert card["material"]["young"] == 5e6 and "mujoco_versions" in card["produced_by"]
+    assert card["setup"]["shape_bank"] is None  # unset, not the string "None"
 
 
 def test_merge_renumbers_and_keeps_sources(tmp_path: Path, src: Path) -> None:

@@ -245,6 +245,24 @@ def test_train_model_reports_members_and_elites(tmp_path: Path) -> None:
     _one_line_error(_invoke("train", "model", str(tmp_path / "nope"), "--out", str(out)), "does not exist")
 
 
+def test_train_backend_options_are_checked(tmp_path: Path) -> None:
+    run = str(tmp_path / "r")
+    _one_line_error(
+        _invoke("train", "mbpo", "--run-dir", run, "--quiet", "--backend", "dask"), "--backend 'dask'"
+    )
+    _one_line_error(
+        _invoke("train", "mbpo", "--run-dir", run, "--quiet", "--backend", "ray", "--curriculum", "none"),
+        "'uniform' goals have none",
+    )
+    _one_line_error(
+        _invoke("train", "mbpo", "--run-dir", run, "--quiet", "--address", "127.0.0.1:6379"), "--address"
+    )
+    _one_line_error(
+        _invoke("train", "mbpo", "--run-dir", run, "--quiet", "--task-candidates", "0"), "task_candidates"
+    )
+    assert not (tmp_path / "r").exists()
+
+
 @pytest.mark.parametrize(
     ("args", "needle"),
     [

@@ -210,7 +210,8 @@ def aggregate(values: list[Any]) -> Any:
 
 
 def _column(entries: list[dict[str, Any]], key: str) -> list[Any]:
-    return [e["config"][key] for e in entries if key in e.get("config", {})]
+    # The index writes an unset option (None) as the string "None"; the card says null.
+    return [None if (v := e["config"][key]) == "None" else v for e in entries if key in e.get("config", {})]
 
 
 def _group(entries: list[dict[str, Any]], prefix: str, skip: tuple[str, ...] = ()) -> dict[str, Any]:

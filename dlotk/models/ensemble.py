@@ -446,13 +446,40 @@ class Ensemble(nn.Module):
         return self.predict(X, dr, self.elites)
 
     # -- checkpoints ----------------------------------------------------------------------
-    def save(self, path: str | Path) -> None:
-        """Write weights, normalisation, elites and configuration (``torch.save`` of a plain dict)."""
+    def checkpoint(self) -> dict[str, Any]:
+        """Weights, normalisation, elites and configuration as a plain dict of CPU tensors.
+
+        What :meth:`save` writes and :meth:`from_checkpoint` reads (also how the model is
+        shipped to Ray workers).
+        """
         state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
-        torch.save(
-            {"format": FORMAT, "version": FORMAT_VERSION, "config": self.config.to_dict(), "state": state},
-            Path(path),
-        )
+        return {"format": FORMAT, "version": FORMAT_VERSION, "config": self.config.to_dict(), "state": state}
+
+    def save(self, path: str | Path) -> None:
+        """Write :meth:`checkpoint` with ``torch.save``."""
+        torch.save(self.checkpoint(), Path(path))
+
+    @classmethod
+    def from_checkpoint(
+        cls, blob: dict[str, Any], device: str | torch.device | None = None, **config_changes: Any
+    ) -> Ensemble:
+        """The model of a :meth:`checkpoint` dict, optionally with some config fields replaced.
+
+        Raises:
+            DlotkError: Not an ensemble checkpoint, or a newer format.
+        """
+        if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+            raise DlotkError("not a dlotk ensemble checkpoint (written by Ensemble.save)")
+        if int(blob.get("version", 0)) > FORMAT_VERSION:
+            raise DlotkError(
+                f"the ensemble checkpoint has format version {blob['version']}; this dlotk reads up "
+                f"to {FORMAT_VERSION}: upgrade dlotk"
+            )
+        known = {f.name for f in fields(EnsembleConfig)}
+        config = EnsembleConfig(**({k: v for k, v in blob["config"].items() if k in known} | config_changes))
+        model = cls(config, device=device)
+        model.load_state_dict(blob["state"])
+        return model
 
     @classmethod
     def load(cls, path: str | Path, device: str | torch.device | None = None) -> Ensemble:
@@ -472,18 +499,10 @@ class Ensemble(nn.Module):
             blob = torch.load(p, map_location="cpu", weights_only=True)
         except Exception as exc:
             raise DlotkError(f"ensemble checkpoint {p} cannot be read: {exc}") from None
-        if not isinstance(blob, dict) or blob.get("format") != FORMAT:
-            raise DlotkError(f"{p} is not a dlotk ensemble checkpoint (written by Ensemble.save)")
-        if int(blob.get("version", 0)) > FORMAT_VERSION:
-            raise DlotkError(
-                f"ensemble checkpoint {p} has format version {blob['version']}; this dlotk reads up to "
-                f"{FORMAT_VERSION}: upgrade dlotk"
-            )
-        known = {f.name for f in fields(EnsembleConfig)}
-        config = EnsembleConfig(**{k: v for k, v in blob["config"].items() if k in known})
-        model = cls(config, device=device)
-        model.load_state_dict(blob["state"])
-        return model
+        try:
+            return cls.from_checkpoint(blob, device)
+        except DlotkError as exc:
+            raise DlotkError(f"{p}: {exc}") from None
 
 
 def gaussian_nll(mean: Tensor, logvar: Tensor, target: Tensor) -> Tensor:

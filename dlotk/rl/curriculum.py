@@ -46,8 +46,9 @@ from dlotk.sim.config import EnvConfig
 VARIANTS = ("full", "no-difficulty", "no-diversity")
 """Curriculum variants that choose goals by imagined evaluation (``none`` is the uniform generator)."""
 
-Policy = Callable[[Tensor], "Tensor | np.ndarray"]
-"""Actions ``(B, 6)`` in env units for observations ``(B, 58)`` (float32, on the model's device)."""
+Policy = Callable[[Tensor, Tensor], "Tensor | np.ndarray"]
+"""Actions ``(B, 6)`` in env units for observations ``(B, 58)`` and standard normal noise
+``(B, 6)`` (both float32, on the model's device); a stochastic policy samples with that noise."""
 
 
 @dataclass(frozen=True)
@@ -237,6 +238,23 @@ def select_goals(
     return Selection(pool, pool[pick], n_in_band)
 
 
+def candidate_noise(seed: int, ids: np.ndarray, n_rollouts: int, horizon: int) -> np.ndarray:
+    """The policy noise of candidates ``ids``' trajectories: ``(horizon, len(ids) K, 6)`` float32.
+
+    Candidate ``m``'s ``K`` trajectories draw from a stream of their own, seeded by
+    ``(seed, m)``. So a candidate's statistics do not depend on which other candidates share
+    its batch, and the evaluation can be split across processes or machines
+    (:func:`evaluate_candidates`) with the result of one batch.
+    """
+    out = np.empty((horizon, len(ids) * n_rollouts, ACTION_DIM), dtype=np.float32)
+    for j, m in enumerate(np.asarray(ids, dtype=np.int64)):
+        rng = np.random.default_rng([int(seed), int(m)])
+        out[:, j * n_rollouts : (j + 1) * n_rollouts] = rng.standard_normal(
+            (horizon, n_rollouts, ACTION_DIM), dtype=np.float32
+        )
+    return out
+
+
 @torch.no_grad()
 def imagined_evaluation(
     model: ElitePredictor,
@@ -247,6 +265,9 @@ def imagined_evaluation(
     init_r: np.ndarray,
     n_rollouts: int,
     horizon: int,
+    *,
+    noise_seed: int,
+    candidate_ids: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``e_min`` and ``sigma^2`` of every candidate goal, all ``M K`` trajectories in one batch.
 
@@ -255,6 +276,8 @@ def imagined_evaluation(
     batch. The initial error counts (a candidate equal to ``X_ini`` has ``e_min = 0``). A
     trajectory that ends (success, a safety rule, the time limit) keeps the statistics it had
     at its end and leaves the batch, so easy goals (reached early) and failures cost less.
+    The policy's noise is :func:`candidate_noise`'s, so any split of the candidates into
+    batches gives the same statistics.
 
     Args:
         model: The ensemble (elites).
@@ -267,6 +290,9 @@ def imagined_evaluation(
         init_r: ``(2, 3)`` or ``(M * K, 2, 3)`` the matching gripper poses.
         n_rollouts: ``K``.
         horizon: Imagined steps.
+        noise_seed: Seed of the policy noise (the epoch's draw from the trainer's generator).
+        candidate_ids: ``(M,)`` each goal's index in the whole candidate set, which names its
+            noise stream; ``0 .. M-1`` when ``None``.
 
     Returns:
         ``(e_min (M,), sigma2 (M,))`` float64: the mean over the ``K`` trajectories of each
@@ -287,15 +313,19 @@ def imagined_evaluation(
     obs = np.concatenate(
         [X0.reshape(B, -1), r0.reshape(B, -1), np.repeat(g, K, axis=0).reshape(B, -1)], axis=1
     )
+    ids = np.arange(M) if candidate_ids is None else np.asarray(candidate_ids, dtype=np.int64)
+    if ids.shape != (M,):
+        raise DlotkError(f"candidate_ids have shape {ids.shape}; expected ({M},), one per goal")
     env = ModelEnv(model, env_config, mode="elite_mean")
     o = env.reset(obs)
     dev = env.device
+    noise = torch.from_numpy(candidate_noise(noise_seed, ids, K, horizon)).to(dev)
     e_min = torch.sqrt(((env.X - env.goal) ** 2).sum(-1).mean(-1))
     var_sum = torch.zeros(B, dtype=torch.float64, device=dev)
     n_steps = torch.zeros(B, dtype=torch.float64, device=dev)
     rows = torch.arange(B, device=dev)  # the trajectory each sample of the env batch belongs to
-    for _ in range(horizon):
-        a = policy(o)
+    for t in range(horizon):
+        a = policy(o, noise[t, rows])
         a = torch.as_tensor(np.asarray(a) if not isinstance(a, Tensor) else a, device=dev)
         o, _, terminated, truncated, info = env.step(a.reshape(len(rows), ACTION_DIM))
         e_min[rows] = torch.minimum(e_min[rows], info["error"])
@@ -323,12 +353,131 @@ def imagined_evaluation(
 
 
 def sac_policy(agent: Any) -> Policy:
-    """:data:`Policy` of a :class:`~dlotk.rl.sac.SAC` agent: its stochastic actions."""
+    """:data:`Policy` of a :class:`~dlotk.rl.sac.SAC` agent: its actions sampled with the given noise."""
 
-    def act(obs: Tensor) -> np.ndarray:
-        return np.asarray(agent.act(obs.cpu().numpy(), deterministic=False))
+    def act(obs: Tensor, noise: Tensor) -> np.ndarray:
+        return np.asarray(agent.act(obs.cpu().numpy(), deterministic=False, noise=noise))
 
     return act
+
+
+CANDIDATES_PER_TASK = 250
+"""Candidate goals per Ray task (1,250 trajectories at K = 5): 20 tasks for the paper's
+M = 5000, enough to balance a few machines' CPUs, each large enough that the per-task cost
+(scheduling, the model rebuilt once per worker and epoch) stays small against its work."""
+
+_WORKER_MODELS: dict[str, tuple[Any, Any, EnvConfig]] = {}
+"""The model, policy and env config a Ray worker last rebuilt, by the epoch's token."""
+
+
+def _imagine_task(
+    shared: dict[str, Any],
+    goals: np.ndarray,
+    init_X: np.ndarray,
+    init_r: np.ndarray,
+    ids: np.ndarray,
+    n_rollouts: int,
+    horizon: int,
+    noise_seed: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One Ray task of :func:`evaluate_candidates`: :func:`imagined_evaluation` of ``ids``."""
+    from dlotk.models.ensemble import Ensemble
+    from dlotk.rl.sac import policy_from_state
+    from dlotk.scale import die_if_asked
+
+    die_if_asked()
+    token = shared["token"]
+    if token not in _WORKER_MODELS:
+        _WORKER_MODELS.clear()  # only the current epoch's weights are ever asked for again
+        model = Ensemble.from_checkpoint(shared["model"], device="cpu", precision=shared["precision"])
+        _WORKER_MODELS[token] = (model, policy_from_state(shared["policy"]), shared["env_config"])
+    model, agent, env_config = _WORKER_MODELS[token]
+    return imagined_evaluation(
+        model, sac_policy(agent), env_config, goals, init_X, init_r, n_rollouts, horizon,
+        noise_seed=noise_seed, candidate_ids=ids,
+    )  # fmt: skip
+
+
+def evaluate_candidates(
+    model: Any,
+    agent: Any,
+    env_config: EnvConfig,
+    goals: np.ndarray,
+    init_X: np.ndarray,
+    init_r: np.ndarray,
+    n_rollouts: int,
+    horizon: int,
+    *,
+    noise_seed: int,
+    backend: str = "local",
+    address: str | None = None,
+    num_cpus: int = 1,
+    candidates_per_task: int = CANDIDATES_PER_TASK,
+) -> tuple[np.ndarray, np.ndarray, list[Any]]:
+    """The curriculum's imagined evaluation of all candidates, here or as Ray tasks.
+
+    ``backend="local"`` is :func:`imagined_evaluation` of the whole set as one batch in this
+    process. ``"ray"`` splits the candidates into tasks of ``candidates_per_task``; the
+    model's checkpoint (its matmul precision pinned to this process's, so a worker without
+    AMX still computes what this one would) and the policy's weights go to the object store
+    once, and each worker rebuilds them once per epoch on its CPU. Every candidate's noise
+    is its own (:func:`candidate_noise`), so the statistics equal the local backend's up to
+    float rounding (a CUDA model gives CPU workers' float32 results). A task whose worker
+    died is rerun (it writes nothing, so a rerun is always safe) and reported.
+
+    Args:
+        model: The :class:`~dlotk.models.ensemble.Ensemble`.
+        agent: The :class:`~dlotk.rl.sac.SAC` agent whose stochastic policy acts.
+        env_config: The simulator's rules.
+        goals: ``(M, 13, 2)`` candidates.
+        init_X: ``(13, 2)`` or ``(M K, 13, 2)`` initial shapes.
+        init_r: ``(2, 3)`` or ``(M K, 2, 3)`` initial gripper poses.
+        n_rollouts: ``K``.
+        horizon: Imagined steps.
+        noise_seed: Seed of the policy noise.
+        backend: ``"local"`` or ``"ray"``.
+        address: A Ray cluster's address (``None``: the connected Ray, or a local cluster).
+        num_cpus: CPUs of a local Ray cluster started here.
+        candidates_per_task: Candidates per Ray task.
+
+    Returns:
+        ``(e_min (M,), sigma2 (M,), retries)``: as :func:`imagined_evaluation`, and the
+        :class:`~dlotk.scale.Retry` of every rerun task.
+    """
+    if backend == "local":
+        e_min, sigma2 = imagined_evaluation(
+            model, sac_policy(agent), env_config, goals, init_X, init_r, n_rollouts, horizon,
+            noise_seed=noise_seed,
+        )  # fmt: skip
+        return e_min, sigma2, []
+    import uuid
+
+    from dlotk.rl.sac import policy_state
+    from dlotk.scale import run_ray
+
+    g = np.asarray(goals, dtype=np.float64)
+    M, K = len(g), n_rollouts
+    X0 = np.broadcast_to(
+        np.asarray(init_X, dtype=np.float64).reshape(-1, N_KEYPOINTS, 2), (M * K, N_KEYPOINTS, 2)
+    )
+    r0 = np.broadcast_to(np.asarray(init_r, dtype=np.float64).reshape(-1, 2, 3), (M * K, 2, 3))
+    shared = {
+        "token": uuid.uuid4().hex,
+        "model": model.checkpoint(),
+        "precision": "bf16" if model.compute_dtype == torch.bfloat16 else "fp32",
+        "policy": policy_state(agent),
+        "env_config": env_config,
+    }
+    step = max(1, int(candidates_per_task))
+    tasks = [
+        (g[i : i + step], np.ascontiguousarray(X0[i * K : (i + step) * K]),
+         np.ascontiguousarray(r0[i * K : (i + step) * K]), np.arange(i, min(i + step, M)), K, horizon, noise_seed)
+        for i in range(0, M, step)
+    ]  # fmt: skip
+    results, retries = run_ray(_imagine_task, tasks, address=address, num_cpus=num_cpus, shared=shared)
+    e_min = np.concatenate([r[0] for r in results]) if results else np.zeros(0)
+    sigma2 = np.concatenate([r[1] for r in results]) if results else np.zeros(0)
+    return e_min, sigma2, retries
 
 
 class SelfCurriculumGoals:
@@ -371,15 +520,20 @@ class SelfCurriculumGoals:
         idx = np.sort(rng.choice(len(shapes), size=M, replace=False))
         cands = np.array(shapes[idx], dtype=np.float64)
         X0, r0 = context.initial_states(M * cfg.n_rollouts, rng)
-        e_min, sigma2 = imagined_evaluation(
+        e_min, sigma2, retries = evaluate_candidates(
             context.model,
-            sac_policy(context.agent),
+            context.agent,
             context.env_config,
             cands,
             X0,
             r0,
             cfg.n_rollouts,
             cfg.horizon,
+            noise_seed=int(rng.integers(2**63 - 1)),
+            backend=context.backend,
+            address=context.address,
+            num_cpus=context.num_cpus,
+            candidates_per_task=context.task_candidates,
         )
         sel = select_goals(cands, e_min, sigma2, cfg, rng)
         self.goals = cands[sel.chosen]
@@ -398,7 +552,10 @@ class SelfCurriculumGoals:
             chosen=sel.chosen,
             init_X=X0[:: cfg.n_rollouts],
         )
-        return {"curriculum_candidates": float(M)} | sel.stats(e_min, sigma2)
+        stats = {"curriculum_candidates": float(M)} | sel.stats(e_min, sigma2)
+        if context.backend == "ray":
+            stats["curriculum_retries"] = float(len(retries))
+        return stats
 
     def sample(self, real: Any, rng: np.random.Generator) -> np.ndarray | None:
         """A goal drawn uniformly from the epoch's chosen set (uniform from ``real`` if none)."""

@@ -42,6 +42,11 @@ class GoalContext:
         rng: The trainer's generator; draws made through it are reproducible and resumable.
         initial_states: ``(n, rng) -> (X (n, 13, 2), r (n, 2, 3))``: ``n`` initial states
             as the environment starts its episodes (straight, or drawn from the bank).
+        backend: Where model-based goal evaluation runs: ``"local"`` (this process) or
+            ``"ray"`` (:func:`dlotk.rl.curriculum.evaluate_candidates`).
+        address: The Ray cluster's address (``None``: the connected Ray or a local cluster).
+        num_cpus: CPUs of a local Ray cluster.
+        task_candidates: Candidate goals per Ray task.
     """
 
     epoch: int
@@ -51,6 +56,10 @@ class GoalContext:
     env_config: EnvConfig
     rng: np.random.Generator
     initial_states: Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]]
+    backend: str = "local"
+    address: str | None = None
+    num_cpus: int = 1
+    task_candidates: int = 250  # dlotk.rl.curriculum.CANDIDATES_PER_TASK (imported lazily there)
 
 
 class GoalGenerator(Protocol):

@@ -400,10 +400,23 @@ class Actor(nn.Module):
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
         return mean, log_std
 
-    def sample(self, obs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-        """A reparameterised action in ``[-1, 1]`` and its log-probability ``(B,)``."""
+    def sample(
+        self, obs: torch.Tensor, generator: torch.Generator, noise: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterised action in ``[-1, 1]`` and its log-probability ``(B,)``.
+
+        Args:
+            obs: Normalised observations ``(B, obs_dim)``.
+            generator: Source of the standard normal noise.
+            noise: ``(B, act_dim)`` standard normal draws to use instead of ``generator``'s
+                (the curriculum's imagined evaluation draws them per candidate, so any split of
+                its batch acts alike).
+        """
         mean, log_std = self(obs)
-        noise = torch.randn(mean.shape, generator=generator, device=mean.device)
+        if noise is None:
+            noise = torch.randn(mean.shape, generator=generator, device=mean.device)
+        else:
+            noise = noise.to(device=mean.device, dtype=mean.dtype).reshape(mean.shape)
         u = mean + log_std.exp() * noise
         # log N(u) - log|d tanh(u)/du|, with log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)),
         # exact and stable where tanh saturates (CleanRL's log(1 - a^2 + 1e-6) is biased there).
@@ -530,12 +543,16 @@ class SAC:
 
     # -- acting ------------------------------------------------------------------------------------
     @torch.no_grad()
-    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+    def act(
+        self, obs: np.ndarray, deterministic: bool = False, noise: np.ndarray | torch.Tensor | None = None
+    ) -> np.ndarray:
         """Actions in env units for observations ``(obs_dim,)`` or ``(B, obs_dim)``.
 
         Args:
             obs: Flat observation(s), numpy.
             deterministic: The squashed mean (evaluation) instead of a sample (exploration).
+            noise: ``(B, act_dim)`` standard normal draws for the sample instead of the agent's
+                generator (which then advances not at all); ignored when ``deterministic``.
 
         Returns:
             ``(act_dim,)`` or ``(B, act_dim)`` float64, within the action bounds.
@@ -545,7 +562,11 @@ class SAC:
         t = torch.from_numpy(x.reshape(-1, self.config.obs_dim)).to(self.device)
         with self._autocast():
             t = self._norm_obs(t)
-            a = torch.tanh(self.actor(t)[0]) if deterministic else self.actor.sample(t, self.generator)[0]
+            if deterministic:
+                a = torch.tanh(self.actor(t)[0])
+            else:
+                eps = None if noise is None else torch.as_tensor(noise)
+                a = self.actor.sample(t, self.generator, eps)[0]
         out = (a.float() * self.action_scale + self.action_bias).cpu().numpy().astype(np.float64)
         return out[0] if single else out
 
@@ -669,7 +690,16 @@ def save_policy(agent: SAC, path: str | Path, meta: dict[str, Any] | None = None
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    blob = {
+    blob = policy_state(agent, meta)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+    return path
+
+
+def policy_state(agent: SAC, meta: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The acting part of an agent as a plain dict of CPU tensors (what :func:`save_policy` writes)."""
+    return {
         "format": POLICY_FORMAT,
         "version": POLICY_VERSION,
         "config": agent.config.to_dict(),
@@ -677,10 +707,15 @@ def save_policy(agent: SAC, path: str | Path, meta: dict[str, Any] | None = None
         "normalizer": {k: v.detach().cpu() for k, v in agent.normalizer.state_dict().items()},
         "meta": json.dumps(meta or {}, sort_keys=True, default=str),
     }
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(blob, tmp)
-    tmp.replace(path)
-    return path
+
+
+def policy_from_state(blob: dict[str, Any], device: str = "cpu") -> SAC:
+    """An agent that acts like the one :func:`policy_state` was taken from (fresh critics)."""
+    d = dict(blob["config"]) | {"device": device}
+    agent = SAC(SACConfig.from_dict(d))
+    agent.actor.load_state_dict(blob["actor"])
+    agent.normalizer.load_state_dict(blob["normalizer"])
+    return agent
 
 
 def load_policy(path: str | Path, device: str = "cpu") -> tuple[SAC, dict[str, Any]]:
@@ -710,8 +745,4 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[SAC, dict[str, A
         raise DlotkError(f"{p} is not a dlotk policy (written by save_policy or `dlotk train`)")
     if int(blob.get("version", 0)) > POLICY_VERSION:
         raise DlotkError(f"policy {p} has format version {blob['version']}; upgrade dlotk to read it")
-    d = dict(blob["config"]) | {"device": device}
-    agent = SAC(SACConfig.from_dict(d))
-    agent.actor.load_state_dict(blob["actor"])
-    agent.normalizer.load_state_dict(blob["normalizer"])
-    return agent, json.loads(blob.get("meta") or "{}")
+    return policy_from_state(blob, device), json.loads(blob.get("meta") or "{}")

@@ -51,10 +51,11 @@ from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DlotkError
 from dlotk.logs.curriculum import epoch_path, write_curriculum_epoch
 from dlotk.rl.buffers import ReplayBuffer, sample_mixed
-from dlotk.rl.curriculum import VARIANTS, CurriculumConfig
+from dlotk.rl.curriculum import CANDIDATES_PER_TASK, VARIANTS, CurriculumConfig
 from dlotk.rl.evaluate import EvalResult, EvalTargets, evaluate_policy, initial_errors, periodic_targets
 from dlotk.rl.goals import GENERATORS, GoalContext, make_goal_generator
 from dlotk.rl.sac import SAC, SACConfig
+from dlotk.scale import check_backend, ray_session
 from dlotk.sim.config import EnvConfig, InitMode, RewardConfig
 from dlotk.sim.env import VecDLOEnv
 from dlotk.sim.explore import Explorer
@@ -110,7 +111,9 @@ PROFILES: dict[str, dict[str, Any]] = {
 # Model-free SAC keeps the usual one update per environment step in both profiles, and uniform
 # goals (the self-curriculum needs the dynamics model).
 SAC_OVERRIDES: dict[str, Any] = {"updates_per_step": 1, "goal_generator": "uniform"}
-RESUMABLE_CHANGES = ("epochs", "device", "threads", "checkpoint_every_s", "eval_envs")
+RESUMABLE_CHANGES = (
+    "epochs", "device", "threads", "checkpoint_every_s", "eval_envs", "backend", "address", "task_candidates",
+)  # fmt: skip
 """Settings a resumed run may change; any other difference means another run."""
 
 
@@ -161,6 +164,11 @@ class TrainRunConfig:
             policy for the two-stage controller); the paper's RL-only baseline uses 3 mm.
         checkpoint_every_s: Least time between checkpoints at episode ends.
         visuals: Also log the viewer topics in training episodes (larger files).
+        backend: Where the self-curriculum's imagined evaluation runs: ``"local"`` (this
+            process, one batch) or ``"ray"`` (tasks on a Ray cluster; the same goals up to
+            float rounding, :func:`dlotk.rl.curriculum.evaluate_candidates`).
+        address: The Ray cluster's address (``None``: a local cluster of ``threads`` CPUs).
+        task_candidates: Candidate goals per Ray task (the statistics do not depend on it).
     """
 
     algo: Algo
@@ -198,6 +206,9 @@ class TrainRunConfig:
     eps_rl: float = 0.02
     checkpoint_every_s: float = 60.0
     visuals: bool = False
+    backend: str = "local"
+    address: str | None = None
+    task_candidates: int = CANDIDATES_PER_TASK
 
     def __post_init__(self) -> None:
         if self.algo not in ("mbpo", "sac"):
@@ -212,6 +223,12 @@ class TrainRunConfig:
             raise ValueError(
                 f"the {self.goal_generator!r} curriculum evaluates goals with the dynamics model, which "
                 "model-free SAC does not have: use `dlotk train mbpo`, or uniform goals with sac"
+            )
+        check_backend(self.backend, self.address)
+        if self.backend == "ray" and self.goal_generator not in VARIANTS:
+            raise ValueError(
+                "--backend ray runs the self-curriculum's imagined evaluation on Ray, and "
+                f"{self.goal_generator!r} goals have none: drop --backend, or train mbpo with a curriculum"
             )
         ranges: tuple[tuple[str, int, int, int], ...] = (
             ("epochs", self.epochs, 1, 1_000_000),
@@ -236,6 +253,7 @@ class TrainRunConfig:
             ("curriculum_candidates", self.curriculum_candidates, 1, 10_000_000),
             ("curriculum_rollouts", self.curriculum_rollouts, 1, 1000),
             ("curriculum_horizon", self.curriculum_horizon, 1, 100_000),
+            ("task_candidates", self.task_candidates, 1, 10_000_000),
         )
         for name, v, lo, hi in ranges:
             if not lo <= v <= hi:
@@ -841,6 +859,12 @@ class Trainer:
     # ------------------------------------------------------------------ main loop
     def run(self) -> TrainSummary:
         """Train (or resume) until ``epochs`` epochs are done or Ctrl-C."""
+        # With --backend ray, one cluster connection for the whole run (a local cluster starts in
+        # seconds, too slow to repeat every epoch), made before anything is written.
+        with ray_session(self.config.backend, self.config.address, self.config.threads):
+            return self._run()
+
+    def _run(self) -> TrainSummary:
         from dlotk.sim.collect import StopOnCtrlC
 
         resumed = self._prepare()
@@ -894,6 +918,10 @@ class Trainer:
             self.env_config,
             self.rng,
             lambda n, rng: scenario.initial_states(init, n, rng),
+            backend=self.config.backend,
+            address=self.config.address,
+            num_cpus=self.config.threads,
+            task_candidates=self.config.task_candidates,
         )
 
     def _run_epoch(self, stop: Any) -> None:
@@ -909,6 +937,10 @@ class Trainer:
             self._epoch_log |= {"goals": stats | {"goal_selection_s": time.perf_counter() - t0}}
             if "curriculum_in_band" in stats:
                 self._live["goals_in_band"] = stats["curriculum_in_band"]
+            if stats.get("curriculum_retries"):  # dead Ray workers' tasks, rerun
+                self._live["curriculum_retries"] = (
+                    self._live.get("curriculum_retries", 0.0) + stats["curriculum_retries"]
+                )
             record = getattr(self.goals, "record", None)
             if record is not None:
                 write_curriculum_epoch(epoch_path(self.root, st.epoch), record)
