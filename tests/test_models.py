@@ -475,6 +475,9 @@ def test_compiled_kernels_never_exhaust_the_recompilation_budget(caplog: pytest.
     # Training rounds and predictions of many batch sizes: every kernel's shape variants
     # (static, then a symbolic batch, offset and 0/1 specialisations). A compiled partial
     # shared one budget among all kernels, and past it Dynamo ran them eagerly, silently.
+    # One model's life from a clean Dynamo cache: earlier tests in this process compiled the
+    # same kernels for other model sizes, and their variants count against the same limit.
+    torch._dynamo.reset()
     model = Ensemble(small(n_members=3, n_elites=2, compile=True))
     rng = np.random.default_rng(0)
     with caplog.at_level(logging.WARNING, logger="torch._dynamo"):
