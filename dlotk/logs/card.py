@@ -34,6 +34,7 @@ _MAX_CATEGORIES = 8
 # Flattened config keys that describe the produced-by part rather than the setup.
 _PRODUCED = {
     "command": "commands",
+    "command_line": "command_lines",
     "controller": "controllers",
     "explorer": "explorers",
     "policy": "policies",
@@ -225,6 +226,25 @@ def _group(entries: list[dict[str, Any]], prefix: str, skip: tuple[str, ...] = (
     return out
 
 
+def _suite_summary(root: Path) -> dict[str, Any] | None:
+    """An evaluation suite's manifest (``suite.json``) in brief: command, seed, cases, tags."""
+    path = root / "suite.json"
+    if not path.is_file():
+        return None
+    try:
+        manifest = json.loads(path.read_text())
+        meta = manifest.get("meta", {})
+        return {
+            "kind": str(manifest.get("init", "")),
+            "cases": int(manifest.get("n_cases", len(manifest.get("cases", [])))),
+            "opposite_curvature_tagged": int(manifest.get("n_opposite_curvature", 0)),
+            "command": str(meta.get("command", "dlotk dataset suite")),
+            "seed": meta.get("config", {}).get("seed"),
+        }
+    except (OSError, ValueError, AttributeError, TypeError):
+        return None  # a card never fails on a damaged manifest; `dlotk eval` reports it
+
+
 def _iso(t: float) -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t))
 
@@ -267,7 +287,14 @@ def build_card(
     for key in _INIT_KEYS:
         col = _column(entries, key)
         if col:
-            init[key] = aggregate(col)
+            # A suite episode's flag says the case was driven to bend the other way; the
+            # manifest's tag (below) also counts the cases whose bend changed sign by itself.
+            init["opposite_curvature_forced" if key == "opposite_curvature" else key] = aggregate(col)
+    suite = _suite_summary(root)
+    if suite is not None:
+        produced.setdefault("command_lines", suite.pop("command"))
+        if suite.get("seed") is not None:
+            produced.setdefault("seeds", suite["seed"])
     card: dict[str, Any] = {
         "name": root.name,
         "license": str(meta.get("license", LICENSE)),
@@ -296,6 +323,8 @@ def build_card(
     }
     if not card["meta"]:
         del card["meta"]
+    if suite is not None:
+        card["suite"] = suite
     if (root / "origin.json").exists():
         card["origin"] = "origin.json: the source dataset and id of every episode"
     return card
@@ -313,7 +342,7 @@ def render_card(card: Mapping[str, Any], description: str = "") -> str:
     """The README.md text of a card: front matter, then a short description for people."""
     name = card["name"]
     produced = card.get("produced_by", {})
-    commands = produced.get("commands", produced.get("created_by", "unknown"))
+    commands = produced.get("command_lines", produced.get("commands", produced.get("created_by", "unknown")))
     reasons = _fmt(card.get("end_reasons", {})) or "none yet"
     init = card.get("initial_conditions", {})
     init_text = _fmt(init.get("init", init.get("suite_kind", init.get("env.init", "-"))))

@@ -83,6 +83,23 @@ class CollectConfig:
             raise ValueError(f"--stiffness-scale {self.stiffness_scale} is out of range [0.001, 1000]")
         check_backend(self.backend, self.address)
 
+    def command_line(self) -> str:
+        """The ``dlotk collect`` command that makes these episodes again (the card shows it).
+
+        Workers and backend are left out: the episodes do not depend on them.
+        """
+        parts = ["dlotk collect", f"--episodes {self.episodes}", f"--steps {self.steps}",
+                 f"--init {self.init}", f"--explorer {self.explorer}", f"--seed {self.seed}"]  # fmt: skip
+        if self.stiffness_scale != 1.0:
+            parts.append(f"--stiffness-scale {self.stiffness_scale:g}")
+        if self.shape_bank is not None:
+            parts.append(f"--shape-bank {self.shape_bank}")
+        if self.goals is not None:
+            parts.append(f"--goals {self.goals}")
+        if not self.visuals:
+            parts.append("--no-visuals")
+        return " ".join([*parts, f"--out {self.out}"])
+
     def env_config(self) -> EnvConfig:
         """The env configuration this collection runs with."""
         material = replace(self.env.material, stiffness_scale=self.stiffness_scale)
@@ -146,6 +163,7 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
         "init": config.init,
         "goals_file": str(config.goals) if config.goals is not None else None,
         "command": "dlotk collect",
+        "command_line": config.command_line(),
         **provenance(),
     }
     if config.backend == "ray":
