@@ -159,7 +159,10 @@ def test_collect_card_has_the_command_that_makes_it_again(tmp_path: Path) -> Non
     collect(CollectConfig(out=out, episodes=2, steps=4, seed=7, workers=1, visuals=False))
     dataset_mod.flush_cards()
     line = read_card(out)["produced_by"]["command_lines"]
-    assert line == f"dlotk collect --episodes 2 --steps 4 --init straight --explorer scripted --seed 7 --no-visuals --out {out}"
+    assert (
+        line
+        == f"dlotk collect --episodes 2 --steps 4 --init straight --explorer scripted --seed 7 --no-visuals --out {out}"
+    )
     assert f"Command: {line}" in (out / CARD).read_text()
 
 
@@ -170,7 +173,12 @@ def test_shipped_suite_card_names_its_command_seed_and_tags(tmp_path: Path) -> N
     card = read_card(root)
     assert card["produced_by"]["seeds"] == 20261214
     assert "--seed 20261214" in card["produced_by"]["command_lines"]
-    assert card["suite"] == {"kind": "diverse", "cases": 50, "opposite_curvature_tagged": 14, "seed": 20261214}
+    assert card["suite"] == {
+        "kind": "diverse",
+        "cases": 50,
+        "opposite_curvature_tagged": 14,
+        "seed": 20261214,
+    }
     assert card["initial_conditions"]["opposite_curvature_forced"] == {"False": 38, "True": 12}
 
 
