@@ -65,7 +65,7 @@ def collect(
     backend: str = typer.Option(
         "local",
         "--backend",
-        help="local (threads here) | ray (one Ray task per episode; pip install 'dlotk[ray]').",
+        help="local (threads here) | ray (one Ray task per episode; pip install 'dlotk\\[ray]').",
     ),
     address: str | None = typer.Option(
         None, "--address", help="Ray cluster address (default: a local cluster of --workers CPUs)."

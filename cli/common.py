@@ -31,3 +31,20 @@ def one_line_errors(func: Callable[P, R]) -> Callable[P, R]:
             raise typer.Exit(2) from None
 
     return wrapper
+
+
+def reflow(text: str) -> str:
+    """Join the hard-wrapped lines of each prose paragraph of a help text.
+
+    Typer's rich help keeps every newline and also wraps at the terminal width, so a text
+    wrapped at 95 columns came out ragged at 80. Paragraphs with an indented line (examples)
+    or a list item keep their lines.
+    """
+    out = []
+    for para in text.split("\n\n"):
+        lines = [ln for ln in para.split("\n") if ln.strip()]
+        if any(ln.startswith((" ", "- ", "* ")) for ln in lines):
+            out.append(para)
+        else:
+            out.append(" ".join(ln.strip() for ln in lines))
+    return "\n\n".join(out)

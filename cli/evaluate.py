@@ -107,7 +107,7 @@ def eval_command(
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Per-case error-curve PNGs."),
     replay: bool = typer.Option(True, "--replay/--no-replay", help="The rerun recording OUT/replay.rrd."),
     backend: str = typer.Option(
-        "local", "--backend", help="local (processes here) | ray (Ray tasks; pip install 'dlotk[ray]')."
+        "local", "--backend", help="local (processes here) | ray (Ray tasks; pip install 'dlotk\\[ray]')."
     ),
     address: str | None = typer.Option(
         None, "--address", help="Ray cluster address (default: a local cluster of --workers CPUs)."

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from dlotk.cli.common import one_line_errors
+from dlotk.cli.common import one_line_errors, reflow
 from dlotk.cli.train import plot as train_plot
 from dlotk.errors import DlotkError
 
@@ -70,5 +70,5 @@ def curriculum(
     print(f"wrote {png}, {md_path}, {csv_path}")
 
 
-app.command("curriculum", help=CURRICULUM_HELP)(curriculum)
-app.command("curves", help=CURVES_HELP)(train_plot)  # one command under two names
+app.command("curriculum", help=reflow(CURRICULUM_HELP))(curriculum)
+app.command("curves", help=reflow(CURVES_HELP))(train_plot)  # one command under two names

@@ -17,7 +17,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from dlotk.cli.common import one_line_errors
+from dlotk.cli.common import one_line_errors, reflow
 from dlotk.errors import DlotkError
 
 app = typer.Typer(
@@ -264,7 +264,7 @@ def mbpo(
     backend: str = typer.Option(
         "local",
         "--backend",
-        help="Where the curriculum's imagined evaluation runs: local (this process) | ray (Ray tasks; pip install 'dlotk[ray]').",
+        help="Where the curriculum's imagined evaluation runs: local (this process) | ray (Ray tasks; pip install 'dlotk\\[ray]').",
     ),
     address: str | None = typer.Option(
         None, "--address", help="Ray cluster address (default: a local cluster of --threads CPUs)."
@@ -343,14 +343,9 @@ def plot(
 MBPO_EXTRA = """
   dlotk train mbpo --curriculum none --run-dir runs/mbpo-uniform-s0
 
-Interaction goals (--curriculum): full, the self-curriculum and the default (M candidates from
-the real buffer, K imagined trajectories each through the elite-mean model, the 20-30 mm
-difficulty band, weighted farthest point sampling of 20 goals); no-difficulty and no-diversity,
-its ablations; none, uniform from the buffer.
+Interaction goals (--curriculum): full, the self-curriculum and the default (M candidates from the real buffer, K imagined trajectories each through the elite-mean model, the 20-30 mm difficulty band, weighted farthest point sampling of 20 goals); no-difficulty and no-diversity, its ablations; none, uniform from the buffer.
 
-With --backend ray the curriculum's imagined evaluation runs as Ray tasks (250 candidates a
-task, the epoch's model and policy sent once through the object store); every candidate has
-its own noise stream, so the goals are those of a local run up to float rounding:
+With --backend ray the curriculum's imagined evaluation runs as Ray tasks (250 candidates a task, the epoch's model and policy sent once through the object store); every candidate has its own noise stream, so the goals are those of a local run up to float rounding:
 
   dlotk train mbpo --backend ray --address HEAD:6379 --run-dir runs/mbpo-s0
 """
@@ -384,8 +379,8 @@ def export(
 
 HELP = {"model": MODEL_HELP, "mbpo": RUN_HELP.format(how="with MBPO: model rollouts from the Bi-LSTM ensemble", algo="mbpo") + MBPO_EXTRA,
         "sac": RUN_HELP.format(how="model-free, on real transitions only (the baseline)", algo="sac"), "plot": PLOT_HELP}  # fmt: skip
-app.command("model", help=HELP["model"])(model)
-app.command("mbpo", help=HELP["mbpo"])(mbpo)
-app.command("sac", help=HELP["sac"])(sac)
-app.command("plot", help=HELP["plot"])(plot)
-app.command("export", help=EXPORT_HELP)(export)
+app.command("model", help=reflow(HELP["model"]))(model)
+app.command("mbpo", help=reflow(HELP["mbpo"]))(mbpo)
+app.command("sac", help=reflow(HELP["sac"]))(sac)
+app.command("plot", help=reflow(HELP["plot"]))(plot)
+app.command("export", help=reflow(EXPORT_HELP))(export)

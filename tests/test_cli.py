@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -51,6 +52,41 @@ def test_every_command_has_help_with_examples(command: list[str]) -> None:
     assert "Usage" in result.output
     if command:
         assert "dlotk " in result.output  # an example line
+
+
+def _command_paths() -> list[list[str]]:
+    import typer.main
+
+    out: list[list[str]] = []
+
+    def walk(cmd: Any, path: list[str]) -> None:
+        out.append(path)
+        for name, sub in sorted(getattr(cmd, "commands", {}).items()):  # a group's subcommands
+            walk(sub, [*path, name])
+
+    walk(typer.main.get_command(app), [])
+    return out
+
+
+def test_help_texts_keep_their_square_brackets() -> None:
+    # Rich markup reads "[ray]" as a style tag and drops it: "pip install 'dlotk[ray]'" came out
+    # as "pip install 'dlotk'". Every help text, wide enough not to wrap the extras' names.
+    paths = _command_paths()
+    assert len(paths) > 20
+    seen = 0
+    for path in paths:
+        result = runner.invoke(app, [*path, "--help"], terminal_width=400, env={"COLUMNS": "400"})
+        assert result.exit_code == 0, path
+        assert "'dlotk'" not in result.output, path
+        seen += result.output.count("'dlotk[")
+    assert seen >= 4  # collect, eval, train mbpo (ray) and run (hardware)
+
+
+def test_reflow_joins_prose_and_keeps_examples_and_lists() -> None:
+    from dlotk.cli.common import reflow
+
+    text = "One two\nthree --four\n\n  dlotk x --a\n  dlotk y\n\n- item\n- item"
+    assert reflow(text) == "One two three --four\n\n  dlotk x --a\n  dlotk y\n\n- item\n- item"
 
 
 def test_collect_writes_a_checked_dataset(small_dataset: Path) -> None:
