@@ -91,8 +91,39 @@ def _connect(ray: Any, address: str | None, num_cpus: int) -> bool:
         ray.init(address="local", num_cpus=num_cpus, include_dashboard=False,
                  _node_ip_address="127.0.0.1", log_to_driver=False, configure_logging=False)  # fmt: skip
     else:
-        ray.init(address=address, log_to_driver=False, configure_logging=False)
+        _reachable(address)
+        try:
+            ray.init(address=address, log_to_driver=False, configure_logging=False)
+        except (ConnectionError, RuntimeError, TimeoutError) as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise DlotkError(f"cannot join the Ray cluster at {address!r} ({first}); check --address") from None
     return True
+
+
+CONNECT_TIMEOUT_S = 5.0
+"""How long :func:`_reachable` waits for a cluster's port before giving up."""
+
+
+def _reachable(address: str) -> None:
+    """Fail fast, in one line, when ``HOST:PORT`` does not accept connections.
+
+    ``ray.init`` retries an unreachable address for minutes, printing warnings, so a typo in
+    ``--address`` looked like a hang. ``"auto"`` and addresses without a port are left to Ray.
+    """
+    import socket
+
+    hostport = address.split("://", 1)[-1]
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        return
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S):
+            pass
+    except OSError as exc:
+        raise DlotkError(
+            f"no Ray cluster answers at {address} ({exc.strerror or exc}); start one with "
+            "`ray start --head` there, or check --address"
+        ) from None
 
 
 @contextmanager

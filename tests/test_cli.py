@@ -82,6 +82,19 @@ def test_help_texts_keep_their_square_brackets() -> None:
     assert seen >= 4  # collect, eval, train mbpo (ray) and run (hardware)
 
 
+def test_an_unreachable_ray_address_fails_fast_and_writes_nothing(tmp_path: Path) -> None:
+    pytest.importorskip("ray", reason="the [ray] extra; .ci/run installs it")
+    for args in (["collect", "-n", "1", "--steps", "3", "--out", str(tmp_path / "c")],
+                 ["eval", "-c", "servo", "--cases", "1", "--out", str(tmp_path / "e")],
+                 ["train", "mbpo", "--run-dir", str(tmp_path / "t")]):  # fmt: skip
+        # Port 1 of the loopback refuses at once; nothing listens and nothing is started.
+        _one_line_error(
+            _invoke(*args, "--backend", "ray", "--address", "127.0.0.1:1", "-q"),
+            "no Ray cluster answers at 127.0.0.1:1",
+        )
+    assert not any((tmp_path / d).exists() for d in "cet")
+
+
 def test_reflow_joins_prose_and_keeps_examples_and_lists() -> None:
     from dlotk.cli.common import reflow
 

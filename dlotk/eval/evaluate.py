@@ -26,7 +26,7 @@ from dlotk.eval.metrics import CaseResult
 from dlotk.eval.report import plot_case, table_rows, write_tables
 from dlotk.eval.runner import CONTROLLERS, ControllerSpec, RunConfig, run_suite, stiffer
 from dlotk.eval.suites import EvalSuite, resolve_suite
-from dlotk.scale import check_backend, require_ray
+from dlotk.scale import check_backend, ray_session, require_ray
 from dlotk.sim.config import EnvConfig
 
 
@@ -192,8 +192,16 @@ def evaluate(
         config: What to run and where to write, or a :func:`prepare`'d plan.
         progress: Called after every episode.
         suites: Suites already built (e.g. the demo's selection), instead of ``config.suites``.
+
+    With ``backend="ray"`` the cluster is joined (or a local one started) after the inputs
+    are checked and before anything is written.
     """
     plan = config if isinstance(config, EvalPlan) else prepare(config, suites)
+    with ray_session(plan.config.backend, plan.config.address, plan.config.workers):
+        return _evaluate(plan, progress)
+
+
+def _evaluate(plan: EvalPlan, progress: ProgressFn | None) -> EvalReport:
     config, suites, specs = plan.config, plan.suites, plan.specs
     from dlotk.logs.dataset import Dataset
     from dlotk.provenance import provenance

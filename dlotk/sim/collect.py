@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from dlotk.constants import OBS_DIM
-from dlotk.scale import check_backend, die_if_asked, require_ray
+from dlotk.scale import check_backend, die_if_asked, ray_session
 from dlotk.sim.config import EnvConfig, InitMode
 from dlotk.sim.env import VecDLOEnv
 from dlotk.sim.explore import ExploreMode, Explorer
@@ -133,6 +133,9 @@ def episode_seed(seed: int, index: int) -> int:
 def collect(config: CollectConfig, progress: ProgressFn | None = None) -> CollectSummary:
     """Run ``config.episodes`` exploration episodes and log each one into the dataset.
 
+    With ``backend="ray"`` the cluster is joined (or a local one started) before anything is
+    written, so an unreachable ``address`` leaves no dataset behind.
+
     Args:
         config: What to collect.
         progress: Optional callback for a progress display.
@@ -140,11 +143,14 @@ def collect(config: CollectConfig, progress: ProgressFn | None = None) -> Collec
     Returns:
         A summary with the new episode ids.
     """
+    with ray_session(config.backend, config.address, config.workers):
+        return _collect(config, progress)
+
+
+def _collect(config: CollectConfig, progress: ProgressFn | None) -> CollectSummary:
     from dlotk.logs.dataset import Dataset
     from dlotk.provenance import provenance
 
-    if config.backend == "ray":
-        require_ray()
     env_cfg = config.env_config()
     # Eight envs per thread: batches that large keep both cores busy (bench_sim: 1.8x on
     # two cores with 16 envs, 1.65x with 8).
