@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from helpers import invoke, one_line_error
 from typer.testing import CliRunner
 
 from dlotk.cli.main import app
@@ -19,23 +20,10 @@ from dlotk.sim.shapes import straight_shape
 runner = CliRunner()
 
 
-def _invoke(*args: str):  # type: ignore[no-untyped-def]
-    return runner.invoke(app, list(args), catch_exceptions=False)
-
-
-def _one_line_error(result, needle: str) -> None:  # type: ignore[no-untyped-def]
-    assert result.exit_code == 2, result.output
-    lines = [ln for ln in result.output.splitlines() if ln.strip()]
-    errors = [ln for ln in lines if ln.startswith("error: ")]
-    assert len(errors) == 1, result.output
-    assert needle in errors[0]
-    assert "Traceback" not in result.output
-
-
 @pytest.fixture(scope="module")
 def small_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("cli") / "explore"
-    result = _invoke(
+    result = invoke(
         "collect", "--episodes", "3", "--steps", "12", "--seed", "5", "--out", str(out), "--quiet"
     )
     assert result.exit_code == 0, result.output
@@ -47,7 +35,7 @@ def small_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     "command", [[], ["collect"], ["replay"], ["dataset"], ["dataset", "info"], ["dataset", "check"]]
 )
 def test_every_command_has_help_with_examples(command: list[str]) -> None:
-    result = _invoke(*command, "--help")
+    result = invoke(*command, "--help")
     assert result.exit_code == 0
     assert "Usage" in result.output
     if command:
@@ -88,8 +76,8 @@ def test_an_unreachable_ray_address_fails_fast_and_writes_nothing(tmp_path: Path
                  ["eval", "-c", "servo", "--cases", "1", "--out", str(tmp_path / "e")],
                  ["train", "mbpo", "--run-dir", str(tmp_path / "t")]):  # fmt: skip
         # Port 1 of the loopback refuses at once; nothing listens and nothing is started.
-        _one_line_error(
-            _invoke(*args, "--backend", "ray", "--address", "127.0.0.1:1", "-q"),
+        one_line_error(
+            invoke(*args, "--backend", "ray", "--address", "127.0.0.1:1", "-q"),
             "no Ray cluster answers at 127.0.0.1:1",
         )
     assert not any((tmp_path / d).exists() for d in "cet")
@@ -107,9 +95,9 @@ def test_collect_writes_a_checked_dataset(small_dataset: Path) -> None:
     assert len(ds) == 3
     tr = ds.transitions()
     assert tr.X.shape == (36, 13, 2)
-    result = _invoke("dataset", "check", str(small_dataset))
+    result = invoke("dataset", "check", str(small_dataset))
     assert result.exit_code == 0, result.output
-    result = _invoke("dataset", "info", str(small_dataset))
+    result = invoke("dataset", "info", str(small_dataset))
     assert result.exit_code == 0
     assert "36" in result.output
 
@@ -118,7 +106,7 @@ def test_collect_is_reproducible_and_independent_of_workers(tmp_path: Path) -> N
     runs = []
     for workers in (1, 2):
         out = tmp_path / f"w{workers}"
-        result = _invoke(
+        result = invoke(
             "collect",
             "--episodes",
             "3",
@@ -141,7 +129,7 @@ def test_collect_is_reproducible_and_independent_of_workers(tmp_path: Path) -> N
 def test_collect_appends_to_an_existing_dataset(tmp_path: Path) -> None:
     out = tmp_path / "grow"
     for _ in range(2):
-        assert _invoke("collect", "--episodes", "2", "--steps", "3", "--out", str(out), "-q").exit_code == 0
+        assert invoke("collect", "--episodes", "2", "--steps", "3", "--out", str(out), "-q").exit_code == 0
     assert len(Dataset.open(out)) == 4
 
 
@@ -150,7 +138,7 @@ def test_collect_towards_goals_from_a_file(tmp_path: Path) -> None:
     goals = np.stack([straight_shape(0.5) + up, straight_shape(0.5) - up])
     np.save(tmp_path / "goals.npy", goals)
     out = tmp_path / "towards"
-    result = _invoke(
+    result = invoke(
         "collect",
         "--episodes",
         "2",
@@ -180,13 +168,13 @@ def test_collect_towards_goals_from_a_file(tmp_path: Path) -> None:
     ],
 )
 def test_collect_rejects_out_of_range_options(tmp_path: Path, args: list[str], needle: str) -> None:
-    result = _invoke("collect", *args, "--out", str(tmp_path / "x"), "-q")
-    _one_line_error(result, needle)
+    result = invoke("collect", *args, "--out", str(tmp_path / "x"), "-q")
+    one_line_error(result, needle)
     assert not (tmp_path / "x").exists()
 
 
 def test_collect_diverse_without_a_bank_says_what_to_do(tmp_path: Path) -> None:
-    result = _invoke(
+    result = invoke(
         "collect",
         "--init",
         "diverse",
@@ -196,13 +184,13 @@ def test_collect_diverse_without_a_bank_says_what_to_do(tmp_path: Path) -> None:
         str(tmp_path / "x"),
         "-q",
     )
-    _one_line_error(result, "does not exist")
+    one_line_error(result, "does not exist")
     assert not (tmp_path / "x").exists()
 
 
 def test_collect_diverse_from_the_shipped_bank(tmp_path: Path) -> None:
     out = tmp_path / "div"
-    result = _invoke(
+    result = invoke(
         "collect", "--init", "diverse", "--episodes", "2", "--steps", "3", "--out", str(out), "-q"
     )
     assert result.exit_code == 0, result.output
@@ -214,8 +202,8 @@ def test_collect_diverse_from_the_shipped_bank(tmp_path: Path) -> None:
 def test_collect_into_a_folder_that_is_not_a_dataset(tmp_path: Path) -> None:
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
-    result = _invoke("collect", "--episodes", "1", "--steps", "2", "--out", str(tmp_path / "mine"), "-q")
-    _one_line_error(result, "not empty")
+    result = invoke("collect", "--episodes", "1", "--steps", "2", "--out", str(tmp_path / "mine"), "-q")
+    one_line_error(result, "not empty")
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
 
 
@@ -236,21 +224,21 @@ def _goal_file(tmp_path: Path, name: str, goal: np.ndarray) -> Path:
 )
 def test_bad_goal_files_are_refused(tmp_path: Path, goal: np.ndarray, needle: str) -> None:
     path = _goal_file(tmp_path, "goal.npy", goal)
-    result = _invoke(
+    result = invoke(
         "collect", "--goals", str(path), "--episodes", "1", "--steps", "2", "--out", str(tmp_path / "x"), "-q"
     )
-    _one_line_error(result, needle)
+    one_line_error(result, needle)
     assert not (tmp_path / "x").exists()
 
 
 def test_missing_goal_file(tmp_path: Path) -> None:
-    result = _invoke("collect", "--goals", str(tmp_path / "none.csv"), "--out", str(tmp_path / "x"), "-q")
-    _one_line_error(result, "does not exist")
+    result = invoke("collect", "--goals", str(tmp_path / "none.csv"), "--out", str(tmp_path / "x"), "-q")
+    one_line_error(result, "does not exist")
 
 
 def test_replay_of_a_dataset_verifies(small_dataset: Path, tmp_path: Path) -> None:
     rrd = tmp_path / "replay.rrd"
-    result = _invoke("replay", str(small_dataset), "--out", str(rrd))
+    result = invoke("replay", str(small_dataset), "--out", str(rrd))
     assert result.exit_code == 0, result.output
     verify = subprocess.run(
         [sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)],
@@ -263,7 +251,7 @@ def test_replay_of_a_dataset_verifies(small_dataset: Path, tmp_path: Path) -> No
 
 def test_replay_of_one_episode(small_dataset: Path, tmp_path: Path) -> None:
     rrd = tmp_path / "one.rrd"
-    result = _invoke("replay", str(small_dataset), "--episode", "ep-000001", "--out", str(rrd))
+    result = invoke("replay", str(small_dataset), "--episode", "ep-000001", "--out", str(rrd))
     assert result.exit_code == 0, result.output
     assert rrd.stat().st_size > 0
 
@@ -287,21 +275,21 @@ def test_bad_mcap_files_are_reported_without_losing_the_rest(
 ) -> None:
     root = tmp_path / how
     victim = _corrupt_copy(small_dataset, root, how)
-    result = _invoke("dataset", "check", str(root))
+    result = invoke("dataset", "check", str(root))
     assert result.exit_code == 1
     assert victim.name in result.output
-    result = _invoke("replay", str(victim), "--out", str(tmp_path / "bad.rrd"))
-    _one_line_error(result, victim.name)
+    result = invoke("replay", str(victim), "--out", str(tmp_path / "bad.rrd"))
+    one_line_error(result, victim.name)
     # The other episodes are untouched and still replay.
     good = [e for e in Dataset.open(root).episode_ids() if e not in victim.name]
-    result = _invoke("replay", str(root), "--episode", good[0], "--out", str(tmp_path / "good.rrd"))
+    result = invoke("replay", str(root), "--episode", good[0], "--out", str(tmp_path / "good.rrd"))
     assert result.exit_code == 0, result.output
 
 
 def test_missing_paths(tmp_path: Path) -> None:
     for cmd in (["dataset", "info"], ["dataset", "check"], ["replay"]):
-        result = _invoke(*cmd, str(tmp_path / "nowhere"))
-        _one_line_error(result, "nowhere")
+        result = invoke(*cmd, str(tmp_path / "nowhere"))
+        one_line_error(result, "nowhere")
 
 
 def test_console_script_runs(small_dataset: Path) -> None:
@@ -354,7 +342,7 @@ def test_sigkill_during_collect_keeps_every_finished_episode(tmp_path: Path) -> 
     assert len(ds) >= 3
     for eid in ds.episode_ids():
         assert ds.read(eid).n_steps == 40
-    result = _invoke("dataset", "check", str(out))
+    result = invoke("dataset", "check", str(out))
     assert result.exit_code == 1  # the episodes in flight are reported as unfinished
     assert "unfinished" in result.output
     assert len(ds.transitions()) == 40 * len(ds)
@@ -369,7 +357,7 @@ def test_ctrl_c_during_collect_closes_the_episodes_in_flight(tmp_path: Path) -> 
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert err.startswith("interrupted: wrote") and "Traceback" not in err
-    assert _invoke("dataset", "check", str(out)).exit_code == 0  # no .partial left behind
+    assert invoke("dataset", "check", str(out)).exit_code == 0  # no .partial left behind
     ds = Dataset.open(out)
     ends = [ds.read(e).end_reason for e in ds.episode_ids()]
     assert "stopped" in ends and ends.count("time_limit") >= 3

@@ -7,9 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from helpers import invoke, one_line_error
 
-from dlotk.cli.main import app
 from dlotk.errors import GoalError
 from dlotk.eval.metrics import CaseResult, summarize
 from dlotk.eval.report import markdown_table, table_rows
@@ -26,18 +25,6 @@ from dlotk.logs.dataset import Dataset
 from dlotk.rl.sac import SAC, SACConfig, load_policy, save_policy
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.shapes import straight_shape
-
-runner = CliRunner()
-
-
-def _invoke(*args: str):  # type: ignore[no-untyped-def]
-    return runner.invoke(app, list(args))
-
-
-def _one_line_error(result, needle: str) -> None:  # type: ignore[no-untyped-def]
-    assert result.exit_code == 2, result.output
-    lines = [x for x in result.output.splitlines() if x.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], result.output
 
 
 def _result(errors_mm: list[float], end: str = "time_limit", name: str = "c") -> CaseResult:
@@ -134,7 +121,7 @@ def _targets_file(tmp_path: Path) -> Path:
 def test_eval_end_to_end_through_the_cli(tmp_path: Path) -> None:
     out = tmp_path / "ev"
     targets = _targets_file(tmp_path)
-    result = _invoke(
+    result = invoke(
         "eval", "-c", "two-stage", "-c", "servo", "--suite", str(targets), "--max-steps", "15",
         "--workers", "1", "--out", str(out), "--quiet",
     )  # fmt: skip
@@ -154,14 +141,14 @@ def test_eval_end_to_end_through_the_cli(tmp_path: Path) -> None:
     assert len(list((out / "curves" / "targets").glob("*.png"))) == 2
     assert (out / "replay.rrd").stat().st_size > 0
     # The same folder again is refused; nothing is overwritten.
-    _one_line_error(
-        _invoke("eval", "-c", "servo", "--suite", str(targets), "--out", str(out)), "already holds"
+    one_line_error(
+        invoke("eval", "-c", "servo", "--suite", str(targets), "--out", str(out)), "already holds", alone=True
     )
 
 
 def test_eval_runs_cases_in_two_processes(tmp_path: Path) -> None:
     out = tmp_path / "ev2"
-    result = _invoke(
+    result = invoke(
         "eval", "-c", "servo", "--suite", "diverse", "--cases", "2", "--max-steps", "10", "--workers", "2",
         "--stiffness-scale", "1", "--stiffness-scale", "10", "--no-replay", "--no-plots", "--out", str(out), "-q",
     )  # fmt: skip
@@ -208,38 +195,40 @@ def test_a_terminated_eval_stops_its_workers(tmp_path: Path) -> None:
     ],
 )
 def test_eval_rejects_bad_options(tmp_path: Path, args: list[str], needle: str) -> None:
-    _one_line_error(_invoke("eval", *args, "--out", str(tmp_path / "o")), needle)
+    one_line_error(invoke("eval", *args, "--out", str(tmp_path / "o")), needle, alone=True)
     assert not (tmp_path / "o").exists()
 
 
 def test_eval_rejects_unreachable_and_nan_targets(tmp_path: Path) -> None:
     far = straight_shape(0.5) + np.array([0.0, 0.5])  # both ends far outside the grippers' boxes
     (tmp_path / "far.csv").write_text(",".join(f"{v}" for v in far.reshape(-1)) + "\n")
-    _one_line_error(
-        _invoke("eval", "-c", "servo", "--suite", str(tmp_path / "far.csv"), "--out", str(tmp_path / "o")),
+    one_line_error(
+        invoke("eval", "-c", "servo", "--suite", str(tmp_path / "far.csv"), "--out", str(tmp_path / "o")),
         "cannot be reached",
+        alone=True,
     )
     np.save(tmp_path / "nan.npy", np.full((13, 2), np.nan))
-    _one_line_error(
-        _invoke("eval", "-c", "servo", "--suite", str(tmp_path / "nan.npy"), "--out", str(tmp_path / "o")),
+    one_line_error(
+        invoke("eval", "-c", "servo", "--suite", str(tmp_path / "nan.npy"), "--out", str(tmp_path / "o")),
         "NaN",
+        alone=True,
     )
     assert not (tmp_path / "o").exists()
 
 
 def test_demo_end_to_end(tmp_path: Path) -> None:
     out = tmp_path / "demo"
-    result = _invoke("demo", "--out", str(out), "--cases", "1", "--workers", "1", "-q")
+    result = invoke("demo", "--out", str(out), "--cases", "1", "--workers", "1", "-q")
     assert result.exit_code == 0, result.output
     assert "| straight | two-stage |" in result.output and "| diverse-opposite | servo |" in result.output
     assert (out / "replay.rrd").exists() and len(list(out.glob("curves/*/*.png"))) == 2
     ds = Dataset.open(out / "episodes")
     assert len(ds) == 4 and ds.check().ok
     # Running it again replaces the earlier demo.
-    assert _invoke("demo", "--out", str(out), "--cases", "1", "--workers", "1", "-q").exit_code == 0
+    assert invoke("demo", "--out", str(out), "--cases", "1", "--workers", "1", "-q").exit_code == 0
 
 
 @pytest.mark.parametrize("command", [["eval"], ["demo"], ["dataset", "suite"], ["train", "export"]])
 def test_commands_have_help_with_examples(command: list[str]) -> None:
-    result = _invoke(*command, "--help")
+    result = invoke(*command, "--help")
     assert result.exit_code == 0 and "Examples" in result.output

@@ -20,12 +20,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+from helpers import invoke, one_line_error
 from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
-from typer.testing import CliRunner
 
-from dlotk.cli.main import app
 from dlotk.errors import DlotkError
 from dlotk.eval.runner import ControllerSpec, RunConfig, run_case
 from dlotk.eval.suites import EvalCase, resolve_suite
@@ -47,18 +46,6 @@ REPO = Path(__file__).resolve().parents[1]
 RIGS = REPO / "datasets" / "rigs"
 EXAMPLE = RIGS / "example.toml"
 RERUN = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
-
-runner = CliRunner()
-
-
-def _invoke(*args: str):  # type: ignore[no-untyped-def]
-    return runner.invoke(app, list(args))
-
-
-def _one_line_error(result, needle: str) -> None:  # type: ignore[no-untyped-def]
-    assert result.exit_code == 2, result.output
-    lines = [x for x in result.output.splitlines() if x.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], result.output
 
 
 # -- helpers -----------------------------------------------------------------------------------
@@ -197,7 +184,7 @@ def _topic_counts(path: Path) -> tuple[dict[str, int], dict[str, bytes]]:
 def test_run_sim_twin_end_to_end(tmp_path: Path) -> None:
     assert RERUN is not None, "the rerun CLI belongs in the venv (rerun-sdk)"
     out = tmp_path / "run"
-    result = _invoke("run", "--rig", "sim-twin", "--target", "straight", "--cases", "2", "--out", str(out),
+    result = invoke("run", "--rig", "sim-twin", "--target", "straight", "--cases", "2", "--out", str(out),
                      "--image-every", "2", "-q")  # fmt: skip
     assert result.exit_code == 0, result.output
     lines = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
@@ -230,7 +217,7 @@ def test_run_sim_twin_end_to_end(tmp_path: Path) -> None:
 
 
 def test_run_help_shows_examples() -> None:
-    result = _invoke("run", "--help")
+    result = invoke("run", "--help")
     assert result.exit_code == 0 and "Examples" in result.output and "--rig sim-twin" in result.output
 
 
@@ -573,26 +560,26 @@ def test_missing_rig_file_is_one_line(tmp_path: Path) -> None:
 def test_bad_rig_file_through_the_cli(tmp_path: Path, what: str) -> None:
     edit, needle = BAD_FILES[what]
     path = _rig_file(tmp_path, edit)
-    result = _invoke("run", "--rig", str(path), "--target", "straight", "--out", str(tmp_path / "out"), "-q")
-    _one_line_error(result, needle)
+    result = invoke("run", "--rig", str(path), "--target", "straight", "--out", str(tmp_path / "out"), "-q")
+    one_line_error(result, needle, alone=True)
     assert not (tmp_path / "out").exists()
 
 
 def test_fault_options_need_the_twin(tmp_path: Path) -> None:
     for flags in (["--drop", "0.1"], ["--occlude", "3"], ["--noise", "5"], ["--refuse", "2"]):
-        result = _invoke(
+        result = invoke(
             "run", "--rig", str(EXAMPLE), "--target", "straight", "--out", str(tmp_path / "o"), "-q", *flags
         )
-        _one_line_error(result, "only with --rig sim-twin")
+        one_line_error(result, "only with --rig sim-twin", alone=True)
     with pytest.raises(ValueError, match="sim-twin"):
         RigRunConfig(out=tmp_path, rig=str(EXAMPLE), faults=TwinFaults(drop_prob=0.1))
 
 
 def test_mpc_is_refused_on_a_hardware_rig(tmp_path: Path) -> None:
-    result = _invoke(
+    result = invoke(
         "run", "--rig", str(EXAMPLE), "-c", "mpc", "--target", "straight", "--out", str(tmp_path / "o")
     )
-    _one_line_error(result, "too slow for a hardware rig")
+    one_line_error(result, "too slow for a hardware rig", alone=True)
     RigRunConfig(out=tmp_path, controller="mpc")  # the twin is not paced by a clock: allowed
 
 

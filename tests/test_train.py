@@ -12,9 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
+from helpers import invoke, one_line_error
 
-from dlotk.cli.main import app
 from dlotk.logs.dataset import Dataset
 from dlotk.models.ensemble import Ensemble
 from dlotk.rl.buffers import ReplayBuffer
@@ -25,8 +24,6 @@ from dlotk.rl.trainer import TrainRunConfig
 from dlotk.sim.bank import load_shape_bank
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.shapes import shape_error, straight_shape
-
-runner = CliRunner()
 
 # Small enough for two cores: 40 random steps, epochs of 30 steps, episodes of at most 20.
 TINY = [
@@ -43,17 +40,6 @@ TINY_MBPO = [
     "--updates-per-step",
     "2",
 ]
-
-
-def _invoke(*args: str):  # type: ignore[no-untyped-def]
-    return runner.invoke(app, list(args), catch_exceptions=False)
-
-
-def _one_line_error(result, needle: str) -> None:  # type: ignore[no-untyped-def]
-    assert result.exit_code == 2, result.output
-    errors = [ln for ln in result.output.splitlines() if ln.startswith("error: ")]
-    assert len(errors) == 1 and needle in errors[0], result.output
-    assert "Traceback" not in result.output
 
 
 def _buffer_with_shapes(shapes: np.ndarray) -> ReplayBuffer:
@@ -171,7 +157,7 @@ def _check_run(run: Path, epochs: int) -> dict:  # type: ignore[type-arg]
 
 def test_mbpo_end_to_end_through_the_cli(tmp_path: Path) -> None:
     run = tmp_path / "mbpo"
-    result = _invoke("train", "mbpo", "--run-dir", str(run), *TINY, *TINY_MBPO)
+    result = invoke("train", "mbpo", "--run-dir", str(run), *TINY, *TINY_MBPO)
     assert result.exit_code == 0, result.output
     assert "trained mbpo to epoch 2/2: 100 env steps" in result.output
     last = _check_run(run, 2)
@@ -179,13 +165,13 @@ def test_mbpo_end_to_end_through_the_cli(tmp_path: Path) -> None:
     assert last["rollouts"]["transitions"] > 0 and last["sac"]["q_loss"] > 0
     assert (run / "checkpoints" / "model.pt").exists()
     # Running it again with more epochs resumes where it ended.
-    result = _invoke("train", "mbpo", "--run-dir", str(run), *TINY, *TINY_MBPO, "--epochs", "3")
+    result = invoke("train", "mbpo", "--run-dir", str(run), *TINY, *TINY_MBPO, "--epochs", "3")
     assert result.exit_code == 0, result.output
     assert "resumed mbpo to epoch 3/3: 130 env steps" in result.output
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["run"]["epochs"] == 3 and len(cfg["resumed_with"]) == 1 and cfg["provenance"]
     # Its best ensemble member alone, for MPC: predicts exactly like that member.
-    result = _invoke("train", "export", str(run), "--model", "--out", str(tmp_path / "m.pt"))
+    result = invoke("train", "export", str(run), "--model", "--out", str(tmp_path / "m.pt"))
     assert result.exit_code == 0, result.output
     full, one = Ensemble.load(run / "checkpoints" / "model.pt"), Ensemble.load(tmp_path / "m.pt")
     X = np.random.default_rng(0).normal(size=(4, 13, 2)) * 0.1
@@ -196,42 +182,42 @@ def test_mbpo_end_to_end_through_the_cli(tmp_path: Path) -> None:
 
 def test_sac_end_to_end_and_plot(tmp_path: Path) -> None:
     run = tmp_path / "sac"
-    result = _invoke("train", "sac", "--run-dir", str(run), *TINY)
+    result = invoke("train", "sac", "--run-dir", str(run), *TINY)
     assert result.exit_code == 0, result.output
     last = _check_run(run, 2)
     assert "model" not in last and "rollouts" not in last
     assert not (run / "checkpoints" / "model.pt").exists()
     # A different run in the same directory is refused, not mixed in.
-    result = _invoke("train", "sac", "--run-dir", str(run), *TINY, "--seed", "3")
-    _one_line_error(result, "holds another run")
-    _one_line_error(_invoke("train", "sac", "--run-dir", str(run), *TINY, "--eps-rl", "0.003"), "eps_rl")
+    result = invoke("train", "sac", "--run-dir", str(run), *TINY, "--seed", "3")
+    one_line_error(result, "holds another run")
+    one_line_error(invoke("train", "sac", "--run-dir", str(run), *TINY, "--eps-rl", "0.003"), "eps_rl")
     # A run written before a setting existed resumes as if it had the setting's default.
     cfg = json.loads((run / "config.json").read_text())
     del cfg["run"]["eps_rl"]
     (run / "config.json").write_text(json.dumps(cfg))
-    result = _invoke("train", "sac", "--run-dir", str(run), *TINY, "--epochs", "3")
+    result = invoke("train", "sac", "--run-dir", str(run), *TINY, "--epochs", "3")
     assert result.exit_code == 0 and "resumed sac to epoch 3/3" in result.output, result.output
     # The policy exported as a small file with the record that reproduces it.
-    result = _invoke("train", "export", str(run), "--out", str(tmp_path / "p.pt"))
+    result = invoke("train", "export", str(run), "--out", str(tmp_path / "p.pt"))
     assert result.exit_code == 0, result.output
     record = json.loads((tmp_path / "p.pt.json").read_text())
     assert record["command"].startswith("dlotk train sac --init straight --epochs 3 --seed 0")
     assert record["env_steps"] == 40 + 3 * 30 and record["provenance"]["git_revision"]
     _, meta = load_policy(tmp_path / "p.pt")
     assert meta["command"] == record["command"]
-    _one_line_error(
-        _invoke("train", "export", str(run), "--model", "--out", str(tmp_path / "m.pt")), "model.pt"
+    one_line_error(
+        invoke("train", "export", str(run), "--model", "--out", str(tmp_path / "m.pt")), "model.pt"
     )
-    result = _invoke("train", "plot", str(run), str(run), "--out", str(tmp_path / "cmp"))
+    result = invoke("train", "plot", str(run), str(run), "--out", str(tmp_path / "cmp"))
     assert result.exit_code == 0, result.output
     assert (tmp_path / "cmp.png").exists() and "| run |" in (tmp_path / "cmp.md").read_text()
 
 
 def test_train_model_reports_members_and_elites(tmp_path: Path) -> None:
     src = tmp_path / "explore"
-    assert _invoke("collect", "--episodes", "4", "--steps", "15", "--out", str(src), "--quiet").exit_code == 0
+    assert invoke("collect", "--episodes", "4", "--steps", "15", "--out", str(src), "--quiet").exit_code == 0
     out = tmp_path / "model"
-    result = _invoke(
+    result = invoke(
         "train", "model", str(src), "--out", str(out), "--members", "3", "--elites", "2", "--hidden", "16",
         "--max-epochs", "2", "--device", "cpu", "--quiet",
     )  # fmt: skip
@@ -242,23 +228,23 @@ def test_train_model_reports_members_and_elites(tmp_path: Path) -> None:
     from dlotk.models.ensemble import Ensemble
 
     assert Ensemble.load(out / "model.pt").elites.tolist() == report["report"]["elites"]
-    _one_line_error(_invoke("train", "model", str(tmp_path / "nope"), "--out", str(out)), "does not exist")
+    one_line_error(invoke("train", "model", str(tmp_path / "nope"), "--out", str(out)), "does not exist")
 
 
 def test_train_backend_options_are_checked(tmp_path: Path) -> None:
     run = str(tmp_path / "r")
-    _one_line_error(
-        _invoke("train", "mbpo", "--run-dir", run, "--quiet", "--backend", "dask"), "--backend 'dask'"
+    one_line_error(
+        invoke("train", "mbpo", "--run-dir", run, "--quiet", "--backend", "dask"), "--backend 'dask'"
     )
-    _one_line_error(
-        _invoke("train", "mbpo", "--run-dir", run, "--quiet", "--backend", "ray", "--curriculum", "none"),
+    one_line_error(
+        invoke("train", "mbpo", "--run-dir", run, "--quiet", "--backend", "ray", "--curriculum", "none"),
         "'uniform' goals have none",
     )
-    _one_line_error(
-        _invoke("train", "mbpo", "--run-dir", run, "--quiet", "--address", "127.0.0.1:6379"), "--address"
+    one_line_error(
+        invoke("train", "mbpo", "--run-dir", run, "--quiet", "--address", "127.0.0.1:6379"), "--address"
     )
-    _one_line_error(
-        _invoke("train", "mbpo", "--run-dir", run, "--quiet", "--task-candidates", "0"), "task_candidates"
+    one_line_error(
+        invoke("train", "mbpo", "--run-dir", run, "--quiet", "--task-candidates", "0"), "task_candidates"
     )
     assert not (tmp_path / "r").exists()
 
@@ -274,14 +260,14 @@ def test_train_backend_options_are_checked(tmp_path: Path) -> None:
     ],
 )
 def test_train_rejects_bad_options(tmp_path: Path, args: list[str], needle: str) -> None:
-    _one_line_error(_invoke("train", "sac", "--run-dir", str(tmp_path / "r"), "--quiet", *args), needle)
+    one_line_error(invoke("train", "sac", "--run-dir", str(tmp_path / "r"), "--quiet", *args), needle)
 
 
 @pytest.mark.parametrize(
     "command", [["train"], ["train", "model"], ["train", "mbpo"], ["train", "sac"], ["train", "plot"]]
 )
 def test_train_commands_have_help_with_examples(command: list[str]) -> None:
-    result = _invoke(*command, "--help")
+    result = invoke(*command, "--help")
     assert result.exit_code == 0 and "Usage" in result.output
     assert "dlotk train" in result.output
 
@@ -328,7 +314,7 @@ def test_resume_after_sigkill_loses_at_most_the_episode_in_flight(tmp_path: Path
     proc.communicate()
     assert killed_at is not None, "the run finished or stalled before it could be killed"
     logged = len(Dataset.open(run / "episodes").transitions())
-    result = _invoke(*args)
+    result = invoke(*args)
     assert result.exit_code == 0, result.output
     assert "resumed sac to epoch 4/4" in result.output
     ds = Dataset.open(run / "episodes")
@@ -369,14 +355,14 @@ def test_ctrl_c_closes_the_episode_in_flight_and_the_run_resumes(tmp_path: Path)
     state = torch.load(run / "checkpoints" / "latest.pt", weights_only=True)["state"]
     assert state["env_steps"] == len(ds.transitions())  # the checkpoint matches the logs exactly
     args[args.index("50")] = "1"  # resume, finishing the first epoch only
-    result = _invoke(*args)
+    result = invoke(*args)
     assert result.exit_code == 0, result.output
     assert "resumed sac to epoch 1/1: 130 env steps" in result.output
 
 
 def test_an_initial_dataset_replaces_the_random_phase(tmp_path: Path) -> None:
     src = tmp_path / "explore"
-    assert _invoke("collect", "--episodes", "6", "--steps", "12", "--out", str(src), "-q").exit_code == 0
+    assert invoke("collect", "--episodes", "6", "--steps", "12", "--out", str(src), "-q").exit_code == 0
     n_init = len(Dataset.open(src).transitions())
     run = tmp_path / "from-dataset"
     args = [
@@ -384,7 +370,7 @@ def test_an_initial_dataset_replaces_the_random_phase(tmp_path: Path) -> None:
         "--init-dataset",
         str(src),
     ]
-    result = _invoke(*args)
+    result = invoke(*args)
     assert result.exit_code == 0, result.output
     ds = Dataset.open(run / "episodes")
     assert {ds.read(e).config["stage"] for e in ds.episode_ids()} == {"rl"}  # no random phase of its own
