@@ -17,7 +17,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from dlotk.cli.common import one_line_errors
+from dlotk.cli.common import address_option, backend_option, one_line_errors
 
 HELP = """Collect random or scripted exploration episodes into a dataset (one MCAP file per episode).
 
@@ -62,14 +62,8 @@ def collect(
         "--visuals/--no-visuals",
         help="Also log the Foxglove topics viewers draw (cable, target, grippers).",
     ),
-    backend: str = typer.Option(
-        "local",
-        "--backend",
-        help="local (threads here) | ray (one Ray task per episode; pip install 'dlotk\\[ray]').",
-    ),
-    address: str | None = typer.Option(
-        None, "--address", help="Ray cluster address (default: a local cluster of --workers CPUs)."
-    ),
+    backend: str = backend_option("threads here", "one Ray task per episode"),
+    address: str | None = address_option("--workers"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Collect exploration episodes (see HELP)."""

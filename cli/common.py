@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import ParamSpec, TypeVar
+from typing import Any, ParamSpec, TypeVar
 
 import typer
 
@@ -48,3 +48,24 @@ def reflow(text: str) -> str:
         else:
             out.append(" ".join(ln.strip() for ln in lines))
     return "\n\n".join(out)
+
+
+def backend_option(local: str, ray: str, what: str = "") -> Any:
+    """The ``--backend local|ray`` option of the commands that can run on Ray.
+
+    Args:
+        local: What the local backend does (``"threads here"``).
+        ray: What runs as Ray tasks.
+        what: A lead-in naming the work that moves (``"Where X runs: "``).
+    """
+    # "\[" keeps rich markup from reading "[ray]" as a style tag and dropping it.
+    return typer.Option(
+        "local", "--backend", help=f"{what}local ({local}) | ray ({ray}; pip install 'dlotk\\[ray]')."
+    )
+
+
+def address_option(cpus: str) -> Any:
+    """The ``--address`` option: a Ray cluster, else a local one of ``cpus`` (a flag) CPUs."""
+    return typer.Option(
+        None, "--address", help=f"Ray cluster address (default: a local cluster of {cpus} CPUs)."
+    )

@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from dlotk.cli.common import one_line_errors
+from dlotk.cli.common import address_option, backend_option, one_line_errors
 
 if TYPE_CHECKING:
     from dlotk.eval.evaluate import EvalConfig, EvalReport
@@ -106,12 +106,8 @@ def eval_command(
     ),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Per-case error-curve PNGs."),
     replay: bool = typer.Option(True, "--replay/--no-replay", help="The rerun recording OUT/replay.rrd."),
-    backend: str = typer.Option(
-        "local", "--backend", help="local (processes here) | ray (Ray tasks; pip install 'dlotk\\[ray]')."
-    ),
-    address: str | None = typer.Option(
-        None, "--address", help="Ray cluster address (default: a local cluster of --workers CPUs)."
-    ),
+    backend: str = backend_option("processes here", "Ray tasks"),
+    address: str | None = address_option("--workers"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Evaluate controllers (see HELP)."""

@@ -17,7 +17,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from dlotk.cli.common import one_line_errors, reflow
+from dlotk.cli.common import address_option, backend_option, one_line_errors, reflow
 from dlotk.errors import DlotkError
 
 app = typer.Typer(
@@ -261,14 +261,10 @@ def mbpo(
     curriculum_horizon: int | None = typer.Option(
         None, "--curriculum-horizon", help="Imagined steps per trajectory."
     ),
-    backend: str = typer.Option(
-        "local",
-        "--backend",
-        help="Where the curriculum's imagined evaluation runs: local (this process) | ray (Ray tasks; pip install 'dlotk\\[ray]').",
+    backend: str = backend_option(
+        "this process", "Ray tasks", "Where the curriculum's imagined evaluation runs: "
     ),
-    address: str | None = typer.Option(
-        None, "--address", help="Ray cluster address (default: a local cluster of --threads CPUs)."
-    ),
+    address: str | None = address_option("--threads"),
     task_candidates: int | None = typer.Option(
         None, "--task-candidates", help="Candidate goals per Ray task (250; the goals do not depend on it)."
     ),
