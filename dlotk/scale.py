@@ -96,7 +96,9 @@ def _connect(ray: Any, address: str | None, num_cpus: int) -> bool:
             ray.init(address=address, log_to_driver=False, configure_logging=False)
         except (ConnectionError, RuntimeError, TimeoutError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise DlotkError(f"cannot join the Ray cluster at {address!r} ({first}); check --address") from None
+            raise DlotkError(
+                f"cannot join the Ray cluster at {address!r} ({first}); check --address"
+            ) from None
     return True
 
 

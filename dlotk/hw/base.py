@@ -56,6 +56,25 @@ class Frame:
     index: int
 
 
+def fresh_frame(frame: Frame | None, max_age: float, where: str) -> Frame:
+    """``frame`` if it is at most ``max_age`` seconds old (``read_latest`` of every camera).
+
+    Raises:
+        StaleFrameError: There is no frame yet, or it is older (one line naming ``where``).
+    """
+    import time
+
+    if frame is None:
+        raise StaleFrameError(f"{where}: no frame yet")
+    age = time.monotonic() - frame.stamp
+    if age > max_age:
+        raise StaleFrameError(
+            f"{where}: the newest frame ({frame.index}) is {age * 1000:.0f} ms old "
+            f"(at most {max_age * 1000:.0f} ms allowed)"
+        )
+    return frame
+
+
 @runtime_checkable
 class Arm(Protocol):
     """One arm holding one end of the DLO, commanded by planar increments in the table frame."""

@@ -29,7 +29,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from dlotk.hw.base import Camera, Device, Frame, HardwareError, StaleFrameError, require
+from dlotk.hw.base import Camera, Device, Frame, HardwareError, StaleFrameError, fresh_frame, require
 
 logger = logging.getLogger(__name__)
 
@@ -301,14 +301,7 @@ class _ThreadedCamera(Device):
         """
         with self._cond:
             self._check_alive()
-            frame = self._latest
-            if frame is None:
-                raise StaleFrameError(f"{self._where()}: no frame yet")
-            age = time.monotonic() - frame.stamp
-            if age > max_age:
-                raise StaleFrameError(
-                    f"{self._where()}: the newest frame is {age * 1000:.0f} ms old (at most {max_age * 1000:.0f} ms allowed)"
-                )
+            frame = fresh_frame(self._latest, max_age, self._where())
             self._returned = max(self._returned, frame.index)
             return frame
 

@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 
 from dlotk.constants import MARKER_GEOM, N_KEYPOINTS
-from dlotk.hw.base import Device, Frame, HardwareError, StaleFrameError
+from dlotk.hw.base import Device, Frame, HardwareError, StaleFrameError, fresh_frame
 from dlotk.hw.calibration import Calibration
 
 OCCLUDER_BGR = (170, 180, 200)
@@ -278,15 +278,7 @@ class SimCamera(Device):
             if self.config.realtime:
                 self._next_slot = max(self._next_slot + 1 / self.config.fps, now)
             self._capture()
-        frame = self._last
-        if frame is None:
-            raise StaleFrameError(f"camera {self.name}: no frame yet")
-        age = time.monotonic() - frame.stamp
-        if age > max_age:
-            raise StaleFrameError(
-                f"camera {self.name}: newest frame {frame.index} is {age * 1e3:.0f} ms old (max {max_age * 1e3:.0f} ms)"
-            )
-        return frame
+        return fresh_frame(self._last, max_age, f"camera {self.name}")
 
     # -- geometry --------------------------------------------------------------------------
     def project(self, points: np.ndarray) -> np.ndarray:
