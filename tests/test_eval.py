@@ -45,10 +45,28 @@ def test_metrics_match_hand_computed_values() -> None:
     assert s.mean_time_success == pytest.approx(0.2)
     assert s.failures == {"overstretch": 1}
     row = table_rows([("straight", "x", 1.0, [a, b, c], 12.0)])[0]
-    assert row[4:8] == ["2/3", "5.7", "3.00", "0.2"]
+    # Both minimum-error columns in the same precision (5.7 beside 3.00 before).
+    assert row[4:8] == ["2/3", "5.67", "3.00", "0.2"]
     assert "| straight | x | 1x |" in markdown_table([row])
     empty = summarize([])
     assert empty.n == 0 and np.isnan(empty.mean_min_error)
+
+
+def test_case_plot_legend_names_thresholds_and_handover() -> None:
+    import matplotlib.pyplot as plt
+
+    from dlotk.eval.report import case_figure
+
+    e = np.asarray([80, 40, 25, 12, 8]) / 1e3
+    two = CaseResult("c", "two-stage", e, ["rl", "rl", "servo", "servo"], "success", dt=0.2, threshold=0.01)
+    servo = CaseResult("c", "servo", e, ["servo"] * 4, "success", dt=0.2, threshold=0.01)
+    assert two.switch_time is not None
+    fig = case_figure("c", [two, servo], eps=0.03)
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    plt.close(fig)
+    assert labels == [
+        "two-stage (success)", "servo takes over", "servo (success)", "success (10 mm)", "switch to servo (30 mm)"
+    ]  # fmt: skip
 
 
 def test_suite_generation_is_reproducible_and_reachable(tmp_path: Path) -> None:

@@ -6,6 +6,7 @@ import csv
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -26,6 +27,11 @@ COLUMNS = (
 )
 
 
+# Both minimum-error columns are the same quantity (mm) and get the same precision: with one
+# decimal for all cases and two for the successes, a reader compared 5.7 with 3.00.
+ERROR_DIGITS = 2
+
+
 def _fmt(x: float, digits: int = 1) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
@@ -39,8 +45,8 @@ def table_rows(groups: Sequence[tuple[str, str, float, list[CaseResult], float]]
         p99 = float(np.percentile(decide, 99)) * 1e3 if len(decide) else float("nan")
         unsafe = ", ".join(f"{v} {k}" for k, v in sorted(s.failures.items())) or "0"
         rows.append([
-            suite, controller, f"{stiffness:g}x", str(s.n), f"{s.successes}/{s.n}", _fmt(s.mean_min_error * 1e3),
-            _fmt(s.mean_min_error_success * 1e3, 2), _fmt(s.mean_time_success), unsafe, _fmt(p99, 2), _fmt(wall, 0),
+            suite, controller, f"{stiffness:g}x", str(s.n), f"{s.successes}/{s.n}", _fmt(s.mean_min_error * 1e3, ERROR_DIGITS),
+            _fmt(s.mean_min_error_success * 1e3, ERROR_DIGITS), _fmt(s.mean_time_success), unsafe, _fmt(p99, 2), _fmt(wall, 0),
         ])  # fmt: skip
     return rows
 
@@ -68,8 +74,22 @@ def write_tables(rows: list[list[str]], out: Path) -> tuple[Path, Path]:
 def plot_case(case_id: str, results: Sequence[CaseResult], out: Path, eps: float | None = 0.03) -> Path:
     """One case's error against time for each controller (paper Fig. 7 style) as a PNG.
 
+    See :func:`case_figure` for what it shows.
+    """
+    import matplotlib.pyplot as plt
+
+    fig = case_figure(case_id, results, eps)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def case_figure(case_id: str, results: Sequence[CaseResult], eps: float | None = 0.03) -> Any:
+    """The figure of :func:`plot_case` (a matplotlib ``Figure``; the caller closes it).
+
     A marker shows where the two-stage controller's servo took over; dashed lines mark the
-    success threshold and the switching threshold.
+    success threshold and the switching threshold. All three are in the legend.
     """
     import matplotlib
 
@@ -77,18 +97,21 @@ def plot_case(case_id: str, results: Sequence[CaseResult], out: Path, eps: float
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.0, 3.4), dpi=110)
+    handover = False
     for r in results:
         t = np.arange(len(r.errors)) * r.dt
         (line,) = ax.plot(t, np.asarray(r.errors) * 1e3, lw=1.6, label=f"{r.controller} ({r.end_reason})")
         ts = r.switch_time if r.controller == "two-stage" else None
         if ts is not None:
             k = round(ts / r.dt)
-            ax.plot([ts], [r.errors[k] * 1e3], "o", color=line.get_color(), ms=5)
+            # One legend entry for the hand-over however many two-stage curves there are.
+            label = "_nolegend_" if handover else "servo takes over"
+            ax.plot([ts], [r.errors[k] * 1e3], "o", color=line.get_color(), ms=5, label=label)
+            handover = True
     thr = results[0].threshold * 1e3 if results else 10.0
-    ax.axhline(thr, color="0.3", ls="--", lw=0.8)
-    ax.text(0.0, thr, f" {thr:g} mm", va="bottom", fontsize=7, color="0.3")
+    ax.axhline(thr, color="0.3", ls="--", lw=0.8, label=f"success ({thr:g} mm)")
     if eps is not None:
-        ax.axhline(eps * 1e3, color="0.6", ls=":", lw=0.8)
+        ax.axhline(eps * 1e3, color="0.6", ls=":", lw=0.8, label=f"switch to servo ({eps * 1e3:g} mm)")
     ax.set_yscale("log")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("shape error e (mm)")
@@ -97,7 +120,4 @@ def plot_case(case_id: str, results: Sequence[CaseResult], out: Path, eps: float
     ax.grid(alpha=0.3, which="both", lw=0.4)
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return fig
