@@ -85,7 +85,9 @@ def model(
     patience: int = typer.Option(
         5, "--patience", help="Epochs without holdout improvement before a member stops."
     ),
-    time_limit: float | None = typer.Option(None, "--time-limit", help="Cap on training time (s)."),
+    time_limit: float | None = typer.Option(
+        None, "--time-limit", help="Cap on training time (s), after the first batch (kernel compilation)."
+    ),
     holdout: float = typer.Option(0.2, "--holdout", help="Holdout fraction."),
     seed: int = typer.Option(0, "--seed", help="Seed of weights, split and bootstraps."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
@@ -121,7 +123,8 @@ def model(
         _, report = fit_dataset(cfg, on_epoch)
     typer.echo(
         f"trained {members} members on {report.n_train} transitions ({report.n_holdout} held out): "
-        f"{report.epochs} epochs, stopped by {report.stopped_by}, {report.wall_time_s:.1f} s"
+        f"{report.epochs} epochs, stopped by {report.stopped_by}, {report.wall_time_s:.1f} s "
+        f"({report.setup_time_s:.1f} s of it setup and kernel compilation, outside --time-limit)"
     )
     typer.echo("| member | holdout NLL | holdout MSE | best epoch | elite |")
     typer.echo("| --- | --- | --- | --- | --- |")
@@ -242,7 +245,9 @@ def mbpo(
         None, "--rollout-every", help="Env steps between rollout rounds."
     ),
     model_time_limit: float | None = typer.Option(
-        None, "--model-time-limit", help="Cap per model round (s)."
+        None,
+        "--model-time-limit",
+        help="Cap per model round (s); a process's first round also compiles kernels first (not counted).",
     ),
     model_max_epochs: int | None = typer.Option(
         None, "--model-max-epochs", help="Cap on model epochs a round."

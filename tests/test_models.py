@@ -280,6 +280,35 @@ def test_time_cap_stops_early() -> None:
     assert report.epochs < 50
 
 
+def test_time_cap_counts_the_scoring_ahead_and_reports_setup(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A fake clock that moves only when the model works: the first batch "compiles" for 50 s,
+    # every later batch takes 1 s and every holdout scoring 3 s. `--model-time-limit 10` gave a
+    # 28.9 s round: the cap was checked after a batch, and the scoring after it was not counted.
+    import dlotk.models.train as train_mod
+
+    now = [0.0]
+    monkeypatch.setattr(train_mod, "_clock", lambda: now[0])
+    model = Ensemble(small(n_members=2, n_elites=1, hidden=8))
+    loss, eval_score = model.loss, model.eval_score
+
+    def timed_loss(*args: object, **kw: object) -> object:
+        now[0] += 50.0 if now[0] < 50.0 else 1.0
+        return loss(*args, **kw)
+
+    def timed_score(*args: object, **kw: object) -> object:
+        now[0] += 3.0
+        return eval_score(*args, **kw)
+
+    monkeypatch.setattr(model, "loss", timed_loss)
+    monkeypatch.setattr(model, "eval_score", timed_score)
+    # 1600 training rows in batches of 400: 4 batches an epoch.
+    report = fit(model, toy_data(2000, seed=6), TrainConfig(max_epochs=50, batch_size=400, time_limit_s=10.0))
+    assert report.stopped_by == "time_limit"
+    assert report.setup_time_s == pytest.approx(53.0)  # the initial scoring and the compiling batch
+    assert report.wall_time_s - report.setup_time_s <= 10.0
+    assert report.epochs == 2 and len(report.train_nll) == 2
+
+
 def test_training_is_reproducible_per_seed() -> None:
     data = toy_data(400, seed=7)
     runs = []

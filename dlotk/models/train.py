@@ -11,7 +11,8 @@ One round (``fit``) does, in this order:
    score improved has its weights copied aside; a member that has not improved for
    ``patience`` epochs is done (it keeps training while others are not, harmlessly, since
    its best weights are restored at the end); the round stops when all members are done, at
-   ``max_epochs``, or when ``time_limit_s`` is reached (checked after every batch);
+   ``max_epochs``, or before a batch that would take the round past ``time_limit_s``
+   (the last batch's time and the holdout scoring still to come are counted ahead);
 6. restore each member's own best weights and make the ``n_elites`` members with the best
    holdout score the elites.
 
@@ -43,6 +44,9 @@ from torch import Tensor
 from dlotk.errors import DlotkError
 from dlotk.models.ensemble import Ensemble
 
+# The clock of the time cap; a module attribute so a test can drive the cap with a fake clock.
+_clock = time.perf_counter
+
 
 class TransitionLike(Protocol):
     """Anything with ``X``, ``dr`` and ``X_next`` arrays, e.g. :class:`dlotk.logs.cache.Transitions`."""
@@ -67,7 +71,9 @@ class TrainConfig:
             clock starts after the first training batch: the first calls of a process compile
             the cell kernels (on one busy CPU core: 23 s with Inductor's disk cache warm,
             99 s cold), which a 30 s cap would otherwise spend whole, leaving the first model
-            of a run one epoch (seen in training).
+            of a run one epoch (seen in training). That setup is reported on its own
+            (:attr:`TrainReport.setup_time_s`); the rest of the round, the final holdout
+            scoring included, stays within the cap: a batch that would not fit is not begun.
         seed: Seed of the split, bootstraps and shuffles.
         weight_decay: Decoupled weight decay (AdamW) on the network weights; the log-variance
             bounds are not decayed (their own penalty keeps them tight).
@@ -123,7 +129,9 @@ class TrainReport:
             weights before training (no epoch improved on them).
         epochs: Epochs run (the last one possibly cut short by the time cap).
         stopped_by: ``"patience"``, ``"max_epochs"`` or ``"time_limit"``.
-        wall_time_s: Seconds the round took.
+        wall_time_s: Seconds the round took, setup included.
+        setup_time_s: Seconds before the time cap's clock started: normalisation, the initial
+            holdout score and the first batch (where a process compiles its kernels).
         n_train: Training rows (before bootstrapping).
         n_holdout: Holdout rows.
         history: Per epoch, every member's holdout score (the configured metric).
@@ -141,6 +149,7 @@ class TrainReport:
     n_holdout: int
     history: list[list[float]] = field(default_factory=list)
     train_nll: list[list[float]] = field(default_factory=list)
+    setup_time_s: float = 0.0
 
 
 def _arrays(data: TransitionLike | tuple[Any, Any, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -212,7 +221,7 @@ def fit(
         DlotkError: Data of the wrong shape, non-finite, or too little of it to split.
     """
     config = config or TrainConfig()
-    t0 = t_limit = time.perf_counter()
+    t0 = t_limit = _clock()
     X, dr, X_next = _arrays(data)
     n = len(X)
     if n < 2:
@@ -229,10 +238,14 @@ def fit(
     # One bootstrap sample per member, drawn from the training rows.
     boot = tr[torch.as_tensor(rng.integers(0, len(train_idx), size=(E, len(train_idx))), device=dev)]
 
+    score_s: list[float] = []  # durations of the holdout scorings after the first (compiled) one
+
     def score() -> dict[str, Tensor]:
+        ts = _clock()
         model.eval()
         s = model.eval_score(Xt[hold], drt[hold], dXt[hold], batch_size=config.eval_batch_size)
         model.train()
+        score_s.append(_clock() - ts)
         return s
 
     decay = [p for name, p in model.named_parameters() if "logvar" not in name]
@@ -251,25 +264,41 @@ def fit(
     train_hist: list[list[float]] = []
     stopped_by, epoch = "max_epochs", 0
     n_batches = math.ceil(len(train_idx) / B)
+    batch_s = 0.0  # the last batch's duration (0 until one has run after the first)
+    limit = config.time_limit_s
     model.train()
     for epoch in range(1, config.max_epochs + 1):
         order = torch.as_tensor(np.argsort(rng.random((E, len(train_idx))), axis=1), device=dev)
         rows = torch.gather(boot, 1, order)
         nll_sum = torch.zeros(E, dtype=torch.float64)
-        timed_out = False
+        timed_out, done = False, 0
         for b in range(n_batches):
+            if limit is not None and not (epoch == 1 and b == 0):
+                # What is still to come if this batch runs: the batch and the scoring after it.
+                # Before a scoring has been timed, it is estimated from the batch: a forward pass
+                # (a third of a training step) over the holdout rows.
+                ahead = score_s[-1] if len(score_s) > 1 else batch_s * len(hold_idx) / (3 * B)
+                if _clock() - t_limit + batch_s + ahead > limit:
+                    timed_out = True
+                    break
+            tb = _clock()
             idx = rows[:, b * B : (b + 1) * B]
             loss, nll = model.loss(Xt[idx], drt[idx], dXt[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             nll_sum += nll.double().cpu()
+            done += 1
             if epoch == 1 and b == 0:
-                t_limit = time.perf_counter()  # compilation done (see TrainConfig.time_limit_s)
-            if config.time_limit_s is not None and time.perf_counter() - t_limit > config.time_limit_s:
-                timed_out = True
-                break
-        train_hist.append((nll_sum / (b + 1)).tolist())
+                t_limit = _clock()  # compilation done (see TrainConfig.time_limit_s)
+            else:
+                batch_s = _clock() - tb
+        if done == 0:
+            # Cut before this epoch's first batch: the weights are those scored last epoch.
+            epoch -= 1
+            stopped_by = "time_limit"
+            break
+        train_hist.append((nll_sum / done).tolist())
         if epoch_callback is not None:
             epoch_callback(epoch, model)
         s = score()
@@ -305,9 +334,10 @@ def fit(
         best_epoch=best_epoch.tolist(),
         epochs=epoch,
         stopped_by=stopped_by,
-        wall_time_s=time.perf_counter() - t0,
+        wall_time_s=_clock() - t0,
         n_train=len(train_idx),
         n_holdout=len(hold_idx),
         history=history,
         train_nll=train_hist,
+        setup_time_s=t_limit - t0,
     )

@@ -745,6 +745,7 @@ class Trainer:
             "epochs": report.epochs,
             "stopped_by": report.stopped_by,
             "wall_time_s": report.wall_time_s,
+            "setup_time_s": report.setup_time_s,
             "n_train": report.n_train,
         }
 
