@@ -18,6 +18,7 @@ them; see :func:`require`.
 from __future__ import annotations
 
 import importlib
+import re
 from dataclasses import dataclass
 from types import ModuleType, TracebackType
 from typing import Any, Protocol, Self, runtime_checkable
@@ -171,21 +172,70 @@ class Device:
 EXTRA = "hardware"
 """The optional extra that installs the vendor SDKs: ``pip install 'dlotk[hardware]'``."""
 
+SYSTEM_PACKAGES = {"libusb-1.0.so.0": "libusb-1.0-0"}
+"""Debian/Ubuntu package of each system library a vendor SDK loads; ``.ci/system-deps`` installs them."""
+
+_DISTRIBUTIONS = {"rtde_control": "ur_rtde", "rtde_receive": "ur_rtde", "rtde_io": "ur_rtde"}
+"""pip distribution of an SDK module whose name differs from it."""
+
+# What the dynamic loader says (dlerror) when a compiled module cannot load.
+_NO_LIBRARY = re.compile(r"(\S+?\.so(?:\.[\w.]+)?): cannot open shared object file")
+_OLD_LIBRARY = re.compile(r"(\S+?\.so(?:\.[\w.]+)?): version `([^']+)' not found")
+_NO_SYMBOL = re.compile(r"undefined symbol: (\S+)")
+
 
 def require(module: str, what: str) -> ModuleType:
-    """Import a vendor SDK, or fail with one line naming the extra to install.
+    """Import a vendor SDK, or fail with one line saying what is missing and how to get it.
+
+    An SDK that is not installed names the extra. One that is installed but cannot load
+    names the cause: a missing system library (with its Debian package when known, such as
+    ``libusb-1.0-0`` for ``pyrealsense2``), a system library older than the build needs, a
+    build for another Python, or a missing Python dependency.
 
     Args:
         module: The import name (``"rtde_control"``, ``"pyrealsense2"``).
         what: What needs it, for the message (``"the UR driver"``).
 
     Raises:
-        HardwareError: The module is not installed.
+        HardwareError: The module is not installed or cannot be imported.
     """
     try:
         return importlib.import_module(module)
-    except ImportError as exc:
-        raise HardwareError(
-            f"{what} needs the Python module {module!r}, which is not installed; "
-            f"install it with: pip install 'dlotk[{EXTRA}]'"
-        ) from exc
+    except ModuleNotFoundError as exc:
+        if exc.name is None or module == exc.name or module.startswith(exc.name + "."):
+            raise HardwareError(
+                f"{what} needs the Python module {module!r}, which is not installed; "
+                f"install it with: pip install 'dlotk[{EXTRA}]'"
+            ) from exc
+        raise HardwareError(_cannot_import(module, what, exc)) from exc
+    except (ImportError, OSError) as exc:  # OSError: SDKs that load their libraries through ctypes
+        raise HardwareError(_cannot_import(module, what, exc)) from exc
+
+
+def _cannot_import(module: str, what: str, exc: BaseException) -> str:
+    """The one-line message for an SDK that is installed but fails to import."""
+    head = f"{what} needs the Python module {module!r}, which is installed but"
+    reinstall = f"pip install --force-reinstall {_DISTRIBUTIONS.get(module, module)}"
+    text = " ".join(str(exc).split())
+    if isinstance(exc, ModuleNotFoundError) and exc.name:
+        return f"{head} imports {exc.name!r}, which is missing; reinstall it with: {reinstall}"
+    if found := _NO_LIBRARY.search(text):
+        lib = found.group(1).rsplit("/", 1)[-1]
+        if lib in SYSTEM_PACKAGES:
+            return f"{head} cannot load {lib}; install it with: apt-get install {SYSTEM_PACKAGES[lib]}"
+        return (
+            f"{head} cannot load {lib}; install the system package that provides it, "
+            f"or reinstall the module if it ships {lib} itself: {reinstall}"
+        )
+    if found := _OLD_LIBRARY.search(text):
+        lib = found.group(1).rsplit("/", 1)[-1]
+        return (
+            f"{head} was built against a newer {lib} than this system has ({found.group(2)} not found); "
+            f"upgrade the system library or install an older release of the module"
+        )
+    if found := _NO_SYMBOL.search(text):
+        return (
+            f"{head} was built for another Python or library version (undefined symbol: {found.group(1)}); "
+            f"reinstall it with: {reinstall}"
+        )
+    return f"{head} fails to import ({text}); reinstall it with: {reinstall}"

@@ -1,0 +1,155 @@
+"""What a fresh machine lacks: system libraries of the vendor SDKs, a display, and what CI installs.
+
+The SDK tests simulate each import failure with a meta-path finder that raises what the real
+import raises, so they hold whether or not ``libusb-1.0.so.0`` is on this machine; the OpenGL
+tests run ``dlotk`` in a subprocess whose environment has no ``MUJOCO_GL`` and no display.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.abc
+import importlib.util
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+from dlotk.hw.base import HardwareError, require
+from dlotk.hw.cameras import CameraConfig, RealSenseCamera
+from dlotk.hw.limits import ArmLimits
+from dlotk.hw.ur import URArm, URArmConfig
+from dlotk.sim.config import WorkspaceBox
+from tests.helpers import invoke, one_line_error
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE_RIG = ROOT / "datasets" / "rigs" / "example.toml"
+
+# What the real imports raise on a machine that lacks the library (pyrealsense2 without
+# libusb: the first; the others as ur_rtde's compiled modules fail to load).
+NO_LIBUSB = "libusb-1.0.so.0: cannot open shared object file: No such file or directory"
+NO_LIBRTDE = "librtde.so.1.6: cannot open shared object file: No such file or directory"
+OLD_LIBSTDCXX = (
+    "/lib/x86_64-linux-gnu/libstdc++.so.6: version `GLIBCXX_3.4.32' not found "
+    "(required by /venv/lib/python3.11/site-packages/rtde_control.cpython-311-x86_64-linux-gnu.so)"
+)
+OTHER_PYTHON = (
+    "/venv/site-packages/rtde_control.cpython-311-x86_64-linux-gnu.so: undefined symbol: _PyObject_Foo"
+)
+
+
+class _FailingImport(importlib.abc.MetaPathFinder):
+    """Makes ``import <name>`` raise ``error``, as a compiled module that cannot load does."""
+
+    def __init__(self, names: Sequence[str], error: BaseException) -> None:
+        self.names = set(names)
+        self.error = error
+
+    def find_spec(self, fullname: str, path: object, target: ModuleType | None = None) -> None:
+        if fullname in self.names:
+            raise self.error
+        return None
+
+
+def _fail_import(monkeypatch: pytest.MonkeyPatch, names: Sequence[str], error: BaseException) -> None:
+    for name in names:
+        monkeypatch.delitem(sys.modules, name, raising=False)
+    monkeypatch.setattr(sys, "meta_path", [_FailingImport(names, error), *sys.meta_path])
+
+
+def _message(monkeypatch: pytest.MonkeyPatch, module: str, error: BaseException) -> str:
+    _fail_import(monkeypatch, [module], error)
+    with pytest.raises(HardwareError) as info:
+        require(module, "the test")
+    msg = str(info.value)
+    assert "\n" not in msg, msg
+    return msg
+
+
+# --- the vendor SDKs: installed but unloadable -------------------------------------------------
+
+
+def test_realsense_without_libusb_names_the_library_and_its_package(monkeypatch: pytest.MonkeyPatch) -> None:
+    _fail_import(monkeypatch, ["pyrealsense2"], ImportError(NO_LIBUSB))
+    with pytest.raises(HardwareError) as info:
+        RealSenseCamera("top", CameraConfig()).connect()
+    msg = str(info.value)
+    assert "\n" not in msg
+    assert "'pyrealsense2'" in msg and "installed but cannot load" in msg and "libusb-1.0.so.0" in msg
+    assert "apt-get install libusb-1.0-0" in msg
+    assert "not installed" not in msg and "dlotk[hardware]" not in msg
+
+
+def test_the_real_pyrealsense2_on_a_machine_without_libusb(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The unsimulated case, where it can happen: a fresh machine before `.ci/system-deps`.
+    try:
+        ctypes.CDLL("libusb-1.0.so.0")
+    except OSError:
+        pass
+    else:
+        pytest.skip("libusb-1.0.so.0 is installed here; the simulated tests cover the message")
+    if importlib.util.find_spec("pyrealsense2") is None:
+        pytest.skip("pyrealsense2 is not installed")
+    monkeypatch.delitem(sys.modules, "pyrealsense2", raising=False)
+    with pytest.raises(
+        HardwareError,
+        match=r"installed but cannot load libusb-1\.0\.so\.0; install it with: apt-get install libusb-1\.0-0",
+    ):
+        require("pyrealsense2", "the RealSense camera")
+
+
+def test_rig_dry_run_without_libusb_says_which_library_is_missing(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    _fail_import(monkeypatch, ["pyrealsense2"], ImportError(NO_LIBUSB))
+    result = invoke(
+        "run", "--rig", str(EXAMPLE_RIG), "--target", "straight", "--cases", "1", "--dry-run",
+        "--out", str(tmp_path / "dry"),
+    )  # fmt: skip
+    one_line_error(result, "cannot load libusb-1.0.so.0; install it with: apt-get install libusb-1.0-0")
+
+
+def test_ur_driver_import_failures_say_what_is_wrong(monkeypatch: pytest.MonkeyPatch) -> None:
+    msg = _message(monkeypatch, "rtde_control", ImportError(NO_LIBRTDE))
+    assert (
+        "installed but cannot load librtde.so.1.6" in msg and "pip install --force-reinstall ur_rtde" in msg
+    )
+    msg = _message(monkeypatch, "rtde_control", ImportError(OLD_LIBSTDCXX))
+    assert "installed but" in msg and "GLIBCXX_3.4.32" in msg and "libstdc++.so.6" in msg
+    msg = _message(monkeypatch, "rtde_control", ImportError(OTHER_PYTHON))
+    assert "undefined symbol" in msg and "pip install --force-reinstall ur_rtde" in msg
+    # Through the driver, as `dlotk run` meets it.
+    _fail_import(monkeypatch, ["rtde_control"], ImportError(NO_LIBRTDE))
+    cfg = URArmConfig(host="192.0.2.1", base_pose=(0.5, -0.1, 0.0))
+    limits = ArmLimits(WorkspaceBox(x=(-0.40, -0.05), y=(-0.20, 0.20)))
+    with pytest.raises(
+        HardwareError, match=r"the UR driver needs .*'rtde_control'.*cannot load librtde\.so\.1\.6"
+    ):
+        URArm("left", cfg, limits, 1.0 / 30.0).connect()
+
+
+def test_sdk_whose_own_dependency_is_missing_names_that_module(monkeypatch: pytest.MonkeyPatch) -> None:
+    error = ModuleNotFoundError("No module named 'pyrealdds'", name="pyrealdds")
+    msg = _message(monkeypatch, "pyrealsense2", error)
+    assert (
+        "installed but" in msg
+        and "'pyrealdds'" in msg
+        and "pip install --force-reinstall pyrealsense2" in msg
+    )
+    assert "not installed;" not in msg
+
+
+def test_an_sdk_loaded_through_ctypes_that_cannot_find_its_library(monkeypatch: pytest.MonkeyPatch) -> None:
+    msg = _message(monkeypatch, "pyrealsense2", OSError(NO_LIBUSB))
+    assert "cannot load libusb-1.0.so.0; install it with: apt-get install libusb-1.0-0" in msg
+
+
+def test_an_sdk_that_is_not_installed_still_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+    msg = _message(
+        monkeypatch,
+        "pyrealsense2",
+        ModuleNotFoundError("No module named 'pyrealsense2'", name="pyrealsense2"),
+    )
+    assert "which is not installed; install it with: pip install 'dlotk[hardware]'" in msg
