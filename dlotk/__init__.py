@@ -2,4 +2,10 @@
 
 from __future__ import annotations
 
+from dlotk import gl as _gl
+
 __version__ = "0.1.0"
+
+# Before anything imports mujoco, which reads MUJOCO_GL once: without a display, an offscreen
+# backend instead of GLFW (which fails there), unless the user chose one.
+_gl.choose_backend()

@@ -10,6 +10,8 @@ from __future__ import annotations
 import ctypes
 import importlib.abc
 import importlib.util
+import os
+import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -153,3 +155,107 @@ def test_an_sdk_that_is_not_installed_still_names_the_extra(monkeypatch: pytest.
         ModuleNotFoundError("No module named 'pyrealsense2'", name="pyrealsense2"),
     )
     assert "which is not installed; install it with: pip install 'dlotk[hardware]'" in msg
+
+
+# --- OpenGL without a display ------------------------------------------------------------------
+
+# Renders one frame through the twin's overhead camera, as `dlotk run --rig sim-twin` does.
+RENDER_THROUGH_THE_TWIN = """
+import os, sys
+import dlotk
+from dlotk.hw.sim_camera import SimCamera
+from dlotk.hw.twin import TwinWorld
+from dlotk.sim.config import EnvConfig
+
+world = TwinWorld(EnvConfig(), 1 / 30)
+with SimCamera(world.model, world.render_data) as camera:
+    image = camera.read().image
+print(os.environ.get("MUJOCO_GL"), dlotk.gl.chosen, image.shape, float(image.std()))
+"""
+
+
+def _headless_env(**extra: str) -> dict[str, str]:
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY", "PYOPENGL_PLATFORM")
+    }
+    return {**env, **extra}
+
+
+def _python(code: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+
+
+def _egl_loads() -> bool:
+    try:
+        ctypes.CDLL("libEGL.so.1")
+    except OSError:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="MUJOCO_GL's offscreen backends are Linux's")
+def test_the_twin_renders_without_a_display_or_mujoco_gl() -> None:
+    if not _egl_loads():
+        pytest.skip("no libEGL here (.ci/system-deps installs it)")
+    proc = _python(RENDER_THROUGH_THE_TWIN, _headless_env())
+    assert proc.returncode == 0, proc.stderr
+    backend, chosen, *rest = proc.stdout.split(maxsplit=2)
+    assert backend == chosen == "egl", proc.stdout
+    assert "(480, 640, 3)" in rest[0] and float(rest[0].rsplit(maxsplit=1)[-1]) > 1.0, proc.stdout
+    assert "GLFW" not in proc.stderr, proc.stderr
+
+
+def test_a_backend_or_display_the_user_chose_is_left_alone() -> None:
+    code = "import os, dlotk; print(os.environ.get('MUJOCO_GL'), dlotk.gl.chosen)"
+    assert _python(code, _headless_env(MUJOCO_GL="osmesa")).stdout.split() == ["osmesa", "None"]
+    assert _python(code, _headless_env(DISPLAY=":0")).stdout.split() == ["None", "None"]
+    assert _python(code, _headless_env(WAYLAND_DISPLAY="wayland-0")).stdout.split() == ["None", "None"]
+
+
+def test_import_dlotk_stays_cheap() -> None:
+    code = (
+        "import sys, dlotk; "
+        "print(sorted(m for m in ('numpy', 'mujoco', 'gymnasium', 'torch', 'dlotk.sim') if m in sys.modules))"
+    )
+    proc = _python(code, _headless_env())
+    assert proc.returncode == 0 and proc.stdout.strip() == "[]", proc.stdout + proc.stderr
+
+
+def test_a_renderer_that_fails_names_the_backend_and_how_to_change_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import mujoco
+
+    import dlotk.gl
+    from dlotk.hw.sim_camera import SimCamera
+    from dlotk.hw.twin import TwinWorld
+    from dlotk.sim.config import EnvConfig
+
+    def no_context(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("an OpenGL platform library has not been loaded into this process")
+
+    world = TwinWorld(EnvConfig(), 1 / 30)
+    monkeypatch.setattr(mujoco, "Renderer", no_context)
+    cases = [
+        ({"MUJOCO_GL": "egl"}, "egl", "with MUJOCO_GL=egl, which dlotk chose as there is no display"),
+        ({"MUJOCO_GL": "osmesa"}, None, "with MUJOCO_GL=osmesa, as set in the environment"),
+        ({"DISPLAY": ":0"}, None, "with MUJOCO_GL unset, so GLFW on the display"),
+    ]
+    for env, chosen, says in cases:
+        for name in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY"):
+            monkeypatch.delenv(name, raising=False)
+        for name, value in env.items():
+            monkeypatch.setenv(name, value)
+        monkeypatch.setattr(dlotk.gl, "chosen", chosen)
+        with pytest.raises(HardwareError) as info:
+            SimCamera(world.model, world.render_data).connect()
+        msg = str(info.value)
+        assert "\n" not in msg and msg.startswith("sim camera: cannot open an offscreen renderer"), msg
+        assert says in msg and "not been loaded" in msg and "MUJOCO_GL=" in msg.split(";")[-1], msg
+    assert str(info.value).endswith(
+        "set MUJOCO_GL=egl (apt-get install libegl1 libgl1-mesa-dri) or MUJOCO_GL=osmesa (apt-get install libosmesa6)"
+    )

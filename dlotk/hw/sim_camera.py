@@ -28,6 +28,7 @@ import mujoco
 import numpy as np
 
 from dlotk.constants import MARKER_GEOM, N_KEYPOINTS
+from dlotk.gl import open_renderer
 from dlotk.hw.base import Device, Frame, HardwareError, StaleFrameError, fresh_frame
 from dlotk.hw.calibration import Calibration
 
@@ -223,19 +224,21 @@ class SimCamera(Device):
         return self._renderer is not None
 
     def connect(self) -> None:
-        """Open the offscreen renderer (needs an OpenGL context, e.g. ``MUJOCO_GL=egl``)."""
+        """Open the offscreen renderer (needs an OpenGL context, e.g. ``MUJOCO_GL=egl``).
+
+        Raises:
+            HardwareError: No renderer opens with the OpenGL backend in use (one line naming
+                it, see :func:`dlotk.gl.open_renderer`).
+        """
         if self._renderer is not None:
             return
         # The renderer gets a copy of the model, so that its quality setting stays out of the
         # caller's model (the copy is the same model, so the caller's data fits it).
         render_model = copy.copy(self.model)
         render_model.vis.quality.offsamples = self.config.multisamples
-        try:
-            self._renderer = mujoco.Renderer(render_model, self.config.height, self.config.width)
-        except Exception as exc:  # the GL back ends raise assorted types
-            raise HardwareError(
-                f"sim camera: cannot open an offscreen renderer ({exc}); set MUJOCO_GL=egl or osmesa"
-            ) from exc
+        self._renderer = open_renderer(
+            render_model, self.config.height, self.config.width, "sim camera", HardwareError
+        )
         self._next_slot = time.monotonic()
 
     def disconnect(self) -> None:

@@ -367,8 +367,10 @@ class DLOShapeEnv(gym.Env[np.ndarray, np.ndarray]):
             return None
         import mujoco
 
+        from dlotk.gl import open_renderer
+
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.sim.model, 480, 640)
+            self._renderer = open_renderer(self.sim.model, 480, 640, "DLOShapeEnv.render")
             self._render_data = mujoco.MjData(self.sim.model)
         self.sim.load(0, self._render_data)
         mujoco.mj_forward(self.sim.model, self._render_data)
