@@ -38,15 +38,19 @@ def make_observation(X: np.ndarray, r: np.ndarray, goal: np.ndarray) -> np.ndarr
     )
 
 
-def observation_space() -> gym.spaces.Box:
+def observation_space(dtype: type[np.floating[Any]] = np.float64) -> gym.spaces.Box:
     """Box of the flat observation: positions within 1 m of the centre, yaws within 2 pi.
 
     The bounds are loose on purpose (the workspace boxes are far inside them); they only
     exist so that checkers and normalisers see finite limits.
+
+    Args:
+        dtype: ``np.float64`` (dlotk's own env), or ``np.float32`` (SB3's convention).
     """
     n_pos = 2 * N_KEYPOINTS
     high = np.concatenate([np.full(n_pos, 1.0), np.tile([1.0, 1.0, 2 * np.pi], 2), np.full(n_pos, 1.0)])
-    return gym.spaces.Box(-high, high, dtype=np.float64)
+    high = high.astype(dtype)  # cast here, so that Box does not warn of lowered precision
+    return gym.spaces.Box(-high, high, dtype=dtype)
 
 
 @dataclass
@@ -382,6 +386,49 @@ class DLOShapeEnv(gym.Env[np.ndarray, np.ndarray]):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+class DLOShapeNormalizedEnv(DLOShapeEnv):
+    """:class:`DLOShapeEnv` in the convention of Stable-Baselines3 and most RL libraries.
+
+    The same simulation, rules, rewards and ``info`` (``info["dr"]`` is the increment sent,
+    in metres and radians), with float32 spaces and a normalised action: ``a`` in
+    ``[-1, 1]^6`` is the increment ``a * bound``, ``bound`` being the per-step bounds
+    (10 mm and 0.05 rad per gripper by default), and values beyond +-1 are clipped like
+    increments beyond the bounds. Observations are the base env's, cast to float32.
+    Registered as ``dlotk/DLOShapeNormalized-v0``; dlotk's own trainer uses
+    :class:`DLOShapeEnv`, whose action space is the metric one.
+
+    Args:
+        config: Environment configuration.
+        shape_bank: As for :class:`DLOShapeEnv`.
+        render_mode: As for :class:`DLOShapeEnv`.
+    """
+
+    def __init__(
+        self,
+        config: EnvConfig | None = None,
+        shape_bank: ShapeBank | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        super().__init__(config, shape_bank, render_mode)
+        self.action_scale = self.rules.bound.reshape(-1).copy()
+        """Increment per unit of action, ``(6,)`` (float64, so that a full action is the bound exactly)."""
+        self.observation_space = observation_space(np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode; the options are :class:`DLOShapeEnv`'s."""
+        obs, info = super().reset(seed=seed, options=options)
+        return obs.astype(np.float32), info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply the normalised increment ``action`` (6 values in [-1, 1]); the gymnasium 5-tuple."""
+        scaled = np.asarray(action, dtype=np.float64).reshape(-1) * self.action_scale
+        obs, reward, terminated, truncated, info = super().step(scaled)
+        return obs.astype(np.float32), reward, terminated, truncated, info
 
 
 def place_state(sim: BatchSim, i: int, X: np.ndarray, r: np.ndarray, config: EnvConfig) -> None:
