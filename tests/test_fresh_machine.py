@@ -259,3 +259,48 @@ def test_a_renderer_that_fails_names_the_backend_and_how_to_change_it(
     assert str(info.value).endswith(
         "set MUJOCO_GL=egl (apt-get install libegl1 libgl1-mesa-dri) or MUJOCO_GL=osmesa (apt-get install libosmesa6)"
     )
+
+
+# --- what CI and the README install ------------------------------------------------------------
+
+SYSTEM_DEPS = ROOT / ".ci" / "system-deps"
+
+
+def _readme_test_block() -> str:
+    readme = (ROOT / "README.md").read_text()
+    at = readme.index("python -m pytest -q tests")
+    return readme[readme.rindex("```bash", 0, at) : readme.index("```", at)]
+
+
+def _pip_extras(text: str) -> str:
+    line = next(ln for ln in text.splitlines() if "pip install" in ln and "-e " in ln)
+    return line[line.index('".[') : line.index(']"') + 2]
+
+
+def test_ci_and_the_readme_install_the_same_system_and_python_packages() -> None:
+    ci = (ROOT / ".ci" / "run").read_text()
+    block = _readme_test_block()
+    assert ".ci/system-deps" in block, block
+    assert ci.index("\n.ci/system-deps") < ci.index("pip install"), ci
+    assert _pip_extras(ci) == _pip_extras(block) == '".[dev,hardware,ray,bench]"'
+    script = SYSTEM_DEPS.read_text()
+    packages = (
+        script[script.index("PACKAGES=(") : script.index(")", script.index("PACKAGES=("))]
+        .split("(")[1]
+        .split()
+    )
+    readme = (ROOT / "README.md").read_text()
+    for package in packages:
+        assert package in readme, f"the README does not name the system package {package}"
+    from dlotk.hw.base import SYSTEM_PACKAGES
+
+    # What an SDK's message tells the user to apt-get install is what CI installs.
+    assert set(SYSTEM_PACKAGES.values()) <= set(packages)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the system packages are Linux's")
+def test_this_machine_has_the_system_packages() -> None:
+    # .ci/run runs .ci/system-deps first; a fresh machine without libusb fails here (and in the
+    # pyrealsense2 tests) until it has.
+    proc = subprocess.run([str(SYSTEM_DEPS), "--check"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, f"{proc.stdout}{proc.stderr}; run .ci/system-deps as root"
