@@ -12,12 +12,13 @@ from rich.table import Table
 
 from dlotk.cli.common import one_line_errors
 from dlotk.errors import DataError
+from dlotk.logs import SKIP_BAD_HELP
 from dlotk.logs.dataset import MARKER, Dataset
 from dlotk.logs.reader import check_episode, episode_info
 
 app = typer.Typer(
     help="Inspect and validate datasets (folders of MCAP episode files).\n\n"
-    "Example: dlotk dataset info runs/demo",
+    "Example: dlotk dataset info runs/demo/episodes",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -26,7 +27,9 @@ app = typer.Typer(
 PathArg = Annotated[
     Path,
     typer.Argument(
-        help=f"A dataset folder (holding {MARKER}) or a single episode .mcap file.", show_default=False
+        help=f"A dataset folder (holding {MARKER}), an eval/demo/run output folder (its episodes/ dataset) "
+        "or a single episode .mcap file.",
+        show_default=False,
     ),
 ]
 
@@ -79,7 +82,8 @@ def _file_info(path: Path, console: Console) -> None:
 
 
 @app.command(
-    epilog="Examples: dlotk dataset info runs/demo    dlotk dataset info runs/demo/episodes/ep-000000.mcap"
+    epilog="Examples: dlotk dataset info runs/demo    "
+    "dlotk dataset info runs/demo/episodes/episodes/ep-000000.mcap"
 )
 @one_line_errors
 def info(path: PathArg) -> None:
@@ -94,7 +98,7 @@ def info(path: PathArg) -> None:
     if path.is_file():
         _file_info(path, console)
         return
-    ds = Dataset.open(path)
+    ds = Dataset.find(path)
     i = ds.info()
     lo, mean, hi = i.duration_s
     rows = [
@@ -126,7 +130,8 @@ def info(path: PathArg) -> None:
 
 
 @app.command(
-    epilog="Examples: dlotk dataset check runs/demo    dlotk dataset check runs/demo/episodes/ep-000003.mcap"
+    epilog="Examples: dlotk dataset check runs/demo    "
+    "dlotk dataset check runs/demo/episodes/episodes/ep-000003.mcap"
 )
 @one_line_errors
 def check(path: PathArg) -> None:
@@ -144,7 +149,7 @@ def check(path: PathArg) -> None:
             return
         typer.echo(f"{path.name}: {reason}")
         raise typer.Exit(1)
-    report = Dataset.open(path).check()
+    report = Dataset.find(path).check()
     if report.ok:
         typer.echo(f"OK: {report.checked} episode files checked in {report.root}")
         return
@@ -220,6 +225,7 @@ def export(
     out: Path = typer.Option(..., "--out", "-o", help="Folder to create (must not exist or be empty)."),
     fmt: str = typer.Option("lerobot", "--format", "-f", help="Output format: lerobot (LeRobot v3.0)."),
     no_video: bool = typer.Option(False, "--no-video", help="Leave camera frames out."),
+    skip_bad: bool = typer.Option(False, "--skip-bad", help=SKIP_BAD_HELP),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Export a dataset (see EXPORT_HELP)."""
@@ -230,7 +236,10 @@ def export(
         raise DataError(f"unknown format {fmt!r}; the formats are: lerobot")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise DataError(f"{out}: already exists and is not empty; pick a new output folder")
-    n = len(Dataset.open(path))
+    ds = Dataset.find(path)
+    if not skip_bad:
+        ds.readable_ids()  # refuse unreadable files before the bar opens; with --skip-bad export names them
+    n = len(ds)
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(
@@ -239,7 +248,11 @@ def export(
     ) as bar:  # fmt: skip
         task = bar.add_task("export", total=n)
         rep = export_lerobot(
-            path, out, video=not no_video, progress=lambda done, _n: bar.update(task, completed=done)
+            path,
+            out,
+            video=not no_video,
+            progress=lambda done, _n: bar.update(task, completed=done),
+            skip_bad=skip_bad,
         )
     video = f"{rep.videos} videos" if rep.videos else f"no video ({rep.video_note})"
     typer.echo(

@@ -12,6 +12,7 @@ from rich.console import Console
 from rich.table import Table
 
 from dlotk.cli.common import one_line_errors
+from dlotk.logs import SKIP_BAD_HELP
 from dlotk.logs.ops import WHERE_KEYS, OpResult
 
 CARD_HELP = """Regenerate a dataset's card, <PATH>/README.md: YAML front matter (name, license, dlotk and schema versions, setup, material, counts, initial conditions, how it was produced) and a short description.
@@ -106,10 +107,11 @@ def register(app: typer.Typer) -> None:
         sources: list[Path] = typer.Argument(..., help="Two or more dataset folders.", show_default=False),
         out: Path = typer.Option(..., "--out", "-o", help="New dataset folder (must not exist)."),
         allow_mixed: bool = typer.Option(False, "--allow-mixed", help="Merge even if the env setups differ."),
+        skip_bad: bool = typer.Option(False, "--skip-bad", help=SKIP_BAD_HELP),
     ) -> None:
         from dlotk.logs.ops import merge as do_merge
 
-        _summary("merged", [do_merge(sources, out, allow_mixed=allow_mixed)])
+        _summary("merged", [do_merge(sources, out, allow_mixed=allow_mixed, skip_bad=skip_bad)])
 
     @app.command("split", help=SPLIT_HELP)
     @one_line_errors

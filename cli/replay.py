@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -10,13 +11,14 @@ import typer
 
 from dlotk.cli.common import one_line_errors
 from dlotk.errors import DataError
+from dlotk.logs import SKIP_BAD_HELP
 from dlotk.logs.types import EpisodeData
 
 # Typer (rich help) keeps the line breaks of this text and wraps long lines itself, so each
 # paragraph is one line and the examples keep their layout.
 HELP = """Replay episodes in the rerun viewer.
 
-PATH is a dataset folder (every episode, or those named by --episode), a single .mcap episode file, or a training run's curriculum folder (RUN/curriculum, from `dlotk train mbpo --curriculum ...`), which replays the self-curriculum on an epoch timeline: candidates coloured by difficulty, the chosen goals, the initial shape. All episodes go into one recording, each under episodes/<id>/, with a ready-made layout: the scene in the table frame (x right, y up), the shape error e in mm of all episodes overlaid, the reward terms, the acting stage and the configuration.
+PATH is a dataset folder (every episode, or those named by --episode; the output folder of `dlotk eval`, `demo` or `run` replays its episodes/ dataset), a single .mcap episode file, or a training run's curriculum folder (RUN/curriculum, from `dlotk train mbpo --curriculum ...`), which replays the self-curriculum on an epoch timeline: candidates coloured by difficulty, the chosen goals, the initial shape. All episodes go into one recording, each under episodes/<id>/, with a ready-made layout: the scene in the table frame (x right, y up), the shape error e in mm of all episodes overlaid, the reward terms, the acting stage and the configuration.
 
 Without --out or --spawn the recording is written to <PATH stem>.rrd next to PATH (or in the current folder if that one is not writable).
 
@@ -45,19 +47,21 @@ def _unknown_ids_message(unknown: list[str], valid: list[str]) -> str:
     )
 
 
-def load_episodes(path: Path, episode_ids: list[str] | None) -> list[EpisodeData]:
+def load_episodes(path: Path, episode_ids: list[str] | None, skip_bad: bool = False) -> list[EpisodeData]:
     """Read the episodes to replay from a dataset folder or one ``.mcap`` file.
 
     Args:
-        path: Dataset root folder or episode ``.mcap`` file.
+        path: Dataset root folder (or an output folder holding one as ``episodes/``) or
+            episode ``.mcap`` file.
         episode_ids: Episodes to keep, in this order; ``None`` or empty for all of them.
+        skip_bad: Leave unreadable episode files out, with a warning each, instead of failing.
 
     Returns:
         The episodes, in dataset order when ``episode_ids`` is not given.
 
     Raises:
         DataError: If ``path`` is missing or of the wrong kind, an id is unknown, or a file is
-            unreadable (raised by the logs module).
+            unreadable and not ``skip_bad`` (raised by the logs module).
 
     """
     # Imported here: the logs module pulls in MCAP and protobuf, which `dlotk --help` and the
@@ -65,8 +69,8 @@ def load_episodes(path: Path, episode_ids: list[str] | None) -> list[EpisodeData
     if path.is_dir():
         from dlotk.logs.dataset import Dataset
 
-        dataset = Dataset.open(path)
-        valid = list(dataset.episode_ids())
+        dataset = Dataset.find(path)
+        valid = dataset.readable_ids(skip_bad)
         if episode_ids:
             unknown = [i for i in episode_ids if i not in set(valid)]
             if unknown:
@@ -76,7 +80,17 @@ def load_episodes(path: Path, episode_ids: list[str] | None) -> list[EpisodeData
             chosen = valid
         if not chosen:
             raise DataError(f"dataset {path} has no episodes to replay")
-        return [dataset.read(i) for i in chosen]
+        episodes = []
+        for i in chosen:
+            try:
+                episodes.append(dataset.read(i))
+            except DataError as exc:  # a summary that reads but a body that does not (CRC)
+                if not skip_bad:
+                    raise
+                print(f"warning: skipped {exc}", file=sys.stderr)
+        if not episodes:
+            raise DataError(f"dataset {path} has no readable episodes to replay")
+        return episodes
     if path.is_file():
         if path.suffix != ".mcap":
             raise DataError(f"{path} is neither a dataset folder nor an .mcap episode file")
@@ -151,6 +165,7 @@ def replay(
         ),
     ] = None,
     spawn: Annotated[bool, typer.Option("--spawn", help="Open a rerun viewer on the recording.")] = False,
+    skip_bad: Annotated[bool, typer.Option("--skip-bad", help=SKIP_BAD_HELP)] = False,
 ) -> None:
     """Replay episodes in the rerun viewer (see HELP)."""
     if _is_curriculum(path):
@@ -158,7 +173,7 @@ def replay(
         return
     from dlotk.viz.replay import episodes_to_recording
 
-    episodes = load_episodes(path, episode)
+    episodes = load_episodes(path, episode, skip_bad)
     if out is None and not spawn:
         out = default_output(path)
     written = episodes_to_recording(episodes, out=out, spawn=spawn, recording_name=_stem(path))

@@ -210,13 +210,19 @@ def check_reachable(goal: np.ndarray, config: EnvConfig, name: str = "target") -
     return g
 
 
-def suite_from_goals(path: Path, config: EnvConfig) -> EvalSuite:
+def suite_from_goals(path: Path, config: EnvConfig, skip_bad: bool | None = None) -> EvalSuite:
     """A user's target file (see :mod:`dlotk.sim.shapes`) as a suite: each target from the straight start.
+
+    Args:
+        path: A target file, or a dataset folder (the final shapes of its episodes).
+        config: The env the targets must be reachable in.
+        skip_bad: For a dataset, see :func:`~dlotk.sim.shapes.load_goals`.
 
     Raises:
         GoalError: A target of the wrong shape, with NaNs, or one the grippers cannot hold.
+        DataError: A dataset with unreadable episode files (and not ``skip_bad``).
     """
-    goals = load_goals(path, config.material.length)
+    goals = load_goals(path, config.material.length, skip_bad)
     length = config.material.length
     X0, r0 = straight_shape(length), straight_pose(length)
     cases = [
@@ -231,8 +237,15 @@ def suite_from_goals(path: Path, config: EnvConfig) -> EvalSuite:
     return EvalSuite(Path(path).stem, "custom", cases, {"goals_file": str(path)}, str(path))
 
 
-def resolve_suite(spec: str | Path, config: EnvConfig | None = None) -> EvalSuite:
-    """``"straight"`` / ``"diverse"`` (the shipped suites), a suite folder, or a target file."""
+def resolve_suite(
+    spec: str | Path, config: EnvConfig | None = None, skip_bad: bool | None = None
+) -> EvalSuite:
+    """``"straight"`` / ``"diverse"`` (the shipped suites), a suite folder, or a target file.
+
+    ``skip_bad`` applies to a dataset folder given as targets (see
+    :func:`~dlotk.sim.shapes.load_goals`): ``True`` leaves its unreadable files out, ``False``
+    refuses them suggesting ``--skip-bad``, ``None`` refuses them.
+    """
     config = config or EnvConfig()
     if str(spec) in SHIPPED:
         folder = suites_dir() / SHIPPED[str(spec)]
@@ -246,7 +259,7 @@ def resolve_suite(spec: str | Path, config: EnvConfig | None = None) -> EvalSuit
         return EvalSuite.load(p)
     if not p.exists():
         raise DlotkError(f"suite {spec!r} is neither 'straight', 'diverse', a suite folder nor a target file")
-    return suite_from_goals(p, config)
+    return suite_from_goals(p, config, skip_bad)
 
 
 # -- generation ----------------------------------------------------------------------------------

@@ -238,20 +238,20 @@ def _write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
     os.replace(tmp, folder / MANIFEST)
 
 
-def update_cache(ds: Dataset) -> list[dict[str, Any]]:
+def update_cache(ds: Dataset, skip_bad: bool = False, *, offer_skip: bool = True) -> list[dict[str, Any]]:
     """Bring the cache of ``ds`` up to date and return its shard list (see module docstring).
+
+    Args:
+        ds: The dataset.
+        skip_bad: Leave unreadable episode files out, with a warning each (see
+            :meth:`~dlotk.logs.dataset.Dataset.readable_ids`).
+        offer_skip: The error suggests ``--skip-bad``.
 
     Raises:
         DataError: Some episode file is unreadable (``dlotk dataset check`` lists them).
     """
+    ds.readable_ids(skip_bad, offer_skip=offer_skip)
     entries = ds.entries()
-    bad = ds.unreadable()
-    if bad:
-        name, reason = next(iter(sorted(bad.items())))
-        raise DataError(
-            f"{ds.root}: {len(bad)} episode file(s) cannot be read (first: {name}: {reason}); "
-            f"run `dlotk dataset check {ds.root}` and remove or restore them"
-        )
     current = {eid: [e["file"], e["size"], e["mtime_ns"]] for eid, e in entries.items()}
     folder = ds.root / CACHE_DIR
     folder.mkdir(parents=True, exist_ok=True)
@@ -308,13 +308,18 @@ def _merge(folder: Path, shards: list[dict[str, Any]], name: str) -> dict[str, A
     }
 
 
-def load_transitions(ds: Dataset) -> Transitions:
+def load_transitions(ds: Dataset, skip_bad: bool = False, *, offer_skip: bool = True) -> Transitions:
     """Update the cache of ``ds`` if stale, then load all its transitions (see :class:`Transitions`).
+
+    Args:
+        ds: The dataset.
+        skip_bad: Leave unreadable episode files out, with a warning each.
+        offer_skip: The error suggests ``--skip-bad``.
 
     Raises:
         DataError: Some episode file is unreadable, or a cache shard is damaged beyond a rebuild.
     """
-    shards = update_cache(ds)
+    shards = update_cache(ds, skip_bad, offer_skip=offer_skip)
     folder = ds.root / CACHE_DIR
     loaded: list[dict[str, np.ndarray]] = []
     ids: list[str] = []

@@ -22,6 +22,7 @@ import fcntl
 import json
 import os
 import re
+import sys
 import time
 import warnings
 from collections import Counter
@@ -165,9 +166,11 @@ def _summarise(values: list[Scalar]) -> str:
     if len(nums) == len(values) and nums:
         distinct = len(set(nums))
         lo, hi = min(nums), max(nums)
+        # Integers (seeds, counts) exactly as they are: "%g" made seed 1306512345 "1.30651e+09".
+        fmt = "d" if all(isinstance(v, int) for v in nums) else "g"
         if distinct == 1:
-            return f"{lo:g}"
-        return f"{lo:g} .. {hi:g} ({distinct} distinct)"
+            return f"{lo:{fmt}}"
+        return f"{lo:{fmt}} .. {hi:{fmt}} ({distinct} distinct)"
     counts = Counter(str(v) for v in values)
     shown = ", ".join(f"{k} ({n})" for k, n in counts.most_common(4))
     more = len(counts) - 4
@@ -249,7 +252,10 @@ class Dataset:
             raise DataError(f"{root}: not a folder; give the dataset folder (the one holding {MARKER})")
         marker_path = root / MARKER
         if not marker_path.exists():
-            raise DataError(f"{root}: not a dlotk dataset (no {MARKER}); create one with Dataset.create")
+            raise DataError(
+                f"{root}: not a dlotk dataset (no {MARKER}); give a dataset folder, or make one "
+                "with `dlotk collect --out DIR` or `dlotk dataset import`"
+            )
         try:
             marker = json.loads(marker_path.read_text())
         except (OSError, json.JSONDecodeError) as exc:
@@ -267,6 +273,22 @@ class Dataset:
         ds = cls(root, marker)
         ds._sync_index()
         return ds
+
+    @classmethod
+    def find(cls, path: Path | str) -> Dataset:
+        """Open the dataset at ``path``, or the one an output folder holds (``OUT/episodes``).
+
+        ``dlotk eval``, ``demo`` and ``run`` write their episodes as the dataset
+        ``OUT/episodes``; commands that only read accept ``OUT`` itself. Commands that write
+        into a dataset use :meth:`open`, which never looks inside another folder.
+
+        Raises:
+            DataError: As :meth:`open`.
+        """
+        p = Path(path)
+        if not (p / MARKER).exists() and (p / EPISODES / MARKER).is_file():
+            p = p / EPISODES
+        return cls.open(p)
 
     # ------------------------------------------------------------------ writing
 
@@ -536,6 +558,27 @@ class Dataset:
         self._sync_index()
         return dict(self._bad)
 
+    def readable_ids(self, skip_bad: bool = False, *, offer_skip: bool = True) -> list[str]:
+        """Ids of the complete episodes, for a command that reads them all: one rule for bad files.
+
+        An unreadable episode file is never left out silently: it is an error naming it, or,
+        with ``skip_bad``, a warning line on stderr per file and the others go on.
+
+        Args:
+            skip_bad: Leave unreadable files out (with a warning each) instead of failing.
+            offer_skip: The error suggests ``--skip-bad`` (only where the command has it).
+
+        Raises:
+            DataError: Some episode file is unreadable and not ``skip_bad``.
+        """
+        ids = self.episode_ids()
+        bad = dict(self._bad)
+        if bad and not skip_bad:
+            raise DataError(unreadable_message(self.root, bad, offer_skip=offer_skip))
+        for name, why in sorted(bad.items()):
+            print(f"warning: skipped {self.root / EPISODES / name}: {why}", file=sys.stderr)
+        return ids
+
     # ------------------------------------------------------------------ reading
 
     def episode_ids(self) -> list[str]:
@@ -560,18 +603,22 @@ class Dataset:
             raise DataError(f"{self.root}: no episode {episode_id!r}; Dataset.episode_ids() lists them")
         return read_episode(path)
 
-    def transitions(self) -> Transitions:
+    def transitions(self, skip_bad: bool = False, *, offer_skip: bool = False) -> Transitions:
         """All transitions ``(s, a, r, s')`` of the dataset, through the Arrow cache.
 
         The cache under ``<root>/.cache/`` is brought up to date first (one new shard for the
         episodes added since the last call; shards of removed or changed episodes rebuilt).
+
+        Args:
+            skip_bad: Leave unreadable episode files out, with a warning each.
+            offer_skip: The error suggests ``--skip-bad`` (for commands that have it).
 
         Raises:
             DataError: Some episode file is unreadable; nothing is skipped silently.
         """
         from dlotk.logs.cache import load_transitions
 
-        return load_transitions(self)
+        return load_transitions(self, skip_bad, offer_skip=offer_skip)
 
     # ------------------------------------------------------------------ reports
 
@@ -631,6 +678,17 @@ class Dataset:
             problems.append((name, UNFINISHED))
         self._sync_index()
         return CheckReport(root=self.root, checked=len(files) + len(partial), problems=sorted(problems))
+
+
+def unreadable_message(root: Path, bad: Mapping[str, str], *, offer_skip: bool = True) -> str:
+    """The one line every command gives for a dataset with unreadable episode files."""
+    name, why = min(bad.items())
+    more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+    skip = ", or pass --skip-bad to go on without them" if offer_skip else ""
+    return (
+        f"{root}: {len(bad)} unreadable episode file{'s' if len(bad) != 1 else ''}: {name}: {why}{more}; "
+        f"`dlotk dataset check {root}` lists them{skip}"
+    )
 
 
 def flush_cards() -> None:

@@ -321,6 +321,7 @@ def export_lerobot(
     *,
     video: bool = True,
     progress: Progress | None = None,
+    skip_bad: bool = False,
 ) -> ExportReport:
     """Write a dlotk dataset as a LeRobot v3.0 dataset (see the module docstring for the mapping).
 
@@ -329,15 +330,17 @@ def export_lerobot(
         out_dir: The LeRobot folder to create; it must not exist (or be empty).
         video: Write camera frames as video when every episode has them.
         progress: Called with ``(episodes done, episodes)`` after each episode.
+        skip_bad: Leave unreadable episode files out, with a warning each, instead of failing.
 
     Raises:
-        DataError: Not a dataset, no episodes, an unreadable episode, or ``out_dir`` not empty.
+        DataError: Not a dataset, no episodes, an unreadable episode (and not ``skip_bad``), or
+            ``out_dir`` not empty.
     """
-    src = Dataset.open(dataset_path)
+    src = Dataset.find(dataset_path)
     out = Path(out_dir)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise DataError(f"{out}: already exists and is not empty; pick a new output folder")
-    ids = src.episode_ids()
+    ids = src.readable_ids(skip_bad)
     if not ids:
         raise DataError(f"{src.root}: no complete episodes to export")
     entries = src.entries()

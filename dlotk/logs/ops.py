@@ -53,16 +53,13 @@ class OpResult:
     renamed: dict[str, tuple[str, str]]
 
 
-def _open_sources(paths: Sequence[Path | str]) -> list[Dataset]:
+def _open_sources(
+    paths: Sequence[Path | str], skip_bad: bool = False, offer_skip: bool = False
+) -> list[Dataset]:
     out = []
     for p in paths:
-        ds = Dataset.open(p)
-        bad = ds.unreadable()
-        if bad:
-            name, why = next(iter(bad.items()))
-            raise DataError(
-                f"{ds.root}: {len(bad)} unreadable episode files ({name}: {why}); run `dlotk dataset check`"
-            )
+        ds = Dataset.find(p)
+        ds.readable_ids(skip_bad, offer_skip=offer_skip)  # the one rule for unreadable files
         out.append(ds)
     return out
 
@@ -174,16 +171,19 @@ def _first_difference(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = 
     return ""
 
 
-def merge(sources: Sequence[Path | str], out: Path | str, *, allow_mixed: bool = False) -> OpResult:
+def merge(
+    sources: Sequence[Path | str], out: Path | str, *, allow_mixed: bool = False, skip_bad: bool = False
+) -> OpResult:
     """Merge datasets into a new one at ``out``.
 
     Args:
         sources: Two or more dataset folders; their episodes are copied in this order.
         out: New folder.
         allow_mixed: Merge even when the env setups differ (the schema version must still agree).
+        skip_bad: Leave unreadable episode files out, with a warning each, instead of refusing.
 
     Raises:
-        DataError: A source is missing or has unreadable files, ``out`` exists, the schema versions
+        DataError: A source is missing or has unreadable files (and not ``skip_bad``), ``out`` exists, the schema versions
             differ, or the setups (:data:`SETUP_FIELDS`) differ and not ``allow_mixed``: one line
             naming both datasets and the first differing field.
     """
@@ -191,7 +191,7 @@ def merge(sources: Sequence[Path | str], out: Path | str, *, allow_mixed: bool =
         raise DataError("merge needs at least two datasets")
     if len({Path(s).resolve() for s in sources}) < len(sources):
         raise DataError("merge: a dataset is given twice")
-    srcs = _open_sources(sources)
+    srcs = _open_sources(sources, skip_bad, offer_skip=True)
     if Path(out).exists():
         raise DataError(f"{out}: output already exists; pick a new folder")
     versions = [(ds, set(e["schema_version"] for e in ds.entries().values())) for ds in srcs]

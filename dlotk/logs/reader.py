@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 from mcap.exceptions import EndOfFile, InvalidMagic
@@ -29,6 +29,10 @@ def _name(path: Path) -> str:
     return str(path)
 
 
+_MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEAD = 9  # opcode (1 byte) and content length (uint64, little endian)
+
+
 def _check_path(path: Path) -> None:
     if path.name.endswith(PARTIAL_SUFFIX):
         raise DataError(
@@ -41,17 +45,71 @@ def _check_path(path: Path) -> None:
         raise DataError(f"{_name(path)}: not a file; give the path of one .mcap episode file")
 
 
+def readable_prefix(f: BinaryIO, size: int) -> int:
+    """Bytes at the start of an MCAP file made of whole records (0 without the leading magic).
+
+    Walks the record framing only (opcode and length), so it is cheap and never decodes
+    anything; a file cut short ends inside its last record, which is not counted.
+    """
+    f.seek(0)
+    if f.read(len(_MAGIC)) != _MAGIC:
+        return 0
+    at = len(_MAGIC)
+    while at + _RECORD_HEAD <= size:
+        f.seek(at)
+        head = f.read(_RECORD_HEAD)
+        end = at + _RECORD_HEAD + int.from_bytes(head[1:], "little")
+        if end > size:
+            break
+        at = end
+    return at
+
+
+def _diagnose(path: Path) -> str | None:
+    """The reason a file cannot be an MCAP episode judged from its bytes alone, else ``None``.
+
+    Every reader of a damaged file says the same thing this way, whichever record the MCAP
+    library happened to stumble on first (a streaming read and a summary read of one truncated
+    file fail on different records, with different and misleading lengths).
+    """
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if size == 0:
+                return "empty file (0 bytes); re-record the episode or restore it"
+            if f.read(len(_MAGIC)) != _MAGIC:
+                return "not an MCAP file (bad magic bytes at the start)"
+            f.seek(max(size - len(_MAGIC), 0))
+            if size < 2 * len(_MAGIC) or f.read(len(_MAGIC)) != _MAGIC:
+                return (
+                    f"truncated ({readable_prefix(f, size)} of {size} bytes readable; the file ends "
+                    "before the MCAP footer); restore it or re-record the episode"
+                )
+    except OSError as exc:
+        return f"unreadable ({exc.strerror or exc}); check its permissions"
+    return None
+
+
+def _check_bytes(path: Path) -> None:
+    reason = _diagnose(path)
+    if reason is not None:
+        raise DataError(f"{_name(path)}: {reason}")
+
+
 def _wrap(path: Path, exc: BaseException) -> DataError:
     """Turn whatever the MCAP or protobuf library raised into one actionable line."""
     name = _name(path)
+    reason = _diagnose(path)
+    if reason is not None:
+        return DataError(f"{name}: {reason}")
     if isinstance(exc, EndOfFile):
-        return DataError(f"{name}: truncated (the file ends before the MCAP footer); re-record the episode")
+        return DataError(f"{name}: corrupt (a record runs past the end of the file); re-record or restore it")
     if isinstance(exc, CRCValidationError):
         return DataError(
             f"{name}: corrupt (CRC mismatch: {exc}); the bytes on disk changed, re-record or restore it"
         )
     if isinstance(exc, InvalidMagic):
-        return DataError(f"{name}: not an MCAP file or truncated (bad magic bytes)")
+        return DataError(f"{name}: not an MCAP file (bad magic bytes)")
     return DataError(
         f"{name}: corrupt or unreadable MCAP ({type(exc).__name__}: {exc}); re-record or restore it"
     )
@@ -95,6 +153,7 @@ def read_episode(path: Path | str) -> EpisodeData:
     """
     p = Path(path)
     _check_path(p)
+    _check_bytes(p)
     try:
         with open(p, "rb") as f:
             size = os.fstat(f.fileno()).st_size
@@ -241,6 +300,7 @@ def episode_info(path: Path | str) -> EpisodeInfo:
     """
     p = Path(path)
     _check_path(p)
+    _check_bytes(p)
     name = _name(p)
     try:
         with open(p, "rb") as f:

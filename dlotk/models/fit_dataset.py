@@ -22,18 +22,28 @@ class FitDatasetConfig:
         out: Folder for ``model.pt`` (``Ensemble.load``), ``report.json`` and ``members.md/.csv``.
         ensemble: Ensemble shape and numerics.
         train: The training round.
+        skip_bad: Leave unreadable episode files out (a warning each) instead of failing.
     """
 
     datasets: tuple[Path, ...]
     out: Path
     ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    skip_bad: bool = False
 
     def __post_init__(self) -> None:
         if not self.datasets:
             raise ValueError("give at least one dataset folder")
         for d in self.datasets:
-            if not Path(d).is_dir():
+            p = Path(d)
+            if p.is_file():
+                raise DlotkError(
+                    f"{d} is a file, not a dataset folder; give the folder holding dataset.json "
+                    f"(for an episode file, the folder above its episodes/ folder: {p.parent.parent})"
+                    if p.parent.name == "episodes"
+                    else f"{d} is a file, not a dataset folder; give the folder holding dataset.json"
+                )
+            if not p.exists():
                 raise DlotkError(f"dataset {d} does not exist; collect one with `dlotk collect --out {d}`")
 
 
@@ -67,7 +77,7 @@ def fit_dataset(config: FitDatasetConfig, epoch_callback: Any = None) -> tuple[E
 
     from dlotk.logs.dataset import Dataset
 
-    parts = [Dataset.open(d).transitions() for d in config.datasets]
+    parts = [Dataset.find(d).transitions(config.skip_bad, offer_skip=True) for d in config.datasets]
     X = np.concatenate([np.asarray(t.X) for t in parts])
     dr = np.concatenate([np.asarray(t.dr) for t in parts])
     X_next = np.concatenate([np.asarray(t.X_next) for t in parts])

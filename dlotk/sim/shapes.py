@@ -75,23 +75,32 @@ def validate_goal(goal: object, length: float, name: str = "goal", tolerance: fl
     return arr
 
 
-def load_goals(path: str | Path, length: float) -> np.ndarray:
+def load_goals(path: str | Path, length: float, skip_bad: bool | None = None) -> np.ndarray:
     """Read and validate goals from a file (see the module docstring for the formats).
+
+    Args:
+        path: Goal file or dataset folder.
+        length: DLO length (m), to check the goals can be reached.
+        skip_bad: For a dataset: ``True`` leaves unreadable episode files out (a warning each);
+            ``False`` refuses them, suggesting ``--skip-bad``; ``None`` (a command without that
+            option) refuses them.
 
     Returns:
         ``(N, 13, 2)`` float64 array.
 
     Raises:
         GoalError: Missing file, unknown format, wrong shape, NaN or an unreachable goal.
+        DataError: A dataset with unreadable episode files.
     """
     p = Path(path)
     if p.is_dir():
         from dlotk.logs.dataset import Dataset
 
-        ds = Dataset.open(p)
-        arr = np.stack([ds.read(eid).X[-1] for eid in ds.episode_ids()]) if len(ds) else np.zeros((0, 13, 2))
+        ds = Dataset.find(p)
+        ids = ds.readable_ids(bool(skip_bad), offer_skip=skip_bad is not None)
+        arr = np.stack([ds.read(eid).X[-1] for eid in ids]) if ids else np.zeros((0, 13, 2))
         if len(arr) == 0:
-            raise GoalError(f"goal dataset {p} has no episodes")
+            raise GoalError(f"goal dataset {ds.root} has no episodes")
         return np.stack(
             [
                 validate_goal(g, length, name=f"final shape of episode {i} in {p.name}")
@@ -102,7 +111,7 @@ def load_goals(path: str | Path, length: float) -> np.ndarray:
         raise GoalError(f"goal file {p} does not exist")
     try:
         if p.suffix == ".npy":
-            arr = np.load(p, allow_pickle=False)
+            arr = _load_npy(p)
         elif p.suffix in (".csv", ".txt"):
             rows = []
             for line in p.read_text().splitlines():
@@ -128,6 +137,31 @@ def load_goals(path: str | Path, length: float) -> np.ndarray:
     if arr.ndim != 3 or arr.shape[0] == 0:
         raise GoalError(f"goal file {p} holds an array of shape {arr.shape}; expected (13, 2) or (N, 13, 2)")
     return np.stack([validate_goal(g, length, name=f"goal {i} in {p.name}") for i, g in enumerate(arr)])
+
+
+def _load_npy(p: Path) -> np.ndarray:
+    """``np.load`` of a goal file, every way it can fail as one :class:`GoalError` naming the file."""
+    try:
+        # np.load raises EOFError (empty file), ValueError (pickled objects, bad header, too few
+        # bytes), OSError and zipfile errors (an .npz named .npy); Click would turn the first
+        # into a bare "Aborted.", so nothing of it may escape.
+        arr = np.load(p, allow_pickle=False)
+    except Exception as exc:
+        why = "the file is empty" if p.stat().st_size == 0 else f"{type(exc).__name__}: {exc}"
+        raise GoalError(
+            f"goal file {p} is not a readable .npy array ({why}); save the goals with "
+            "numpy.save(path, goals) as a float array of shape (13, 2) or (N, 13, 2)"
+        ) from None
+    if not isinstance(arr, np.ndarray):  # an .npz archive (a dict of arrays) under a .npy name
+        raise GoalError(
+            f"goal file {p} is an .npz archive, not one .npy array; save one array with numpy.save"
+        )
+    if arr.dtype.kind not in "iuf":
+        raise GoalError(
+            f"goal file {p} holds values of type {arr.dtype}; goals are real numbers (metres), "
+            "e.g. a float64 array of shape (N, 13, 2)"
+        )
+    return arr
 
 
 def chain_angles_from_keypoints(X: np.ndarray, r: np.ndarray, length: float, n_links: int) -> np.ndarray:
