@@ -360,7 +360,8 @@ class URArm(Device):
         """Open the RTDE control and receive interfaces (idempotent).
 
         Raises:
-            HardwareError: ``ur_rtde`` is not installed, or the robot cannot be reached or
+            HardwareError: ``ur_rtde`` is not installed or cannot load (the message says
+                why, see :func:`~dlotk.hw.base.require`), or the robot cannot be reached or
                 refuses the control script.
         """
         if self.is_connected:

@@ -293,8 +293,9 @@ class DLOShapeEnv(gym.Env[np.ndarray, np.ndarray]):
         config: Environment configuration.
         shape_bank: Diverse initial states and default goals; loaded from
             ``config.shape_bank`` (or the shipped set) when needed and not given.
-        render_mode: ``"rgb_array"`` renders the overhead camera (needs an OpenGL context,
-            e.g. ``MUJOCO_GL=egl``).
+        render_mode: ``"rgb_array"`` renders the overhead camera (needs an OpenGL context:
+            without a display ``import dlotk`` sets ``MUJOCO_GL=egl`` or ``osmesa``, see
+            :mod:`dlotk.gl`).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}  # noqa: RUF012
