@@ -32,9 +32,9 @@ The schema versions must agree, and so must the env setups (material, workspace 
 
 Examples:
 
-  dlotk dataset merge runs/collect-a runs/collect-b --out runs/collect-ab
+  dlotk dataset merge runs/demo-train runs/demo-val --out runs/demo-again
 
-  dlotk dataset merge runs/eval-1x runs/eval-2x --out runs/eval-all --allow-mixed
+  dlotk dataset merge runs/eval-straight runs/stiff --out runs/eval-all --allow-mixed
 """
 
 SPLIT_HELP = """Split a dataset by episode into new datasets, one per ratio (weights, normalised: 0.8,0.2 = 8,2).
@@ -45,7 +45,7 @@ Examples:
 
   dlotk dataset split runs/demo --ratios 0.8,0.2 --out runs/demo-train --out runs/demo-val
 
-  dlotk dataset split runs/demo --ratios 8,1,1 --seed 3 --out runs/tr --out runs/va --out runs/te
+  dlotk dataset split runs/demo --ratios 2,1,1 --seed 3 --out runs/tr --out runs/va --out runs/te
 """
 
 
@@ -61,11 +61,11 @@ A condition is KEY=VALUE or KEY!=VALUE; several --where are ANDed. Numbers compa
 
 Examples:
 
-  dlotk dataset filter runs/demo --where init=diverse --out runs/demo-diverse
+  dlotk dataset filter runs/demo --where suite=diverse-opposite --out runs/demo-opposite
 
-  dlotk dataset filter runs/eval/episodes --where controller=two-stage --where success=true --out runs/ts-ok
+  dlotk dataset filter runs/eval-straight --where controller=two-stage --where success=true --out runs/ts-ok
 
-  dlotk dataset filter runs/demo --where end_reason!=time_limit --out runs/demo-failures
+  dlotk dataset filter runs/demo --where controller!=servo --out runs/demo-two-stage
 """
 
 
@@ -95,8 +95,9 @@ def register(app: typer.Typer) -> None:
         from dlotk.logs.card import read_card
         from dlotk.logs.dataset import Dataset
 
-        written = Dataset.open(path).write_card()
-        fm = read_card(path)
+        ds = Dataset.find(path)  # a dataset, or the one an eval/demo/run output folder holds
+        written = ds.write_card()
+        fm = read_card(ds.root)
         typer.echo(
             f"wrote {written}: {fm['episodes']} episodes, {fm['steps']} steps, schema v{fm['schema_version']}"
         )

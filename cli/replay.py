@@ -24,11 +24,11 @@ Without --out or --spawn the recording is written to <PATH stem>.rrd next to PAT
 
 Examples:
 
-  dlotk replay runs/sweep                # writes runs/sweep.rrd
-  dlotk replay runs/sweep -e ep-000003 -e ep-000007 --out cmp.rrd
-  dlotk replay runs/sweep/episodes/ep-000003.mcap --spawn
-  dlotk replay runs/mbpo-curriculum-s0/curriculum   # writes runs/mbpo-curriculum-s0/curriculum.rrd
-  rerun runs/sweep.rrd                   # open it again later
+  dlotk replay runs/demo                 # writes runs/demo.rrd
+  dlotk replay runs/demo -e ep-000000 -e ep-000003 --out cmp.rrd
+  dlotk replay runs/demo/episodes/episodes/ep-000003.mcap --spawn
+  dlotk replay runs/mbpo-s0/curriculum   # writes runs/mbpo-s0/curriculum.rrd
+  rerun runs/demo.rrd                    # open it again later
 """
 
 
