@@ -18,7 +18,7 @@ from dlotk.logs.reader import check_episode, episode_info
 
 app = typer.Typer(
     help="Inspect and validate datasets (folders of MCAP episode files).\n\n"
-    "Example: dlotk dataset info runs/demo/episodes",
+    "Example: dlotk dataset info runs/demo",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -157,6 +157,62 @@ def check(path: PathArg) -> None:
         typer.echo(f"{name}: {reason}")
     typer.echo(f"{len(report.problems)} of {report.checked} files are bad", err=True)
     raise typer.Exit(1)
+
+
+RECOVER_HELP = """Recover episodes whose writer was killed: each .partial file becomes a complete episode ending `crashed`, holding every step that reached the disk.
+
+Writers flush at least once a second, so a kill -9, a power cut or a crash loses at most about the last second of the episode. The records are read until the first one cut short, written again as a valid MCAP file with its summary and a /dlotk/episode_end (end reason crashed), renamed to .mcap and added to the dataset's index; the .partial file is removed only then. A file whose writer is still running is refused, and a failure leaves the .partial file as it was. PATH is one .partial file, or a dataset folder (every .partial file in it).
+
+Examples:
+
+  dlotk dataset recover runs/demo
+
+  dlotk dataset recover runs/demo/episodes/episodes/ep-000004.mcap.partial
+
+  dlotk dataset check runs/demo
+"""
+
+
+@app.command("recover", help=RECOVER_HELP)
+@one_line_errors
+def recover(
+    path: Annotated[
+        Path,
+        typer.Argument(
+            help="A .mcap.partial file, or a dataset folder (all its .partial files).", show_default=False
+        ),
+    ],
+) -> None:
+    """Recover .partial episode files (see RECOVER_HELP)."""
+    from dlotk.logs.recover import partial_files, recover_partial
+
+    if path.is_file() or path.name.endswith(".partial"):
+        r = recover_partial(path)  # the one file asked for: a failure is the command's error
+        files, results = [path], [r]
+    else:
+        _require(path)
+        files, results = partial_files(path), []
+    if not files:
+        typer.echo(f"nothing to recover: no .partial files in {path}")
+        return
+    failed = 0
+    for f in files:
+        try:
+            r = results[0] if results else recover_partial(f)
+        except DataError as exc:
+            failed += 1
+            typer.echo(f"{f.name}: not recovered: {str(exc).removeprefix(f'{f}: ')}", err=True)
+            continue
+        where = " (indexed)" if r.indexed else ""
+        typer.echo(
+            f"recovered {r.path}{where}: {r.n_steps} steps, {r.t_end:.2f} s (sim time), end reason crashed; "
+            f"{r.readable_bytes} of {r.partial_bytes} bytes were readable"
+        )
+    if failed:
+        typer.echo(
+            f"{failed} of {len(files)} files could not be recovered; they are left as they were", err=True
+        )
+        raise typer.Exit(1)
 
 
 SUITE_HELP = """Generate an evaluation suite: cases (initial state, target) reachable by construction, each logged as the simulated episode that reached its target.

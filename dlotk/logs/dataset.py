@@ -58,7 +58,7 @@ CARD_INTERVAL_S = 10.0
 _DIRTY_CARDS: dict[Path, Dataset] = {}  # strong refs: a command's Dataset may be gone by exit
 UNFINISHED = (
     "unfinished episode: its writer crashed, was killed or aborted before close(); "
-    "delete the file once you no longer need it"
+    "`dlotk dataset recover` makes a complete episode of the steps that reached the disk, or delete it"
 )
 
 Scalar = str | int | float | bool

@@ -29,6 +29,9 @@ def _name(path: Path) -> str:
     return str(path)
 
 
+RECOVER_HINT = "recover the steps that reached the disk with `dlotk dataset recover {path}`, or delete it"
+"""What to do with a ``.partial`` file (a writer that crashed, was killed or aborted)."""
+
 _MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEAD = 9  # opcode (1 byte) and content length (uint64, little endian)
 
@@ -37,7 +40,7 @@ def _check_path(path: Path) -> None:
     if path.name.endswith(PARTIAL_SUFFIX):
         raise DataError(
             f"{_name(path)}: unfinished episode (its writer stopped before close); "
-            "delete it, it holds no complete episode"
+            + RECOVER_HINT.format(path=_name(path))
         )
     if not path.exists():
         raise DataError(f"{_name(path)}: no such file; check the path")

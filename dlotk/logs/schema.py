@@ -31,7 +31,10 @@ RIG_FRAME_SCHEMA = "dlotk.RigFrame"
 TOPIC_STEP = "/dlotk/step"
 """``dlotk.Step``: observation 0 at reset, then one message per control step."""
 TOPIC_END = "/dlotk/episode_end"
-"""``dlotk.EpisodeEnd``: exactly one, the last message of a complete episode."""
+"""``dlotk.EpisodeEnd``: exactly one, the last message of a complete episode.
+
+Its ``end_reason`` is free text (see :attr:`dlotk.logs.types.EpisodeData.end_reason`);
+``"crashed"`` marks an episode recovered from a dead writer's ``.partial`` file."""
 TOPIC_SHAPE = "/dlo/shape"
 """``foxglove.PointCloud``: the 13 keypoints of the cable, every observation."""
 TOPIC_TARGET = "/dlo/target"

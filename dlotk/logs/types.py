@@ -39,7 +39,10 @@ class EpisodeData:
         stage: Controller or stage that acted at each step, ``(T,)`` strings.
         config: The episode's full configuration (env, material, seed, init, versions).
         end_reason: Why the episode ended: ``"success"``, ``"out_of_bounds"``,
-            ``"overstretch"``, ``"time_limit"``, ``"stopped"``.
+            ``"overstretch"``, ``"time_limit"``, ``"stopped"``, on the rig also
+            ``"safety_stop"`` and ``"hardware_error"``, and ``"crashed"`` for an episode
+            whose writer died, recovered by ``dlotk dataset recover`` (see
+            :mod:`dlotk.logs.recover`).
     """
 
     episode_id: str

@@ -4,11 +4,22 @@ The file is written under a temporary name (``ep-000001.mcap.partial``); :meth:`
 finishes the MCAP summary, flushes and fsyncs it, renames it to its final name and fsyncs the
 folder. So a finished-looking ``.mcap`` file is always a complete episode, and a crash at any
 moment leaves at most one ``.partial`` file behind, which ``Dataset.check`` reports.
+
+While it is written, the partial file is flushed to the disk (the chunk in progress finished,
+zstd-compressed, then fsync) at least once a second of wall-clock while
+steps come in (:data:`FLUSH_INTERVAL_S`, checked at each write), after observation 0 (to the OS
+only, which a killed process does not lose) and whenever the caller asks
+(:meth:`EpisodeWriter.flush`, e.g. on a safety stop). So a killed writer leaves a ``.partial``
+file holding every step logged up to a second before its last write, which
+:func:`dlotk.logs.recover.recover_partial` (``dlotk dataset recover``) turns into a complete
+episode ending ``crashed``. The writer holds an ``flock`` on the partial file, so that recovery
+can tell a dead writer's file from a live one's.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import math
 import os
@@ -37,6 +48,9 @@ from dlotk.logs import schema, types
 
 PARTIAL_SUFFIX = ".partial"
 """Appended to the final name while an episode is being written."""
+
+FLUSH_INTERVAL_S = 1.0
+"""Most wall-clock time between two flushes of a partial file while steps are written."""
 
 _SHAPE_X = (N_KEYPOINTS, 2)
 _SHAPE_R = (N_GRIPPERS, POSE_DIM)
@@ -204,6 +218,9 @@ class EpisodeWriter:
         on_close: Called with the :class:`EpisodeInfo` right after the file has been renamed.
         publish_lock: Held around rename and ``on_close``, so that a dataset index can never see
             the published file without its entry (except after a crash in between).
+        flush_interval_s: Most wall-clock seconds between two flushes to the disk while steps
+            are written (each finishes a chunk and fsyncs); ``None`` flushes only at
+            :meth:`flush`, after observation 0 and at :meth:`close`.
 
     Raises:
         DataError: The final file already exists, or another writer holds the partial name.
@@ -221,7 +238,10 @@ class EpisodeWriter:
         compression: Literal["zstd", "none"] = "zstd",
         on_close: Callable[[EpisodeInfo], None] | None = None,
         publish_lock: Callable[[], AbstractContextManager[Any]] | None = None,
+        flush_interval_s: float | None = FLUSH_INTERVAL_S,
     ) -> None:
+        if flush_interval_s is not None and not flush_interval_s > 0:
+            raise ValueError(f"flush_interval_s must be > 0 s or None, got {flush_interval_s!r}")
         if not episode_id or "/" in episode_id or episode_id.startswith("."):
             raise ValueError(f"episode_id must be a plain, non-empty name, got {episode_id!r}")
         self.path = final_path(path)
@@ -243,8 +263,12 @@ class EpisodeWriter:
         except FileExistsError:
             raise DataError(
                 f"{self.partial}: another writer is using this episode id, or a crashed one left "
-                "this file; delete it or use a new episode id"
+                "this file; recover it with `dlotk dataset recover`, delete it or use a new episode id"
             ) from None
+        # Held until the file is closed (or the process dies): `dataset recover` refuses a
+        # partial file whose writer is alive.
+        fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        self._flush_interval = flush_interval_s
         codec = {"zstd": CompressionType.ZSTD, "none": CompressionType.NONE}[compression]
         self._mcap = McapWriter(self._file, chunk_size=chunk_size, compression=codec)
         self._mcap.start(profile=schema.PROFILE, library=f"{schema.LIBRARY} {dlotk.__version__}")
@@ -273,6 +297,8 @@ class EpisodeWriter:
         self._last_error = math.nan
         self._last_goal: np.ndarray | None = None
         self._closed = False
+        self._last_flush = time.monotonic()
+        self._durable = 0
         self._reward_terms = tuple(types.REWARD_TERMS)
         self._term_set = frozenset(self._reward_terms)
 
@@ -287,6 +313,15 @@ class EpisodeWriter:
     def n_steps(self) -> int:
         """Control steps written so far."""
         return max(self._n_obs - 1, 0)
+
+    @property
+    def durable_steps(self) -> int:
+        """Control steps handed to the OS at the last flush.
+
+        What ``dlotk dataset recover`` finds if the process is killed now (the last fsync'ed
+        flush also survives a power cut).
+        """
+        return self._durable
 
     def reset(self, t: float, X: np.ndarray, r: np.ndarray, goal: np.ndarray, error: float) -> None:
         """Log observation 0, the state right after the environment reset.
@@ -306,6 +341,9 @@ class EpisodeWriter:
             raise ValueError("reset() was already called; one writer records one episode")
         self._t_start = float(t)
         self._write_obs(t, X, r, goal, error, None, 0.0, None, False, False, "")
+        # The header, configuration and observation 0 go to the OS at once (a killed process
+        # leaves them); no fsync, which would double the cost of writing a short episode.
+        self._write_out(sync=False)
 
     def step(
         self,
@@ -364,6 +402,7 @@ class EpisodeWriter:
         msg = CompressedImage(frame_id=frame_id, format="jpeg", data=bytes(jpeg_bytes))
         msg.timestamp.FromNanoseconds(ns)
         self._add(schema.TOPIC_IMAGE, ns, msg.SerializeToString())
+        self._maybe_flush()
 
     def rig_frame(self, t: float, fields: Mapping[str, Any]) -> None:
         """Log one camera frame of a hardware or twin run on ``/rig/frame`` (``dlotk.RigFrame``).
@@ -394,6 +433,7 @@ class EpisodeWriter:
             else:
                 setattr(msg, name, value)
         self._add(schema.TOPIC_RIG_FRAME, _ns(t), msg.SerializeToString())
+        self._maybe_flush()
 
     def attach(self, name: str, media_type: str, data: bytes) -> None:
         """Store a file in the episode (the rig's calibration, its configuration).
@@ -405,6 +445,32 @@ class EpisodeWriter:
         """
         self._check_open()
         self._mcap.add_attachment(time.time_ns(), 0, name, media_type, bytes(data))
+
+    def flush(self) -> None:
+        """Put everything logged so far on the disk now: finish the chunk in progress, fsync.
+
+        Called by the writer itself at least once a second while steps come in; call it on a
+        safety stop or before anything that may kill the process, so that
+        ``dlotk dataset recover`` finds every step up to this point. The chunk stays
+        zstd-compressed and the file a valid MCAP data section (without a summary until
+        :meth:`close`).
+        """
+        self._check_open()
+        self._write_out(sync=True)
+
+    def _write_out(self, sync: bool) -> None:
+        assert self._file is not None
+        public = getattr(self._mcap, "flush", None)
+        if public is not None:
+            public()  # finishes the chunk in progress and flushes the Python buffer
+        else:  # mcap before 1.6 has no public flush; the same two steps by their private names
+            getattr(self._mcap, "_Writer__finalize_chunk")()  # noqa: B009
+            getattr(self._mcap, "_Writer__flush")()  # noqa: B009
+            self._file.flush()
+        if sync:
+            os.fsync(self._file.fileno())
+        self._last_flush = time.monotonic()
+        self._durable = self.n_steps
 
     def close(self, end_reason: str) -> Path:
         """Finish the episode and publish the file under its final name.
@@ -473,9 +539,10 @@ class EpisodeWriter:
         With ``keep`` (the default) the ``.partial`` file stays as evidence, finished as a valid
         MCAP file where possible so that viewers can show what happened up to the failure; it
         has no ``EpisodeEnd``, so readers refuse it and ``Dataset.check`` reports it as an
-        unfinished episode (delete it when no longer needed). Without ``keep`` it is deleted.
-        Safe to call more than once and after a failed :meth:`close`. (A killed process cannot
-        call this; its ``.partial`` file stays too, possibly truncated.)
+        unfinished episode (``dlotk dataset recover`` makes an episode ending ``crashed`` of
+        it, or delete it). Without ``keep`` it is deleted. Safe to call more than once and
+        after a failed :meth:`close`. (A killed process cannot call this; its ``.partial``
+        file stays too, cut short after its last flush, and recovers the same way.)
 
         Args:
             keep: Keep the ``.partial`` file rather than deleting it.
@@ -588,6 +655,14 @@ class EpisodeWriter:
         self._n_obs += 1
         self._t_last = t
         self._last_error = float(error)
+        self._maybe_flush()
+
+    def _maybe_flush(self) -> None:
+        # Judged at each write, after a whole observation (step and its viewer topics), so a
+        # flushed chunk never ends half way through one; a writer that stops writing has
+        # nothing new to flush.
+        if self._flush_interval is not None and time.monotonic() - self._last_flush >= self._flush_interval:
+            self.flush()
 
     # --- Foxglove topics: float32 points are plenty for viewing; the record is /dlotk/step.
 
