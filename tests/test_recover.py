@@ -202,3 +202,23 @@ def test_recover_refuses_a_live_writer_and_keeps_the_partial_on_failure(tmp_path
     assert res.exit_code == 1 and "ep-000000.mcap.partial: not recovered" in res.output
     assert (ds.root / "episodes" / "ep-000000.mcap.partial").exists()
     assert not list(tmp_path.glob("*.recovering"))
+
+
+def test_flushed_and_recovered_files_pass_rerun_mcap_check(tmp_path: Path) -> None:
+    from test_logs import _rerun
+
+    rerun = _rerun()
+    # Many small chunks: a flush every write.
+    w = _write_steps(tmp_path / "ep-000000.mcap", 40, flush_interval_s=1e-9)
+    snapshot = w.partial.read_bytes()
+    done = w.close("time_limit")
+    p = partial_path(tmp_path / "ep-000001.mcap")
+    p.write_bytes(snapshot[: len(snapshot) * 7 // 10])  # killed half way through a chunk
+    recovered = recover_partial(p).path
+    env = dict(os.environ, RERUN_ANALYTICS="off")
+    for path in (done, recovered):
+        chk = subprocess.run([rerun, "mcap", "check", str(path)], capture_output=True, text=True, env=env)
+        assert chk.returncode == 0, chk.stderr
+        status = [ln.split()[0] for ln in chk.stdout.splitlines() if ln.startswith(("ok", "warn", "err"))]
+        assert status and set(status) == {"ok"}, chk.stdout
+    assert 0 < read_episode(recovered).n_steps < 40
