@@ -213,6 +213,11 @@ def test_a_backend_or_display_the_user_chose_is_left_alone() -> None:
     code = "import os, dlotk; print(os.environ.get('MUJOCO_GL'), dlotk.gl.chosen)"
     assert _python(code, _headless_env(MUJOCO_GL="osmesa")).stdout.split() == ["osmesa", "None"]
     assert _python(code, _headless_env(DISPLAY=":0")).stdout.split() == ["None", "None"]
+    # PYOPENGL_PLATFORM=osmesa rules EGL out (MuJoCo's EGL backend refuses it): osmesa or nothing.
+    import dlotk.gl
+
+    osmesa = "osmesa" if dlotk.gl._loadable("osmesa") else "None"
+    assert _python(code, _headless_env(PYOPENGL_PLATFORM="osmesa")).stdout.split() == [osmesa, osmesa]
     assert _python(code, _headless_env(WAYLAND_DISPLAY="wayland-0")).stdout.split() == ["None", "None"]
 
 
