@@ -13,7 +13,7 @@ from rich.table import Table
 from dlotk.cli.common import one_line_errors
 from dlotk.errors import DataError
 from dlotk.logs import SKIP_BAD_HELP
-from dlotk.logs.dataset import MARKER, Dataset
+from dlotk.logs.dataset import EPISODES, MARKER, Dataset
 from dlotk.logs.reader import check_episode, episode_info
 
 app = typer.Typer(
@@ -57,6 +57,13 @@ def _kv_table(title: str, rows: list[tuple[str, str]]) -> Table:
 
 def _require(path: Path) -> None:
     if not path.exists() and not path.name.endswith(".partial"):
+        # OUT/episodes/ep-*.mcap of an eval, demo or run output folder is really
+        # OUT/episodes/episodes/ep-*.mcap (OUT/episodes is the dataset).
+        nested = path.parent / EPISODES / path.name
+        if path.suffix == ".mcap" and nested.is_file():
+            raise DataError(
+                f"{path}: no such file; the episode files of {path.parent} are in {nested.parent}: {nested}"
+            )
         raise DataError(f"{path}: no such file or folder; check the path")
 
 

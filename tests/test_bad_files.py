@@ -228,3 +228,10 @@ def test_info_check_and_replay_accept_an_output_folder(tmp_path: Path) -> None:
     # Commands that write into a dataset never look inside another folder.
     with pytest.raises(DataError, match="not a dlotk dataset"):
         Dataset.open(out)
+
+
+def test_an_episode_path_one_episodes_short_names_the_real_one(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    ds = _dataset(out / "episodes", n=1)
+    res = invoke("dataset", "info", str(out / "episodes" / "ep-000000.mcap"))
+    one_line_error(res, f"in {ds.root / 'episodes'}")

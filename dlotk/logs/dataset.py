@@ -218,7 +218,7 @@ class Dataset:
         if (root / MARKER).exists():
             if exist_ok:
                 return cls.open(root)
-            raise DataError(f"{root}: already a dataset; open it with Dataset.open or pick a new folder")
+            raise DataError(f"{root}: already a dataset; pick a new folder")
         if root.exists() and any(root.iterdir()):
             raise DataError(f"{root}: folder exists and is not empty; pick a new folder for the dataset")
         (root / EPISODES).mkdir(parents=True, exist_ok=True)
