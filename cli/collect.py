@@ -31,6 +31,8 @@ Examples:
 
   dlotk collect --stiffness-scale 10 --episodes 10 --out runs/stiff
 
+An existing --out is appended to only if it is a dataset of dlotk collect with the same setup and --init (the check of `dlotk dataset merge`; --allow-mixed appends anyway).
+
   dlotk collect --goals my_targets.csv --episodes 10 --out runs/towards
 
   dlotk collect --episodes 100 --backend ray --address HEAD:6379 --out /shared/explore
@@ -39,7 +41,9 @@ Examples:
 
 @one_line_errors
 def collect(
-    out: Path = typer.Option(..., "--out", "-o", help="Dataset folder (created, or appended to)."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Dataset folder (created, or a dataset of dlotk collect appended to)."
+    ),
     episodes: int = typer.Option(10, "--episodes", "-n", help="Number of episodes."),
     steps: int = typer.Option(100, "--steps", help="Step limit per episode (0.2 s each)."),
     init: str = typer.Option("straight", "--init", help="Initial condition: straight | diverse."),
@@ -62,12 +66,17 @@ def collect(
         "--visuals/--no-visuals",
         help="Also log the Foxglove topics viewers draw (cable, target, grippers).",
     ),
+    allow_mixed: bool = typer.Option(
+        False,
+        "--allow-mixed",
+        help="Append to a dataset whose episodes have another setup (material, boxes, step bounds) or --init.",
+    ),
     backend: str = backend_option("threads here", "one Ray task per episode"),
     address: str | None = address_option("--workers"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Collect exploration episodes (see HELP)."""
-    from dlotk.sim.collect import CollectConfig
+    from dlotk.sim.collect import CollectConfig, prepare
     from dlotk.sim.collect import collect as run_collect
 
     cfg = CollectConfig(
@@ -84,7 +93,9 @@ def collect(
         visuals=visuals,
         backend=backend,
         address=address,
+        allow_mixed=allow_mixed,
     )
+    plan = prepare(cfg)  # every input and the output folder are checked before the bar opens
     console = Console(stderr=True)
     t0 = time.perf_counter()
     with Progress(
@@ -105,7 +116,7 @@ def collect(
             ends = " ".join(f"{k}={v}" for k, v in sorted(reasons.items()))
             bar.update(task, completed=done, live=f"{steps_done} steps  {rate:.0f} steps/s  {ends}")
 
-        summary = run_collect(cfg, progress)
+        summary = run_collect(plan, progress)
     ends = ", ".join(f"{v} {k}" for k, v in sorted(summary.end_reasons.items()))
     if summary.interrupted:
         typer.echo(

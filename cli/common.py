@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+import inspect
+import re
+from collections.abc import Callable, Mapping
 from typing import Any, ParamSpec, TypeVar
 
 import typer
@@ -14,20 +16,68 @@ P = ParamSpec("P")
 R = TypeVar("R")
 
 
+FIELD_FLAGS: dict[str, str] = {
+    "n_members": "--members",
+    "n_elites": "--elites",
+    "time_limit_s": "--time-limit",
+    "holdout_fraction": "--holdout",
+    "model_time_limit_s": "--model-time-limit",
+    "checkpoint_every_s": "--checkpoint-every",
+    "drop_prob": "--drop",
+    "noise_std": "--noise",
+    "refuse_at": "--refuse",
+}
+"""Config fields whose command-line flag is not the field's own name with dashes."""
+
+_FIELD_RE = re.compile(r"\b([a-z][a-z0-9_]*)=")
+
+
+def flag_names(message: str, flags: Mapping[str, str]) -> str:
+    """``message`` with every ``field=value`` of a known field written ``--flag value``.
+
+    Config classes name their fields (they are library API too); a command-line user knows
+    only the flags, so ``n_members=0 must be in [1, 1024]`` reads ``--members 0 must be ...``.
+
+    Args:
+        message: An error message.
+        flags: Config field name -> the command's flag.
+    """
+    return _FIELD_RE.sub(lambda m: f"{flags[m.group(1)]} " if m.group(1) in flags else m.group(0), message)
+
+
+def command_flags(func: Callable[..., Any]) -> dict[str, str]:
+    """Field -> flag for a typer command: its own parameters, then :data:`FIELD_FLAGS`.
+
+    Read from the signature (each option's declarations), so it needs no running command.
+    """
+    own = {}
+    for name, param in inspect.signature(func).parameters.items():
+        decls = getattr(param.default, "param_decls", None) or ()
+        longs = [d.split("/")[0] for d in decls if d.startswith("--")]
+        if longs:
+            own[name] = longs[0]
+    known = set(own.values())
+    return {**{f: flag for f, flag in FIELD_FLAGS.items() if flag in known}, **own}
+
+
 def one_line_errors(func: Callable[P, R]) -> Callable[P, R]:
     """Turn a DlotkError or ValueError into one line on stderr and exit code 2.
 
-    ValueErrors come from config validation; neither prints a traceback.
+    ValueErrors come from config validation; neither prints a traceback. Config field names in
+    the message are written as the command's flags (:func:`flag_names`), and a message of
+    several lines is cut to its first.
 
     Every command is wrapped in it, so ``CliRunner`` tests see exactly what a user sees.
     """
+    flags = command_flags(func)
 
     @functools.wraps(func)
     def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
         try:
             return func(*args, **kwargs)
         except (DlotkError, ValueError) as exc:
-            typer.echo(f"error: {exc}", err=True)
+            lines = [ln for ln in str(exc).splitlines() if ln.strip()] or [type(exc).__name__]
+            typer.echo(f"error: {flag_names(lines[0], flags)}", err=True)
             raise typer.Exit(2) from None
 
     return wrapper

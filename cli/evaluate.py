@@ -79,7 +79,7 @@ def eval_command(
     suite: list[str] = typer.Option(
         ["straight"], "--suite", "-s", help="straight | diverse | a suite folder | a target file; repeatable."
     ),
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder (created)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (new or empty; created)."),
     stiffness_scale: list[float] = typer.Option(
         [1.0], "--stiffness-scale", help="Bending-stiffness multiplier; repeat for several (e.g. 1 and 10)."
     ),
@@ -155,8 +155,6 @@ def demo(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the demo (see DEMO_HELP)."""
-    import shutil
-
     from dlotk.errors import DlotkError
     from dlotk.eval.evaluate import EvalConfig
     from dlotk.eval.suites import EvalSuite, resolve_suite
@@ -167,8 +165,6 @@ def demo(
     diverse = resolve_suite("diverse")
     opposite = [c for c in diverse.cases if "opposite_curvature" in c.tags][:cases]
     suites = [straight, EvalSuite("diverse-opposite", "diverse", opposite, diverse.meta, diverse.source)]
-    if (out / "eval.json").exists() and json_command(out) == "dlotk demo":
-        shutil.rmtree(out)  # only an earlier demo's folder is replaced
     cfg = EvalConfig(
         out=out,
         controllers=("two-stage", "servo"),
@@ -183,13 +179,3 @@ def demo(
         f"demo: wrote {out}/results.md, episodes/ (MCAP), curves/ (PNG) and replay.rrd in {time.perf_counter() - t0:.0f} s; "
         f"open the replay with: rerun {out}/replay.rrd"
     )
-
-
-def json_command(out: Path) -> str:
-    """The ``command`` recorded in ``out/eval.json`` ("" if unreadable)."""
-    import json
-
-    try:
-        return str(json.loads((out / "eval.json").read_text()).get("command", ""))
-    except (OSError, ValueError):
-        return ""

@@ -9,6 +9,7 @@ import typer
 from dlotk.cli.common import one_line_errors, reflow
 from dlotk.cli.train import plot as train_plot
 from dlotk.errors import DlotkError
+from dlotk.outputs import claim_stem
 
 app = typer.Typer(
     help="Plots of training runs: curriculum (Fig. 6), learning curves (Fig. 5).", no_args_is_help=True
@@ -56,6 +57,8 @@ def curriculum(
 
     if not 1 <= panels <= 12:
         raise DlotkError(f"--panels {panels} is out of range [1, 12]")
+    stem = out if out is not None else run / "curriculum"
+    claim_stem(stem, "dlotk plot curriculum", [stem.with_suffix(s) for s in (".png", ".csv", ".md")])
     files = sorted((run / "curriculum").glob("epoch-*.mcap"))
     if not files:
         raise DlotkError(
@@ -63,7 +66,6 @@ def curriculum(
             "`dlotk train mbpo --curriculum full` (or another curriculum variant) first"
         )
     records = [read_curriculum_epoch(f) for f in files]
-    stem = out if out is not None else run / "curriculum"
     png = plot_curriculum(records, stem.with_suffix(".png"), panels=panels, title=title)
     csv_path, md_path = write_curriculum_table(curriculum_rows(records), stem)
     print(md_path.read_text(), end="")

@@ -77,7 +77,12 @@ Examples:
 @one_line_errors
 def model(
     datasets: list[Path] = typer.Argument(..., help="Dataset folders (their transitions are pooled)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder for model.pt and the report."),
+    out: Path = typer.Option(
+        ...,
+        "--out",
+        "-o",
+        help="Output folder for model.pt and the report (new, empty or an earlier model's).",
+    ),
     members: int = typer.Option(7, "--members", help="Ensemble size B."),
     elites: int = typer.Option(5, "--elites", help="Elites B' (best holdout NLL)."),
     hidden: int = typer.Option(256, "--hidden", help="LSTM hidden units per direction."),
@@ -96,7 +101,7 @@ def model(
 ) -> None:
     """Fit the dynamics ensemble (see MODEL_HELP)."""
     from dlotk.models.ensemble import EnsembleConfig
-    from dlotk.models.fit_dataset import FitDatasetConfig, fit_dataset, member_rows
+    from dlotk.models.fit_dataset import FitDatasetConfig, fit_dataset, load_fit_data, member_rows
     from dlotk.models.train import TrainConfig
 
     cfg = FitDatasetConfig(
@@ -110,6 +115,7 @@ def model(
             max_epochs=max_epochs, patience=patience, time_limit_s=time_limit, holdout_fraction=holdout, seed=seed
         ),
     )  # fmt: skip
+    data = load_fit_data(cfg)  # datasets and output folder checked before the bar opens
     console = Console(stderr=True)
     with Progress(
         TextColumn("[bold]model"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[live]}"),
@@ -120,7 +126,7 @@ def model(
         def on_epoch(epoch: int, _model: Any) -> None:
             bar.update(task, completed=epoch, live=f"epoch {epoch}")
 
-        _, report = fit_dataset(cfg, on_epoch)
+        _, report = fit_dataset(cfg, on_epoch, data)
     typer.echo(
         f"trained {members} members on {report.n_train} transitions ({report.n_holdout} held out): "
         f"{report.epochs} epochs, stopped by {report.stopped_by}, {report.wall_time_s:.1f} s "
@@ -141,6 +147,15 @@ def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
 
     profile = options.pop("profile")
     cfg = TrainRunConfig.from_profile(algo, profile, run_dir, **options)  # type: ignore[arg-type]
+    trainer = Trainer(cfg)
+    trainer.check()  # run directory and initial dataset, before the bar opens
+    if trainer.complete:
+        st = trainer.state
+        typer.echo(
+            f"{algo} run {run_dir} is already complete ({st.epoch}/{cfg.epochs} epochs, {st.env_steps} env steps); "
+            "nothing to do (pass a larger --epochs to train on)"
+        )
+        return
     console = Console(stderr=True)
     total = (
         cfg.random_steps + cfg.epochs * cfg.epoch_steps
@@ -176,7 +191,8 @@ def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
                 task, completed=min(st.env_steps, total), phase=f"{algo} {phase}", live="  ".join(shown)
             )
 
-        summary = Trainer(cfg, progress).run()
+        trainer.progress = progress
+        summary = trainer.run()
     st = summary.state
     last = st.curve[-1] if st.curve else None
     what = "resumed" if summary.resumed else "trained"
@@ -333,8 +349,10 @@ def plot(
     title: str = typer.Option("", "--title", help="Figure title."),
 ) -> None:
     """Compare learning curves (see PLOT_HELP)."""
-    from dlotk.rl.compare import compare_runs, load_run_curve, write_comparison
+    from dlotk.outputs import claim_stem
+    from dlotk.rl.compare import compare_runs, comparison_paths, load_run_curve, write_comparison
 
+    claim_stem(out, "dlotk train plot", comparison_paths(out))
     comp = compare_runs([load_run_curve(r) for r in runs], budget)
     paths = write_comparison(comp, out, title)
     typer.echo(paths[1].read_text(), nl=False)

@@ -203,7 +203,7 @@ def test_collect_into_a_folder_that_is_not_a_dataset(tmp_path: Path) -> None:
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
     result = invoke("collect", "--episodes", "1", "--steps", "2", "--out", str(tmp_path / "mine"), "-q")
-    one_line_error(result, "not empty")
+    one_line_error(result, "holds 1 entry not made by dlotk (notes.txt)", alone=True)
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from helpers import invoke, one_line_error
 
-from dlotk.errors import GoalError
+from dlotk.errors import DlotkError, GoalError
 from dlotk.eval.metrics import CaseResult, summarize
 from dlotk.eval.report import markdown_table, table_rows
 from dlotk.eval.suites import (
@@ -124,8 +124,12 @@ def test_policy_file_round_trip(tmp_path: Path) -> None:
     np.testing.assert_array_equal(agent.act(obs, deterministic=True), back.act(obs, deterministic=True))
     assert meta == {"command": "dlotk train sac"}
     (tmp_path / "junk.pt").write_bytes(b"not a policy")
-    with pytest.raises(Exception, match="cannot be read"):
-        load_policy(tmp_path / "junk.pt")
+    # One line that says what to pass, not torch's paragraph about weights_only.
+    np.save(tmp_path / "good.npy", np.zeros(3))
+    for bad in ("junk.pt", "good.npy"):
+        with pytest.raises(DlotkError, match=r"is not a dlotk policy; pass a \.pt file") as info:
+            load_policy(tmp_path / bad)
+        assert "\n" not in str(info.value) and "weights_only" not in str(info.value)
 
 
 def _targets_file(tmp_path: Path) -> Path:

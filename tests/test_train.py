@@ -197,6 +197,11 @@ def test_sac_end_to_end_and_plot(tmp_path: Path) -> None:
     (run / "config.json").write_text(json.dumps(cfg))
     result = invoke("train", "sac", "--run-dir", str(run), *TINY, "--epochs", "3")
     assert result.exit_code == 0 and "resumed sac to epoch 3/3" in result.output, result.output
+    # Run again when it is done: said so, nothing trained or written.
+    before = sorted((p, p.stat().st_size, p.stat().st_mtime_ns) for p in run.rglob("*"))
+    result = invoke("train", "sac", "--run-dir", str(run), *TINY, "--epochs", "3")
+    assert result.exit_code == 0 and "already complete (3/3 epochs" in result.output, result.output
+    assert sorted((p, p.stat().st_size, p.stat().st_mtime_ns) for p in run.rglob("*")) == before
     # The policy exported as a small file with the record that reproduces it.
     result = invoke("train", "export", str(run), "--out", str(tmp_path / "p.pt"))
     assert result.exit_code == 0, result.output
@@ -205,6 +210,10 @@ def test_sac_end_to_end_and_plot(tmp_path: Path) -> None:
     assert record["env_steps"] == 40 + 3 * 30 and record["provenance"]["git_revision"]
     _, meta = load_policy(tmp_path / "p.pt")
     assert meta["command"] == record["command"]
+    # An earlier export is replaced; any other file is not.
+    assert invoke("train", "export", str(run), "--out", str(tmp_path / "p.pt")).exit_code == 0
+    (tmp_path / "notes.pt").write_text("mine")
+    one_line_error(invoke("train", "export", str(run), "--out", str(tmp_path / "notes.pt")), "not written by")
     one_line_error(
         invoke("train", "export", str(run), "--model", "--out", str(tmp_path / "m.pt")), "model.pt"
     )
@@ -244,7 +253,7 @@ def test_train_backend_options_are_checked(tmp_path: Path) -> None:
         invoke("train", "mbpo", "--run-dir", run, "--quiet", "--address", "127.0.0.1:6379"), "--address"
     )
     one_line_error(
-        invoke("train", "mbpo", "--run-dir", run, "--quiet", "--task-candidates", "0"), "task_candidates"
+        invoke("train", "mbpo", "--run-dir", run, "--quiet", "--task-candidates", "0"), "--task-candidates 0"
     )
     assert not (tmp_path / "r").exists()
 

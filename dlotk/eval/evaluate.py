@@ -26,6 +26,7 @@ from dlotk.eval.metrics import CaseResult
 from dlotk.eval.report import plot_case, table_rows, write_tables
 from dlotk.eval.runner import CONTROLLERS, ControllerSpec, RunConfig, run_suite, stiffer
 from dlotk.eval.suites import EvalSuite, resolve_suite
+from dlotk.outputs import claim_folder
 from dlotk.scale import check_backend, ray_session, require_ray
 from dlotk.sim.config import EnvConfig
 
@@ -35,7 +36,7 @@ class EvalConfig:
     """Configuration of ``dlotk eval``; validated on creation.
 
     Attributes:
-        out: Output folder (created; must not hold an evaluation already).
+        out: Output folder (created; must be new or empty, or hold an earlier demo for ``dlotk demo``).
         controllers: Controllers to compare (see :data:`~dlotk.eval.runner.CONTROLLERS`).
         suites: ``"straight"``, ``"diverse"``, a suite folder or a target file, one or more.
         stiffness_scales: Bending-stiffness multipliers to run each suite at.
@@ -148,11 +149,13 @@ class EvalPlan:
         config: The configuration.
         suites: The suites, already loaded (and cut to ``config.cases``).
         specs: The recipe of each (controller, suite name).
+        replaces: The output folder holds an earlier demo, to be replaced (only the demo's is).
     """
 
     config: EvalConfig
     suites: list[EvalSuite]
     specs: dict[tuple[str, str], ControllerSpec]
+    replaces: bool = False
 
     @property
     def n_episodes(self) -> int:
@@ -168,19 +171,56 @@ def prepare(config: EvalConfig, suites: list[EvalSuite] | None = None) -> EvalPl
     """Load the suites and check every input, before anything is written or simulated.
 
     Raises:
-        DlotkError: A missing suite, policy or model, an unreachable target, an output folder
-            that already holds an evaluation.
+        DlotkError: A missing suite, a policy or model file that is missing or not one, an
+            unreachable target, an output folder that is a file, holds an evaluation already or
+            anything else (see :func:`dlotk.outputs.claim_folder`).
     """
     if config.backend == "ray":
         require_ray()
     if suites is None:
         suites = [resolve_suite(s, EnvConfig()).subset(config.cases) for s in config.suites]
     specs = {(c, s.name): config.spec(c, s.init) for s in suites for c in config.controllers}
-    for spec in specs.values():
-        spec.check()
-    if (config.out / "eval.json").exists():
-        raise DlotkError(f"{config.out} already holds an evaluation; choose another --out or delete it")
-    return EvalPlan(config, suites, specs)
+    for spec in dict.fromkeys(specs.values()):
+        check_controller_file(spec, "--rl-policy" if spec.name == "rl" and config.rl_policy else None)
+    # Only the demo replaces its own earlier output; an evaluation is never written over.
+    replaces = claim_folder(
+        config.out, config.command, own="reuse" if config.command == "dlotk demo" else "refuse"
+    )
+    return EvalPlan(config, suites, specs, replaces)
+
+
+def check_controller_file(spec: ControllerSpec, flag: str | None = None) -> None:
+    """Load ``spec``'s policy or model once, so that a file that is not one fails now, in one line.
+
+    Args:
+        spec: A resolved controller recipe.
+        flag: The option that named the file (default ``--model`` for mpc, else ``--policy``).
+
+    Raises:
+        DlotkError: The file is missing, or is not a dlotk policy (dynamics model for mpc).
+    """
+    if spec.policy is None:
+        return
+    spec.check()
+    flag = flag or ("--model" if spec.name == "mpc" else "--policy")
+    if spec.name != "mpc":
+        from dlotk.rl.sac import load_policy
+
+        try:
+            load_policy(spec.policy, device="cpu")
+        except DlotkError as exc:
+            raise DlotkError(f"{flag}: {exc}") from None
+        return
+    from dlotk.models import Ensemble
+
+    try:
+        Ensemble.load(spec.policy, device="cpu")
+    except DlotkError:
+        # Ensemble.load quotes torch's reason, a paragraph about weights_only.
+        raise DlotkError(
+            f"{flag} {spec.policy} is not a dlotk dynamics model; pass model.pt from `dlotk train model` "
+            "or a file of `dlotk train export --model`"
+        ) from None
 
 
 def evaluate(
@@ -207,6 +247,10 @@ def _evaluate(plan: EvalPlan, progress: ProgressFn | None) -> EvalReport:
     from dlotk.provenance import provenance
 
     base_env = EnvConfig()
+    if plan.replaces:
+        import shutil
+
+        shutil.rmtree(config.out)  # an earlier demo's folder, checked by prepare()
     config.out.mkdir(parents=True, exist_ok=True)
     ds = Dataset.create(config.out / "episodes", meta={"created_by": "dlotk eval"}, exist_ok=True)
     meta = {"command": config.command, **provenance()}

@@ -425,6 +425,9 @@ def generate_suite(cfg: SuiteConfig, progress: ProgressFn | None = None) -> Eval
 
     if (cfg.out / MANIFEST).exists():
         raise DlotkError(f"{cfg.out} already holds a suite; remove it or choose another --out")
+    from dlotk.outputs import claim_folder
+
+    claim_folder(cfg.out, "dlotk dataset suite")  # a file, or any other folder's contents: refused
     env_cfg = EnvConfig(terminate_on_success=False, max_steps=10 * cfg.max_steps + 10)
     env = DLOShapeEnv(env_cfg)
     length = env_cfg.material.length

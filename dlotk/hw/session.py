@@ -73,7 +73,7 @@ class RigRunConfig:
     """Configuration of ``dlotk run``; validated on creation.
 
     Attributes:
-        out: Output folder (must not hold a run already).
+        out: Output folder (new or empty; see :func:`dlotk.outputs.claim_folder`).
         rig: ``"sim-twin"`` or a rig TOML file.
         controller: One of :data:`CONTROLLERS`.
         policy: Policy (or MPC model) file; default: the shipped one for the targets' initial condition.
@@ -252,7 +252,9 @@ def run_rig(
         DlotkError: Bad input (rig file, targets, policy, output folder), checked before any
             device is touched.
     """
+    from dlotk.eval.evaluate import check_controller_file
     from dlotk.eval.runner import ControllerSpec
+    from dlotk.outputs import claim_folder
 
     rig_cfg = sim_twin_config(config.faults) if config.is_twin else load_rig_config(config.rig)
     env = rig_cfg.env()
@@ -260,9 +262,8 @@ def run_rig(
     spec = ControllerSpec(config.controller, config.policy, config.eps, config.stall_steps).resolved(
         suite.init
     )
-    spec.check()
-    if (config.out / "run.json").exists():
-        raise DlotkError(f"{config.out} already holds a run; choose another --out or delete it")
+    check_controller_file(spec, "--policy")
+    claim_folder(config.out, "dlotk run", own="refuse")
     loop = replace(rig_cfg.loop, max_steps=config.max_steps, stop_on_success=config.stop_on_success,
                    image_every=config.image_every)  # fmt: skip
     controller = spec.build(env)

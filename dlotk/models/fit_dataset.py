@@ -47,6 +47,10 @@ class FitDatasetConfig:
                 raise DlotkError(f"dataset {d} does not exist; collect one with `dlotk collect --out {d}`")
 
 
+CREATED_BY = "dlotk train model"
+"""What ``report.json`` records as its maker."""
+
+
 def member_rows(report: TrainReport) -> list[dict[str, Any]]:
     """One row per member: holdout NLL, MSE, best epoch, elite rank."""
     rank = {m: i for i, m in enumerate(report.elites)}
@@ -63,26 +67,42 @@ def member_rows(report: TrainReport) -> list[dict[str, Any]]:
     ]
 
 
-def fit_dataset(config: FitDatasetConfig, epoch_callback: Any = None) -> tuple[Ensemble, TrainReport]:
-    """Train an ensemble on the pooled transitions and write the model and its report.
+def load_fit_data(config: FitDatasetConfig) -> tuple[Any, Any, Any]:
+    """The pooled ``(X, dr, X_next)`` of ``config.datasets``, and the output folder checked.
 
-    Args:
-        config: Datasets, output folder and settings.
-        epoch_callback: Passed to :func:`dlotk.models.train.fit` (progress display).
-
-    Returns:
-        The trained model and the round's report.
+    Everything ``dlotk train model`` can refuse is refused here, before training: a dataset
+    that is missing or unreadable, too few transitions, an output that is a file or a folder
+    of anything but an earlier model (see :func:`dlotk.outputs.claim_folder`).
     """
     import numpy as np
 
     from dlotk.logs.dataset import Dataset
+    from dlotk.outputs import claim_folder
 
+    claim_folder(config.out, CREATED_BY, own="reuse")  # an earlier model is replaced
     parts = [Dataset.find(d).transitions(config.skip_bad, offer_skip=True) for d in config.datasets]
     X = np.concatenate([np.asarray(t.X) for t in parts])
     dr = np.concatenate([np.asarray(t.dr) for t in parts])
     X_next = np.concatenate([np.asarray(t.X_next) for t in parts])
     if len(X) < 10:
         raise DlotkError(f"the datasets hold {len(X)} transitions; the ensemble needs at least 10")
+    return X, dr, X_next
+
+
+def fit_dataset(
+    config: FitDatasetConfig, epoch_callback: Any = None, data: tuple[Any, Any, Any] | None = None
+) -> tuple[Ensemble, TrainReport]:
+    """Train an ensemble on the pooled transitions and write the model and its report.
+
+    Args:
+        config: Datasets, output folder and settings.
+        epoch_callback: Passed to :func:`dlotk.models.train.fit` (progress display).
+        data: What :func:`load_fit_data` returned (default: loaded and checked here).
+
+    Returns:
+        The trained model and the round's report.
+    """
+    X, dr, X_next = data if data is not None else load_fit_data(config)
     model = Ensemble(config.ensemble)
     report = fit(model, (X, dr, X_next), config.train, epoch_callback=epoch_callback)
     out = Path(config.out)
@@ -90,6 +110,7 @@ def fit_dataset(config: FitDatasetConfig, epoch_callback: Any = None) -> tuple[E
     model.save(out / "model.pt.tmp")
     os.replace(out / "model.pt.tmp", out / "model.pt")
     blob = {
+        "created_by": CREATED_BY,  # the mark dlotk.outputs knows the folder by
         "datasets": [str(d) for d in config.datasets],
         "n_transitions": len(X),
         "ensemble": config.ensemble.to_dict(),

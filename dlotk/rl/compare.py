@@ -274,6 +274,13 @@ def _write_csv(path: Path, rows: Sequence[Mapping[str, Any]], cols: Sequence[str
     os.replace(tmp, path)
 
 
+def comparison_paths(stem: Path) -> list[Path]:
+    """The files :func:`write_comparison` writes for ``stem``, the PNG first."""
+    stem = Path(stem)
+    return [*(stem.with_suffix(s) for s in (".png", ".md", ".csv")),
+            *(stem.with_name(stem.name + s) for s in ("-runs.csv", "-curves.csv"))]  # fmt: skip
+
+
 def write_comparison(comp: Comparison, stem: Path, title: str = "") -> list[Path]:
     """Write the comparison's picture and tables, each atomically.
 

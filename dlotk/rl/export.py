@@ -16,6 +16,16 @@ from typing import Any
 
 from dlotk.errors import DlotkError
 
+CREATED_BY = "dlotk train export"
+"""What an export's ``FILE.json`` records as its maker (an existing export is replaced)."""
+
+
+def _is_export(side: Path) -> bool:
+    try:
+        return json.loads(side.read_text()).get("created_by") == CREATED_BY
+    except (OSError, ValueError, AttributeError):
+        return False
+
 
 def reproduce_command(run: dict[str, Any]) -> str:
     """The ``dlotk train`` command line that trains a run with this ``run`` config."""
@@ -70,11 +80,24 @@ def run_record(run_dir: Path) -> dict[str, Any]:
 
 
 def export_run(run_dir: Path, out: Path, model: bool = False) -> tuple[Path, Path]:
-    """Write the run's policy (or its best ensemble member) to ``out`` and the record to ``out.json``."""
+    """Write the run's policy (or its best ensemble member) to ``out`` and the record to ``out.json``.
+
+    An existing ``out`` is replaced only if it is an earlier export (its ``out.json`` says so).
+
+    Raises:
+        DlotkError: Not a finished run; ``out`` (or ``out.json``) is a folder, inside a file,
+            or a file that is not an export of ``dlotk train export``.
+    """
+    from dlotk.outputs import claim_file
+
     record = run_record(run_dir)
     ckpt = run_dir / "checkpoints" / ("model.pt" if model else "agent.pt")
     if not ckpt.is_file():
         raise DlotkError(f"{ckpt} does not exist; has the run finished an epoch?")
+    side = out.with_name(out.name + ".json")
+    claim_file(out, CREATED_BY, own=lambda p: _is_export(side))
+    claim_file(side, CREATED_BY, own=_is_export)
+    record["created_by"] = CREATED_BY
     if model:
         from dlotk.models import Ensemble
 
@@ -86,6 +109,5 @@ def export_run(run_dir: Path, out: Path, model: bool = False) -> tuple[Path, Pat
         from dlotk.rl.sac import SAC, save_policy
 
         save_policy(SAC.load(ckpt, device="cpu"), out, record)
-    side = out.with_name(out.name + ".json")
     side.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
     return out, side

@@ -733,16 +733,22 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[SAC, dict[str, A
         raise DlotkError(
             f"policy {p} does not exist; give a file from `dlotk train` (checkpoints/agent.pt) or datasets/policies/"
         )
+    not_policy = (
+        f"{p} is not a dlotk policy; pass a .pt file of `dlotk train export`, a run's "
+        "checkpoints/agent.pt, or one of datasets/policies/"
+    )
     try:
         blob = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise DlotkError(f"policy {p} cannot be read ({exc}); is it a dlotk policy file?") from None
+    except Exception:
+        # torch's own reason is a paragraph about weights_only that says nothing to a user
+        # who passed, say, a .npy file.
+        raise DlotkError(not_policy) from None
     if not isinstance(blob, dict):
-        raise DlotkError(f"{p} is not a dlotk policy (written by save_policy or `dlotk train`)")
+        raise DlotkError(not_policy)
     if blob.get("format") != POLICY_FORMAT:
         if "actor" in blob and "critic" in blob:  # a training checkpoint
             return SAC.load(p, device=device), {"source": str(p)}
-        raise DlotkError(f"{p} is not a dlotk policy (written by save_policy or `dlotk train`)")
+        raise DlotkError(not_policy)
     if int(blob.get("version", 0)) > POLICY_VERSION:
         raise DlotkError(f"policy {p} has format version {blob['version']}; upgrade dlotk to read it")
     return policy_from_state(blob, device), json.loads(blob.get("meta") or "{}")

@@ -392,6 +392,8 @@ class TrainSummary:
     resumed: bool
     interrupted: bool
     lost_episodes: list[str]
+    complete: bool = False
+    """The run was already complete: nothing was trained or written."""
 
 
 ProgressFn = Callable[[str, RunState, dict[str, float]], None]
@@ -402,6 +404,21 @@ def _atomic_json(path: Path, obj: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(obj, indent=2) + "\n")
     os.replace(tmp, path)
+
+
+def _read_checkpoint(path: Path) -> dict[str, Any]:
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise DlotkError(f"checkpoint {path} cannot be read ({exc}); delete it to restart the run") from None
+    if blob.get("version") != CHECKPOINT_VERSION:
+        raise DlotkError(f"checkpoint {path} has version {blob.get('version')}, not {CHECKPOINT_VERSION}")
+    return dict(blob)
+
+
+def _run_state(blob: dict[str, Any]) -> RunState:
+    known = {f.name for f in fields(RunState)}
+    return RunState(**{k: v for k, v in blob["state"].items() if k in known})
 
 
 class Trainer:
@@ -427,36 +444,41 @@ class Trainer:
         self._last_ckpt = 0.0
         self._mark = 0.0
         self._epoch_log: dict[str, Any] = {}
+        self._resumed: bool | None = None
+        self.complete = False
+        """The run directory holds this run with its ``epochs`` all done (found by :meth:`check`)."""
 
     # ------------------------------------------------------------------ set-up
-    def _prepare(self) -> bool:
-        """Create or reopen the run directory; returns whether a run was resumed."""
+    def check(self) -> bool:
+        """Check the run directory and every input before anything is written.
+
+        A run directory is resumed only if this command created it as a run (its
+        ``config.json``) with the same settings (bar :data:`RESUMABLE_CHANGES`); a file, or a
+        folder holding anything else, is refused (:func:`dlotk.outputs.claim_folder`). The
+        initial dataset is read here, so a missing or truncated one fails before the run starts.
+
+        Returns:
+            Whether an existing run is to be resumed (:attr:`complete` says if it is done).
+
+        Raises:
+            DlotkError: A run directory that may not be used, or a bad ``init_dataset``.
+        """
+        if self._resumed is not None:
+            return self._resumed
         from dlotk.logs.dataset import Dataset
-        from dlotk.provenance import provenance
+        from dlotk.outputs import claim_folder
 
         cfg = self.config
-        torch.set_num_threads(cfg.threads)
-        self.root.mkdir(parents=True, exist_ok=True)
+        command = f"dlotk train {cfg.algo}"
+        resumed = claim_folder(self.root, command, flag="--run-dir", own="reuse")
         cfg_path = self.root / "config.json"
-        resolved = {
-            "command": f"dlotk train {cfg.algo}",
-            "run": cfg.to_dict(),
-            "env": self.env_config.to_dict(),
-            "sac": cfg.sac_config().to_dict(),
-            "ensemble": self._ensemble_config().to_dict() if cfg.algo == "mbpo" else None,
-            "provenance": provenance(),
-        }
-        ckpt = self.root / "checkpoints" / "latest.pt"
-        resumed = cfg_path.exists()
+        self._previous: dict[str, Any] = {}
         if resumed:
             try:
-                previous = json.loads(cfg_path.read_text())
-                old = previous["run"]
+                self._previous = json.loads(cfg_path.read_text())
+                old = self._previous["run"]
             except (OSError, ValueError, KeyError) as exc:
                 raise DlotkError(f"{cfg_path} cannot be read ({exc}); use a new --run-dir") from None
-            # The code that started the run stays on record; each resume adds its own.
-            resolved["provenance"] = previous.get("provenance", resolved["provenance"])
-            resolved["resumed_with"] = [*previous.get("resumed_with", []), provenance()]
             new = cfg.to_dict()
             # A setting added after the run was written counts at its default.
             defaults = {f.name: f.default for f in fields(TrainRunConfig)}
@@ -467,13 +489,46 @@ class Trainer:
                 raise DlotkError(
                     f"{self.root} holds another run ({shown}); resume it with the same settings or use a new --run-dir"
                 )
+            ckpt = self.root / "checkpoints" / "latest.pt"
+            if ckpt.exists():
+                self._load_state(ckpt)
+                self.complete = self.state.epoch >= cfg.epochs
+        self._init_transitions: Any = None
+        if cfg.init_dataset is not None and not self.complete:
+            try:
+                self._init_transitions = Dataset.open(cfg.init_dataset).transitions()
+            except DlotkError as exc:
+                raise DlotkError(f"--init-dataset: {exc}") from None
+        self._resumed = resumed
+        return resumed
 
-        self.episodes = Dataset.create(
-            self.root / "episodes", meta={"created_by": resolved["command"]}, exist_ok=True
-        )
-        self.eval_ds = Dataset.create(
-            self.root / "eval", meta={"created_by": resolved["command"]}, exist_ok=True
-        )
+    def _load_state(self, ckpt: Path) -> None:
+        """Only the run's progress (:class:`RunState`) from its checkpoint."""
+        self.state = _run_state(_read_checkpoint(ckpt))
+
+    def _prepare(self) -> bool:
+        """Create or reopen the run directory; returns whether a run was resumed."""
+        from dlotk.logs.dataset import Dataset
+        from dlotk.provenance import provenance
+
+        resumed = self.check()
+        cfg = self.config
+        torch.set_num_threads(cfg.threads)
+        cfg_path = self.root / "config.json"
+        resolved = {
+            "command": f"dlotk train {cfg.algo}",
+            "run": cfg.to_dict(),
+            "env": self.env_config.to_dict(),
+            "sac": cfg.sac_config().to_dict(),
+            "ensemble": self._ensemble_config().to_dict() if cfg.algo == "mbpo" else None,
+            "provenance": provenance(),
+        }
+        ckpt = self.root / "checkpoints" / "latest.pt"
+        if resumed:
+            # The code that started the run stays on record; each resume adds its own.
+            previous = self._previous
+            resolved["provenance"] = previous.get("provenance", resolved["provenance"])
+            resolved["resumed_with"] = [*previous.get("resumed_with", []), provenance()]
         targets_path = self.root / "eval_targets.npz"
         if targets_path.exists():
             self.targets = EvalTargets.load(targets_path)
@@ -482,7 +537,6 @@ class Trainer:
 
             bank = load_shape_bank(None, self.env_config)
             self.targets = periodic_targets(cfg.init, bank, cfg.eval_targets)
-            self.targets.save(targets_path)
         e0 = initial_errors(self.targets, self.env_config.material.length) * 1e3
         resolved["eval_targets"] = {
             "n": len(self.targets),
@@ -493,7 +547,18 @@ class Trainer:
                 "max": float(e0.max()),
             },
         }
+        # config.json first: it is what marks the folder as this run's (dlotk.outputs), so a
+        # run killed right after it is resumed rather than refused as someone else's folder.
+        self.root.mkdir(parents=True, exist_ok=True)
         _atomic_json(cfg_path, resolved)
+        self.episodes = Dataset.create(
+            self.root / "episodes", meta={"created_by": resolved["command"]}, exist_ok=True
+        )
+        self.eval_ds = Dataset.create(
+            self.root / "eval", meta={"created_by": resolved["command"]}, exist_ok=True
+        )
+        if not targets_path.exists():
+            self.targets.save(targets_path)
 
         self.agent = SAC(cfg.sac_config())
         self.model: Any = None
@@ -511,9 +576,8 @@ class Trainer:
         self.real = ReplayBuffer(
             max(4096, cfg.random_steps + cfg.epoch_steps), grow=True, device=self.agent.device
         )
-        if cfg.init_dataset is not None:
-            init_ds = Dataset.open(cfg.init_dataset)
-            self.real.add_transitions(init_ds.transitions())
+        if self._init_transitions is not None:
+            self.real.add_transitions(self._init_transitions)
             self.state.random_done = True
 
         self.lost: list[str] = []
@@ -583,16 +647,8 @@ class Trainer:
         self._last_ckpt = time.perf_counter()
 
     def _load_checkpoint(self, path: Path) -> None:
-        try:
-            blob = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as exc:
-            raise DlotkError(
-                f"checkpoint {path} cannot be read ({exc}); delete it to restart the run"
-            ) from None
-        if blob.get("version") != CHECKPOINT_VERSION:
-            raise DlotkError(f"checkpoint {path} has version {blob.get('version')}, not {CHECKPOINT_VERSION}")
-        known = {f.name for f in fields(RunState)}
-        self.state = RunState(**{k: v for k, v in blob["state"].items() if k in known})
+        blob = _read_checkpoint(path)
+        self.state = _run_state(blob)
         self.rng.bit_generator.state = blob["rng"]
         self.agent.load_state_dict(blob["agent"])
         self.goals.load_state_dict(blob["goals"])
@@ -862,6 +918,9 @@ class Trainer:
         """Train (or resume) until ``epochs`` epochs are done or Ctrl-C."""
         # With --backend ray, one cluster connection for the whole run (a local cluster starts in
         # seconds, too slow to repeat every epoch), made before anything is written.
+        if self.check() and self.complete:
+            # Nothing to train: the directory is left as it is.
+            return TrainSummary(self.root, self.state, True, False, [], complete=True)
         with ray_session(self.config.backend, self.config.address, self.config.threads):
             return self._run()
 

@@ -33,7 +33,7 @@ class CollectConfig:
     """Configuration of ``dlotk collect``, validated on creation.
 
     Attributes:
-        out: Dataset folder (created if missing, appended to if it exists).
+        out: Dataset folder (created if missing or empty, appended to if ``dlotk collect`` made it).
         episodes: Number of episodes to collect.
         steps: Step limit per episode (the env truncates there).
         init: Initial condition.
@@ -48,6 +48,8 @@ class CollectConfig:
         visuals: Also log the Foxglove topics that viewers draw (about 2.3x the size).
         backend: ``"local"`` (threads here) or ``"ray"`` (one Ray task per episode).
         address: The Ray cluster's address (``None``: a local cluster of ``workers`` CPUs).
+        allow_mixed: Append to a dataset whose episodes have another setup (material, boxes,
+            step bounds, sim step) or initial condition; without it that is refused.
         env: Remaining environment settings.
     """
 
@@ -64,6 +66,7 @@ class CollectConfig:
     visuals: bool = True
     backend: str = "local"
     address: str | None = None
+    allow_mixed: bool = False
     env: EnvConfig = field(default_factory=lambda: EnvConfig(terminate_on_success=False))
 
     def __post_init__(self) -> None:
@@ -130,36 +133,101 @@ def episode_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, index]).generate_state(1)[0] >> 1)
 
 
-def collect(config: CollectConfig, progress: ProgressFn | None = None) -> CollectSummary:
+@dataclass
+class CollectPlan:
+    """A collection checked and ready to run (see :func:`prepare`).
+
+    Attributes:
+        config: The configuration.
+        goals: The target shapes of ``config.goals`` (``None``: none given).
+        bank: The shape bank of ``init="diverse"`` (``None`` for straight).
+        appends: ``config.out`` is a dataset of ``dlotk collect`` that the episodes are added to.
+    """
+
+    config: CollectConfig
+    goals: np.ndarray | None
+    bank: Any
+    appends: bool
+
+
+def prepare(config: CollectConfig) -> CollectPlan:
+    """Check every input and the output folder, before anything is written or simulated.
+
+    Raises:
+        DlotkError: Bad goals or shape bank; an output that is a file or a folder of anything
+            but ``dlotk collect``'s datasets; a dataset to append to whose episodes have
+            another setup or initial condition (and not ``allow_mixed``).
+    """
+    from dlotk.outputs import claim_folder
+
+    env_cfg = config.env_config()
+    goals = load_goals(config.goals, env_cfg.material.length) if config.goals is not None else None
+    bank = None
+    if config.init == "diverse":
+        from dlotk.sim.bank import load_shape_bank
+
+        bank = load_shape_bank(config.shape_bank, env_cfg)
+    appends = claim_folder(config.out, "dlotk collect", own="reuse")
+    if appends and not config.allow_mixed:
+        _check_appendable(config, env_cfg)
+    return CollectPlan(config, goals, bank, appends)
+
+
+def _check_appendable(config: CollectConfig, env_cfg: EnvConfig) -> None:
+    """Refuse episodes unlike the dataset's: the check of ``dlotk dataset merge``, and the init."""
+    import json
+
+    from dlotk.errors import DataError
+    from dlotk.logs.dataset import Dataset
+    from dlotk.logs.ops import SETUP_FIELDS, _first_difference, _setups
+
+    ds = Dataset.open(config.out)
+    # Through JSON, as the episodes' files hold it (tuples become lists).
+    env = json.loads(json.dumps(env_cfg.to_dict(), default=str))
+    ours = {k: env.get(k) for k in SETUP_FIELDS}
+    theirs = _setups(ds)
+    diff = ""
+    if theirs and ours not in theirs:
+        diff = _first_difference(theirs[0], ours)
+    inits = sorted({str(e["config"]["init"]) for e in ds.entries().values() if "init" in e.get("config", {})})
+    if not diff and inits and config.init not in inits:
+        diff = f"init is {json.dumps(inits[0])} vs {json.dumps(config.init)}"
+    if diff:
+        raise DataError(
+            f"cannot append to {config.out}: {diff}; collect into a new --out (and `dlotk dataset merge "
+            "--allow-mixed` if you want them together), or pass --allow-mixed to append anyway"
+        )
+
+
+def collect(config: CollectConfig | CollectPlan, progress: ProgressFn | None = None) -> CollectSummary:
     """Run ``config.episodes`` exploration episodes and log each one into the dataset.
 
-    With ``backend="ray"`` the cluster is joined (or a local one started) before anything is
+    Every input is checked first (:func:`prepare`, unless given a plan). With
+    ``backend="ray"`` the cluster is joined (or a local one started) before anything is
     written, so an unreachable ``address`` leaves no dataset behind.
 
     Args:
-        config: What to collect.
+        config: What to collect, or a :func:`prepare`'d plan.
         progress: Optional callback for a progress display.
 
     Returns:
         A summary with the new episode ids.
     """
-    with ray_session(config.backend, config.address, config.workers):
-        return _collect(config, progress)
+    plan = config if isinstance(config, CollectPlan) else prepare(config)
+    with ray_session(plan.config.backend, plan.config.address, plan.config.workers):
+        return _collect(plan, progress)
 
 
-def _collect(config: CollectConfig, progress: ProgressFn | None) -> CollectSummary:
+def _collect(plan: CollectPlan, progress: ProgressFn | None) -> CollectSummary:
     from dlotk.logs.dataset import Dataset
     from dlotk.provenance import provenance
 
+    config, goals = plan.config, plan.goals
     env_cfg = config.env_config()
     # Eight envs per thread: batches that large keep both cores busy (bench_sim: 1.8x on
     # two cores with 16 envs, 1.65x with 8).
     n_slots = min(config.episodes, 8 * config.workers)
-    venv = VecDLOEnv(n_slots, env_cfg, nthread=config.workers)
-    # Every input is checked before the dataset is touched, so bad input creates nothing.
-    goals = load_goals(config.goals, env_cfg.material.length) if config.goals is not None else None
-    if config.init == "diverse":
-        venv.scenario.bank  # noqa: B018 - load it now so a missing bank fails before anything runs
+    venv = VecDLOEnv(n_slots, env_cfg, nthread=config.workers, shape_bank=plan.bank)
     ds = Dataset.create(config.out, meta={"created_by": "dlotk collect"}, exist_ok=True)
     ids = ds.allocate_ids(config.episodes)
     base_meta: dict[str, Any] = {
