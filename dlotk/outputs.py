@@ -87,7 +87,8 @@ def describe(folder: Path) -> str:
     return f"{len(names)} {'entry' if len(names) == 1 else 'entries'} not made by dlotk ({shown})"
 
 
-def _check_parents(path: Path, flag: str) -> None:
+def check_parents(path: Path, flag: str = "--out") -> None:
+    """Refuse an output inside a file (``--out notes.txt/x``), which ``mkdir`` would trip on."""
     for parent in path.parents:
         if parent.exists():
             if not parent.is_dir():
@@ -117,7 +118,7 @@ def claim_folder(
     """
     path = Path(path)
     cmds = (command,) if isinstance(command, str) else tuple(command)
-    _check_parents(path, flag)
+    check_parents(path, flag)
     if path.exists() and not path.is_dir():
         raise DlotkError(f"{flag} {path} is a file; give a folder (new or empty) for the output of {cmds[0]}")
     if not path.exists() or not any(path.iterdir()):
@@ -153,7 +154,7 @@ def claim_file(
             the command's own.
     """
     path = Path(path)
-    _check_parents(path, flag)
+    check_parents(path, flag)
     if path.is_dir():
         raise DlotkError(f"{flag} {path} is a folder; give a file name for the output of {command}")
     if not path.exists():
@@ -192,7 +193,7 @@ def claim_stem(stem: Path | str, command: str, outputs: Sequence[Path], *, flag:
         DlotkError: As above.
     """
     stem = Path(stem)
-    _check_parents(stem, flag)
+    check_parents(stem, flag)
     names = ", ".join(p.name for p in outputs)
     if stem.is_file() and stem not in outputs:
         raise DlotkError(

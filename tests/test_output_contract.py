@@ -117,6 +117,13 @@ CASES = [
     ("export-lerobot-file", ["dataset", "export", "{w}/ds", "-q", "--out", "{w}/file"], "already exists"),
     ("import-file", ["dataset", "import", "{w}/lerobot", "-q", "--out", "{w}/file"], "already exists"),
     ("suite-file", ["dataset", "suite", "--cases", "1", "-q", "--out", "{w}/file"], "is a file"),
+    ("merge-inside-file", ["dataset", "merge", "{w}/ds", "{w}/ds2", "--out", "{w}/file/m"], "is a file"),
+    ("split-inside-file", ["dataset", "split", "{w}/ds", "-r", "1,1", "-o", "{w}/a", "-o", "{w}/file/b"], "is a file"),
+    ("filter-inside-file", ["dataset", "filter", "{w}/ds", "--where", "init=straight", "--out", "{w}/file/f"],
+     "is a file"),
+    ("export-lerobot-inside-file", ["dataset", "export", "{w}/ds", "-q", "--out", "{w}/file/l"], "is a file"),
+    ("import-inside-file", ["dataset", "import", "{w}/lerobot", "-q", "--out", "{w}/file/i"], "is a file"),
+    ("suite-inside-file", ["dataset", "suite", "--cases", "1", "-q", "--out", "{w}/file/s"], "is a file"),
     # The output is a non-empty folder of something else.
     ("collect-junk", ["collect", *COLLECT, "--out", "{w}/junk"], "not made by dlotk"),
     ("collect-evaluation", ["collect", *COLLECT, "--out", "{w}/evaluation"], "holds an evaluation of dlotk eval"),

@@ -30,6 +30,7 @@ from dlotk.logs import schema
 from dlotk.logs.dataset import INDEX, Dataset, _entry
 from dlotk.logs.reader import episode_info
 from dlotk.logs.writer import PARTIAL_SUFFIX
+from dlotk.outputs import check_parents
 
 ORIGIN = "origin.json"
 SETUP_FIELDS = ("material", "boxes", "max_step_pos", "max_step_yaw", "timestep", "substeps")
@@ -66,6 +67,7 @@ def _open_sources(
 
 def _new_dataset(out: Path | str, meta: Mapping[str, Any]) -> Dataset:
     out = Path(out)
+    check_parents(out)
     if out.exists():
         raise DataError(f"{out}: output already exists; pick a new folder")
     return Dataset.create(out, meta)
@@ -192,6 +194,7 @@ def merge(
     if len({Path(s).resolve() for s in sources}) < len(sources):
         raise DataError("merge: a dataset is given twice")
     srcs = _open_sources(sources, skip_bad, offer_skip=True)
+    check_parents(Path(out))
     if Path(out).exists():
         raise DataError(f"{out}: output already exists; pick a new folder")
     versions = [(ds, set(e["schema_version"] for e in ds.entries().values())) for ds in srcs]
@@ -260,6 +263,7 @@ def split(
         raise ValueError("split outputs must be different folders")
     (src,) = _open_sources([path])
     for o in outs:
+        check_parents(Path(o))
         if Path(o).exists():
             raise DataError(f"{o}: output already exists; pick a new folder")
     ids = src.episode_ids()
@@ -390,6 +394,7 @@ def filter_dataset(path: Path | str, where: Sequence[str], out: Path | str) -> O
         raise ValueError("filter needs at least one --where KEY=VALUE")
     parse_where(where)
     (src,) = _open_sources([path])
+    check_parents(Path(out))
     if Path(out).exists():
         raise DataError(f"{out}: output already exists; pick a new folder")
     ids = select(src.entries(), where)
