@@ -36,7 +36,7 @@ Examples:
 
 @one_line_errors
 def run_command(
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (new or empty; created)."),
     rig: str = typer.Option("sim-twin", "--rig", help="sim-twin, or a rig TOML file."),
     controller: str = typer.Option("two-stage", "--controller", "-c", help="two-stage, servo, rl or mpc."),
     policy: Path | None = typer.Option(

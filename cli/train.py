@@ -42,7 +42,9 @@ RUN_HELP = """Train a goal-conditioned SAC policy {how}.
 Every environment episode is logged to RUN/episodes (MCAP), periodic evaluations on a fixed set
 of 50 targets per initial condition to RUN/eval, learning curves to RUN/curves.csv/.md/.png,
 checkpoints to RUN/checkpoints. Running the same command again resumes the run (after Ctrl-C or
-a kill, losing at most the episode in flight); --epochs may be raised to train on.
+a kill, losing at most the episode in flight); --epochs may be raised to train on; a finished run
+says so and trains nothing. RUN must be new, empty or this kind of run: a folder holding anything
+else (an evaluation, a dataset, another algorithm's run) is refused.
 
 Profiles: --profile cpu (default; sized for two CPU cores) or --profile paper (the paper's and
 MBPO's settings). Options given explicitly override the profile.
@@ -216,7 +218,12 @@ def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
     typer.echo(msg)
 
 
-_RUN_DIR = typer.Option(..., "--run-dir", "-r", help="Run directory (an existing run in it is resumed).")
+_RUN_DIR = typer.Option(
+    ...,
+    "--run-dir",
+    "-r",
+    help="Run directory (new or empty; an existing run of this command in it is resumed).",
+)
 _PROFILE = typer.Option("cpu", "--profile", help="cpu (two cores) | paper.")
 _INIT = typer.Option("straight", "--init", help="Initial condition: straight | diverse.")
 _EPOCHS = typer.Option(None, "--epochs", help="Epochs (default: the profile's).")
