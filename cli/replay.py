@@ -70,14 +70,17 @@ def load_episodes(path: Path, episode_ids: list[str] | None, skip_bad: bool = Fa
         from dlotk.logs.dataset import Dataset
 
         dataset = Dataset.find(path)
-        valid = dataset.readable_ids(skip_bad)
         if episode_ids:
-            unknown = [i for i in episode_ids if i not in set(valid)]
+            # Only the named episodes matter: a bad file among the others is no reason to stop,
+            # and a named bad one fails below with its own reason, not as an unknown id.
+            valid = dataset.episode_ids()
+            known = set(valid) | {name.removesuffix(".mcap") for name in dataset.unreadable()}
+            unknown = [i for i in episode_ids if i not in known]
             if unknown:
                 raise DataError(_unknown_ids_message(unknown, valid))
             chosen = list(dict.fromkeys(episode_ids))  # keep the user's order, drop repeats
         else:
-            chosen = valid
+            chosen = dataset.readable_ids(skip_bad)
         if not chosen:
             raise DataError(f"dataset {path} has no episodes to replay")
         episodes = []

@@ -235,3 +235,12 @@ def test_an_episode_path_one_episodes_short_names_the_real_one(tmp_path: Path) -
     ds = _dataset(out / "episodes", n=1)
     res = invoke("dataset", "info", str(out / "episodes" / "ep-000000.mcap"))
     one_line_error(res, f"in {ds.root / 'episodes'}")
+
+
+def test_replay_of_named_episodes_ignores_a_bad_other_and_names_a_bad_chosen_one(tmp_path: Path) -> None:
+    ds = _dataset(tmp_path / "d", n=3)
+    _truncate(ds.episode_path("ep-000001"))
+    res = invoke("replay", str(ds.root), "-e", "ep-000002", "--out", str(tmp_path / "a.rrd"))
+    assert res.exit_code == 0 and "(1 episode)" in res.output, res.output
+    res = invoke("replay", str(ds.root), "-e", "ep-000001", "--out", str(tmp_path / "b.rrd"))
+    one_line_error(res, "ep-000001.mcap: truncated")

@@ -348,7 +348,7 @@ def sweep(tmp_path: Path) -> tuple[Path, list[EpisodeData]]:
 def test_cli_help_shows_examples() -> None:
     result = _invoke("--help")
     assert result.exit_code == 0
-    assert "dlotk replay runs/sweep -e ep-000003 -e ep-000007 --out cmp.rrd" in result.output
+    assert "dlotk replay runs/demo -e ep-000000 -e ep-000003 --out cmp.rrd" in result.output
     assert "--episode" in result.output and "--out" in result.output and "--spawn" in result.output
 
 
