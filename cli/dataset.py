@@ -124,7 +124,11 @@ def info(path: PathArg) -> None:
     ]
     if i.unfinished or i.unreadable:
         rows.append(
-            ("problems", f"{i.unfinished} unfinished, {i.unreadable} unreadable: run `dlotk dataset check`")
+            (
+                "problems",
+                f"{i.unfinished} unfinished, {i.unreadable} unreadable: run `dlotk dataset check`"
+                + (f"; `dlotk dataset recover {path}` recovers the unfinished" if i.unfinished else ""),
+            )
         )
     rows += [(f"meta.{k}", str(v)) for k, v in sorted(i.meta.items())]
     console.print(_kv_table(str(i.root), rows))
