@@ -694,7 +694,8 @@ def unreadable_message(root: Path, bad: Mapping[str, str], *, offer_skip: bool =
 def flush_cards() -> None:
     """Rewrite the cards whose last update was skipped by the rate limit (runs at exit too)."""
     for ds in list(_DIRTY_CARDS.values()):
-        ds._card_quietly(locked=False)
+        if (ds.root / MARKER).is_file():  # a relative root seen from another cwd, or removed: no card
+            ds._card_quietly(locked=False)
 
 
 atexit.register(flush_cards)
