@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from dlotk.cli.common import address_option, backend_option, one_line_errors
+from dlotk.logs import SKIP_BAD_HELP
 
 if TYPE_CHECKING:
     from dlotk.eval.evaluate import EvalConfig, EvalReport
@@ -106,6 +107,10 @@ def eval_command(
     ),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Per-case error-curve PNGs."),
     replay: bool = typer.Option(True, "--replay/--no-replay", help="The rerun recording OUT/replay.rrd."),
+    visuals: bool = typer.Option(
+        True, "--visuals/--no-visuals", help="Episodes also log the Foxglove topics."
+    ),
+    skip_bad: bool = typer.Option(False, "--skip-bad", help=SKIP_BAD_HELP),
     backend: str = backend_option("processes here", "Ray tasks"),
     address: str | None = address_option("--workers"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
@@ -117,7 +122,7 @@ def eval_command(
         out=out, controllers=tuple(controller), suites=tuple(suite), stiffness_scales=tuple(stiffness_scale),
         policy=policy, rl_policy=rl_policy, model=model, workers=workers, cases=cases, max_steps=max_steps,
         eps=eps, stall_steps=stall_steps, shield=shield, plots=plots, replay=replay, backend=backend,
-        address=address,
+        address=address, visuals=visuals, skip_bad=skip_bad,
     )  # fmt: skip
     t0 = time.perf_counter()
     report = _run(cfg, quiet)

@@ -19,6 +19,7 @@ from rich.progress import (
 
 from dlotk.cli.common import address_option, backend_option, one_line_errors, reflow
 from dlotk.errors import DlotkError
+from dlotk.logs import SKIP_BAD_HELP
 
 app = typer.Typer(
     help="Train the dynamics ensemble (model), MBPO policies (mbpo), model-free SAC (sac); plot curves (plot).",
@@ -99,6 +100,7 @@ def model(
     seed: int = typer.Option(0, "--seed", help="Seed of weights, split and bootstraps."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
     precision: str = typer.Option("auto", "--precision", help="auto (bf16 on AMX/CUDA) | fp32 | bf16."),
+    skip_bad: bool = typer.Option(False, "--skip-bad", help=SKIP_BAD_HELP),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Fit the dynamics ensemble (see MODEL_HELP)."""
@@ -116,6 +118,7 @@ def model(
         train=TrainConfig(
             max_epochs=max_epochs, patience=patience, time_limit_s=time_limit, holdout_fraction=holdout, seed=seed
         ),
+        skip_bad=skip_bad,
     )  # fmt: skip
     data = load_fit_data(cfg)  # datasets and output folder checked before the bar opens
     console = Console(stderr=True)

@@ -58,6 +58,8 @@ class EvalConfig:
             :mod:`dlotk.scale`); the results are the same.
         address: The Ray cluster's address (``None``: a local cluster of ``workers`` CPUs).
         command: The command recorded in ``eval.json`` and in every episode.
+        visuals: Also log the Foxglove topics, so that an episode file draws in rerun/Foxglove.
+        skip_bad: A dataset given as ``--suite``: leave its unreadable episode files out.
     """
 
     out: Path
@@ -80,6 +82,8 @@ class EvalConfig:
     backend: str = "local"
     address: str | None = None
     command: str = "dlotk eval"
+    visuals: bool = True
+    skip_bad: bool = False
 
     def __post_init__(self) -> None:
         if not self.controllers:
@@ -178,7 +182,7 @@ def prepare(config: EvalConfig, suites: list[EvalSuite] | None = None) -> EvalPl
     if config.backend == "ray":
         require_ray()
     if suites is None:
-        suites = [resolve_suite(s, EnvConfig()).subset(config.cases) for s in config.suites]
+        suites = [resolve_suite(s, EnvConfig(), config.skip_bad).subset(config.cases) for s in config.suites]
     specs = {(c, s.name): config.spec(c, s.init) for s in suites for c in config.controllers}
     for spec in dict.fromkeys(specs.values()):
         check_controller_file(spec, "--rl-policy" if spec.name == "rl" and config.rl_policy else None)
@@ -276,7 +280,8 @@ def _evaluate(plan: EvalPlan, progress: ProgressFn | None) -> EvalReport:
                 for c in config.controllers:
                     label = f"{c} on {suite.name} at {scale:g}x"
                     run_cfg = RunConfig(env, config.max_steps, config.threshold, ds.root, config.seed,
-                                        {**meta, "suite": suite.name, "stiffness_scale": scale}, config.shield)  # fmt: skip
+                                        {**meta, "suite": suite.name, "stiffness_scale": scale}, config.shield,
+                                        config.visuals)  # fmt: skip
 
                     def report(r: CaseResult, label: str = label) -> None:
                         if progress is not None:

@@ -275,6 +275,8 @@ def run_episode(
                 break
     except SafetyStopError as exc:
         end, message = "safety_stop", str(exc)
+        if writer is not None:
+            writer.flush()  # the rig has stopped both arms; every step up to here goes to the disk now
     except HardwareError as exc:
         end, message = "hardware_error", str(exc)
     except KeyboardInterrupt:
