@@ -24,9 +24,9 @@ in the difficulty band. Writes OUT.png, OUT.md and OUT.csv (default RUN/curricul
 
 Examples:
 
-  dlotk plot curriculum runs/mbpo-curriculum-s0
+  dlotk plot curriculum runs/mbpo-s0
 
-  dlotk plot curriculum runs/mbpo-curriculum-s0 --panels 6 --out docs/curriculum_straight
+  dlotk plot curriculum runs/mbpo-s0 --panels 6 --out docs/curriculum_straight
 """
 
 CURVES_HELP = """Compare runs at one step budget (Fig. 5): PNG, Markdown and CSV.
@@ -38,7 +38,7 @@ best success, mean minimum error, wall-clock, and the steps to reach the first r
 
 Examples:
 
-  dlotk plot curves runs/sac-s0 runs/mbpo-s0 runs/mbpo-curriculum-s0 --out runs/fig5
+  dlotk plot curves runs/sac-s0 runs/mbpo-s0 runs/mbpo-uniform-s0 --out runs/fig5
 
   dlotk plot curves runs/*-s0 runs/*-s1 --budget 20000 --out docs/ablation
 """

@@ -35,7 +35,7 @@ Examples:
 
   dlotk train model datasets/diverse_shapes --out runs/model
 
-  dlotk train model runs/explore runs/random --members 7 --elites 5 --time-limit 120 --out runs/model
+  dlotk train model runs/explore runs/diverse --members 7 --elites 5 --time-limit 120 --out runs/model
 """
 
 RUN_HELP = """Train a goal-conditioned SAC policy {how}.
