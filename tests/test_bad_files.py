@@ -244,3 +244,23 @@ def test_replay_of_named_episodes_ignores_a_bad_other_and_names_a_bad_chosen_one
     assert res.exit_code == 0 and "(1 episode)" in res.output, res.output
     res = invoke("replay", str(ds.root), "-e", "ep-000001", "--out", str(tmp_path / "b.rrd"))
     one_line_error(res, "ep-000001.mcap: truncated")
+
+
+def test_opening_a_damaged_dataset_changes_nothing_on_disk(tmp_path: Path) -> None:
+    # Every open of a dataset with an unreadable file rewrote index.jsonl (and dropped the bad
+    # file's entry), so read-only and refused commands touched the dataset they read.
+    ds = _dataset(tmp_path / "d")
+    victim = ds.episode_path(ds.episode_ids()[1])
+    whole = victim.read_bytes()
+    _truncate(victim)
+    index = ds.root / "index.jsonl"
+    before = (index.read_bytes(), index.stat().st_mtime_ns)
+    for _ in range(2):
+        again = Dataset.open(ds.root)
+        assert len(again) == 2 and victim.name in again.unreadable()
+        assert invoke("dataset", "info", str(ds.root)).exit_code == 0
+    assert (index.read_bytes(), index.stat().st_mtime_ns) == before
+    # The file restored, the dataset is whole again, with its recorded entry.
+    victim.write_bytes(whole)
+    restored = Dataset.open(ds.root)
+    assert len(restored) == 3 and not restored.unreadable()

@@ -71,20 +71,13 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return w
 
 
-# Opening a dataset that holds an unreadable file rebuilds its index every time (dlotk/logs:
-# the index is derived from the files and never lists the bad one); that input, not an output.
-_REINDEXED = {"truncated", "truncated/index.jsonl"}
-
-
 def _listing(root: Path) -> dict[str, tuple[int, int]]:
     out = {}
     for dirpath, dirnames, filenames in os.walk(root):
         for name in dirnames + filenames:
             p = Path(dirpath) / name
             st = p.lstat()
-            rel = str(p.relative_to(root))
-            if rel not in _REINDEXED:
-                out[rel] = (st.st_size if p.is_file() else 0, st.st_mtime_ns)
+            out[str(p.relative_to(root))] = (st.st_size if p.is_file() else 0, st.st_mtime_ns)
     return out
 
 

@@ -491,6 +491,11 @@ class Dataset:
             verified = self._read_verified()
             fresh: dict[str, dict[str, Any]] = {}
             bad: dict[str, str] = {}
+            # The entries of indexed files that no longer read stay in the index file (the
+            # dataset as it was recorded; restoring the file makes it whole again), though not in
+            # the dataset's view: a command that opens a damaged dataset, read-only or refused,
+            # changes nothing on disk.
+            kept: dict[str, dict[str, Any]] = {}
             changed = torn or entries.keys() != files.keys()
             new_verified: dict[str, list[int]] = {}
             for eid in sorted(files):
@@ -506,6 +511,8 @@ class Dataset:
                     entry = _entry(episode_info(path), self.root)
                 except DataError as exc:
                     bad[path.name] = str(exc).removeprefix(f"{path}: ")
+                    if e is not None:
+                        kept[eid] = e  # see below
                     changed = True
                     continue
                 if e is not None and _same_content(e, entry):
@@ -514,10 +521,13 @@ class Dataset:
                 else:
                     fresh[eid] = entry
                     changed = True
-            if changed or bad:
+            # Only when the index would read differently: rewriting it on every open of a
+            # dataset with an unreadable file made read-only and refused commands touch it.
+            on_disk = dict(sorted({**fresh, **kept}.items()))
+            if torn or (changed and on_disk != entries):
                 tmp = self.root / (INDEX + ".tmp")
                 with open(tmp, "w") as f:
-                    for e in fresh.values():
+                    for e in on_disk.values():
                         f.write(json.dumps(e, sort_keys=True) + "\n")
                     f.flush()
                     os.fsync(f.fileno())
