@@ -15,6 +15,7 @@ from dlotk.errors import DataError
 from dlotk.logs import SKIP_BAD_HELP
 from dlotk.logs.dataset import EPISODES, MARKER, Dataset
 from dlotk.logs.reader import check_episode, episode_info
+from dlotk.outputs import claim_folder
 
 app = typer.Typer(
     help="Inspect and validate datasets (folders of MCAP episode files).\n\n"
@@ -301,8 +302,7 @@ def export(
     _require(path)
     if fmt != "lerobot":
         raise DataError(f"unknown format {fmt!r}; the formats are: lerobot")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise DataError(f"{out}: already exists and is not empty; pick a new output folder")
+    claim_folder(out, "dlotk dataset export")  # before the bar opens
     ds = Dataset.find(path)
     if not skip_bad:
         ds.readable_ids()  # refuse unreadable files before the bar opens; with --skip-bad export names them
@@ -351,8 +351,7 @@ def import_(
     from dlotk.logs.lerobot import import_lerobot, read_info
 
     _require(path)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise DataError(f"{out}: already exists and is not empty; pick a new folder for the dataset")
+    claim_folder(out, "dlotk dataset import")  # before the bar opens
     n = int(read_info(path).get("total_episodes", 0))
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 

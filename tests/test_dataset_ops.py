@@ -203,6 +203,18 @@ def test_merge_renumbers_and_keeps_sources(tmp_path: Path, src: Path) -> None:
     assert rc.returncode == 0, rc.stdout + rc.stderr
 
 
+def test_dataset_ops_write_into_an_existing_empty_folder(tmp_path: Path, src: Path) -> None:
+    # The output contract: a new *or empty* folder (merge, split and filter refused an empty one).
+    b = _make(tmp_path / "b", n=3, seed=1)
+    outs = [tmp_path / n for n in ("m", "p", "q", "f")]
+    for o in outs:
+        o.mkdir()
+    assert len(_valid(merge([src, b], outs[0]).out)) == len(Dataset.open(src)) + 3
+    parts = split(src, [0.5, 0.5], outs[1:3], seed=0)
+    assert sum(len(_valid(p.out)) for p in parts) == len(Dataset.open(src))
+    assert len(_valid(filter_dataset(src, ["init=diverse"], outs[3]).out)) == 3
+
+
 def test_merge_refuses_different_material(tmp_path: Path, src: Path) -> None:
     b = _make(tmp_path / "b", n=2, young=1e7)
     with pytest.raises(
@@ -275,14 +287,17 @@ def test_cli_card_merge_split_filter(tmp_path: Path, src: Path) -> None:
         (["merge", "{a}", "{tmp}/nope", "--out", "{tmp}/m"], "no such folder"),
         (["merge", "{a}", "{b7}", "--out", "{tmp}/m"], "env.material.young"),
         (["merge", "{a}", "{a}", "--out", "{tmp}/m"], "given twice"),
-        (["merge", "{a}", "{b7}", "--out", "{a}"], "already exists"),
+        (["merge", "{a}", "{b7}", "--out", "{a}"], "not the output of dlotk dataset merge"),
         (["split", "{a}", "--ratios", "0.8,x", "--out", "{tmp}/p", "--out", "{tmp}/q"], "expected numbers"),
         (["split", "{a}", "--ratios", "0.8,0.2", "--out", "{tmp}/p"], "one --out per ratio"),
         (["split", "{a}", "--ratios", "1", "--out", "{tmp}/p"], "at least two ratios"),
         (["filter", "{a}", "--where", "colour=red", "--out", "{tmp}/f"], "valid keys"),
         (["filter", "{a}", "--where", "init", "--out", "{tmp}/f"], "KEY=VALUE"),
         (["filter", "{a}", "--where", "init=upside-down", "--out", "{tmp}/f"], "no episode matches"),
-        (["filter", "{a}", "--where", "init=diverse", "--out", "{a}"], "already exists"),
+        (
+            ["filter", "{a}", "--where", "init=diverse", "--out", "{a}"],
+            "not the output of dlotk dataset filter",
+        ),
     ],
 )
 def test_cli_bad_input(tmp_path: Path, src: Path, args: list[str], message: str) -> None:

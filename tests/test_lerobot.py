@@ -191,7 +191,7 @@ def test_bad_inputs_are_one_line_errors(sim: Path, tmp_path: Path) -> None:
     busy = tmp_path / "busy"
     busy.mkdir()
     (busy / "f").write_text("x")
-    assert "not empty" in _error("export", str(sim), "--out", str(busy))
+    assert "not made by dlotk" in _error("export", str(sim), "--out", str(busy))
     assert "not a dlotk dataset" in _error("export", str(tmp_path / "busy"), "--out", str(tmp_path / "x"))
     assert "no such file or folder" in _error("import", str(nope), "--out", str(tmp_path / "y"))
     assert "not a LeRobot v3 dataset" in _error("import", str(sim), "--out", str(tmp_path / "y"))
@@ -204,7 +204,7 @@ def test_bad_inputs_are_one_line_errors(sim: Path, tmp_path: Path) -> None:
         "import", str(v2.parent), "--out", str(tmp_path / "y")
     )
     export_lerobot(sim, tmp_path / "lr")
-    assert "not empty" in _error("import", str(tmp_path / "lr"), "--out", str(busy))
+    assert "not made by dlotk" in _error("import", str(tmp_path / "lr"), "--out", str(busy))
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 
 

@@ -69,7 +69,7 @@ from dlotk.logs import schema
 from dlotk.logs.dataset import Dataset
 from dlotk.logs.types import REWARD_TERMS, EpisodeData
 from dlotk.logs.writer import config_to_json, write_episode
-from dlotk.outputs import check_parents
+from dlotk.outputs import claim_folder
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -339,9 +339,7 @@ def export_lerobot(
     """
     src = Dataset.find(dataset_path)
     out = Path(out_dir)
-    check_parents(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise DataError(f"{out}: already exists and is not empty; pick a new output folder")
+    claim_folder(out, "dlotk dataset export")
     ids = src.readable_ids(skip_bad)
     if not ids:
         raise DataError(f"{src.root}: no complete episodes to export")
@@ -600,9 +598,7 @@ def import_lerobot(
         if episodes and col not in episodes[0]:
             raise _fail(root, f"meta/episodes has no {col} column")
     out = Path(out_dataset)
-    check_parents(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise DataError(f"{out}: already exists and is not empty; pick a new folder for the dataset")
+    claim_folder(out, "dlotk dataset import")
     meta = dict(info.get("dlotk", {}).get("source_meta") or {})
     meta["imported_from"] = str(root)
     ds = Dataset.create(out, meta)

@@ -30,7 +30,7 @@ from dlotk.logs import schema
 from dlotk.logs.dataset import INDEX, Dataset, _entry
 from dlotk.logs.reader import episode_info
 from dlotk.logs.writer import PARTIAL_SUFFIX
-from dlotk.outputs import check_parents
+from dlotk.outputs import claim_folder
 
 ORIGIN = "origin.json"
 SETUP_FIELDS = ("material", "boxes", "max_step_pos", "max_step_yaw", "timestep", "substeps")
@@ -65,12 +65,13 @@ def _open_sources(
     return out
 
 
+def _claim(out: Path | str, op: str) -> None:
+    """The output contract (:func:`dlotk.outputs.claim_folder`): a new or empty folder only."""
+    claim_folder(out, f"dlotk dataset {op}")
+
+
 def _new_dataset(out: Path | str, meta: Mapping[str, Any]) -> Dataset:
-    out = Path(out)
-    check_parents(out)
-    if out.exists():
-        raise DataError(f"{out}: output already exists; pick a new folder")
-    return Dataset.create(out, meta)
+    return Dataset.create(out, meta)  # claimed (``_claim``) before any episode was read
 
 
 def _rewrite_id(src: Path, dst: Path, new_id: str) -> None:
@@ -194,9 +195,7 @@ def merge(
     if len({Path(s).resolve() for s in sources}) < len(sources):
         raise DataError("merge: a dataset is given twice")
     srcs = _open_sources(sources, skip_bad, offer_skip=True)
-    check_parents(Path(out))
-    if Path(out).exists():
-        raise DataError(f"{out}: output already exists; pick a new folder")
+    _claim(out, "merge")
     versions = [(ds, set(e["schema_version"] for e in ds.entries().values())) for ds in srcs]
     for ds, v in versions:
         if v != versions[0][1] and v and versions[0][1]:
@@ -263,9 +262,7 @@ def split(
         raise ValueError("split outputs must be different folders")
     (src,) = _open_sources([path])
     for o in outs:
-        check_parents(Path(o))
-        if Path(o).exists():
-            raise DataError(f"{o}: output already exists; pick a new folder")
+        _claim(o, "split")
     ids = src.episode_ids()
     order = [ids[i] for i in np.random.default_rng(seed).permutation(len(ids))]
     w = np.asarray(ratios, dtype=float)
@@ -394,9 +391,7 @@ def filter_dataset(path: Path | str, where: Sequence[str], out: Path | str) -> O
         raise ValueError("filter needs at least one --where KEY=VALUE")
     parse_where(where)
     (src,) = _open_sources([path])
-    check_parents(Path(out))
-    if Path(out).exists():
-        raise DataError(f"{out}: output already exists; pick a new folder")
+    _claim(out, "filter")
     ids = select(src.entries(), where)
     if not ids:
         raise DataError(
