@@ -134,8 +134,6 @@ def _replay_curriculum(path: Path, out: Path | None, spawn: bool) -> None:
 
     files = sorted(path.glob("epoch-*.mcap")) if path.is_dir() else [path]
     records = [read_curriculum_epoch(f) for f in files]
-    if out is None and not spawn:
-        out = default_output(path)
     written = curriculum_to_recording(records, out, spawn=spawn, recording_name=_stem(path))
     n = len(records)
     summary = f"{n} curriculum epoch{'s' if n != 1 else ''}"
@@ -171,14 +169,19 @@ def replay(
     skip_bad: Annotated[bool, typer.Option("--skip-bad", help=SKIP_BAD_HELP)] = False,
 ) -> None:
     """Replay episodes in the rerun viewer (see HELP)."""
+    from dlotk.outputs import claim_file, is_recording
+
+    if out is None and not spawn:
+        out = default_output(path)
+    if out is not None:
+        # Before any episode is read: a refused --out costs nothing on a large dataset.
+        claim_file(out, "dlotk replay", own=is_recording)
     if _is_curriculum(path):
         _replay_curriculum(path, out, spawn)
         return
     from dlotk.viz.replay import episodes_to_recording
 
     episodes = load_episodes(path, episode, skip_bad)
-    if out is None and not spawn:
-        out = default_output(path)
     written = episodes_to_recording(episodes, out=out, spawn=spawn, recording_name=_stem(path))
     n = len(episodes)
     summary = f"{n} episode{'s' if n != 1 else ''}"

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from dlotk.errors import DlotkError
+from dlotk.logs.dataset import Dataset
 from dlotk.outputs import claim_file, claim_folder, claim_stem, describe
 from tests.helpers import invoke, one_line_error
 
@@ -141,7 +142,7 @@ CASES = [
     ("import-junk", ["dataset", "import", "{w}/lerobot", "-q", "--out", "{w}/junk"], "not made by dlotk"),
     ("split-junk", ["dataset", "split", "{w}/ds", "-r", "1,1", "-o", "{w}/a", "-o", "{w}/junk"], "not made by dlotk"),
     ("suite-dataset", ["dataset", "suite", "--cases", "1", "-q", "--out", "{w}/ds"], "holds a dataset of dlotk collect"),
-    ("replay-folder", ["replay", "{w}/ds", "--out", "{w}/junk"], ".rrd"),
+    ("replay-folder", ["replay", "{w}/ds", "--out", "{w}/junk"], "is a folder"),
     # An incompatible dataset to append to.
     ("collect-stiffer", ["collect", *COLLECT, "--stiffness-scale", "10", "--out", "{w}/ds"], "stiffness_scale"),
     ("collect-diverse", ["collect", *COLLECT, "--init", "diverse", "--out", "{w}/ds"], "init is"),
@@ -220,4 +221,21 @@ def test_config_fields_are_named_as_flags() -> None:
     one_line_error(invoke("run", "--target", "straight", "--out", "y", "--drop", "1.5"), "--drop 1.5")
     one_line_error(
         invoke("run", "--target", "straight", "--out", "y", "--image-every", "-1"), "--image-every -1"
+    )
+
+
+def test_replay_refuses_its_out_before_reading_any_episode(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # replay --out was checked only after every episode had been read (slow on a big dataset).
+    import dlotk.cli.replay as replay_cli
+
+    def no_reading(*args: object, **kw: object) -> None:
+        raise AssertionError("episodes were read before --out was checked")
+
+    monkeypatch.setattr(replay_cli, "load_episodes", no_reading)
+    ds = Dataset.create(tmp_path / "ds")
+    (tmp_path / "notes.rrd").write_text("my notes\n")
+    one_line_error(
+        invoke("replay", str(ds.root), "--out", str(tmp_path / "notes.rrd")), "not written by", alone=True
     )
