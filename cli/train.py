@@ -235,6 +235,11 @@ _DEVICE = typer.Option("auto", "--device", help="auto (CUDA when present) | cpu 
 _THREADS = typer.Option(2, "--threads", help="Torch and physics threads.")
 _EPOCH_STEPS = typer.Option(None, "--epoch-steps", help="Environment steps per epoch.")
 _RANDOM_STEPS = typer.Option(None, "--random-steps", help="Random-policy steps before the first epoch.")
+_VISUALS = typer.Option(
+    True,
+    "--visuals/--no-visuals",
+    help="Episodes also log the Foxglove topics, so rerun and Foxglove draw a file by itself (2.3x the size).",
+)
 _INIT_DATASET = typer.Option(
     None, "--init-dataset", help="Dataset loaded into the real buffer instead of the random phase."
 )
@@ -303,6 +308,7 @@ def mbpo(
     max_episode_steps: int | None = _MAX_EP,
     eps_rl: float | None = _EPS_RL,
     checkpoint_every: float | None = _CKPT_EVERY,
+    visuals: bool = _VISUALS,
     quiet: bool = _QUIET,
 ) -> None:
     """Train with MBPO (see RUN_HELP)."""
@@ -317,7 +323,7 @@ def mbpo(
         eps_rl=eps_rl, goal_generator="uniform" if curriculum == "none" else curriculum,  # None: the profile's
         curriculum_candidates=curriculum_candidates, curriculum_rollouts=curriculum_rollouts,
         curriculum_horizon=curriculum_horizon, backend=backend, address=address,
-        task_candidates=task_candidates,
+        task_candidates=task_candidates, visuals=visuals,
     )  # fmt: skip
 
 
@@ -338,6 +344,7 @@ def sac(
     max_episode_steps: int | None = _MAX_EP,
     eps_rl: float | None = _EPS_RL,
     checkpoint_every: float | None = _CKPT_EVERY,
+    visuals: bool = _VISUALS,
     quiet: bool = _QUIET,
 ) -> None:
     """Train model-free SAC on real transitions only (see RUN_HELP)."""
@@ -345,7 +352,7 @@ def sac(
         "sac", run_dir, quiet, profile=profile, init=init, epochs=epochs, seed=seed, device=device,
         threads=threads, epoch_steps=epoch_steps, random_steps=random_steps, init_dataset=init_dataset,
         updates_per_step=updates_per_step, eval_every=eval_every, max_episode_steps=max_episode_steps,
-        checkpoint_every_s=checkpoint_every, eps_rl=eps_rl,
+        checkpoint_every_s=checkpoint_every, eps_rl=eps_rl, visuals=visuals,
     )  # fmt: skip
 
 

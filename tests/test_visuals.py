@@ -46,3 +46,24 @@ def test_no_visuals_logs_only_the_training_record(tmp_path: Path) -> None:
     res = invoke(*EVAL, "--no-visuals", "--out", str(tmp_path / "e"))
     assert res.exit_code == 0, res.output
     assert set(_topics(tmp_path / "e")) == {schema.TOPIC_STEP, schema.TOPIC_END}
+
+
+def test_training_episodes_carry_the_foxglove_topics_and_a_resume_may_drop_them(tmp_path: Path) -> None:
+    # Training and its periodic evaluation logged only the training record (visuals=False).
+    run = tmp_path / "sac"
+    tiny = ["train", "sac", "--run-dir", str(run), "--epochs", "1", "--epoch-steps", "10", "--random-steps", "10",
+            "--max-episode-steps", "10", "--eval-every", "1", "--device", "cpu", "-q"]  # fmt: skip
+    res = invoke(*tiny)
+    assert res.exit_code == 0, res.output
+    for folder in (run / "episodes", run / "eval"):
+        ds = Dataset.find(folder)
+        assert len(ds) > 0, folder
+        for eid in ds.episode_ids():
+            topics = episode_info(ds.episode_path(eid)).messages
+            assert all(topics.get(t, 0) > 0 for t in VIEWER_TOPICS), (folder, eid, topics)
+    # Visuals do not change what is learned: a resumed run may turn them off.
+    res = invoke(*tiny[:4], "--epochs", "2", *tiny[6:], "--no-visuals")
+    assert res.exit_code == 0, res.output
+    ds = Dataset.find(run / "episodes")
+    last = episode_info(ds.episode_path(ds.episode_ids()[-1])).messages
+    assert set(last) == {schema.TOPIC_STEP, schema.TOPIC_END}

@@ -159,6 +159,7 @@ def evaluate_policy(
     dataset: Dataset | None = None,
     meta: dict[str, Any] | None = None,
     seed: int = 0,
+    visuals: bool = False,
 ) -> EvalResult:
     """Run ``policy`` once towards every target, ``n_envs`` episodes at a time.
 
@@ -168,9 +169,10 @@ def evaluate_policy(
         config: Env configuration (``terminate_on_success`` should be on: success ends it).
         n_envs: Episodes in flight.
         nthread: Physics threads.
-        dataset: When given, every evaluation episode is logged into it (no visual topics).
+        dataset: When given, every evaluation episode is logged into it.
         meta: Extra metadata for the logged episodes.
         seed: Seed of the episodes' resets (only the simulator's settling uses it).
+        visuals: The logged episodes also carry the Foxglove topics that viewers draw.
     """
     n = len(targets)
     n_slots = max(1, min(n_envs, n))
@@ -198,7 +200,7 @@ def evaluate_policy(
         slot_target[slot] = j
         if dataset is not None:
             w = dataset.writer(
-                ids[j], {**(meta or {}), "eval_target": j, "init": targets.init}, visuals=False
+                ids[j], {**(meta or {}), "eval_target": j, "init": targets.init}, visuals=visuals
             )
             w.reset(
                 venv.sim.time(slot),

@@ -113,6 +113,7 @@ PROFILES: dict[str, dict[str, Any]] = {
 SAC_OVERRIDES: dict[str, Any] = {"updates_per_step": 1, "goal_generator": "uniform"}
 RESUMABLE_CHANGES = (
     "epochs", "device", "threads", "checkpoint_every_s", "eval_envs", "backend", "address", "task_candidates",
+    "visuals",
 )  # fmt: skip
 """Settings a resumed run may change; any other difference means another run."""
 
@@ -163,7 +164,10 @@ class TrainRunConfig:
             and the self-curriculum's difficulty band starts there. 20 mm (the paper's
             policy for the two-stage controller); the paper's RL-only baseline uses 3 mm.
         checkpoint_every_s: Least time between checkpoints at episode ends.
-        visuals: Also log the viewer topics in training episodes (larger files).
+        visuals: Also log the Foxglove topics in training and evaluation episodes, so that an
+            episode file draws in rerun or Foxglove by itself (about 2.3x the size; ``dlotk
+            replay`` draws either). It does not change what is learned, so a resumed run may
+            change it.
         backend: Where the self-curriculum's imagined evaluation runs: ``"local"`` (this
             process, one batch) or ``"ray"`` (tasks on a Ray cluster; the same goals up to
             float rounding, :func:`dlotk.rl.curriculum.evaluate_candidates`).
@@ -205,7 +209,7 @@ class TrainRunConfig:
     max_episode_steps: int = 250
     eps_rl: float = 0.02
     checkpoint_every_s: float = 60.0
-    visuals: bool = False
+    visuals: bool = True
     backend: str = "local"
     address: str | None = None
     task_candidates: int = CANDIDATES_PER_TASK
@@ -862,6 +866,7 @@ class Trainer:
             nthread=self.config.threads,
             dataset=self.eval_ds,
             meta=meta,
+            visuals=self.config.visuals,
         )
         dt = time.perf_counter() - t0
         self.state.eval_s += dt
