@@ -181,6 +181,7 @@ def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
                 ("eval_success", "eval {:.0%}"),
                 ("eval_min_err_mm", "min err {:.0f} mm"),
                 ("train_success", "train succ {:.0%}"),
+                ("train_unsafe", "unsafe ends {:.0%}"),
                 ("return", "ret {:.1f}"),
                 ("q_loss", "q {:.3g}"),
                 ("alpha", "alpha {:.3g}"),

@@ -147,6 +147,22 @@ def _check_run(run: Path, epochs: int) -> dict:  # type: ignore[type-arg]
     assert (run / "curves.md").exists() and (run / "curves.png").read_bytes()[:4] == b"\x89PNG"
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [x["epoch"] for x in lines] == list(range(epochs))
+    # Each epoch's training episodes by how they ended, and the rate of unsafe ends among them.
+    unsafe = ("out_of_bounds", "overstretch", "sim_unstable")
+    for x in lines:
+        ends = x["train_end_reasons"]
+        assert sum(ends.values()) == x["episodes"]
+        if x["episodes"]:
+            assert x["train_unsafe_rate"] == sum(ends.get(k, 0) for k in unsafe) / x["episodes"]
+    logged: dict[str, int] = {}
+    for e in ds.entries().values():  # but the episode in flight when the run stopped
+        if e["end_reason"] != "stopped":
+            logged[e["end_reason"]] = logged.get(e["end_reason"], 0) + 1
+    counted: dict[str, int] = {}
+    for x in lines:
+        for k, v in x["train_end_reasons"].items():
+            counted[k] = counted.get(k, 0) + v
+    assert counted == logged, (counted, logged)
     assert (run / "checkpoints" / "latest.pt").exists() and (run / "checkpoints" / "agent.pt").exists()
     blob = torch.load(run / "checkpoints" / "latest.pt", weights_only=True)
     assert blob["state"]["epoch"] == epochs

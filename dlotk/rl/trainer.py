@@ -726,8 +726,14 @@ class Trainer:
             log["episodes"] = log.get("episodes", 0) + 1
             log["return_sum"] = log.get("return_sum", 0.0) + self._ep_return
             log["successes"] = log.get("successes", 0) + int(info["is_success"])
+            # Unsafe ends (out of bounds, overstretch, sim_unstable) terminate without a cost in
+            # the paper's reward; their rate over training shows whether quitting pays.
+            log["unsafe"] = log.get("unsafe", 0) + int(bool(info["failure"]))
+            reasons = log.setdefault("end_reasons", {})
+            reasons[info["end_reason"]] = reasons.get(info["end_reason"], 0) + 1
             self._live["return"] = self._ep_return
             self._live["train_success"] = log["successes"] / log["episodes"]
+            self._live["train_unsafe"] = log["unsafe"] / log["episodes"]
 
     def _maybe_checkpoint(self) -> None:
         """The periodic checkpoint, taken between episodes once a whole step is accounted for.
@@ -911,8 +917,14 @@ class Trainer:
             "episodes": eps,
             "mean_return": log.get("return_sum", 0.0) / eps if eps else None,
             "train_success_rate": log.get("successes", 0) / eps if eps else None,
+            "train_unsafe_rate": log.get("unsafe", 0) / eps if eps else None,
+            "train_end_reasons": log.get("end_reasons", {}),
             "sac": sac,
-            **{k: v for k, v in log.items() if k not in ("episodes", "return_sum", "successes")},
+            **{
+                k: v
+                for k, v in log.items()
+                if k not in ("episodes", "return_sum", "successes", "unsafe", "end_reasons")
+            },
         }
         with open(self.root / "metrics.jsonl", "a") as f:
             f.write(json.dumps(line) + "\n")
