@@ -61,6 +61,7 @@ def synthetic_episode(rng: np.random.Generator, episode_id: str, T: int) -> Epis
         "error": -error[1:],
         "milestone": (np.diff(-error) > 0.002).astype(float),
         "success": np.zeros(T),
+        "unsafe": np.zeros(T),
     }
     assert tuple(terms) == REWARD_TERMS
     return EpisodeData(

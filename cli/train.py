@@ -236,6 +236,11 @@ _DEVICE = typer.Option("auto", "--device", help="auto (CUDA when present) | cpu 
 _THREADS = typer.Option(2, "--threads", help="Torch and physics threads.")
 _EPOCH_STEPS = typer.Option(None, "--epoch-steps", help="Environment steps per epoch.")
 _RANDOM_STEPS = typer.Option(None, "--random-steps", help="Random-policy steps before the first epoch.")
+_UNSAFE_COST = typer.Option(
+    None,
+    "--unsafe-cost",
+    help="What an unsafe end costs: none (the paper) | hold (holding the error to the time limit, discounted).",
+)
 _VISUALS = typer.Option(
     True,
     "--visuals/--no-visuals",
@@ -308,6 +313,7 @@ def mbpo(
     eval_every: int | None = _EVAL_EVERY,
     max_episode_steps: int | None = _MAX_EP,
     eps_rl: float | None = _EPS_RL,
+    unsafe_cost: str | None = _UNSAFE_COST,
     checkpoint_every: float | None = _CKPT_EVERY,
     visuals: bool = _VISUALS,
     quiet: bool = _QUIET,
@@ -324,7 +330,7 @@ def mbpo(
         eps_rl=eps_rl, goal_generator="uniform" if curriculum == "none" else curriculum,  # None: the profile's
         curriculum_candidates=curriculum_candidates, curriculum_rollouts=curriculum_rollouts,
         curriculum_horizon=curriculum_horizon, backend=backend, address=address,
-        task_candidates=task_candidates, visuals=visuals,
+        task_candidates=task_candidates, visuals=visuals, unsafe_cost=unsafe_cost,
     )  # fmt: skip
 
 
@@ -344,6 +350,7 @@ def sac(
     eval_every: int | None = _EVAL_EVERY,
     max_episode_steps: int | None = _MAX_EP,
     eps_rl: float | None = _EPS_RL,
+    unsafe_cost: str | None = _UNSAFE_COST,
     checkpoint_every: float | None = _CKPT_EVERY,
     visuals: bool = _VISUALS,
     quiet: bool = _QUIET,
@@ -353,7 +360,7 @@ def sac(
         "sac", run_dir, quiet, profile=profile, init=init, epochs=epochs, seed=seed, device=device,
         threads=threads, epoch_steps=epoch_steps, random_steps=random_steps, init_dataset=init_dataset,
         updates_per_step=updates_per_step, eval_every=eval_every, max_episode_steps=max_episode_steps,
-        checkpoint_every_s=checkpoint_every, eps_rl=eps_rl, visuals=visuals,
+        checkpoint_every_s=checkpoint_every, eps_rl=eps_rl, visuals=visuals, unsafe_cost=unsafe_cost,
     )  # fmt: skip
 
 

@@ -220,3 +220,23 @@ def test_shipped_eval_straight_exports_and_round_trips(tmp_path: Path) -> None:
     src = Dataset.open(SHIPPED)
     assert (rep.episodes, rep.frames) == (len(src), src.info().steps + len(src))  # 50 episodes, 1999 frames
     _assert_same(src, import_lerobot(tmp_path / "lr", tmp_path / "back"))
+
+
+def test_episodes_recorded_before_the_unsafe_term_round_trip_as_they_were(tmp_path: Path) -> None:
+    # REWARD_TERMS gained "unsafe"; an episode written before it keeps its three terms through
+    # export and import (the export records each episode's terms), and a new one keeps four.
+    from test_logs import make_episode
+
+    from dlotk.logs.writer import write_episode
+
+    src = Dataset.create(tmp_path / "src")
+    rng = np.random.default_rng(4)
+    old, new = (make_episode(rng, 6, eid) for eid in src.allocate_ids(2))
+    old.terms.pop("unsafe")
+    write_episode(src.writer(old.episode_id, old.config, reward_terms=tuple(old.terms)), old)
+    write_episode(src.writer(new.episode_id, new.config), new)
+    assert list(src.read(old.episode_id).terms) == ["error", "milestone", "success"]
+    export_lerobot(src.root, tmp_path / "lr")
+    back = import_lerobot(tmp_path / "lr", tmp_path / "back")
+    _assert_same(src, back)
+    assert list(back.read(new.episode_id).terms) == ["error", "milestone", "success", "unsafe"]

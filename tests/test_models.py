@@ -450,8 +450,8 @@ def test_elite_mean_variance_and_rules_match_the_simulator_rules() -> None:
         X = X + step_dX
         r = r + rules.clip(actions.reshape(B, 2, 3))
         error = shape_error(X, goal)
-        exp_reward, terms, success, passed = rules.rewards(error, passed)
         codes = rules.safety_codes(r, None)
+        exp_reward, terms, success, passed = rules.rewards(error, passed, codes, np.full(B, t))
         exp_term = (codes > 0) | success
         np.testing.assert_allclose(o[:, :26].double().numpy(), X.reshape(B, -1), atol=1e-6)
         np.testing.assert_allclose(o[:, 26:32].double().numpy(), r.reshape(B, -1), atol=1e-6)

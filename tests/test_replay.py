@@ -66,6 +66,7 @@ def make_episode(
         "error": -10.0 * error[1:],
         "milestone": np.where(np.diff(error < 0.02, prepend=False)[1:], 1.0, 0.0),
         "success": np.zeros(n_steps),
+        "unsafe": np.zeros(n_steps),
     }
     terms["success"][-1:] = 10.0
     stage = ["pd"] * (n_steps // 3) + ["rl"] * (n_steps - n_steps // 3)

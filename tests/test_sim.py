@@ -15,7 +15,7 @@ import dlotk.sim  # noqa: F401  (registers the env id)
 from dlotk.constants import ENV_ID, N_KEYPOINTS
 from dlotk.errors import DlotkError, GoalError
 from dlotk.sim.config import EnvConfig, RewardConfig, WorkspaceBox
-from dlotk.sim.env import DLOShapeEnv, VecDLOEnv
+from dlotk.sim.env import DLOShapeEnv, EpisodeRules, VecDLOEnv
 from dlotk.sim.explore import Explorer
 from dlotk.sim.model import MaterialParams, build_model
 from dlotk.sim.shapes import load_goals, shape_error, straight_shape, validate_goal
@@ -102,7 +102,7 @@ def test_observation_layout_and_reward_terms() -> None:
     dr = np.array([0.0, 0.01, 0.0, 0.0, 0.01, 0.0])
     obs, reward, term, trunc, info = env.step(dr)
     terms = info["reward_terms"]
-    assert set(terms) == {"error", "milestone", "success"}
+    assert set(terms) == {"error", "milestone", "success", "unsafe"} and terms["unsafe"] == 0.0
     assert reward == pytest.approx(sum(terms.values()))
     assert terms["error"] == pytest.approx(-10.0 * info["error"])
     # Moving both grippers 1 cm up brings the straight DLO close to the raised goal.
@@ -327,12 +327,45 @@ def test_batched_rules_agree_with_one_state_at_a_time() -> None:
     assert set(codes.tolist()) == {0, 1, 2}
     assert [FAILURES[c] for c in codes] == [rules.safety(r[k], X[k]) for k in range(200)]
     errors = np.array([0.2, 0.06, 0.025, 0.01])
-    reward, terms, success, passed = rules.rewards(errors, np.zeros((4, 4), dtype=bool))
+    safe, steps = np.zeros(4, dtype=int), np.full(4, 10)
+    reward, terms, success, passed = rules.rewards(errors, np.zeros((4, 4), dtype=bool), safe, steps)
     np.testing.assert_array_equal(terms["milestone"], [0, 2, 4, 4])
     np.testing.assert_array_equal(success, [False, False, False, True])
     np.testing.assert_allclose(reward, -10 * errors + terms["milestone"] + terms["success"])
-    _, terms2, _, _ = rules.rewards(errors, passed)
+    _, terms2, _, _ = rules.rewards(errors, passed, safe, steps)
     assert terms2["milestone"].sum() == 0
+    # The paper's reward charges nothing for an unsafe end.
+    unsafe = np.array([1, 2, 3, 0])
+    _, paper, _, _ = rules.rewards(errors, passed, unsafe, steps)
+    np.testing.assert_array_equal(paper["unsafe"], 0.0)
+
+
+def test_hold_charges_an_unsafe_end_what_holding_its_error_would_cost() -> None:
+    # Issue 19: with -10 e a step and nothing charged for an unsafe end, quitting paid.
+    cfg = EnvConfig(max_steps=250, reward=RewardConfig(unsafe_cost="hold", unsafe_discount=0.99))
+    rules = EpisodeRules(cfg)
+    errors = np.array([0.1, 0.1, 0.1, 0.05])
+    codes, steps = np.array([2, 1, 0, 2]), np.array([10, 250, 10, 249])
+    reward, terms, _, _ = rules.rewards(errors, np.ones((4, 4), dtype=bool), codes, steps)
+    hold = [-10 * 0.1 * sum(0.99**k for k in range(1, 241)), 0.0, 0.0, -10 * 0.05 * 0.99]
+    np.testing.assert_allclose(terms["unsafe"], hold, rtol=1e-12)
+    np.testing.assert_allclose(reward, terms["error"] + terms["unsafe"] + terms["success"])
+    # The discounted return of quitting now equals that of holding e to the time limit.
+    stay = sum(-10 * 0.1 * 0.99**k for k in range(0, 241))
+    assert reward[0] == pytest.approx(stay)
+    # Through the env: an overstretching step ends with the cost as its own logged term.
+    env = DLOShapeEnv(cfg)
+    env.reset(seed=0)
+    act = np.array([-0.01, 0, 0, 0.01, 0, 0])
+    for _ in range(10):
+        _, rew, term, _, info = env.step(act)
+        if term:
+            break
+    assert term and info["failure"] == "overstretch"
+    assert info["reward_terms"]["unsafe"] < -10 * info["error"] * 50
+    assert rew == pytest.approx(sum(info["reward_terms"].values()))
+    with pytest.raises(ValueError, match="unsafe_cost"):
+        RewardConfig(unsafe_cost="always")
 
 
 def test_a_diverging_step_is_resimulated_finer_and_never_corrupts_the_clock(

@@ -402,3 +402,29 @@ def test_an_initial_dataset_replaces_the_random_phase(tmp_path: Path) -> None:
     blob = torch.load(run / "checkpoints" / "latest.pt", weights_only=True)
     assert blob["state"]["env_steps"] == len(ds.transitions()) == 20
     assert n_init == 72 and blob["agent"]["n_updates"] == 20  # real buffer >= 64 rows from the first step
+
+
+def test_unsafe_cost_hold_is_logged_on_every_unsafe_end(tmp_path: Path) -> None:
+    # Issue 19: an unsafe end cost nothing; --unsafe-cost hold charges holding the error to
+    # the time limit (20 steps here), discounted by SAC's gamma, as the reward term "unsafe".
+    run = tmp_path / "sac"
+    result = invoke("train", "sac", "--run-dir", str(run), *TINY, "--epochs", "1", "--unsafe-cost", "hold")
+    assert result.exit_code == 0, result.output
+    assert json.loads((run / "config.json").read_text())["run"]["unsafe_cost"] == "hold"
+    ds = Dataset.open(run / "episodes")
+    seen = 0
+    for eid in ds.episode_ids():
+        ep = ds.read(eid)
+        unsafe = ep.terms["unsafe"]
+        if ep.end_reason in ("overstretch", "out_of_bounds"):
+            left = 20 - ep.n_steps
+            want = -10 * ep.error[-1] * sum(0.99**k for k in range(1, left + 1))
+            assert unsafe[-1] == pytest.approx(want, rel=1e-12, abs=1e-12)
+            assert not unsafe[:-1].any()
+            seen += 1
+        else:
+            assert not unsafe.any()
+        np.testing.assert_allclose(ep.reward, sum(ep.terms.values()))
+    assert seen > 0
+    one_line_error(invoke("train", "sac", "--run-dir", str(tmp_path / "x"), *TINY, "--unsafe-cost", "always"),
+                   "--unsafe-cost")  # fmt: skip

@@ -36,6 +36,7 @@ import numpy as np
 
 from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DlotkError, GoalError
+from dlotk.logs.types import REWARD_TERMS
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import DLOShapeEnv, straight_pose
 from dlotk.sim.explore import Explorer
@@ -469,7 +470,7 @@ def generate_suite(cfg: SuiteConfig, progress: ProgressFn | None = None) -> Eval
         for k, (X, r, dr) in enumerate(trace):
             e = float(shape_error(X, goal))
             last = k == len(trace) - 1
-            w.step((k + 1) * dt, X, r, goal, e, dr, 0.0, {"error": 0.0, "milestone": 0.0, "success": 0.0},
+            w.step((k + 1) * dt, X, r, goal, e, dr, 0.0, dict.fromkeys(REWARD_TERMS, 0.0),
                    False, last, "explore" if k >= init_step or cfg.kind == "straight" else "to_initial")  # fmt: skip
         w.close("time_limit")
         if init_step:

@@ -422,6 +422,9 @@ def export_lerobot(
                         row[f"stats/{k}/{s}"] = val
             row["dlotk/episode_id"] = eid
             row["dlotk/end_reason"] = ep.end_reason
+            # The terms the episode was recorded with (one recorded before a term existed has
+            # fewer; its column holds zeros), so that the import writes it again as it was.
+            row["dlotk/reward_terms"] = ",".join(t for t in REWARD_TERMS if t in ep.terms)
             row["dlotk/config_json"] = config_to_json(ep.config)
             ep_rows.append(row)
             total += n
@@ -597,6 +600,9 @@ def import_lerobot(
     for col in ("dlotk/episode_id", "dlotk/config_json", "dlotk/end_reason"):
         if episodes and col not in episodes[0]:
             raise _fail(root, f"meta/episodes has no {col} column")
+    term_columns = list(features.get("next.reward_terms", {}).get("names") or [])
+    if not term_columns or any(t not in REWARD_TERMS for t in term_columns):
+        raise _fail(root, f"feature next.reward_terms names {term_columns}, not dlotk's reward terms")
     out = Path(out_dataset)
     claim_folder(out, "dlotk dataset import")
     meta = dict(info.get("dlotk", {}).get("source_meta") or {})
@@ -616,6 +622,12 @@ def import_lerobot(
         T = n - 1
         state = cols["observation.state"][sel]
         terms = cols["next.reward_terms"][sel]
+        # An export made before the per-episode record: every episode has the columns' terms.
+        names = str(row.get("dlotk/reward_terms") or ",".join(term_columns)).split(",")
+        if any(t not in term_columns for t in names):
+            raise _fail(
+                root, f"episode {row['episode_index']} names reward terms {names} beyond {term_columns}"
+            )
         ep = EpisodeData(
             episode_id=row["dlotk/episode_id"],
             t=cols["observation.time"][sel].reshape(n).astype(np.float64),
@@ -625,7 +637,7 @@ def import_lerobot(
             error=cols["observation.error"][sel].reshape(n).astype(np.float64),
             dr=cols["action"][sel][:T].reshape(T, N_GRIPPERS, POSE_DIM).astype(np.float64),
             reward=cols["next.reward"][sel][:T].reshape(T).astype(np.float64),
-            terms={name: terms[:T, k].astype(np.float64) for k, name in enumerate(REWARD_TERMS)},
+            terms={name: terms[:T, term_columns.index(name)].astype(np.float64) for name in names},
             terminated=cols["next.terminated"][sel][:T].astype(bool),
             truncated=cols["next.truncated"][sel][:T].astype(bool),
             stage=[str(stage_col[i]) for i in sel[:T]],
@@ -655,5 +667,5 @@ def _write(ds: Dataset, ep: EpisodeData, images: list[np.ndarray]) -> None:
             if ok:
                 w.image(float(ep.t[k]), buf.tobytes())
 
-    with ds.writer(ep.episode_id, ep.config) as w:
+    with ds.writer(ep.episode_id, ep.config, reward_terms=tuple(ep.terms)) as w:
         write_episode(w, ep, image)

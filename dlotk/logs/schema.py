@@ -83,20 +83,24 @@ def _field(
         f.type_name = type_name
 
 
-def build_file_descriptor() -> descriptor_pb2.FileDescriptorProto:
+def build_file_descriptor(terms: tuple[str, ...] = REWARD_TERMS) -> descriptor_pb2.FileDescriptorProto:
     """Build the ``dlotk/episode.proto`` file descriptor (proto3, package ``dlotk``).
 
     Field numbers are the wire contract: never reuse or renumber one; add fields with new numbers
     and bump :data:`~dlotk.logs.types.SCHEMA_VERSION` only for an incompatible change.
+
+    Args:
+        terms: The reward terms the file's ``dlotk.RewardTerms`` has, a subsequence of
+            :data:`~dlotk.logs.types.REWARD_TERMS` (a term keeps its field number in any subset).
 
     Returns:
         The descriptor of ``dlotk.RewardTerms``, ``dlotk.Step`` and ``dlotk.EpisodeEnd``.
     """
     fdp = descriptor_pb2.FileDescriptorProto(name=_FILE_NAME, package="dlotk", syntax="proto3")
 
-    terms = fdp.message_type.add(name="RewardTerms")
-    for i, name in enumerate(REWARD_TERMS, start=1):
-        _field(terms, name, i, _D.TYPE_DOUBLE)
+    reward_terms = fdp.message_type.add(name="RewardTerms")
+    for name in terms:
+        _field(reward_terms, name, REWARD_TERMS.index(name) + 1, _D.TYPE_DOUBLE)
 
     step = fdp.message_type.add(name="Step")
     # float64 everywhere: the round trip MCAP -> numpy must be bit-exact.
@@ -148,25 +152,34 @@ def build_file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     return fdp
 
 
+def check_terms(terms: tuple[str, ...]) -> None:
+    """Refuse reward term names that are not a subsequence of :data:`~dlotk.logs.types.REWARD_TERMS`."""
+    known = [t for t in REWARD_TERMS if t in terms]
+    if list(terms) != known or len(set(terms)) != len(terms):
+        raise ValueError(f"reward terms {list(terms)} are not some of {list(REWARD_TERMS)}, in that order")
+
+
 @cache
-def dlotk_schema_data() -> bytes:
+def dlotk_schema_data(terms: tuple[str, ...] = REWARD_TERMS) -> bytes:
     """Serialized ``FileDescriptorSet`` of the dlotk schema, as stored in each MCAP file."""
+    check_terms(terms)
     fds = descriptor_pb2.FileDescriptorSet()
-    fds.file.append(build_file_descriptor())
+    fds.file.append(build_file_descriptor(terms))
     return fds.SerializeToString()
 
 
 @cache
-def _own_pool() -> descriptor_pool.DescriptorPool:
+def _own_pool(terms: tuple[str, ...] = REWARD_TERMS) -> descriptor_pool.DescriptorPool:
     # A private pool: the default pool is shared with every other protobuf user in the process.
+    check_terms(terms)
     pool = descriptor_pool.DescriptorPool()
-    pool.Add(build_file_descriptor())
+    pool.Add(build_file_descriptor(terms))
     return pool
 
 
-def step_class() -> type[Message]:
-    """The ``dlotk.Step`` message class of this dlotk version."""
-    return message_factory.GetMessageClass(_own_pool().FindMessageTypeByName(STEP_SCHEMA))
+def step_class(terms: tuple[str, ...] = REWARD_TERMS) -> type[Message]:
+    """The ``dlotk.Step`` message class of this dlotk version (with these reward terms)."""
+    return message_factory.GetMessageClass(_own_pool(terms).FindMessageTypeByName(STEP_SCHEMA))
 
 
 def rig_frame_class() -> type[Message]:

@@ -16,8 +16,12 @@ import numpy as np
 SCHEMA_VERSION = 1
 """Version of the dlotk protobuf training record; bump on any incompatible change."""
 
-REWARD_TERMS = ("error", "milestone", "success")
-"""Names of the reward terms, in the order they are logged."""
+REWARD_TERMS = ("error", "milestone", "success", "unsafe")
+"""Names of the reward terms, in the order they are logged (a term's field number is its place).
+
+``unsafe`` (the cost of an unsafe end, :class:`dlotk.sim.config.RewardConfig`) came later: files
+written before it hold the first three and read unchanged, and an episode re-written from one
+(``dlotk dataset import``) keeps its own terms (``EpisodeWriter(reward_terms=...)``)."""
 
 
 @dataclass

@@ -24,7 +24,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from functools import cache
@@ -221,6 +221,9 @@ class EpisodeWriter:
         flush_interval_s: Most wall-clock seconds between two flushes to the disk while steps
             are written (each finishes a chunk and fsyncs); ``None`` flushes only at
             :meth:`flush`, after observation 0 and at :meth:`close`.
+        reward_terms: The reward terms every step gives (default: all of
+            :data:`~dlotk.logs.types.REWARD_TERMS`); some of them, in that order, to re-write an
+            episode recorded before a term existed exactly as it was.
 
     Raises:
         DataError: The final file already exists, or another writer holds the partial name.
@@ -239,7 +242,11 @@ class EpisodeWriter:
         on_close: Callable[[EpisodeInfo], None] | None = None,
         publish_lock: Callable[[], AbstractContextManager[Any]] | None = None,
         flush_interval_s: float | None = FLUSH_INTERVAL_S,
+        reward_terms: Sequence[str] | None = None,
     ) -> None:
+        self._reward_terms = tuple(types.REWARD_TERMS if reward_terms is None else reward_terms)
+        schema.check_terms(self._reward_terms)
+        self._term_set = frozenset(self._reward_terms)
         if flush_interval_s is not None and not flush_interval_s > 0:
             raise ValueError(f"flush_interval_s must be > 0 s or None, got {flush_interval_s!r}")
         if not episode_id or "/" in episode_id or episode_id.startswith("."):
@@ -272,13 +279,14 @@ class EpisodeWriter:
         codec = {"zstd": CompressionType.ZSTD, "none": CompressionType.NONE}[compression]
         self._mcap = McapWriter(self._file, chunk_size=chunk_size, compression=codec)
         self._mcap.start(profile=schema.PROFILE, library=f"{schema.LIBRARY} {dlotk.__version__}")
-        self._Step: Any = schema.step_class()
+        self._Step: Any = schema.step_class(self._reward_terms)
         self._End: Any = schema.end_class()
         self._schema_version = types.SCHEMA_VERSION
         self._channels: dict[str, int] = {}
         self._counts: dict[str, int] = {}
-        dlotk_id = self._mcap.register_schema(schema.STEP_SCHEMA, schema.PROTOBUF, schema.dlotk_schema_data())
-        end_id = self._mcap.register_schema(schema.END_SCHEMA, schema.PROTOBUF, schema.dlotk_schema_data())
+        data = schema.dlotk_schema_data(self._reward_terms)
+        dlotk_id = self._mcap.register_schema(schema.STEP_SCHEMA, schema.PROTOBUF, data)
+        end_id = self._mcap.register_schema(schema.END_SCHEMA, schema.PROTOBUF, data)
         self._add_channel(schema.TOPIC_STEP, dlotk_id)
         self._add_channel(schema.TOPIC_END, end_id)
         if visuals:
@@ -299,8 +307,6 @@ class EpisodeWriter:
         self._closed = False
         self._last_flush = time.monotonic()
         self._durable = 0
-        self._reward_terms = tuple(types.REWARD_TERMS)
-        self._term_set = frozenset(self._reward_terms)
 
     # ------------------------------------------------------------------ public API
 
@@ -369,7 +375,7 @@ class EpisodeWriter:
             error: Shape error (m).
             dr: Action actually applied, after clipping ``(2, 3)``.
             reward: Total reward.
-            terms: Reward terms, exactly the names in :data:`~dlotk.logs.types.REWARD_TERMS`.
+            terms: Reward terms, exactly the writer's ``reward_terms``.
             terminated: The episode reached a terminal state.
             truncated: The episode was cut (time limit), not terminal.
             stage: Controller or stage that acted, e.g. ``"rl"``.
@@ -418,7 +424,7 @@ class EpisodeWriter:
         self._check_open()
         if schema.TOPIC_RIG_FRAME not in self._channels:
             sid = self._mcap.register_schema(
-                schema.RIG_FRAME_SCHEMA, schema.PROTOBUF, schema.dlotk_schema_data()
+                schema.RIG_FRAME_SCHEMA, schema.PROTOBUF, schema.dlotk_schema_data(self._reward_terms)
             )
             self._add_channel(schema.TOPIC_RIG_FRAME, sid)
             self._RigFrame: Any = schema.rig_frame_class()
@@ -586,7 +592,7 @@ class EpisodeWriter:
             "schema_version": str(self._schema_version),
             "dlotk_version": dlotk.__version__,
             "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "reward_terms": ",".join(types.REWARD_TERMS),
+            "reward_terms": ",".join(self._reward_terms),
             "config_json": config_json,
         }
         # Top-level scalars (seed, git revision, ...) as flat keys, so tools that list metadata

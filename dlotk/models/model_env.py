@@ -192,10 +192,10 @@ class ModelEnv:
         self.r = self.r + dr
         error = torch.sqrt(((self.X - self.goal) ** 2).sum(-1).mean(-1))
         error_np = error.cpu().numpy()
-        reward, terms, success, self.passed = self.rules.rewards(error_np, self.passed)
         # X=None: the clamp-gap test needs the simulator's weld; see the module docstring.
         codes = self.rules.safety_codes(self.r.cpu().numpy(), None)
         self.steps = self.steps + 1
+        reward, terms, success, self.passed = self.rules.rewards(error_np, self.passed, codes, self.steps)
         terminated = (codes > 0) | (success & self.config.terminate_on_success)
         truncated = ~terminated & (self.steps >= self.config.max_steps)
         was_done = self.done

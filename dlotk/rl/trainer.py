@@ -56,7 +56,7 @@ from dlotk.rl.evaluate import EvalResult, EvalTargets, evaluate_policy, initial_
 from dlotk.rl.goals import GENERATORS, GoalContext, make_goal_generator
 from dlotk.rl.sac import SAC, SACConfig
 from dlotk.scale import check_backend, ray_session
-from dlotk.sim.config import EnvConfig, InitMode, RewardConfig
+from dlotk.sim.config import UNSAFE_COSTS, EnvConfig, InitMode, RewardConfig
 from dlotk.sim.env import VecDLOEnv
 from dlotk.sim.explore import Explorer
 
@@ -163,6 +163,9 @@ class TrainRunConfig:
         eps_rl: The task's success threshold eps_RL (m): an episode succeeds and ends below it,
             and the self-curriculum's difficulty band starts there. 20 mm (the paper's
             policy for the two-stage controller); the paper's RL-only baseline uses 3 mm.
+        unsafe_cost: What an unsafe end costs (:class:`~dlotk.sim.config.RewardConfig`):
+            ``"none"``, the paper's reward, or ``"hold"``, the discounted cost of holding the
+            error to the time limit (a deviation from the paper; issue 19), with SAC's gamma.
         checkpoint_every_s: Least time between checkpoints at episode ends.
         visuals: Also log the Foxglove topics in training and evaluation episodes, so that an
             episode file draws in rerun or Foxglove by itself (about 2.3x the size; ``dlotk
@@ -208,6 +211,7 @@ class TrainRunConfig:
     eval_envs: int = 16
     max_episode_steps: int = 250
     eps_rl: float = 0.02
+    unsafe_cost: str = "none"
     checkpoint_every_s: float = 60.0
     visuals: bool = True
     backend: str = "local"
@@ -267,6 +271,8 @@ class TrainRunConfig:
                 f"--eps-rl {self.eps_rl} is out of range [0.0001, 0.03) m (it must stay below the "
                 "curriculum band's upper end, 30 mm)"
             )
+        if self.unsafe_cost not in UNSAFE_COSTS:
+            raise ValueError(f"unsafe_cost={self.unsafe_cost!r} is not one of {', '.join(UNSAFE_COSTS)}")
         if not 0.0 <= self.synthetic_fraction <= 1.0:
             raise ValueError(f"synthetic_fraction={self.synthetic_fraction} must be in [0, 1]")
         if self.model_time_limit_s is not None and not (
@@ -317,7 +323,9 @@ class TrainRunConfig:
             init=self.init,
             max_steps=self.max_episode_steps,
             terminate_on_success=True,
-            reward=RewardConfig(success_threshold=self.eps_rl),
+            reward=RewardConfig(
+                success_threshold=self.eps_rl, unsafe_cost=self.unsafe_cost, unsafe_discount=SACConfig.gamma
+            ),
         )
 
     def sac_config(self) -> SACConfig:
@@ -332,7 +340,8 @@ class TrainRunConfig:
         The bounds: per step at worst ``-error_weight x 1 m`` (no shape in the workspace is
         1 m RMS from another), discounted forever; at best every milestone and the success
         bonus, which an episode pays once each, so that no return exceeds their sum (SAC adds
-        the entropy bonus's share, see :class:`~dlotk.rl.sac.SACConfig`). The first bound
+        the entropy bonus's share, see :class:`~dlotk.rl.sac.SACConfig`). An unsafe end's
+        ``"hold"`` cost is at most holding 1 m for the steps left, so the lower bound stands. The first bound
         used here, the per-step best over ``1 - gamma``, was 100 times looser: two runs'
         critics drifted to Q = 1000 under it, against a true value below 14 + the entropy
         term.

@@ -68,6 +68,10 @@ def _default_boxes() -> tuple[WorkspaceBox, WorkspaceBox]:
     )
 
 
+UNSAFE_COSTS = ("none", "hold")
+"""What an unsafe end costs: nothing (the paper), or holding the current error to the time limit."""
+
+
 @dataclass(frozen=True)
 class RewardConfig:
     """Reward of Section IV-B, every constant configurable.
@@ -75,12 +79,22 @@ class RewardConfig:
     The reward is ``-error_weight * e``, plus a bonus the first time e drops below each
     milestone, plus a large bonus on success (e < success_threshold).
 
+    An unsafe end (out of bounds, overstretch, a diverged simulation) terminates the episode.
+    The paper charges nothing for it, so with ``-error_weight * e`` per step a policy that does
+    not expect to succeed collects more return by quitting early than by staying (issue 19).
+    ``unsafe_cost="hold"`` (a deviation from the paper, off by default) charges an unsafe end
+    what staying would have cost: holding the current error ``e`` for the rest of the episode,
+    discounted, ``-error_weight * e * sum_{k=1}^{n} g^k`` with ``n`` the steps left before the
+    time limit and ``g = unsafe_discount``. It is the reward term ``unsafe`` (0 otherwise).
+
     Attributes:
         error_weight: Penalty per metre of shape error, per step.
         milestones: Error thresholds (m) that each pay ``milestone_bonus`` once per episode.
         milestone_bonus: Bonus per milestone passed.
         success_threshold: eps_RL (m); the episode succeeds (and terminates) below it.
         success_bonus: Bonus paid on success.
+        unsafe_cost: ``"none"`` (the paper's reward) or ``"hold"`` (see above).
+        unsafe_discount: The discount ``g`` of the ``"hold"`` cost (SAC's gamma).
     """
 
     error_weight: float = 10.0
@@ -88,8 +102,16 @@ class RewardConfig:
     milestone_bonus: float = 1.0
     success_threshold: float = 0.02
     success_bonus: float = 10.0
+    unsafe_cost: str = "none"
+    unsafe_discount: float = 0.99
 
     def __post_init__(self) -> None:
+        if self.unsafe_cost not in UNSAFE_COSTS:
+            raise ValueError(
+                f"reward unsafe_cost {self.unsafe_cost!r} is not one of {', '.join(UNSAFE_COSTS)}"
+            )
+        if not 0.0 < self.unsafe_discount < 1.0:
+            raise ValueError(f"reward unsafe_discount {self.unsafe_discount} must be in (0, 1)")
         _check_range("reward error_weight", self.error_weight, 0.0, 1e6)
         _check_range("reward milestone_bonus", self.milestone_bonus, 0.0, 1e6)
         _check_range("reward success_threshold", self.success_threshold, 1e-4, 1.0)

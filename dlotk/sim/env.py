@@ -118,27 +118,40 @@ class EpisodeRules:
         return FAILURES[int(self.safety_codes(r, X))]
 
     def rewards(
-        self, error: np.ndarray, passed: np.ndarray
+        self, error: np.ndarray, passed: np.ndarray, codes: np.ndarray, steps: np.ndarray
     ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray, np.ndarray]:
         """Rewards of transitions, batched over a leading axis.
 
         Args:
             error: Shape errors (m) after the transitions, ``(B,)``.
             passed: Milestones already paid in each episode, bool ``(B, n_milestones)``.
+            codes: Safety codes of the states reached (:meth:`safety_codes`), ``(B,)``.
+            steps: Steps taken in each episode, this transition included, ``(B,)``.
 
         Returns:
             Total reward ``(B,)``, the terms by name, success ``(B,)``, updated ``passed``.
         """
         rc = self.config.reward
-        below = np.asarray(error)[:, None] < self._milestones[None, :]
+        e = np.asarray(error, dtype=np.float64)
+        below = e[:, None] < self._milestones[None, :]
         new = below & ~passed
-        success = np.asarray(error) < rc.success_threshold
+        success = e < rc.success_threshold
+        unsafe = np.zeros_like(e)
+        if rc.unsafe_cost == "hold":
+            # Quitting costs what staying would: e held for the steps left, discounted.
+            g = rc.unsafe_discount
+            left = np.maximum(self.config.max_steps - np.asarray(steps), 0)
+            unsafe = np.where(
+                np.asarray(codes) > 0, -rc.error_weight * e * g * (1.0 - g**left) / (1.0 - g), 0.0
+            )
         terms = {
-            "error": -rc.error_weight * np.asarray(error, dtype=np.float64),
+            "error": -rc.error_weight * e,
             "milestone": rc.milestone_bonus * new.sum(axis=1),
             "success": np.where(success, rc.success_bonus, 0.0),
+            "unsafe": unsafe,
         }
-        return terms["error"] + terms["milestone"] + terms["success"], terms, success, passed | new
+        total = terms["error"] + terms["milestone"] + terms["success"] + terms["unsafe"]
+        return total, terms, success, passed | new
 
     def outcomes(
         self,
@@ -155,11 +168,11 @@ class EpisodeRules:
         the failure ``sim_unstable``.
         """
         passed = np.stack([ep.milestones_passed for ep in episodes])
-        reward, terms, success, passed = self.rewards(error, passed)
         codes = self.safety_codes(r, X)
         if unstable is not None:
             codes = np.where(np.asarray(unstable, dtype=bool), 3, codes)
         steps = np.array([ep.steps + 1 for ep in episodes])
+        reward, terms, success, passed = self.rewards(error, passed, codes, steps)
         terminated = (codes > 0) | (success & self.config.terminate_on_success)
         truncated = ~terminated & (steps >= self.config.max_steps)
         infos = []

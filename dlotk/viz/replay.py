@@ -73,6 +73,7 @@ REWARD_COLORS = {
     "error": (70, 130, 230),
     "milestone": (240, 160, 40),
     "success": (60, 190, 90),
+    "unsafe": (220, 60, 60),
 }
 PALETTE = (
     (31, 119, 180),
