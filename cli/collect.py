@@ -17,7 +17,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from dlotk.cli.common import address_option, backend_option, one_line_errors
+from dlotk.cli.common import address_option, backend_option, one_line_errors, visuals_option
 
 HELP = """Collect random or scripted exploration episodes into a dataset (one MCAP file per episode).
 
@@ -61,11 +61,7 @@ def collect(
         "--goals",
         help="Target shapes (.npy (N,13,2) or .csv, 26 numbers a line); episode j logs goal j mod N.",
     ),
-    visuals: bool = typer.Option(
-        True,
-        "--visuals/--no-visuals",
-        help="Also log the Foxglove topics viewers draw (cable, target, grippers).",
-    ),
+    visuals: bool = visuals_option(),
     allow_mixed: bool = typer.Option(
         False,
         "--allow-mixed",

@@ -114,6 +114,16 @@ def backend_option(local: str, ray: str, what: str = "") -> Any:
     )
 
 
+def visuals_option() -> Any:
+    """The ``--visuals/--no-visuals`` option of every command that logs episodes."""
+    return typer.Option(
+        True,
+        "--visuals/--no-visuals",
+        help="Also log the Foxglove topics (cable, target, grippers), so rerun and Foxglove draw an "
+        "episode file by itself; --no-visuals keeps the training record only (2.3x smaller).",
+    )
+
+
 def address_option(cpus: str) -> Any:
     """The ``--address`` option: a Ray cluster, else a local one of ``cpus`` (a flag) CPUs."""
     return typer.Option(

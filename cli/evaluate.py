@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from dlotk.cli.common import address_option, backend_option, one_line_errors
+from dlotk.cli.common import address_option, backend_option, one_line_errors, visuals_option
 from dlotk.logs import SKIP_BAD_HELP
 
 if TYPE_CHECKING:
@@ -107,9 +107,7 @@ def eval_command(
     ),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Per-case error-curve PNGs."),
     replay: bool = typer.Option(True, "--replay/--no-replay", help="The rerun recording OUT/replay.rrd."),
-    visuals: bool = typer.Option(
-        True, "--visuals/--no-visuals", help="Episodes also log the Foxglove topics."
-    ),
+    visuals: bool = visuals_option(),
     skip_bad: bool = typer.Option(False, "--skip-bad", help=SKIP_BAD_HELP),
     backend: str = backend_option("processes here", "Ray tasks"),
     address: str | None = address_option("--workers"),

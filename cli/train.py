@@ -17,7 +17,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from dlotk.cli.common import address_option, backend_option, one_line_errors, reflow
+from dlotk.cli.common import address_option, backend_option, one_line_errors, reflow, visuals_option
 from dlotk.errors import DlotkError
 from dlotk.logs import SKIP_BAD_HELP
 
@@ -241,11 +241,7 @@ _UNSAFE_COST = typer.Option(
     "--unsafe-cost",
     help="What an unsafe end costs: none (the paper) | hold (holding the error to the time limit, discounted).",
 )
-_VISUALS = typer.Option(
-    True,
-    "--visuals/--no-visuals",
-    help="Episodes also log the Foxglove topics, so rerun and Foxglove draw a file by itself (2.3x the size).",
-)
+_VISUALS = visuals_option()
 _INIT_DATASET = typer.Option(
     None, "--init-dataset", help="Dataset loaded into the real buffer instead of the random phase."
 )
