@@ -111,7 +111,7 @@ def test_observation_layout_and_reward_terms() -> None:
 
 
 def test_milestones_pay_once() -> None:
-    cfg = EnvConfig(reward=RewardConfig(milestones=(0.05, 0.03), success_threshold=0.001))
+    cfg = EnvConfig(reward=RewardConfig(milestones=(0.035, 0.025), success_threshold=0.001))
     env = DLOShapeEnv(cfg)
     goal = straight_shape(0.5) + np.array([0.0, 0.04])
     env.reset(seed=0, options={"goal": goal})
@@ -119,7 +119,7 @@ def test_milestones_pay_once() -> None:
     for dy in (0.01, 0.01, -0.01, 0.01):  # error 30, 20, 30, 20 mm
         _, _, _, _, info = env.step(np.array([0.0, dy, 0.0, 0.0, dy, 0.0]))
         paid.append(info["reward_terms"]["milestone"])
-    # 40 -> 30 mm passes 50 mm; 30 -> 20 mm passes 30 mm; going back and forth pays nothing.
+    # 40 -> 30 mm passes 35 mm; 30 -> 20 mm passes 25 mm; going back and forth pays nothing.
     assert paid == [1.0, 1.0, 0.0, 0.0]
 
 
@@ -151,6 +151,55 @@ def test_pulling_apart_overstretches() -> None:
     assert not term  # the weld gives 0.5 mm: within the 2 mm clamp-gap limit
     _, _, term, _, info = env.step(np.array([-0.003, 0.0, 0.0, 0.0, 0.0, 0.0]))
     assert term and info["end_reason"] == "overstretch"
+
+
+@pytest.mark.parametrize(
+    "push",
+    [
+        [0.0, 0.0, 0.0, -0.01, 0.0, 0.0],  # the right gripper 10 mm towards the left
+        [0.01, 0.0, 0.0, -0.01, 0.0, 0.0],  # both 10 mm inwards
+        [0.0, 0.0, 0.0, -0.002, 0.0, 0.0],  # a 2 mm push
+    ],
+)
+def test_pushing_the_straight_dlo_together_buckles_it(push: list[float]) -> None:
+    # Pure axial compression of the straight start: the cable must bow sideways and stay in
+    # both clamps (the right end within 0.1 mm of its gripper), not have the weld give way.
+    env = DLOShapeEnv(EnvConfig(terminate_on_success=False))
+    env.reset(seed=0)
+    for _ in range(3):
+        _, _, term, _, info = env.step(np.array(push))
+        assert not term, info["end_reason"]
+        X, r = env.X, env.sim.pose[0]
+        assert np.linalg.norm(X[-1] - r[1, :2]) < 1e-4
+        assert np.abs(X[:, 1]).max() > 0.01
+
+
+def test_without_the_imperfection_the_straight_dlo_cannot_buckle() -> None:
+    # Why MaterialParams.imperfection exists: the perfectly straight chain has no sideways
+    # force to grow from, so pushing its ends together pulls the right end out of its clamp.
+    cfg = EnvConfig(material=MaterialParams(imperfection=0.0), terminate_on_success=False)
+    env = DLOShapeEnv(cfg)
+    env.reset(seed=0)
+    _, _, term, _, info = env.step(np.array([0.0, 0.0, 0.0, -0.01, 0.0, 0.0]))
+    assert term and info["end_reason"] == "overstretch"
+    assert np.abs(env.X[:, 1]).max() < 1e-9
+
+
+def test_the_imperfection_is_invisible_in_the_straight_start() -> None:
+    material = MaterialParams()
+    # The stress-free bow: both clamped links along the chord, the far end on it, 10 um high.
+    heading = np.concatenate([[0.0], np.cumsum(material.rest_angles())])
+    y = np.cumsum(material.segment * np.sin(heading))
+    assert heading[-1] == pytest.approx(0.0, abs=1e-15)
+    assert y[-1] == pytest.approx(0.0, abs=1e-15)
+    assert np.abs(y).max() == pytest.approx(material.imperfection)
+    # Held straight for 2 s, the DLO stays within 10 um of the line: far below any tracker.
+    env = DLOShapeEnv(EnvConfig(terminate_on_success=False))
+    env.reset(seed=0)
+    for _ in range(10):
+        env.step(np.zeros(6))
+    X = env.X
+    assert np.abs(X - straight_shape(material.length)).max() < 1e-5
 
 
 def test_gripper_distance_limit() -> None:
@@ -377,9 +426,11 @@ def test_a_diverging_step_is_resimulated_finer_and_never_corrupts_the_clock(
 
     monkeypatch.chdir(tmp_path)
     venv = VecDLOEnv(1, EnvConfig(), nthread=1)
-    venv.reset_one(0, seed=230, goal="initial")
+    venv.reset_one(0, seed=0, goal="initial")
     t0 = venv.sim.time(0)
-    dr = np.array([[[-0.0098, 0.0003, 0.0414], [0.0099, -0.002, 0.0425]]])
+    # Which pulls diverge is chaotic (a neighbouring one of 0.1 mm more or less may not); this
+    # one does with the default material, and the step is deterministic.
+    dr = np.array([[[-0.01, 0.002, 0.0], [0.01, -0.002, 0.0]]])
     before = mujoco.MjLogConfig.get()
     _, _, term, _, infos = venv.step(dr, np.array([0]))
     assert venv.sim.retries == 1 and not venv.sim.unstable[0]

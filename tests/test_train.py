@@ -374,9 +374,13 @@ def test_ctrl_c_closes_the_episode_in_flight_and_the_run_resumes(tmp_path: Path)
     assert err.strip().splitlines()[-1].startswith("interrupted: trained sac") and "Traceback" not in err
     ds = Dataset.open(run / "episodes")
     assert ds.check().ok and not (run / "lost").exists()
-    ends = [ds.read(e).end_reason for e in ds.episode_ids()]
-    # The episode in flight (if Ctrl-C did not fall between two episodes) ends "stopped".
+    episodes = [ds.read(e) for e in ds.episode_ids()]
+    ends = [e.end_reason for e in episodes if e.config.get("stage") == "rl"]
+    # The episode in flight (if Ctrl-C did not fall between two episodes) ends "stopped"; so
+    # may the random phase's last one, cut where the phase ends, but no other.
     assert ends.count("stopped") <= 1 and ("stopped" not in ends or ends[-1] == "stopped")
+    random_ends = [e.end_reason for e in episodes if e.config.get("stage") == "random"]
+    assert "stopped" not in random_ends[:-1]
     state = torch.load(run / "checkpoints" / "latest.pt", weights_only=True)["state"]
     assert state["env_steps"] == len(ds.transitions())  # the checkpoint matches the logs exactly
     args[args.index("50")] = "1"  # resume, finishing the first epoch only

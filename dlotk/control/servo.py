@@ -31,8 +31,8 @@ from dlotk.sim.shapes import shape_error
 
 # Probe directions (x, y, yaw of the left, then the right gripper). x moves towards the
 # centre (left +x, right -x): away from the centre a taut DLO would be overstretched. The
-# lateral axes go first: a perfectly straight DLO pushed along its axis does not buckle in
-# the simulator, its clamp gives instead (a 3 mm push is a 3 mm gap: "overstretch").
+# lateral axes go first: a straight DLO pushed along its axis buckles (a 3 mm push bows it by
+# about 20 mm, to a side set by the cable's imperfection), a jump no linear estimate can use.
 _PROBE_SIGNS = np.array([1.0, 1.0, 1.0, -1.0, 1.0, 1.0])
 _PROBE_ORDER = (1, 2, 4, 5, 0, 3)
 

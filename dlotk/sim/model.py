@@ -12,6 +12,16 @@ The left gripper is a mocap body and the chain hangs off it with no joint (a rig
 The right gripper is a second mocap body welded to the last link. Both move only in the
 table plane, so gravity (normal to the plane) is switched off: it would act only on the
 weld's out-of-plane rows, which the planar hinges can never violate.
+
+A real cable is never perfectly straight, and that is what makes it buckle sideways when its
+ends are pushed together. The perfectly straight chain cannot: pushed along its axis it has no
+sideways force to grow from, so the right clamp's weld gave instead (10 mm of clamp gap for a
+10 mm push, which the safety rules rightly call an overstretch). The chain's stress-free shape
+therefore has a small bow, ``MaterialParams.imperfection`` = 10 um high by default, the shape of
+the first buckling mode of a beam clamped at both ends (so both ends keep their pose and the
+cantilever statics are those of beam theory). Held straight, the DLO deviates from the line by
+4 um, 50x below the twin tracker's 0.2 mm RMS; pushed 10 mm together it buckles by 43 mm in one
+control period with no clamp gap. A bow 10x smaller still buckles as fast; 10 um leaves margin.
 """
 
 from __future__ import annotations
@@ -73,6 +83,10 @@ class MaterialParams:
         damping: Joint damping (N m s / rad) of each hinge.
         density: Material density (kg/m^3); only sets the (small) inertia.
         stiffness_scale: Multiplies the bending stiffness, e.g. 10 for the 10x test.
+        imperfection: Height (m) of the bow in the DLO's stress-free shape (see the module
+            docstring); 0 gives the perfectly straight chain of earlier dlotk versions, which
+            cannot buckle under pure end compression. Logs written before this field existed
+            lack it in their material, which means 0.
     """
 
     length: float = 0.5
@@ -82,6 +96,7 @@ class MaterialParams:
     damping: float = 0.2
     density: float = 1100.0
     stiffness_scale: float = 1.0
+    imperfection: float = 1e-5
 
     def __post_init__(self) -> None:
         checks = {
@@ -92,6 +107,7 @@ class MaterialParams:
             "damping": (self.damping, 0.0, 1e3),
             "density": (self.density, 1.0, 1e5),
             "stiffness_scale": (self.stiffness_scale, 1e-3, 1e3),
+            "imperfection": (self.imperfection, 0.0, 0.01),
         }
         for name, (value, lo, hi) in checks.items():
             if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
@@ -114,6 +130,21 @@ class MaterialParams:
     def joint_stiffness(self) -> float:
         """Rotational spring of one hinge, EI / l (N m / rad)."""
         return self.flexural_rigidity / self.segment
+
+    def rest_angles(self) -> np.ndarray:
+        """Stress-free angle of each hinge (rad), ``(n_links - 1,)``.
+
+        The stress-free shape is the first buckling mode of a beam clamped at both ends, as
+        the chain discretises it: link ``j`` at heading ``c sin(2 pi j / (n_links - 1))``, so
+        the first and last links (the clamped ones) lie along the chord, the headings cancel
+        in pairs (the far end lies on the chord, exactly), and ``c`` makes the largest height
+        above the chord ``imperfection``.
+        """
+        n = self.n_links
+        mode = np.sin(2 * np.pi * np.arange(n) / (n - 1))
+        height = np.abs(np.cumsum(self.segment * mode)).max()
+        heading = self.imperfection / height * mode
+        return np.diff(heading)
 
     def to_dict(self) -> dict[str, float | int]:
         """Plain dict for logging."""
@@ -152,13 +183,14 @@ def build_mjcf(
     for i, s in enumerate(kp_s):
         j = min(int(s // seg), material.n_links - 1)
         kp_by_link.setdefault(j, []).append((i, float(s - j * seg)))
+    rest = material.rest_angles()
     for j in range(material.n_links):
         pos = "0 0 0" if j == 0 else f"{seg:.9g} 0 0"
         joint = (
             ""
             if j == 0
             else f'<joint name="bend_{j}" type="hinge" axis="0 0 1" stiffness="{k:.9g}" '
-            f'damping="{material.damping:.9g}" springref="0" armature="{JOINT_ARMATURE:g}"/>'
+            f'damping="{material.damping:.9g}" springref="{rest[j - 1]:.9g}" armature="{JOINT_ARMATURE:g}"/>'
         )
         sites = "".join(
             f'<site name="{KEYPOINT_SITE.format(i)}" pos="{off:.9g} 0 0" size="{r * 0.6:.4g}" rgba="1 .5 0 1"/>'

@@ -187,7 +187,7 @@ class BatchSim:
                 nstep=self.config.substeps,
                 # Without an explicit warmstart, rollout reuses whatever its MjData last
                 # solved, so results would depend on how the batch is split over threads
-                # (a straight DLO under compression buckles either way on such a difference).
+                # (near a singular configuration, such as a taut DLO, such a difference grows).
                 initial_warmstart=self._warmstart[a:b],
                 state=self._state_out[a:b],
                 sensordata=self._sensor_out[a:b],
