@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import signal
 import subprocess
@@ -154,6 +156,25 @@ def _check_run(run: Path, epochs: int) -> dict:  # type: ignore[type-arg]
         assert sum(ends.values()) == x["episodes"]
         if x["episodes"]:
             assert x["train_unsafe_rate"] == sum(ends.get(k, 0) for k in unsafe) / x["episodes"]
+    # The curve carries the unsafe-end rates: each evaluation's (all its episodes are in
+    # RUN/eval) and the training episodes' of the epoch before it (the random phase's at
+    # evaluation 0).
+    rows = list(csv.DictReader(io.StringIO("\n".join(curve))))
+    by_epoch = {x["epoch"]: x for x in lines}
+    random_ends = [
+        ds.read(e).end_reason for e in ds.episode_ids() if ds.read(e).config.get("stage") == "random"
+    ]
+    random_ends = [r for r in random_ends if r != "stopped"]  # the phase's cut last episode
+    assert float(rows[0]["train_unsafe_rate"]) == pytest.approx(
+        sum(r in unsafe for r in random_ends) / len(random_ends)
+    )
+    for row in rows[1:]:
+        done = by_epoch[int(float(row["epoch"])) - 1]
+        if done["episodes"]:
+            assert float(row["train_unsafe_rate"]) == pytest.approx(done["train_unsafe_rate"])
+    evals = Dataset.open(run / "eval").entries().values()
+    unsafe_evals = sum(e["end_reason"] in unsafe for e in evals)
+    assert sum(float(r["eval_unsafe_rate"]) for r in rows) * 50 == pytest.approx(unsafe_evals)
     logged: dict[str, int] = {}
     for e in ds.entries().values():  # but the episode in flight when the run stopped
         if e["end_reason"] != "stopped":

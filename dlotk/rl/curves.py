@@ -19,6 +19,8 @@ CURVE_COLUMNS = (
     "mean_min_error_mm",
     "mean_final_error_mm",
     "eval_s",
+    "eval_unsafe_rate",
+    "train_unsafe_rate",
 )
 
 
@@ -39,7 +41,8 @@ def write_curve_table(rows: Sequence[Mapping[str, float]], stem: Path) -> tuple[
         w = csv.DictWriter(f, fieldnames=CURVE_COLUMNS, extrasaction="ignore")
         w.writeheader()
         for row in rows:
-            w.writerow({k: row.get(k, "") for k in CURVE_COLUMNS})
+            # nan for a column the row lacks (a row recorded before the column existed).
+            w.writerow({k: row.get(k, float("nan")) for k in CURVE_COLUMNS})
     os.replace(tmp, csv_path)
     lines = ["| " + " | ".join(CURVE_COLUMNS) + " |", "|" + " --- |" * len(CURVE_COLUMNS)]
     lines += ["| " + " | ".join(_fmt(row.get(k, float("nan"))) for k in CURVE_COLUMNS) + " |" for row in rows]
@@ -50,7 +53,11 @@ def write_curve_table(rows: Sequence[Mapping[str, float]], stem: Path) -> tuple[
 
 
 def plot_curves(runs: Mapping[str, Sequence[Mapping[str, float]]], path: Path, title: str = "") -> Path:
-    """A 2x2 PNG: success rate and mean minimum error, against environment steps and wall-clock.
+    """A 3x2 PNG: success, mean minimum error and unsafe-end rate against steps and wall-clock.
+
+    The unsafe-end rate is drawn for the evaluation episodes (solid) and the training episodes
+    of the epoch before each evaluation (dashed, the same colour); curves written before those
+    columns existed leave that row empty.
 
     Args:
         runs: Curve rows by label (one line per label).
@@ -62,26 +69,31 @@ def plot_curves(runs: Mapping[str, Sequence[Mapping[str, float]]], path: Path, t
     matplotlib.use("Agg")  # files only; never a window
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharey="row")
+    def column(rows: Sequence[Mapping[str, float]], key: str, scale: float = 1.0) -> np.ndarray:
+        return np.array([float(r.get(key, float("nan"))) for r in rows]) * scale
+
+    fig, axes = plt.subplots(3, 2, figsize=(11, 10), sharey="row")
     for label, rows in runs.items():
         if not rows:
             continue
-        steps = np.array([r["env_steps"] for r in rows]) / 1e3
-        wall = np.array([r["wall_s"] for r in rows]) / 60
-        succ = np.array([r["success_rate"] for r in rows]) * 100
-        err = np.array([r["mean_min_error_mm"] for r in rows])
-        for ax, x, y in (
-            (axes[0, 0], steps, succ),
-            (axes[0, 1], wall, succ),
-            (axes[1, 0], steps, err),
-            (axes[1, 1], wall, err),
-        ):
-            ax.plot(x, y, marker="o", markersize=3, label=label)
+        steps = column(rows, "env_steps", 1e-3)
+        wall = column(rows, "wall_s", 1 / 60)
+        succ = column(rows, "success_rate", 100)
+        err = column(rows, "mean_min_error_mm")
+        unsafe_eval = column(rows, "eval_unsafe_rate", 100)
+        unsafe_train = column(rows, "train_unsafe_rate", 100)
+        for col, x in enumerate((steps, wall)):
+            (line,) = axes[0, col].plot(x, succ, marker="o", markersize=3, label=label)
+            axes[1, col].plot(x, err, marker="o", markersize=3, color=line.get_color())
+            axes[2, col].plot(x, unsafe_eval, marker="o", markersize=3, color=line.get_color())
+            axes[2, col].plot(x, unsafe_train, linestyle="--", color=line.get_color(), alpha=0.7)
     axes[0, 0].set_ylim(-3, 103)  # shared by the row: always the whole 0-100 % range
+    axes[2, 0].set_ylim(-3, 103)
     axes[0, 0].set_ylabel("success rate (%), eps_RL = 20 mm")
     axes[1, 0].set_ylabel("mean minimum error (mm)")
-    axes[1, 0].set_xlabel("environment steps (thousands)")
-    axes[1, 1].set_xlabel("training wall-clock (min, evaluation excluded)")
+    axes[2, 0].set_ylabel("unsafe ends (%): evaluation, - - training")
+    axes[2, 0].set_xlabel("environment steps (thousands)")
+    axes[2, 1].set_xlabel("training wall-clock (min, evaluation excluded)")
     for ax in axes.flat:
         ax.grid(alpha=0.3)
     axes[0, 0].legend(loc="best", fontsize=8)

@@ -9,8 +9,9 @@ One :class:`Trainer` runs either algorithm in a run directory that explains itse
       eval_targets.npz     the fixed periodic-evaluation set the curves are measured on
       checkpoints/         latest.pt (everything to resume), agent.pt (SAC.load), model.pt (Ensemble.load)
       metrics.jsonl        one line per epoch: losses, model report, rollouts, timings
-      curves.csv/.md/.png  learning curves: success rate and mean minimum error against
-                           environment steps and against training wall-clock
+      curves.csv/.md/.png  learning curves: success rate, mean minimum error and unsafe-end
+                           rate (evaluation, and training episodes of the epoch before)
+                           against environment steps and against training wall-clock
 
 **The loop.** A random-policy phase fills the real buffer (``random_steps``, or an initial
 dataset from ``dlotk collect``). Each epoch then: the goal generator is refreshed; (MBPO) the
@@ -57,7 +58,7 @@ from dlotk.rl.goals import GENERATORS, GoalContext, make_goal_generator
 from dlotk.rl.sac import SAC, SACConfig
 from dlotk.scale import check_backend, ray_session
 from dlotk.sim.config import UNSAFE_COSTS, EnvConfig, InitMode, RewardConfig
-from dlotk.sim.env import VecDLOEnv
+from dlotk.sim.env import FAILURES, VecDLOEnv
 from dlotk.sim.explore import Explorer
 
 Algo = Literal["mbpo", "sac"]
@@ -895,6 +896,14 @@ class Trainer:
             "mean_min_error_mm": result.mean_min_error * 1e3,
             "mean_final_error_mm": result.mean_final_error * 1e3,
             "eval_s": round(dt, 2),
+            # Unsafe ends of the deterministic policy's evaluation episodes, and of the training
+            # episodes of the epoch just done (NaN before any): whether the policy learns to stay.
+            "eval_unsafe_rate": sum(result.end_reasons.get(f, 0) for f in FAILURES[1:]) / len(self.targets),
+            "train_unsafe_rate": (
+                self._epoch_log.get("unsafe", 0) / self._epoch_log["episodes"]
+                if self._epoch_log.get("episodes")
+                else float("nan")
+            ),
         }
         self.state.curve.append(row)
         self._live["eval_success"] = result.success_rate
