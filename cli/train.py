@@ -241,6 +241,11 @@ _UNSAFE_COST = typer.Option(
     "--unsafe-cost",
     help="What an unsafe end costs: none (the paper) | hold (holding the error to the time limit, discounted).",
 )
+_TRAIN_SHIELD = typer.Option(
+    None,
+    "--train-shield/--no-train-shield",
+    help="Send every training command through the safety layer (shielded exploration; evaluation stays raw).",
+)
 _VISUALS = visuals_option()
 _INIT_DATASET = typer.Option(
     None, "--init-dataset", help="Dataset loaded into the real buffer instead of the random phase."
@@ -310,6 +315,7 @@ def mbpo(
     max_episode_steps: int | None = _MAX_EP,
     eps_rl: float | None = _EPS_RL,
     unsafe_cost: str | None = _UNSAFE_COST,
+    train_shield: bool | None = _TRAIN_SHIELD,
     checkpoint_every: float | None = _CKPT_EVERY,
     visuals: bool = _VISUALS,
     quiet: bool = _QUIET,
@@ -326,7 +332,7 @@ def mbpo(
         eps_rl=eps_rl, goal_generator="uniform" if curriculum == "none" else curriculum,  # None: the profile's
         curriculum_candidates=curriculum_candidates, curriculum_rollouts=curriculum_rollouts,
         curriculum_horizon=curriculum_horizon, backend=backend, address=address,
-        task_candidates=task_candidates, visuals=visuals, unsafe_cost=unsafe_cost,
+        task_candidates=task_candidates, visuals=visuals, unsafe_cost=unsafe_cost, train_shield=train_shield,
     )  # fmt: skip
 
 
@@ -347,6 +353,7 @@ def sac(
     max_episode_steps: int | None = _MAX_EP,
     eps_rl: float | None = _EPS_RL,
     unsafe_cost: str | None = _UNSAFE_COST,
+    train_shield: bool | None = _TRAIN_SHIELD,
     checkpoint_every: float | None = _CKPT_EVERY,
     visuals: bool = _VISUALS,
     quiet: bool = _QUIET,
@@ -357,6 +364,7 @@ def sac(
         threads=threads, epoch_steps=epoch_steps, random_steps=random_steps, init_dataset=init_dataset,
         updates_per_step=updates_per_step, eval_every=eval_every, max_episode_steps=max_episode_steps,
         checkpoint_every_s=checkpoint_every, eps_rl=eps_rl, visuals=visuals, unsafe_cost=unsafe_cost,
+        train_shield=train_shield,
     )  # fmt: skip
 
 

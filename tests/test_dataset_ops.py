@@ -24,9 +24,12 @@ from dlotk.logs.types import REWARD_TERMS
 runner = CliRunner()
 
 
-def _env(young: float = 5e6) -> dict[str, Any]:
+def _env(young: float = 5e6, imperfection: float | None = None) -> dict[str, Any]:
+    material: dict[str, Any] = {"young": young, "length": 0.5, "diameter": 0.01}
+    if imperfection is not None:  # None: a file written before the field existed
+        material["imperfection"] = imperfection
     return {
-        "material": {"young": young, "length": 0.5, "diameter": 0.01},
+        "material": material,
         "boxes": [{"x": [-0.4, -0.05], "y": [-0.2, 0.2]}, {"x": [0.05, 0.4], "y": [-0.2, 0.2]}],
         "max_step_pos": 0.01,
         "max_step_yaw": 0.05,
@@ -49,7 +52,9 @@ def _episode(
     w.close(end)
 
 
-def _make(root: Path, n: int = 6, young: float = 5e6, seed: int = 0) -> Path:
+def _make(
+    root: Path, n: int = 6, young: float = 5e6, seed: int = 0, imperfection: float | None = None
+) -> Path:
     ds = Dataset.create(root, {"created_by": "test"})
     rng = np.random.default_rng(seed)
     for j, eid in enumerate(ds.allocate_ids(n)):
@@ -58,7 +63,7 @@ def _make(root: Path, n: int = 6, young: float = 5e6, seed: int = 0) -> Path:
             "seed": 100 + j,
             "init": "diverse" if j % 2 else "straight",
             "controller": "two-stage" if j % 3 == 0 else "mpc",
-            "env": _env(young),
+            "env": _env(young, imperfection),
         }
         _episode(ds, eid, rng, cfg, "success" if j == 1 else "time_limit", 0.01 if j in (1, 4) else 0.1)
     return root
@@ -223,6 +228,16 @@ def test_merge_refuses_different_material(tmp_path: Path, src: Path) -> None:
         merge([src, b], tmp_path / "m")
     assert not (tmp_path / "m").exists()
     assert len(_valid(merge([src, b], tmp_path / "m2", allow_mixed=True).out)) == 8
+
+
+def test_merge_reads_a_material_field_a_file_lacks_as_what_it_meant(tmp_path: Path, src: Path) -> None:
+    # Files written before MaterialParams.imperfection existed simulated the straight chain
+    # (imperfection 0): they merge with files that say 0, not with the buckling DLO's.
+    bowed = _make(tmp_path / "bowed", n=2, imperfection=1e-5)
+    with pytest.raises(DataError, match=r"env.material.imperfection is 0.0 vs 1e-05"):
+        merge([src, bowed], tmp_path / "m")
+    straight = _make(tmp_path / "straight", n=2, imperfection=0.0)
+    assert len(_valid(merge([src, straight], tmp_path / "m2").out)) == 8
 
 
 def test_split_deterministic_disjoint_complete(tmp_path: Path, src: Path) -> None:

@@ -453,3 +453,43 @@ def test_unsafe_cost_hold_is_logged_on_every_unsafe_end(tmp_path: Path) -> None:
     assert seen > 0
     one_line_error(invoke("train", "sac", "--run-dir", str(tmp_path / "x"), *TINY, "--unsafe-cost", "always"),
                    "--unsafe-cost")  # fmt: skip
+
+
+def test_shielded_exploration_sends_every_training_command_through_the_safety_layer(tmp_path: Path) -> None:
+    def ends(run: Path) -> list[tuple[str, bool]]:
+        ds = Dataset.open(run / "episodes")
+        return [(ds.read(e).end_reason, ds.read(e).config["shield"]) for e in ds.episode_ids()]
+
+    unsafe = ("out_of_bounds", "overstretch", "sim_unstable")
+    raw, shielded = tmp_path / "raw", tmp_path / "shielded"
+    for run, flag in ((raw, "--no-train-shield"), (shielded, "--train-shield")):
+        args = _sac_args(run, epochs=1, epoch_steps=60, random_steps=60, max_episode_steps=30)
+        assert invoke(*args, "--threads", "1", flag).exit_code == 0
+    # From the taut straight start half of all random first steps overstretch the DLO; the
+    # layer lets none of them through, in the random phase or the policy's.
+    assert sum(r in unsafe for r, _ in ends(raw)) >= 5 and not any(s for _, s in ends(raw))
+    assert not any(r in unsafe for r, _ in ends(shielded)) and all(s for _, s in ends(shielded))
+    # It changes what is learned, so a run cannot be resumed with the other setting.
+    args = _sac_args(shielded, epochs=2, epoch_steps=60, random_steps=60, max_episode_steps=30)
+    result = invoke(*args, "--threads", "1", "--no-train-shield")
+    one_line_error(result, "train_shield: True -> False")
+
+
+def test_a_moved_run_resumes_but_not_on_another_simulated_dlo(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    args = _sac_args(run, epochs=1, epoch_steps=30, random_steps=30, max_episode_steps=15)
+    assert invoke(*args, "--threads", "1").exit_code == 0
+    moved = tmp_path / "moved"
+    run.rename(moved)
+    args = _sac_args(moved, epochs=2, epoch_steps=30, random_steps=30, max_episode_steps=15)
+    result = invoke(*args, "--threads", "1")
+    assert result.exit_code == 0 and "resumed sac to epoch 2/2" in result.output
+    # A run recorded before MaterialParams.imperfection existed trained on the straight chain:
+    # continuing it on the buckling one would mix two simulators in one buffer.
+    cfg_path = moved / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    del cfg["env"]["material"]["imperfection"]
+    cfg_path.write_text(json.dumps(cfg))
+    args = _sac_args(moved, epochs=3, epoch_steps=30, random_steps=30, max_episode_steps=15)
+    result = invoke(*args, "--threads", "1")
+    one_line_error(result, "another simulated DLO (material.imperfection: 0.0 -> 1e-05")

@@ -31,6 +31,7 @@ from dlotk.logs.dataset import INDEX, Dataset, _entry
 from dlotk.logs.reader import episode_info
 from dlotk.logs.writer import PARTIAL_SUFFIX
 from dlotk.outputs import claim_folder
+from dlotk.sim.model import material_as_logged
 
 ORIGIN = "origin.json"
 SETUP_FIELDS = ("material", "boxes", "max_step_pos", "max_step_yaw", "timestep", "substeps")
@@ -157,6 +158,8 @@ def _setups(ds: Dataset) -> list[dict[str, Any]]:
     for eid in ds.episode_ids():
         env = episode_info(ds.episode_path(eid)).config.get("env", {})
         setup = {k: env.get(k) for k in SETUP_FIELDS}
+        if isinstance(setup["material"], dict):
+            setup["material"] = material_as_logged(setup["material"])
         if setup not in seen:
             seen.append(setup)
     return seen

@@ -60,6 +60,8 @@ from dlotk.scale import check_backend, ray_session
 from dlotk.sim.config import UNSAFE_COSTS, EnvConfig, InitMode, RewardConfig
 from dlotk.sim.env import FAILURES, VecDLOEnv
 from dlotk.sim.explore import Explorer
+from dlotk.sim.model import material_as_logged
+from dlotk.sim.safety import safe_increment
 
 Algo = Literal["mbpo", "sac"]
 Profile = Literal["cpu", "paper"]
@@ -114,7 +116,7 @@ PROFILES: dict[str, dict[str, Any]] = {
 SAC_OVERRIDES: dict[str, Any] = {"updates_per_step": 1, "goal_generator": "uniform"}
 RESUMABLE_CHANGES = (
     "epochs", "device", "threads", "checkpoint_every_s", "eval_envs", "backend", "address", "task_candidates",
-    "visuals",
+    "visuals", "run_dir",  # a run folder moved or copied elsewhere resumes where it is
 )  # fmt: skip
 """Settings a resumed run may change; any other difference means another run."""
 
@@ -167,6 +169,10 @@ class TrainRunConfig:
         unsafe_cost: What an unsafe end costs (:class:`~dlotk.sim.config.RewardConfig`):
             ``"none"``, the paper's reward, or ``"hold"``, the discounted cost of holding the
             error to the time limit (a deviation from the paper; issue 19), with SAC's gamma.
+        train_shield: Send every training command (random phase and policy) through the
+            safety layer (:func:`~dlotk.sim.safety.safe_increment`), the executed increment
+            being what the buffers and logs hold: shielded exploration, an ablation (issue 19).
+            Periodic evaluation always sends the policy's raw commands (the paper's protocol).
         checkpoint_every_s: Least time between checkpoints at episode ends.
         visuals: Also log the Foxglove topics in training and evaluation episodes, so that an
             episode file draws in rerun or Foxglove by itself (about 2.3x the size; ``dlotk
@@ -213,6 +219,7 @@ class TrainRunConfig:
     max_episode_steps: int = 250
     eps_rl: float = 0.02
     unsafe_cost: str = "none"
+    train_shield: bool = False
     checkpoint_every_s: float = 60.0
     visuals: bool = True
     backend: str = "local"
@@ -503,6 +510,18 @@ class Trainer:
                 raise DlotkError(
                     f"{self.root} holds another run ({shown}); resume it with the same settings or use a new --run-dir"
                 )
+            # The simulated DLO itself may have changed with dlotk (e.g. its imperfection): a run
+            # continued on other physics would mix two setups in one buffer and one model.
+            logged = self._previous.get("env", {}).get("material")
+            was = material_as_logged(logged) if isinstance(logged, dict) else {}
+            now = self.env_config.material.to_dict()
+            changed = sorted(k for k in now if was and was.get(k) != now[k])
+            if changed:
+                shown = ", ".join(f"material.{k}: {was.get(k)!r} -> {now[k]!r}" for k in changed[:4])
+                raise DlotkError(
+                    f"{self.root} was trained on another simulated DLO ({shown}, a newer dlotk); "
+                    "use a new --run-dir"
+                )
             ckpt = self.root / "checkpoints" / "latest.pt"
             if ckpt.exists():
                 self._load_state(ckpt)
@@ -702,7 +721,10 @@ class Trainer:
         goal = self.goals.sample(self.real, self.rng)
         obs, info = self.venv.reset_one(0, seed=seed, goal="initial" if goal is None else goal)
         ep_id = self.episodes.allocate_ids(1)[0]
-        meta = {**self._episode_meta(), "episode_index": j, "seed": seed, "stage": self._ep_stage}
+        meta = {
+            **self._episode_meta(), "episode_index": j, "seed": seed, "stage": self._ep_stage,
+            "shield": self.config.train_shield,
+        }  # fmt: skip
         w = self.episodes.writer(ep_id, meta, visuals=self.config.visuals)
         w.reset(
             self.venv.sim.time(0),
@@ -717,6 +739,11 @@ class Trainer:
     def _env_step(self, action: np.ndarray, stage: str) -> None:
         if self._writer is None:
             self._start_episode()
+        if self.config.train_shield:
+            # What the safety layer lets through is what the grippers do, so the buffers (and the
+            # dynamics model) learn from the executed increment.
+            v = self.venv
+            action = np.ravel(safe_increment(self.env_config, v.sim.pose[0], action, v.X[0]))
         o, rew, term, trunc, infos = self.venv.step(action.reshape(1, -1), np.array([0]))
         info = infos[0]
         v = self.venv

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import mujoco
 import numpy as np
@@ -66,6 +66,15 @@ markers."""
 GRIPPER_CLEARANCE = 0.004
 """Gap (m) between a gripper's visual box and the rim of the end marker it holds: the boxes sit
 outboard of the grasp points so that the overhead camera sees both end markers."""
+
+
+MATERIAL_FIELDS_ADDED = {"imperfection": 0.0}
+"""Material fields added after the first logs, with the value a log that lacks one was made with."""
+
+
+def material_as_logged(material: dict[str, Any]) -> dict[str, Any]:
+    """A logged material dict with every field present: an absent one at what it meant then."""
+    return {**MATERIAL_FIELDS_ADDED, **material}
 
 
 @dataclass(frozen=True)
