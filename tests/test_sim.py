@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -14,10 +15,12 @@ from gymnasium.utils.env_checker import check_env
 import dlotk.sim  # noqa: F401  (registers the env id)
 from dlotk.constants import ENV_ID, N_KEYPOINTS
 from dlotk.errors import DlotkError, GoalError
+from dlotk.logs.dataset import Dataset
 from dlotk.sim.config import EnvConfig, RewardConfig, WorkspaceBox
-from dlotk.sim.env import DLOShapeEnv, EpisodeRules, VecDLOEnv
+from dlotk.sim.env import DLOShapeEnv, EpisodeRules, VecDLOEnv, straight_pose
 from dlotk.sim.explore import Explorer
 from dlotk.sim.model import MaterialParams, build_model
+from dlotk.sim.physics import BatchSim
 from dlotk.sim.shapes import load_goals, shape_error, straight_shape, validate_goal
 
 
@@ -452,3 +455,21 @@ def test_an_unstable_step_terminates_as_sim_unstable() -> None:
     r = np.array([[[-0.25, 0.0, 0.0], [0.25, 0.0, 0.0]]])
     _, term, _, infos = rules.outcomes(np.array([0.05]), r, None, [ep], unstable=np.array([True]))
     assert term[0] and infos[0]["end_reason"] == "sim_unstable"
+
+
+@pytest.mark.parametrize("suite", ["eval_straight", "eval_diverse"])
+def test_the_shipped_suites_walks_still_reach_their_targets(suite: str) -> None:
+    # Each shipped case is the end of a logged walk from the straight start (made before the DLO
+    # had its imperfection). Re-simulated open-loop on today's DLO, the walk must still reach the
+    # case's initial state and target: the suites stay reachable by construction.
+    root = Path(__file__).resolve().parents[1] / "datasets" / suite
+    manifest = json.loads((root / "suite.json").read_text())
+    ds = Dataset.open(root)
+    cfg = EnvConfig()
+    for case in manifest["cases"][:4]:
+        ep = ds.read(case["episode_id"])
+        sim = BatchSim(cfg, 1)
+        sim.set_pose(0, straight_pose(cfg.material.length))
+        shapes = [sim.keypoints()[0]] + [sim.step(dr[None])[0] for dr in ep.dr]
+        assert shape_error(shapes[case["init_step"]], np.array(case["init_X"])) < 1e-4
+        assert shape_error(shapes[-1], np.array(case["goal"])) < 1e-4
