@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -36,6 +37,37 @@ def test_method_labels() -> None:
     assert method_of({"algo": "sac", "goal_generator": "uniform"}) == "model-free SAC"
     assert method_of({"algo": "mbpo", "goal_generator": "uniform"}) == "MBPO, no curriculum"
     assert method_of({"algo": "mbpo", "goal_generator": "full"}) == "MBPO + self-curriculum"
+
+
+def test_runs_that_learn_differently_are_never_seeds_of_one_method(tmp_path: Path) -> None:
+    assert method_of({"algo": "mbpo", "goal_generator": "uniform", "unsafe_cost": "hold"}) == (
+        "MBPO, no curriculum, unsafe cost hold"
+    )
+    assert method_of({"algo": "sac", "train_shield": True, "eps_rl": 0.003}) == (
+        "model-free SAC, shielded exploration, eps_RL 3 mm"
+    )
+    assert method_of({"algo": "sac", "unsafe_cost": "none", "train_shield": False, "eps_rl": 0.02}) == (
+        "model-free SAC"
+    )
+    runs = []
+    for name, cost, unsafe in (("none", "none", [0.9, 0.8]), ("hold", "hold", [0.9, 0.2])):
+        d = _run(tmp_path, name, "mbpo", "uniform", 0, [0.0, 0.1])
+        cfg = json.loads((d / "config.json").read_text())
+        cfg["run"]["unsafe_cost"] = cost
+        (d / "config.json").write_text(json.dumps(cfg))
+        rows = list(csv.DictReader((d / "curves.csv").read_text().splitlines()))
+        for row, u in zip(rows, unsafe, strict=True):
+            row["eval_unsafe_rate"], row["train_unsafe_rate"] = u, u / 2
+        write_curve_table([{k: float(v) for k, v in r.items()} for r in rows], d / "curves")
+        runs.append(load_run_curve(d))
+    comp = compare_runs(runs)
+    by = {r["method"]: r for r in comp.summary}
+    assert set(by) == {"MBPO, no curriculum", "MBPO, no curriculum, unsafe cost hold"}
+    assert by["MBPO, no curriculum, unsafe cost hold"]["eval_unsafe"] == pytest.approx(0.2)
+    assert by["MBPO, no curriculum"]["train_unsafe"] == pytest.approx(0.4)
+    # Curves written before the unsafe-end columns compare too, those cells left empty.
+    old = compare_runs([load_run_curve(_run(tmp_path, "old", "sac", "uniform", 0, [0.0, 0.1]))])
+    assert math.isnan(old.summary[0]["eval_unsafe"])
 
 
 def test_groups_seeds_reads_one_budget_and_times_against_the_baseline(tmp_path: Path) -> None:

@@ -43,6 +43,8 @@ SUMMARY_COLUMNS = (
     "success_per_seed",
     "best_success",
     "min_error_mm",
+    "eval_unsafe",
+    "train_unsafe",
     "wall_min",
     "steps_to_baseline",
     "speedup",
@@ -56,6 +58,8 @@ RUN_COLUMNS = (
     "success",
     "best_success",
     "min_error_mm",
+    "eval_unsafe",
+    "train_unsafe",
     "wall_min",
 )
 CURVE_COLUMNS = ("init", "method", "env_steps", "seeds", "success_mean", "success_min", "success_max",
@@ -69,11 +73,25 @@ runs' evaluations of the same epoch are then still compared with each other."""
 
 
 def method_of(run: Mapping[str, Any]) -> str:
-    """The method label of a run's ``config.json["run"]`` (see :data:`METHODS`)."""
+    """The method label of a run's ``config.json["run"]`` (see :data:`METHODS`).
+
+    Settings that change what is learned beyond the algorithm and its goals are named after it
+    (an unsafe-end cost, shielded exploration, another eps_RL), so that runs which differ in
+    them are never averaged as seeds of one method.
+    """
     if run.get("algo") == "sac":
-        return METHODS["sac"]
-    gen = str(run.get("goal_generator", "uniform"))
-    return METHODS.get(gen, f"MBPO + {gen}")
+        label = METHODS["sac"]
+    else:
+        gen = str(run.get("goal_generator", "uniform"))
+        label = METHODS.get(gen, f"MBPO + {gen}")
+    if run.get("unsafe_cost", "none") != "none":
+        label += f", unsafe cost {run['unsafe_cost']}"
+    if run.get("train_shield"):
+        label += ", shielded exploration"
+    eps = float(run.get("eps_rl", 0.02))
+    if abs(eps - 0.02) > 1e-12:
+        label += f", eps_RL {eps * 1e3:g} mm"
+    return label
 
 
 @dataclass(frozen=True)
@@ -155,13 +173,16 @@ def _mean_curve(group: Group, budget: float) -> dict[str, np.ndarray]:
             rows.append(match)
 
     def col(key: str) -> np.ndarray:
-        return np.array([[m[key] for m in match] for match in rows]).reshape(len(rows), len(per_run)).T
+        # nan where a curve predates the column (the unsafe-end rates)
+        values = [[m.get(key, float("nan")) for m in match] for match in rows]
+        return np.array(values, dtype=float).reshape(len(rows), len(per_run)).T
 
     return {
         "steps": np.array(steps),
         "succ": col("success_rate"),
         "err": col("mean_min_error_mm"),
         "wall": col("wall_s"),
+        "unsafe": col("eval_unsafe_rate"),
     }
 
 
@@ -233,6 +254,8 @@ def compare_runs(runs: Sequence[RunCurve], budget: float | None = None) -> Compa
             "success_per_seed": "/".join(f"{s:.0%}" for s in succ),
             "best_success": float(np.mean([max(x["success_rate"] for x in run.until(b)) for run in g.runs])),
             "min_error_mm": float(np.mean([x["mean_min_error_mm"] for x in last])),
+            "eval_unsafe": _mean_of(last, "eval_unsafe_rate"),
+            "train_unsafe": _mean_of(last, "train_unsafe_rate"),
             "wall_min": float(np.mean([x["wall_s"] for x in last]) / 60),
             "steps_to_baseline": steps_txt, "speedup": speed,
             "_target": target,
@@ -241,7 +264,8 @@ def compare_runs(runs: Sequence[RunCurve], budget: float | None = None) -> Compa
             per_run.append({
                 "init": g.init, "method": g.method, "seed": run.seed, "run": str(run.path), "budget": int(b),
                 "success": x["success_rate"], "best_success": max(y["success_rate"] for y in run.until(b)),
-                "min_error_mm": x["mean_min_error_mm"], "wall_min": x["wall_s"] / 60,
+                "min_error_mm": x["mean_min_error_mm"], "eval_unsafe": _mean_of([x], "eval_unsafe_rate"),
+                "train_unsafe": _mean_of([x], "train_unsafe_rate"), "wall_min": x["wall_s"] / 60,
             })  # fmt: skip
         c = g.mean = _mean_curve(g, b)
         for j, s in enumerate(c["steps"]):
@@ -254,9 +278,17 @@ def compare_runs(runs: Sequence[RunCurve], budget: float | None = None) -> Compa
     return Comparison(b, list(groups.values()), summary, per_run, curve_rows)
 
 
+def _mean_of(rows: Sequence[Mapping[str, float]], key: str) -> float:
+    """Mean of a curve column over rows; nan where no row has it (curves written before it)."""
+    values = [float(r[key]) for r in rows if key in r and not np.isnan(r[key])]
+    return float(np.mean(values)) if values else float("nan")
+
+
 def _cell(v: Any, key: str) -> str:
     if isinstance(v, float):
-        return f"{v:.0%}" if "success" in key else f"{v:.1f}"
+        if np.isnan(v):
+            return "-"
+        return f"{v:.0%}" if "success" in key or "unsafe" in key else f"{v:.1f}"
     return str(v)
 
 
@@ -325,8 +357,8 @@ def write_comparison(comp: Comparison, stem: Path, title: str = "") -> list[Path
 def plot_comparison(comp: Comparison, path: Path, title: str = "") -> Path:
     """Draw the comparison as a PNG, one row of three panels per initial condition.
 
-    Success against steps and against wall-clock, and the mean minimum error against steps;
-    each group's mean over seeds, with their range shaded.
+    Success against steps and against wall-clock, the mean minimum error and the evaluation
+    episodes' unsafe-end rate against steps; each group's mean over seeds, with their range shaded.
     """
     import matplotlib
 
@@ -334,7 +366,7 @@ def plot_comparison(comp: Comparison, path: Path, title: str = "") -> Path:
     import matplotlib.pyplot as plt
 
     inits = list(dict.fromkeys(g.init for g in comp.groups))
-    fig, axes = plt.subplots(len(inits), 3, figsize=(15, 4.2 * len(inits)), squeeze=False)
+    fig, axes = plt.subplots(len(inits), 4, figsize=(20, 4.2 * len(inits)), squeeze=False)
     colours = {m: f"C{i}" for i, m in enumerate(dict.fromkeys(g.method for g in comp.groups))}
     for g in comp.groups:
         ax = axes[inits.index(g.init)]
@@ -347,6 +379,10 @@ def plot_comparison(comp: Comparison, path: Path, title: str = "") -> Path:
         ax[1].plot(c["wall"].mean(0) / 60, succ.mean(0), "o-", ms=3, color=col)
         ax[2].plot(k, c["err"].mean(0), "o-", ms=3, color=col)
         ax[2].fill_between(k, c["err"].min(0), c["err"].max(0), color=col, alpha=0.15)
+        unsafe = c["unsafe"] * 100
+        if np.isfinite(unsafe).any():  # curves written before the column leave the panel empty
+            ax[3].plot(k, unsafe.mean(0), "o-", ms=3, color=col)
+            ax[3].fill_between(k, unsafe.min(0), unsafe.max(0), color=col, alpha=0.15)
     for i, init in enumerate(inits):
         ax = axes[i]
         ax[0].set_ylabel(f"{init} initial shape\nsuccess rate (%), eps_RL = 20 mm")
@@ -355,7 +391,9 @@ def plot_comparison(comp: Comparison, path: Path, title: str = "") -> Path:
         ax[0].set_xlabel("environment steps (thousands)")
         ax[1].set_xlabel("training wall-clock (min, evaluation excluded)")
         ax[2].set_xlabel("environment steps (thousands)")
-        for a in ax[:2]:
+        ax[3].set_ylabel("unsafe ends of evaluation episodes (%)")
+        ax[3].set_xlabel("environment steps (thousands)")
+        for a in (ax[0], ax[1], ax[3]):
             a.set_ylim(-3, 103)
         for a in ax:
             a.grid(alpha=0.3)
