@@ -20,7 +20,7 @@ if TYPE_CHECKING:
 
 HELP = """Evaluate controllers on the fixed evaluation suites (the paper's Table I and Fig. 7).
 
-Each case runs up to --max-steps steps (0.2 s each) from its initial state; success is an error below 10 mm. Every episode is logged to OUT/episodes (MCAP); the comparison table (average minimum error, successes, average minimum error and time to 10 mm over the successes) is printed and saved as OUT/results.md and OUT/results.csv; OUT/curves/ holds one error-curve PNG per case and OUT/replay.rrd the rerun recording. Several --controller options give one comparison table. Without --policy the shipped policies in datasets/policies/ are used (the one trained from the suite's initial condition).
+Each case runs up to --max-steps steps (0.2 s each) from its initial state; success is an error below 10 mm. Every episode is logged to OUT/episodes (MCAP); the comparison table (average minimum error, successes, average minimum error and time to 10 mm over the successes) is printed and saved as OUT/results.md and OUT/results.csv; OUT/curves/ holds one error-curve PNG per case and OUT/replay.rrd the rerun recording. Several --controller options give one comparison table, and so do several --protocol options: toolkit (every command through the rig's safety layer, the two-stage stall handover after 20 steps; the defaults) and paper (the controllers' raw commands, the paper's switching rule alone; the same as --no-shield --stall-steps 0). Without --policy the shipped policies in datasets/policies/ are used (the one trained from the suite's initial condition).
 
 Suites: straight (50 targets from the straight DLO), diverse (50 initial shapes and targets, opposite-curvature cases tagged), a suite folder from `dlotk dataset suite`, or your own target file (.npy (N,13,2) or .csv, 26 numbers a line; each target from the straight start; a target the grippers cannot hold is refused with the reason).
 
@@ -29,6 +29,8 @@ Examples:
   dlotk eval --controller two-stage --controller servo --suite straight --out runs/eval-straight
 
   dlotk eval -c two-stage -c rl -c servo -c mpc --suite straight --suite diverse --workers 2 --out runs/table1
+
+  dlotk eval -c two-stage -c servo -c rl --suite straight --suite diverse --protocol toolkit --protocol paper --out runs/both
 
   dlotk eval -c two-stage --suite diverse --stiffness-scale 10 --out runs/stiff
 
@@ -105,6 +107,12 @@ def eval_command(
         "--shield/--no-shield",
         help="The rig's safety layer on every command (--no-shield: the paper's raw commands).",
     ),
+    protocol: list[str] = typer.Option(
+        [],
+        "--protocol",
+        help="toolkit (safety layer, stall handover) | paper (raw commands, the paper's rule alone); "
+        "repeat to run both in one table (instead of --shield/--stall-steps).",
+    ),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Per-case error-curve PNGs."),
     replay: bool = typer.Option(True, "--replay/--no-replay", help="The rerun recording OUT/replay.rrd."),
     visuals: bool = visuals_option(),
@@ -119,7 +127,8 @@ def eval_command(
     cfg = EvalConfig(
         out=out, controllers=tuple(controller), suites=tuple(suite), stiffness_scales=tuple(stiffness_scale),
         policy=policy, rl_policy=rl_policy, model=model, workers=workers, cases=cases, max_steps=max_steps,
-        eps=eps, stall_steps=stall_steps, shield=shield, plots=plots, replay=replay, backend=backend,
+        eps=eps, stall_steps=stall_steps, shield=shield, protocols=tuple(protocol), plots=plots, replay=replay,
+        backend=backend,
         address=address, visuals=visuals, skip_bad=skip_bad,
     )  # fmt: skip
     t0 = time.perf_counter()

@@ -82,7 +82,7 @@ def test_eval_on_ray_equals_local(tmp_path: Path, die_flag: Path) -> None:
     local = evaluate(EvalConfig(out=tmp_path / "local", workers=1, **kw))  # type: ignore[arg-type]
     remote = evaluate(EvalConfig(out=tmp_path / "ray", workers=2, backend="ray", **kw))  # type: ignore[arg-type]
     assert remote.retried == []
-    assert [r[:9] for r in local.rows] == [r[:9] for r in remote.rows]  # the rest are decision times
+    assert [r[:10] for r in local.rows] == [r[:10] for r in remote.rows]  # the rest are decision times
     for key, res in local.results.items():
         for a, b in zip(res, remote.results[key], strict=True):
             assert (a.case_id, a.episode_id, a.end_reason, a.stages) == (

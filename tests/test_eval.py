@@ -44,10 +44,10 @@ def test_metrics_match_hand_computed_values() -> None:
     assert s.mean_min_error_success == pytest.approx(0.003)
     assert s.mean_time_success == pytest.approx(0.2)
     assert s.failures == {"overstretch": 1}
-    row = table_rows([("straight", "x", 1.0, [a, b, c], 12.0)])[0]
+    row = table_rows([("straight", "x", 1.0, "toolkit", [a, b, c], 12.0)])[0]
     # Both minimum-error columns in the same precision (5.7 beside 3.00 before).
-    assert row[4:8] == ["2/3", "5.67", "3.00", "0.2"]
-    assert "| straight | x | 1x |" in markdown_table([row])
+    assert row[5:9] == ["2/3", "5.67", "3.00", "0.2"]
+    assert "| straight | x | 1x | toolkit |" in markdown_table([row])
     empty = summarize([])
     assert empty.n == 0 and np.isnan(empty.mean_min_error)
 
@@ -148,7 +148,10 @@ def test_eval_end_to_end_through_the_cli(tmp_path: Path) -> None:
         "--workers", "1", "--out", str(out), "--quiet",
     )  # fmt: skip
     assert result.exit_code == 0, result.output
-    assert "| targets | two-stage | 1x | 2 |" in result.output and "| targets | servo |" in result.output
+    assert (
+        "| targets | two-stage | 1x | toolkit | 2 |" in result.output
+        and "| targets | servo |" in result.output
+    )
     assert (out / "results.md").exists() and (out / "results.csv").read_text().startswith("suite,controller")
     lines = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert len(lines) == 4 and {x["controller"] for x in lines} == {"two-stage", "servo"}
@@ -175,11 +178,55 @@ def test_eval_runs_cases_in_two_processes(tmp_path: Path) -> None:
         "--stiffness-scale", "1", "--stiffness-scale", "10", "--no-replay", "--no-plots", "--out", str(out), "-q",
     )  # fmt: skip
     assert result.exit_code == 0, result.output
-    assert "| diverse | servo | 10x | 2 |" in result.output
+    assert "| diverse | servo | 10x | toolkit | 2 |" in result.output
     ds = Dataset.open(out / "episodes")
     assert len(ds) == 4 and ds.check().ok
     scales = sorted(ds.read(e).config["stiffness_scale"] for e in ds.episode_ids())
     assert scales == [1.0, 1.0, 10.0, 10.0]
+
+
+def test_both_protocols_in_one_table(tmp_path: Path) -> None:
+    out = tmp_path / "both"
+    result = invoke(
+        "eval", "-c", "two-stage", "-c", "servo", "--suite", "straight", "--cases", "2", "--max-steps", "12",
+        "--workers", "1", "--protocol", "toolkit", "--protocol", "paper", "--no-replay", "--out", str(out), "-q",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    for c in ("two-stage", "servo"):
+        for p in ("toolkit", "paper"):
+            assert f"| straight | {c} | 1x | {p} | 2 |" in result.output
+    lines = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    assert len(lines) == 8 and sorted({x["protocol"] for x in lines}) == ["paper", "toolkit"]
+    ds = Dataset.open(out / "episodes")
+    assert len(ds) == 8 and ds.check().ok
+    assert sorted(ds.read(e).config["protocol"] for e in ds.episode_ids()) == ["paper"] * 4 + ["toolkit"] * 4
+    record = json.loads((out / "eval.json").read_text())
+    assert record["protocols"] == {
+        "toolkit": {"shield": True, "stall_steps": 20},
+        "paper": {"shield": False, "stall_steps": 0},
+    }
+    assert {p.parent.name for p in (out / "curves").rglob("*.png")} == {"straight-toolkit", "straight-paper"}
+    # The paper's protocol is the same as --no-shield --stall-steps 0, episode for episode.
+    alone = tmp_path / "raw"
+    result = invoke(
+        "eval", "-c", "two-stage", "-c", "servo", "--suite", "straight", "--cases", "2", "--max-steps", "12",
+        "--workers", "1", "--no-shield", "--stall-steps", "0", "--no-replay", "--no-plots", "--out", str(alone), "-q",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    raw = [json.loads(x) for x in (alone / "results.jsonl").read_text().splitlines()]
+    assert all(x["protocol"] == "paper" for x in raw)
+    paper = [x for x in lines if x["protocol"] == "paper"]
+    assert [(x["controller"], x["case_id"], x["min_error_mm"]) for x in paper] == [
+        (x["controller"], x["case_id"], x["min_error_mm"]) for x in raw
+    ]
+    one_line_error(
+        invoke("eval", "-c", "servo", "--protocol", "paper", "--no-shield", "--out", str(tmp_path / "x")),
+        "--protocol sets the safety layer and the stall handover itself",
+    )
+    one_line_error(
+        invoke("eval", "-c", "servo", "--protocol", "lab", "--out", str(tmp_path / "y")),
+        "is not one of toolkit, paper",
+    )
 
 
 def test_a_terminated_eval_stops_its_workers(tmp_path: Path) -> None:

@@ -30,6 +30,19 @@ from dlotk.outputs import claim_folder
 from dlotk.scale import check_backend, ray_session, require_ray
 from dlotk.sim.config import EnvConfig
 
+PROTOCOLS = {"toolkit": (True, 20), "paper": (False, 0)}
+"""Named protocols, ``--protocol NAME``: (safety layer on every command, two-stage stall
+handover steps). ``toolkit``: dlotk's defaults; ``paper``: the paper's raw commands and its
+switching rule alone."""
+
+
+def protocol_label(shield: bool, stall_steps: int) -> str:
+    """The protocol's name in :data:`PROTOCOLS`, or its two settings spelled out."""
+    for name, settings in PROTOCOLS.items():
+        if settings == (shield, stall_steps):
+            return name
+    return f"{'shield' if shield else 'raw commands'}, stall {stall_steps}"
+
 
 @dataclass(frozen=True)
 class EvalConfig:
@@ -51,6 +64,9 @@ class EvalConfig:
         stall_steps: Two-stage stall handover (0: off, the paper's rule alone).
         shield: Pass every command through the rig's safety layer (``False``: raw commands,
             the paper's protocol).
+        protocols: Named protocols (:data:`PROTOCOLS`) to run every controller, suite and
+            stiffness under, each a condition of its own in one table; empty: the one
+            protocol ``shield`` and ``stall_steps`` give.
         plots: Write the per-case error-curve PNGs.
         replay: Write the rerun recording.
         seed: Seed of the env resets (the settling of the initial state).
@@ -76,6 +92,7 @@ class EvalConfig:
     eps: float = 0.03
     stall_steps: int = 20
     shield: bool = True
+    protocols: tuple[str, ...] = ()
     plots: bool = True
     replay: bool = True
     seed: int = 0
@@ -110,14 +127,36 @@ class EvalConfig:
             raise ValueError(f"--eps {self.eps} is out of range (0, 1) m")
         if not 0 <= self.stall_steps <= 100_000:
             raise ValueError(f"--stall-steps {self.stall_steps} is out of range [0, 100000]")
+        for p in self.protocols:
+            if p not in PROTOCOLS:
+                raise ValueError(f"--protocol {p!r} is not one of {', '.join(PROTOCOLS)}")
+        if len(set(self.protocols)) != len(self.protocols):
+            raise ValueError(f"--protocol lists a protocol twice: {', '.join(self.protocols)}")
+        if self.protocols and (not self.shield or self.stall_steps != PROTOCOLS["toolkit"][1]):
+            raise ValueError(
+                "--protocol sets the safety layer and the stall handover itself; leave out --no-shield and --stall-steps"
+            )
         check_backend(self.backend, self.address)
 
-    def spec(self, controller: str, init: str) -> ControllerSpec:
-        """The controller's recipe for a suite of initial condition ``init``."""
+    def conditions(self) -> list[tuple[str, bool, int]]:
+        """Each protocol to run, as ``(name, shield, stall_steps)``."""
+        if self.protocols:
+            return [(p, *PROTOCOLS[p]) for p in self.protocols]
+        return [(protocol_label(self.shield, self.stall_steps), self.shield, self.stall_steps)]
+
+    def spec(self, controller: str, init: str, stall_steps: int | None = None) -> ControllerSpec:
+        """The controller's recipe for a suite of initial condition ``init``.
+
+        Args:
+            controller: One of :data:`~dlotk.eval.runner.CONTROLLERS`.
+            init: The suite's initial condition.
+            stall_steps: The protocol's stall handover (default: ``self.stall_steps``).
+        """
         policy = {"two-stage": self.policy, "rl": self.rl_policy or self.policy, "mpc": self.model}.get(
             controller
         )
-        return ControllerSpec(controller, policy, self.eps, self.stall_steps).resolved(init)
+        stall = self.stall_steps if stall_steps is None else stall_steps
+        return ControllerSpec(controller, policy, self.eps, stall).resolved(init)
 
 
 @dataclass
@@ -127,7 +166,7 @@ class EvalReport:
     Attributes:
         out: The output folder.
         rows: The comparison table's rows.
-        results: Per (suite, controller, stiffness), the case results.
+        results: Per (suite, controller, stiffness, protocol), the case results.
         markdown: The table as Markdown.
         files: The files written, by kind.
         retried: Case ids rerun because their Ray worker died (``"suite/controller/case"``).
@@ -135,7 +174,7 @@ class EvalReport:
 
     out: Path
     rows: list[list[str]]
-    results: dict[tuple[str, str, float], list[CaseResult]]
+    results: dict[tuple[str, str, float, str], list[CaseResult]]
     markdown: str
     files: dict[str, Any] = field(default_factory=dict)
     retried: list[str] = field(default_factory=list)
@@ -152,13 +191,13 @@ class EvalPlan:
     Attributes:
         config: The configuration.
         suites: The suites, already loaded (and cut to ``config.cases``).
-        specs: The recipe of each (controller, suite name).
+        specs: The recipe of each (controller, suite name, protocol name).
         replaces: The output folder holds an earlier demo, to be replaced (only the demo's is).
     """
 
     config: EvalConfig
     suites: list[EvalSuite]
-    specs: dict[tuple[str, str], ControllerSpec]
+    specs: dict[tuple[str, str, str], ControllerSpec]
     replaces: bool = False
 
     @property
@@ -168,6 +207,7 @@ class EvalPlan:
             sum(len(s) for s in self.suites)
             * len(self.config.controllers)
             * len(self.config.stiffness_scales)
+            * len(self.config.conditions())
         )
 
 
@@ -183,7 +223,12 @@ def prepare(config: EvalConfig, suites: list[EvalSuite] | None = None) -> EvalPl
         require_ray()
     if suites is None:
         suites = [resolve_suite(s, EnvConfig(), config.skip_bad).subset(config.cases) for s in config.suites]
-    specs = {(c, s.name): config.spec(c, s.init) for s in suites for c in config.controllers}
+    specs = {
+        (c, s.name, name): config.spec(c, s.init, stall)
+        for s in suites
+        for c in config.controllers
+        for name, _, stall in config.conditions()
+    }
     for spec in dict.fromkeys(specs.values()):
         check_controller_file(spec, "--rl-policy" if spec.name == "rl" and config.rl_policy else None)
     # Only the demo replaces its own earlier output; an evaluation is never written over.
@@ -265,41 +310,46 @@ def _evaluate(plan: EvalPlan, progress: ProgressFn | None) -> EvalReport:
             for s in suites
         ],
         "controllers": {
-            f"{c}@{s}": str(spec.policy) if spec.policy else None for (c, s), spec in specs.items()
+            f"{c}@{s}": str(spec.policy) if spec.policy else None for (c, s, _), spec in specs.items()
+        },
+        "protocols": {
+            name: {"shield": shield, "stall_steps": stall} for name, shield, stall in config.conditions()
         },
         **meta,
     }
     (config.out / "eval.json").write_text(json.dumps(record, indent=1, default=str) + "\n")
     retried: list[str] = []
-    groups: list[tuple[str, str, float, list[CaseResult], float]] = []
-    results: dict[tuple[str, str, float], list[CaseResult]] = {}
+    groups: list[tuple[str, str, float, str, list[CaseResult], float]] = []
+    results: dict[tuple[str, str, float, str], list[CaseResult]] = {}
+    conditions = config.conditions()
+    # One protocol needs no name in labels and folders (as before protocols were named).
+    named = {name: f", {name}" if len(conditions) > 1 else "" for name, _, _ in conditions}
     with (config.out / "results.jsonl").open("a") as jl:
         for suite in suites:
             for scale in config.stiffness_scales:
                 env = stiffer(base_env, scale)
-                for c in config.controllers:
-                    label = f"{c} on {suite.name} at {scale:g}x"
-                    run_cfg = RunConfig(env, config.max_steps, config.threshold, ds.root, config.seed,
-                                        {**meta, "suite": suite.name, "stiffness_scale": scale}, config.shield,
-                                        config.visuals)  # fmt: skip
+                for name, shield, _ in conditions:
+                    for c in config.controllers:
+                        label = f"{c} on {suite.name} at {scale:g}x{named[name]}"
+                        where = {"suite": suite.name, "stiffness_scale": scale, "protocol": name}
+                        run_cfg = RunConfig(env, config.max_steps, config.threshold, ds.root, config.seed,
+                                            {**meta, **where}, shield, config.visuals)  # fmt: skip
 
-                    def report(r: CaseResult, label: str = label) -> None:
-                        if progress is not None:
-                            progress(label, r)
+                        def report(r: CaseResult, label: str = label) -> None:
+                            if progress is not None:
+                                progress(label, r)
 
-                    t0 = time.perf_counter()
-                    again: list[str] = []
-                    res = run_suite(specs[(c, suite.name)], suite, run_cfg, config.workers, report,
-                                    config.backend, config.address, again)  # fmt: skip
-                    retried.extend(f"{suite.name}/{c}/{case}" for case in again)
-                    wall = time.perf_counter() - t0
-                    for r in res:
-                        jl.write(
-                            json.dumps({"suite": suite.name, "stiffness_scale": scale, **r.to_json()}) + "\n"
-                        )
-                    jl.flush()
-                    results[(suite.name, c, scale)] = res
-                    groups.append((suite.name, c, scale, res, wall))
+                        t0 = time.perf_counter()
+                        again: list[str] = []
+                        res = run_suite(specs[(c, suite.name, name)], suite, run_cfg, config.workers, report,
+                                        config.backend, config.address, again)  # fmt: skip
+                        retried.extend(f"{suite.name}/{c}/{name}/{case}" for case in again)
+                        wall = time.perf_counter() - t0
+                        for r in res:
+                            jl.write(json.dumps({**where, **r.to_json()}) + "\n")
+                        jl.flush()
+                        results[(suite.name, c, scale, name)] = res
+                        groups.append((suite.name, c, scale, name, res, wall))
     ds.write_card(quiet=True)  # the workers' own card updates are rate limited
     rows = table_rows(groups)
     md, csv_path = write_tables(rows, config.out)
@@ -307,17 +357,18 @@ def _evaluate(plan: EvalPlan, progress: ProgressFn | None) -> EvalReport:
     if config.plots:
         for suite in suites:
             for scale in config.stiffness_scales:
-                for k, case in enumerate(suite.cases):
-                    per = [results[(suite.name, c, scale)][k] for c in config.controllers]
-                    tag = "" if scale == 1.0 else f"-stiff{scale:g}x"
-                    files["plots"].append(
-                        plot_case(
-                            case.case_id,
-                            per,
-                            config.out / "curves" / f"{suite.name}{tag}" / f"{case.case_id}.png",
-                            config.eps,
+                for name, _, _ in conditions:
+                    tag = ("" if scale == 1.0 else f"-stiff{scale:g}x") + named[name].replace(", ", "-")
+                    for k, case in enumerate(suite.cases):
+                        per = [results[(suite.name, c, scale, name)][k] for c in config.controllers]
+                        files["plots"].append(
+                            plot_case(
+                                case.case_id,
+                                per,
+                                config.out / "curves" / f"{suite.name}{tag}" / f"{case.case_id}.png",
+                                config.eps,
+                            )
                         )
-                    )
     if config.replay:
         from dlotk.viz.replay import episodes_to_recording
 

@@ -16,6 +16,7 @@ COLUMNS = (
     "suite",
     "controller",
     "stiffness",
+    "protocol",
     "cases",
     "success",
     "avg min error (mm)",
@@ -36,16 +37,16 @@ def _fmt(x: float, digits: int = 1) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
 
-def table_rows(groups: Sequence[tuple[str, str, float, list[CaseResult], float]]) -> list[list[str]]:
-    """Rows of the comparison table, one per ``(suite, controller, stiffness, results, wall_s)``."""
+def table_rows(groups: Sequence[tuple[str, str, float, str, list[CaseResult], float]]) -> list[list[str]]:
+    """Rows of the comparison table, one per ``(suite, controller, stiffness, protocol, results, wall_s)``."""
     rows = []
-    for suite, controller, stiffness, results, wall in groups:
+    for suite, controller, stiffness, protocol, results, wall in groups:
         s: Summary = summarize(results)
         decide = np.concatenate([r.decide_s for r in results]) if results else np.zeros(0)
         p99 = float(np.percentile(decide, 99)) * 1e3 if len(decide) else float("nan")
         unsafe = ", ".join(f"{v} {k}" for k, v in sorted(s.failures.items())) or "0"
         rows.append([
-            suite, controller, f"{stiffness:g}x", str(s.n), f"{s.successes}/{s.n}", _fmt(s.mean_min_error * 1e3, ERROR_DIGITS),
+            suite, controller, f"{stiffness:g}x", protocol, str(s.n), f"{s.successes}/{s.n}", _fmt(s.mean_min_error * 1e3, ERROR_DIGITS),
             _fmt(s.mean_min_error_success * 1e3, ERROR_DIGITS), _fmt(s.mean_time_success), unsafe, _fmt(p99, 2), _fmt(wall, 0),
         ])  # fmt: skip
     return rows

@@ -289,6 +289,7 @@ def _run_connected(
     echo: Callable[[str], Any],
 ) -> RunReport:  # fmt: skip
     """The part of :func:`run_rig` that runs on a connected rig."""
+    from dlotk.eval.evaluate import protocol_label
     from dlotk.eval.report import plot_case, table_rows, write_tables
     from dlotk.logs.dataset import Dataset
     from dlotk.provenance import provenance
@@ -327,15 +328,18 @@ def _run_connected(
             break
     wall = time.perf_counter() - t_start
     results = [e.result for e in episodes]
-    groups: list[tuple[str, str, float, list[CaseResult], float]] = [
-        (suite.name, f"{spec.name} on {rig_cfg.name} (tracked)", 1.0, results, wall)
+    # The rig's drivers apply the safety layer to every command: the toolkit's protocol, or
+    # its shield with another stall handover.
+    protocol = protocol_label(True, config.stall_steps)
+    groups: list[tuple[str, str, float, str, list[CaseResult], float]] = [
+        (suite.name, f"{spec.name} on {rig_cfg.name} (tracked)", 1.0, protocol, results, wall)
     ]
     if world is not None:
         truth = [
             replace(twin_result(e), controller=f"{spec.name} on {rig_cfg.name} (true shape)")
             for e in episodes
         ]
-        groups.append((suite.name, truth[0].controller, 1.0, truth, wall))
+        groups.append((suite.name, truth[0].controller, 1.0, protocol, truth, wall))
     rows = table_rows(groups)
     md, _ = write_tables(rows, config.out)
     with (config.out / "results.jsonl").open("w") as jl:
