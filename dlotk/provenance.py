@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import os
 import platform
 import subprocess
 from pathlib import Path
@@ -35,6 +36,37 @@ def git_revision() -> str:
     return rev + ("-dirty" if dirty else "")
 
 
+MATRIX_FEATURES = ("amx_bf16", "avx512_bf16", "avx512f", "avx2", "fma")
+"""CPU flags that decide how fast dlotk's matmuls run (see ``/proc/cpuinfo``)."""
+
+
+@functools.cache
+def cpu() -> dict[str, Any]:
+    """This machine's CPU: model name, logical cores, and which of :data:`MATRIX_FEATURES` it has.
+
+    Every timing depends on these (bf16 is about 8x fp32 with AMX and emulated without), so a
+    figure is reported beside them. Off Linux the model is :func:`platform.processor`'s and the
+    features are not known (``None``).
+    """
+    model: str | None = None
+    flags: set[str] | None = None
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = (part.strip() for part in line.partition(":"))
+                if key == "model name" and model is None:
+                    model = value
+                elif key == "flags" and flags is None:
+                    flags = set(value.split())
+    except OSError:
+        pass
+    return {
+        "model": model or platform.processor() or "unknown",
+        "cores": os.cpu_count(),
+        "features": None if flags is None else [f for f in MATRIX_FEATURES if f in flags],
+    }
+
+
 @functools.cache
 def provenance() -> dict[str, Any]:
     """Versions and machine, for the configuration logged with every episode."""
@@ -46,4 +78,5 @@ def provenance() -> dict[str, Any]:
         "mujoco_version": mujoco.__version__,
         "python": platform.python_version(),
         "machine": f"{platform.system()} {platform.machine()}",
+        "cpu": cpu(),
     }

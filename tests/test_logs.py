@@ -560,3 +560,15 @@ def test_reads_every_schema_version_dlotk_has_written(folder: str) -> None:
         np.testing.assert_allclose(np.asarray(ep.X[0])[:2], want["X0"], atol=1e-9)
         assert float(ep.error[-1]) == pytest.approx(want["error_last"], abs=1e-12)
         assert check_episode(path) is None
+
+
+def test_provenance_names_the_cpu_every_timing_depends_on() -> None:
+    from dlotk.provenance import MATRIX_FEATURES, cpu, provenance
+
+    info = provenance()["cpu"]
+    assert info == cpu() and info["model"] and info["cores"] == os.cpu_count()
+    if Path("/proc/cpuinfo").exists():
+        text = Path("/proc/cpuinfo").read_text()
+        flags = set(next(ln for ln in text.splitlines() if ln.startswith("flags")).split(":", 1)[1].split())
+        assert info["features"] == [f for f in MATRIX_FEATURES if f in flags]
+        assert info["model"] in text
