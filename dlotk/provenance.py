@@ -67,6 +67,18 @@ def cpu() -> dict[str, Any]:
     }
 
 
+def describe_machine(prov: dict[str, Any]) -> str:
+    """One line naming the machine of a :func:`provenance` record, e.g. ``"AMD EPYC, 2 cores (avx2, fma)"``."""
+    info = prov.get("cpu")
+    if not isinstance(info, dict):
+        return (
+            f"{prov.get('machine', 'unknown machine')} (CPU not recorded: written before dlotk recorded it)"
+        )
+    features = info.get("features")
+    shown = ", ".join(features) if features else ("no AVX2" if features == [] else "features unknown")
+    return f"{info.get('model', 'unknown CPU')}, {info.get('cores', '?')} cores ({shown})"
+
+
 @functools.cache
 def provenance() -> dict[str, Any]:
     """Versions and machine, for the configuration logged with every episode."""

@@ -18,6 +18,7 @@ from helpers import invoke, one_line_error
 
 from dlotk.logs.dataset import Dataset
 from dlotk.models.ensemble import Ensemble
+from dlotk.provenance import describe_machine, provenance
 from dlotk.rl.buffers import ReplayBuffer
 from dlotk.rl.evaluate import EvalTargets, evaluate_policy, periodic_targets
 from dlotk.rl.goals import UniformBufferGoals
@@ -245,6 +246,12 @@ def test_sac_end_to_end_and_plot(tmp_path: Path) -> None:
     record = json.loads((tmp_path / "p.pt.json").read_text())
     assert record["command"].startswith("dlotk train sac --init straight --epochs 3 --seed 0")
     assert record["env_steps"] == 40 + 3 * 30 and record["provenance"]["git_revision"]
+    # The machine it trained on, from the run's own record (resumed once here: the same one).
+    assert (
+        record["machine"] == describe_machine(provenance())
+        and provenance()["cpu"]["model"] in record["machine"]
+    )
+    assert record["machines_resumed_on"] == [record["machine"]]
     _, meta = load_policy(tmp_path / "p.pt")
     assert meta["command"] == record["command"]
     # An earlier export is replaced; any other file is not.

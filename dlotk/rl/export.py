@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from dlotk.errors import DlotkError
+from dlotk.provenance import describe_machine
 
 CREATED_BY = "dlotk train export"
 """What an export's ``FILE.json`` records as its maker (an existing export is replaced)."""
@@ -75,7 +76,11 @@ def run_record(run_dir: Path) -> dict[str, Any]:
         else None,
         "provenance": cfg.get("provenance", {}),
         "resumed_with": cfg.get("resumed_with", []),
-        "machine": "2-core CPU VM (the project's development machine)",
+        # The machine the run started on, and each one it was resumed on.
+        "machine": describe_machine(cfg.get("provenance", {})),
+        "machines_resumed_on": [
+            describe_machine(p) for p in cfg.get("resumed_with", []) if isinstance(p, dict)
+        ],
     }
 
 
