@@ -65,6 +65,8 @@ def test_runs_that_learn_differently_are_never_seeds_of_one_method(tmp_path: Pat
     assert set(by) == {"MBPO, no curriculum", "MBPO, no curriculum, unsafe cost hold"}
     assert by["MBPO, no curriculum, unsafe cost hold"]["eval_unsafe"] == pytest.approx(0.2)
     assert by["MBPO, no curriculum"]["train_unsafe"] == pytest.approx(0.4)
+    # Each run names the machine its wall-clock was measured on (a run without a record says so).
+    assert all("CPU not recorded" in r["machine"] for r in comp.per_run)
     # Curves written before the unsafe-end columns compare too, those cells left empty.
     old = compare_runs([load_run_curve(_run(tmp_path, "old", "sac", "uniform", 0, [0.0, 0.1]))])
     assert math.isnan(old.summary[0]["eval_unsafe"])

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from dlotk.errors import DlotkError
+from dlotk.provenance import describe_machine
 from dlotk.rl.curves import save_figure, steps_to_reach
 
 METHODS = {
@@ -61,6 +62,7 @@ RUN_COLUMNS = (
     "eval_unsafe",
     "train_unsafe",
     "wall_min",
+    "machine",
 )
 CURVE_COLUMNS = ("init", "method", "env_steps", "seeds", "success_mean", "success_min", "success_max",
                  "min_error_mm_mean", "wall_min_mean")  # fmt: skip
@@ -104,6 +106,8 @@ class RunCurve:
         method: See :func:`method_of`.
         seed: The run's seed.
         rows: ``curves.csv`` rows in step order (``env_steps``, ``success_rate``, ...).
+        machine: The machine it started on (:func:`~dlotk.provenance.describe_machine`):
+            its wall-clock is that machine's.
     """
 
     path: Path
@@ -111,6 +115,7 @@ class RunCurve:
     method: str
     seed: int
     rows: tuple[Mapping[str, float], ...]
+    machine: str = ""
 
     def until(self, budget: float) -> list[Mapping[str, float]]:
         """The evaluations at or below ``budget`` environment steps (within :data:`SLACK`)."""
@@ -125,13 +130,15 @@ def load_run_curve(run_dir: Path) -> RunCurve:
     """
     from dlotk.rl.trainer import load_run_config, read_curve  # the trainer imports this package
 
-    run = load_run_config(run_dir)["run"]
+    cfg = load_run_config(run_dir)
+    run = cfg["run"]
     rows = sorted(read_curve(run_dir), key=lambda r: r["env_steps"])
     if not rows:
         raise DlotkError(f"{run_dir} has no evaluations in curves.csv yet; wait for its first")
     return RunCurve(
-        Path(run_dir), str(run.get("init", "straight")), method_of(run), int(run["seed"]), tuple(rows)
-    )
+        Path(run_dir), str(run.get("init", "straight")), method_of(run), int(run["seed"]), tuple(rows),
+        describe_machine(cfg.get("provenance", {})),
+    )  # fmt: skip
 
 
 @dataclass
@@ -266,6 +273,7 @@ def compare_runs(runs: Sequence[RunCurve], budget: float | None = None) -> Compa
                 "success": x["success_rate"], "best_success": max(y["success_rate"] for y in run.until(b)),
                 "min_error_mm": x["mean_min_error_mm"], "eval_unsafe": _mean_of([x], "eval_unsafe_rate"),
                 "train_unsafe": _mean_of([x], "train_unsafe_rate"), "wall_min": x["wall_s"] / 60,
+                "machine": run.machine,
             })  # fmt: skip
         c = g.mean = _mean_curve(g, b)
         for j, s in enumerate(c["steps"]):
@@ -332,7 +340,11 @@ def write_comparison(comp: Comparison, stem: Path, title: str = "") -> list[Path
         "`steps_to_baseline`: steps to reach the first method's success under the same initial "
         "condition (" + ", ".join(f"{k}: {v:.0%}" for k, v in targets.items()) + "; `-` where that "
         "success is 0 %, which every run has at its first evaluation); wall-clock "
-        "is training time (evaluation excluded) to the budget.",
+        "is training time (evaluation excluded) to the budget, on "
+        + "; ".join(
+            dict.fromkeys(g_run.machine or "an unrecorded machine" for g in comp.groups for g_run in g.runs)
+        )
+        + ".",
         "",
         *_markdown(comp.summary, SUMMARY_COLUMNS),
         "",
@@ -389,7 +401,12 @@ def plot_comparison(comp: Comparison, path: Path, title: str = "") -> Path:
         ax[1].set_ylabel("success rate (%)")
         ax[2].set_ylabel("mean minimum error (mm)")
         ax[0].set_xlabel("environment steps (thousands)")
-        ax[1].set_xlabel("training wall-clock (min, evaluation excluded)")
+        machines = list(dict.fromkeys(run.machine for g in comp.groups if g.init == init for run in g.runs))
+        if len(machines) == 1:
+            on = f"\non {machines[0]}" if machines[0] else ""
+        else:
+            on = "\n(runs on several machines: wall-clocks differ in kind)"
+        ax[1].set_xlabel("training wall-clock (min, evaluation excluded)" + on)
         ax[2].set_xlabel("environment steps (thousands)")
         ax[3].set_ylabel("unsafe ends of evaluation episodes (%)")
         ax[3].set_xlabel("environment steps (thousands)")
