@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -185,17 +186,23 @@ def test_eval_runs_cases_in_two_processes(tmp_path: Path) -> None:
     assert scales == [1.0, 1.0, 10.0, 10.0]
 
 
-def test_both_protocols_in_one_table(tmp_path: Path) -> None:
-    out = tmp_path / "both"
+def _two_cases(out: Path, *flags: str) -> list[dict[str, Any]]:
+    """Two-stage and servo on two straight cases, 12 steps each; the results.jsonl lines."""
     result = invoke(
         "eval", "-c", "two-stage", "-c", "servo", "--suite", "straight", "--cases", "2", "--max-steps", "12",
-        "--workers", "1", "--protocol", "toolkit", "--protocol", "paper", "--no-replay", "--out", str(out), "-q",
+        "--workers", "1", "--no-replay", *flags, "--out", str(out), "-q",
     )  # fmt: skip
     assert result.exit_code == 0, result.output
+    return [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+
+
+def test_both_protocols_in_one_table(tmp_path: Path) -> None:
+    out = tmp_path / "both"
+    lines = _two_cases(out, "--protocol", "toolkit", "--protocol", "paper")
+    table = (out / "results.md").read_text()
     for c in ("two-stage", "servo"):
         for p in ("toolkit", "paper"):
-            assert f"| straight | {c} | 1x | {p} | 2 |" in result.output
-    lines = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+            assert f"| straight | {c} | 1x | {p} | 2 |" in table
     assert len(lines) == 8 and sorted({x["protocol"] for x in lines}) == ["paper", "toolkit"]
     ds = Dataset.open(out / "episodes")
     assert len(ds) == 8 and ds.check().ok
@@ -207,13 +214,7 @@ def test_both_protocols_in_one_table(tmp_path: Path) -> None:
     }
     assert {p.parent.name for p in (out / "curves").rglob("*.png")} == {"straight-toolkit", "straight-paper"}
     # The paper's protocol is the same as --no-shield --stall-steps 0, episode for episode.
-    alone = tmp_path / "raw"
-    result = invoke(
-        "eval", "-c", "two-stage", "-c", "servo", "--suite", "straight", "--cases", "2", "--max-steps", "12",
-        "--workers", "1", "--no-shield", "--stall-steps", "0", "--no-replay", "--no-plots", "--out", str(alone), "-q",
-    )  # fmt: skip
-    assert result.exit_code == 0, result.output
-    raw = [json.loads(x) for x in (alone / "results.jsonl").read_text().splitlines()]
+    raw = _two_cases(tmp_path / "raw", "--no-shield", "--stall-steps", "0", "--no-plots")
     assert all(x["protocol"] == "paper" for x in raw)
     paper = [x for x in lines if x["protocol"] == "paper"]
     assert [(x["controller"], x["case_id"], x["min_error_mm"]) for x in paper] == [

@@ -499,4 +499,4 @@ def test_a_moved_run_resumes_but_not_on_another_simulated_dlo(tmp_path: Path) ->
     cfg_path.write_text(json.dumps(cfg))
     args = _sac_args(moved, epochs=3, epoch_steps=30, random_steps=30, max_episode_steps=15)
     result = invoke(*args, "--threads", "1")
-    one_line_error(result, "another simulated DLO (material.imperfection: 0.0 -> 1e-05")
+    one_line_error(result, "another simulated setup (env.material.imperfection is 0.0 vs 1e-05")

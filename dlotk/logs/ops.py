@@ -152,24 +152,34 @@ def _copy_episodes(out: Dataset, plan: list[tuple[Dataset, str, str]], op: str) 
     return OpResult(out.root, len(entries), sum(int(e["n_steps"]) for e in entries), renamed)
 
 
-def _setups(ds: Dataset) -> list[dict[str, Any]]:
-    """The distinct env setups (:data:`SETUP_FIELDS`) of a dataset's episodes, from their files."""
+def setup_of(env: Mapping[str, Any]) -> dict[str, Any]:
+    """The setup (:data:`SETUP_FIELDS`) of a logged env config, a material field it lacks at what it meant then.
+
+    The one rule for "the same simulated setup": datasets merged, episodes appended by
+    ``dlotk collect``, a training run resumed.
+    """
+    setup = {k: env.get(k) for k in SETUP_FIELDS}
+    if isinstance(setup["material"], dict):
+        setup["material"] = material_as_logged(setup["material"])
+    return setup
+
+
+def dataset_setups(ds: Dataset) -> list[dict[str, Any]]:
+    """The distinct env setups (:func:`setup_of`) of a dataset's episodes, from their files."""
     seen: list[dict[str, Any]] = []
     for eid in ds.episode_ids():
-        env = episode_info(ds.episode_path(eid)).config.get("env", {})
-        setup = {k: env.get(k) for k in SETUP_FIELDS}
-        if isinstance(setup["material"], dict):
-            setup["material"] = material_as_logged(setup["material"])
+        setup = setup_of(episode_info(ds.episode_path(eid)).config.get("env", {}))
         if setup not in seen:
             seen.append(setup)
     return seen
 
 
-def _first_difference(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "env.") -> str:
+def first_difference(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "env.") -> str:
+    """The first field (sorted, nested with dots) where two configs differ, with both values; ``""`` if none."""
     for k in sorted(set(a) | set(b)):
         va, vb = a.get(k), b.get(k)
         if isinstance(va, Mapping) and isinstance(vb, Mapping):
-            d = _first_difference(va, vb, f"{prefix}{k}.")
+            d = first_difference(va, vb, f"{prefix}{k}.")
             if d:
                 return d
         elif va != vb:
@@ -207,11 +217,11 @@ def merge(
                 f"{sorted(versions[0][1])} vs {sorted(v)}"
             )
     if not allow_mixed:
-        setups = [(ds, _setups(ds)) for ds in srcs]
+        setups = [(ds, dataset_setups(ds)) for ds in srcs]
         ref_ds, ref = setups[0]
         for ds, s in setups[1:]:
             if s and ref and s != ref:
-                diff = _first_difference(ref[0], next((x for x in s if x != ref[0]), s[0]))
+                diff = first_difference(ref[0], next((x for x in s if x != ref[0]), s[0]))
                 if not diff:
                     diff = f"they hold {len(ref)} and {len(s)} distinct setups"
                 raise DataError(

@@ -51,6 +51,7 @@ import torch
 from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DlotkError
 from dlotk.logs.curriculum import epoch_path, write_curriculum_epoch
+from dlotk.logs.ops import first_difference, setup_of
 from dlotk.rl.buffers import ReplayBuffer, sample_mixed
 from dlotk.rl.curriculum import CANDIDATES_PER_TASK, VARIANTS, CurriculumConfig
 from dlotk.rl.evaluate import EvalResult, EvalTargets, evaluate_policy, initial_errors, periodic_targets
@@ -60,7 +61,6 @@ from dlotk.scale import check_backend, ray_session
 from dlotk.sim.config import UNSAFE_COSTS, EnvConfig, InitMode, RewardConfig
 from dlotk.sim.env import FAILURES, VecDLOEnv
 from dlotk.sim.explore import Explorer
-from dlotk.sim.model import material_as_logged
 from dlotk.sim.safety import safe_increment
 
 Algo = Literal["mbpo", "sac"]
@@ -510,18 +510,17 @@ class Trainer:
                 raise DlotkError(
                     f"{self.root} holds another run ({shown}); resume it with the same settings or use a new --run-dir"
                 )
-            # The simulated DLO itself may have changed with dlotk (e.g. its imperfection): a run
-            # continued on other physics would mix two setups in one buffer and one model.
-            logged = self._previous.get("env", {}).get("material")
-            was = material_as_logged(logged) if isinstance(logged, dict) else {}
-            now = self.env_config.material.to_dict()
-            changed = sorted(k for k in now if was and was.get(k) != now[k])
-            if changed:
-                shown = ", ".join(f"material.{k}: {was.get(k)!r} -> {now[k]!r}" for k in changed[:4])
-                raise DlotkError(
-                    f"{self.root} was trained on another simulated DLO ({shown}, a newer dlotk); "
-                    "use a new --run-dir"
-                )
+            # The simulated setup itself may have changed with dlotk (e.g. the DLO's imperfection):
+            # a run continued on other physics would mix two setups in one buffer and one model.
+            # The rule is dataset merge's (setup_of); a record without an env cannot be checked.
+            logged = self._previous.get("env")
+            if isinstance(logged, dict) and logged:
+                now = json.loads(json.dumps(self.env_config.to_dict(), default=str))  # as the record holds it
+                changed = first_difference(setup_of(logged), setup_of(now))
+                if changed:
+                    raise DlotkError(
+                        f"{self.root} was trained on another simulated setup ({changed}; a newer dlotk); use a new --run-dir"
+                    )
             ckpt = self.root / "checkpoints" / "latest.pt"
             if ckpt.exists():
                 self._load_state(ckpt)

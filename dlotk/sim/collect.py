@@ -179,16 +179,16 @@ def _check_appendable(config: CollectConfig, env_cfg: EnvConfig) -> None:
 
     from dlotk.errors import DataError
     from dlotk.logs.dataset import Dataset
-    from dlotk.logs.ops import SETUP_FIELDS, _first_difference, _setups
+    from dlotk.logs.ops import dataset_setups, first_difference, setup_of
 
     ds = Dataset.open(config.out)
     # Through JSON, as the episodes' files hold it (tuples become lists).
     env = json.loads(json.dumps(env_cfg.to_dict(), default=str))
-    ours = {k: env.get(k) for k in SETUP_FIELDS}
-    theirs = _setups(ds)
+    ours = setup_of(env)
+    theirs = dataset_setups(ds)
     diff = ""
     if theirs and ours not in theirs:
-        diff = _first_difference(theirs[0], ours)
+        diff = first_difference(theirs[0], ours)
     inits = sorted({str(e["config"]["init"]) for e in ds.entries().values() if "init" in e.get("config", {})})
     if not diff and inits and config.init not in inits:
         diff = f"init is {json.dumps(inits[0])} vs {json.dumps(config.init)}"
