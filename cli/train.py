@@ -241,6 +241,11 @@ _UNSAFE_COST = typer.Option(
     "--unsafe-cost",
     help="What an unsafe end costs: none (the paper) | hold (holding the error to the time limit, discounted).",
 )
+_UNSAFE_SCALE = typer.Option(
+    None,
+    "--unsafe-scale",
+    help="Multiply the hold cost (1: quitting costs exactly holding the error; 2: twice that). Needs --unsafe-cost hold.",
+)
 _TRAIN_SHIELD = typer.Option(
     None,
     "--train-shield/--no-train-shield",
@@ -315,6 +320,7 @@ def mbpo(
     max_episode_steps: int | None = _MAX_EP,
     eps_rl: float | None = _EPS_RL,
     unsafe_cost: str | None = _UNSAFE_COST,
+    unsafe_scale: float | None = _UNSAFE_SCALE,
     train_shield: bool | None = _TRAIN_SHIELD,
     checkpoint_every: float | None = _CKPT_EVERY,
     visuals: bool = _VISUALS,
@@ -332,7 +338,8 @@ def mbpo(
         eps_rl=eps_rl, goal_generator="uniform" if curriculum == "none" else curriculum,  # None: the profile's
         curriculum_candidates=curriculum_candidates, curriculum_rollouts=curriculum_rollouts,
         curriculum_horizon=curriculum_horizon, backend=backend, address=address,
-        task_candidates=task_candidates, visuals=visuals, unsafe_cost=unsafe_cost, train_shield=train_shield,
+        task_candidates=task_candidates, visuals=visuals, unsafe_cost=unsafe_cost, unsafe_scale=unsafe_scale,
+        train_shield=train_shield,
     )  # fmt: skip
 
 
@@ -353,6 +360,7 @@ def sac(
     max_episode_steps: int | None = _MAX_EP,
     eps_rl: float | None = _EPS_RL,
     unsafe_cost: str | None = _UNSAFE_COST,
+    unsafe_scale: float | None = _UNSAFE_SCALE,
     train_shield: bool | None = _TRAIN_SHIELD,
     checkpoint_every: float | None = _CKPT_EVERY,
     visuals: bool = _VISUALS,
@@ -364,7 +372,7 @@ def sac(
         threads=threads, epoch_steps=epoch_steps, random_steps=random_steps, init_dataset=init_dataset,
         updates_per_step=updates_per_step, eval_every=eval_every, max_episode_steps=max_episode_steps,
         checkpoint_every_s=checkpoint_every, eps_rl=eps_rl, visuals=visuals, unsafe_cost=unsafe_cost,
-        train_shield=train_shield,
+        unsafe_scale=unsafe_scale, train_shield=train_shield,
     )  # fmt: skip
 
 

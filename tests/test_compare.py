@@ -43,6 +43,8 @@ def test_runs_that_learn_differently_are_never_seeds_of_one_method(tmp_path: Pat
     assert method_of({"algo": "mbpo", "goal_generator": "uniform", "unsafe_cost": "hold"}) == (
         "MBPO, no curriculum, unsafe cost hold"
     )
+    scaled = {"algo": "mbpo", "goal_generator": "full", "unsafe_cost": "hold", "unsafe_scale": 2.0}
+    assert method_of(scaled) == "MBPO + self-curriculum, unsafe cost hold x2"
     assert method_of({"algo": "sac", "train_shield": True, "eps_rl": 0.003}) == (
         "model-free SAC, shielded exploration, eps_RL 3 mm"
     )

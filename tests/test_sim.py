@@ -420,6 +420,25 @@ def test_hold_charges_an_unsafe_end_what_holding_its_error_would_cost() -> None:
         RewardConfig(unsafe_cost="always")
 
 
+def test_unsafe_scale_makes_quitting_strictly_worse_than_holding() -> None:
+    # At scale 1 a policy that expects its error to grow gains by quitting; at 2 it never does
+    # unless its error more than doubles.
+    errors, codes, steps = np.array([0.1, 0.1]), np.array([2, 0]), np.array([10, 10])
+    passed = np.ones((2, 4), dtype=bool)
+    terms = {}
+    for k in (1.0, 2.0):
+        rules = EpisodeRules(
+            EnvConfig(max_steps=250, reward=RewardConfig(unsafe_cost="hold", unsafe_scale=k))
+        )
+        terms[k] = rules.rewards(errors, passed, codes, steps)[1]["unsafe"]
+    np.testing.assert_allclose(terms[2.0], 2 * terms[1.0], rtol=1e-12)
+    assert terms[2.0][0] < terms[1.0][0] < 0 and terms[2.0][1] == 0.0
+    with pytest.raises(ValueError, match=r"unsafe_scale=0\.5 is out of range"):
+        RewardConfig(unsafe_cost="hold", unsafe_scale=0.5)
+    with pytest.raises(ValueError, match="use unsafe_cost 'hold'"):
+        RewardConfig(unsafe_scale=2.0)
+
+
 def test_a_diverging_step_is_resimulated_finer_and_never_corrupts_the_clock(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture[str]
 ) -> None:

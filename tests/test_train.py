@@ -460,6 +460,13 @@ def test_unsafe_cost_hold_is_logged_on_every_unsafe_end(tmp_path: Path) -> None:
     assert seen > 0
     one_line_error(invoke("train", "sac", "--run-dir", str(tmp_path / "x"), *TINY, "--unsafe-cost", "always"),
                    "--unsafe-cost")  # fmt: skip
+    # --unsafe-scale multiplies the cost; it means nothing without it, and a scale below 1
+    # would make quitting pay again.
+    one_line_error(invoke("train", "sac", "--run-dir", str(tmp_path / "y"), *TINY, "--unsafe-scale", "2"),
+                   "add --unsafe-cost hold")  # fmt: skip
+    one_line_error(invoke("train", "sac", "--run-dir", str(tmp_path / "z"), *TINY, "--unsafe-cost", "hold",
+                          "--unsafe-scale", "0.5"), "--unsafe-scale 0.5 is out of range")  # fmt: skip
+    assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()
 
 
 def test_shielded_exploration_sends_every_training_command_through_the_safety_layer(tmp_path: Path) -> None:

@@ -88,6 +88,9 @@ def method_of(run: Mapping[str, Any]) -> str:
         label = METHODS.get(gen, f"MBPO + {gen}")
     if run.get("unsafe_cost", "none") != "none":
         label += f", unsafe cost {run['unsafe_cost']}"
+        scale = float(run.get("unsafe_scale", 1.0))
+        if scale != 1.0:
+            label += f" x{scale:g}"
     if run.get("train_shield"):
         label += ", shielded exploration"
     eps = float(run.get("eps_rl", 0.02))

@@ -169,6 +169,8 @@ class TrainRunConfig:
         unsafe_cost: What an unsafe end costs (:class:`~dlotk.sim.config.RewardConfig`):
             ``"none"``, the paper's reward, or ``"hold"``, the discounted cost of holding the
             error to the time limit (a deviation from the paper; issue 19), with SAC's gamma.
+        unsafe_scale: Multiplier of the ``"hold"`` cost (1: quitting costs exactly holding the
+            error; above 1: strictly more). Only with ``unsafe_cost="hold"``.
         train_shield: Send every training command (random phase and policy) through the
             safety layer (:func:`~dlotk.sim.safety.safe_increment`), the executed increment
             being what the buffers and logs hold: shielded exploration, an ablation (issue 19).
@@ -219,6 +221,7 @@ class TrainRunConfig:
     max_episode_steps: int = 250
     eps_rl: float = 0.02
     unsafe_cost: str = "none"
+    unsafe_scale: float = 1.0
     train_shield: bool = False
     checkpoint_every_s: float = 60.0
     visuals: bool = True
@@ -281,6 +284,12 @@ class TrainRunConfig:
             )
         if self.unsafe_cost not in UNSAFE_COSTS:
             raise ValueError(f"unsafe_cost={self.unsafe_cost!r} is not one of {', '.join(UNSAFE_COSTS)}")
+        if not (math.isfinite(self.unsafe_scale) and 1.0 <= self.unsafe_scale <= 100.0):
+            raise ValueError(f"--unsafe-scale {self.unsafe_scale} is out of range [1, 100]")
+        if self.unsafe_scale != 1.0 and self.unsafe_cost != "hold":
+            raise ValueError(
+                f"--unsafe-scale {self.unsafe_scale} scales the hold cost; add --unsafe-cost hold"
+            )
         if not 0.0 <= self.synthetic_fraction <= 1.0:
             raise ValueError(f"synthetic_fraction={self.synthetic_fraction} must be in [0, 1]")
         if self.model_time_limit_s is not None and not (
@@ -332,7 +341,10 @@ class TrainRunConfig:
             max_steps=self.max_episode_steps,
             terminate_on_success=True,
             reward=RewardConfig(
-                success_threshold=self.eps_rl, unsafe_cost=self.unsafe_cost, unsafe_discount=SACConfig.gamma
+                success_threshold=self.eps_rl,
+                unsafe_cost=self.unsafe_cost,
+                unsafe_discount=SACConfig.gamma,
+                unsafe_scale=self.unsafe_scale,
             ),
         )
 
@@ -349,7 +361,8 @@ class TrainRunConfig:
         1 m RMS from another), discounted forever; at best every milestone and the success
         bonus, which an episode pays once each, so that no return exceeds their sum (SAC adds
         the entropy bonus's share, see :class:`~dlotk.rl.sac.SACConfig`). An unsafe end's
-        ``"hold"`` cost is at most holding 1 m for the steps left, so the lower bound stands. The first bound
+        ``"hold"`` cost is at most ``unsafe_scale`` times holding 1 m for the steps left, so the
+        lower bound is that scale times the per-step worst, discounted forever. The first bound
         used here, the per-step best over ``1 - gamma``, was 100 times looser: two runs'
         critics drifted to Q = 1000 under it, against a true value below 14 + the entropy
         term.
@@ -357,7 +370,7 @@ class TrainRunConfig:
         env = self.env_config()
         rc = env.reward
         gamma = SACConfig.gamma
-        r_min = -rc.error_weight * 1.0
+        r_min = -rc.error_weight * 1.0 * rc.unsafe_scale
         episode_max = rc.milestone_bonus * len(rc.milestones) + rc.success_bonus
         high = (env.max_step_pos, env.max_step_pos, env.max_step_yaw) * 2
         return SACConfig(

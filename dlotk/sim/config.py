@@ -85,7 +85,10 @@ class RewardConfig:
     ``unsafe_cost="hold"`` (a deviation from the paper, off by default) charges an unsafe end
     what staying would have cost: holding the current error ``e`` for the rest of the episode,
     discounted, ``-error_weight * e * sum_{k=1}^{n} g^k`` with ``n`` the steps left before the
-    time limit and ``g = unsafe_discount``. It is the reward term ``unsafe`` (0 otherwise).
+    time limit and ``g = unsafe_discount``, times ``unsafe_scale``. It is the reward term
+    ``unsafe`` (0 otherwise). At scale 1 quitting is exactly as good as holding the error, so a
+    policy that expects its error to grow (an exploring one does) still gains by quitting;
+    a scale above 1 makes quitting strictly worse than holding.
 
     Attributes:
         error_weight: Penalty per metre of shape error, per step.
@@ -95,6 +98,7 @@ class RewardConfig:
         success_bonus: Bonus paid on success.
         unsafe_cost: ``"none"`` (the paper's reward) or ``"hold"`` (see above).
         unsafe_discount: The discount ``g`` of the ``"hold"`` cost (SAC's gamma).
+        unsafe_scale: Multiplier of the ``"hold"`` cost, in [1, 100]; 1 with ``"none"``.
     """
 
     error_weight: float = 10.0
@@ -104,6 +108,7 @@ class RewardConfig:
     success_bonus: float = 10.0
     unsafe_cost: str = "none"
     unsafe_discount: float = 0.99
+    unsafe_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.unsafe_cost not in UNSAFE_COSTS:
@@ -112,6 +117,11 @@ class RewardConfig:
             )
         if not 0.0 < self.unsafe_discount < 1.0:
             raise ValueError(f"reward unsafe_discount {self.unsafe_discount} must be in (0, 1)")
+        _check_range("reward unsafe_scale", self.unsafe_scale, 1.0, 100.0)
+        if self.unsafe_cost == "none" and self.unsafe_scale != 1.0:
+            raise ValueError(
+                f"reward unsafe_scale {self.unsafe_scale} scales the 'hold' cost; use unsafe_cost 'hold' with it"
+            )
         _check_range("reward error_weight", self.error_weight, 0.0, 1e6)
         _check_range("reward milestone_bonus", self.milestone_bonus, 0.0, 1e6)
         _check_range("reward success_threshold", self.success_threshold, 1e-4, 1.0)

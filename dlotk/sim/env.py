@@ -138,12 +138,12 @@ class EpisodeRules:
         success = e < rc.success_threshold
         unsafe = np.zeros_like(e)
         if rc.unsafe_cost == "hold":
-            # Quitting costs what staying would: e held for the steps left, discounted.
+            # Quitting costs what staying would (e held for the steps left, discounted), times
+            # unsafe_scale: above 1, strictly more than holding.
             g = rc.unsafe_discount
             left = np.maximum(self.config.max_steps - np.asarray(steps), 0)
-            unsafe = np.where(
-                np.asarray(codes) > 0, -rc.error_weight * e * g * (1.0 - g**left) / (1.0 - g), 0.0
-            )
+            held = rc.error_weight * e * g * (1.0 - g**left) / (1.0 - g)
+            unsafe = np.where(np.asarray(codes) > 0, -rc.unsafe_scale * held, 0.0)
         terms = {
             "error": -rc.error_weight * e,
             "milestone": rc.milestone_bonus * new.sum(axis=1),
