@@ -309,6 +309,11 @@ def mbpo(
     curriculum_horizon: int | None = typer.Option(
         None, "--curriculum-horizon", help="Imagined steps per trajectory."
     ),
+    curriculum_upper: float | None = typer.Option(
+        None,
+        "--curriculum-upper",
+        help="Upper end of the difficulty band in m (the paper's 0.03; above --eps-rl).",
+    ),
     backend: str = backend_option(
         "this process", "Ray tasks", "Where the curriculum's imagined evaluation runs: "
     ),
@@ -337,7 +342,7 @@ def mbpo(
         eval_every=eval_every, max_episode_steps=max_episode_steps, checkpoint_every_s=checkpoint_every,
         eps_rl=eps_rl, goal_generator="uniform" if curriculum == "none" else curriculum,  # None: the profile's
         curriculum_candidates=curriculum_candidates, curriculum_rollouts=curriculum_rollouts,
-        curriculum_horizon=curriculum_horizon, backend=backend, address=address,
+        curriculum_horizon=curriculum_horizon, curriculum_upper=curriculum_upper, backend=backend, address=address,
         task_candidates=task_candidates, visuals=visuals, unsafe_cost=unsafe_cost, unsafe_scale=unsafe_scale,
         train_shield=train_shield,
     )  # fmt: skip
@@ -399,7 +404,7 @@ def plot(
 MBPO_EXTRA = """
   dlotk train mbpo --curriculum none --run-dir runs/mbpo-uniform-s0
 
-Interaction goals (--curriculum): full, the self-curriculum and the default (M candidates from the real buffer, K imagined trajectories each through the elite-mean model, the 20-30 mm difficulty band, weighted farthest point sampling of 20 goals); no-difficulty and no-diversity, its ablations; none, uniform from the buffer.
+Interaction goals (--curriculum): full, the self-curriculum and the default (M candidates from the real buffer, K imagined trajectories each through the elite-mean model, the difficulty band from eps_RL to --curriculum-upper (20-30 mm), weighted farthest point sampling of 20 goals); no-difficulty and no-diversity, its ablations; none, uniform from the buffer.
 
 With --backend ray the curriculum's imagined evaluation runs as Ray tasks (250 candidates a task, the epoch's model and policy sent once through the object store); every candidate has its own noise stream, so the goals are those of a local run up to float rounding:
 

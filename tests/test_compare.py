@@ -45,6 +45,8 @@ def test_runs_that_learn_differently_are_never_seeds_of_one_method(tmp_path: Pat
     )
     scaled = {"algo": "mbpo", "goal_generator": "full", "unsafe_cost": "hold", "unsafe_scale": 2.0}
     assert method_of(scaled) == "MBPO + self-curriculum, unsafe cost hold x2"
+    wide = {"algo": "mbpo", "goal_generator": "full", "curriculum_upper": 0.06}
+    assert method_of(wide) == "MBPO + self-curriculum, band 20-60 mm"
     assert method_of({"algo": "sac", "train_shield": True, "eps_rl": 0.003}) == (
         "model-free SAC, shielded exploration, eps_RL 3 mm"
     )

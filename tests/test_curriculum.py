@@ -338,7 +338,7 @@ def test_each_variant_trains_end_to_end_through_the_cli(tmp_path: object, varian
         "--random-steps", "40", "--max-episode-steps", "20", "--eval-every", "0", "--device", "cpu",
         "--quiet", "--rollout-batch", "64", "--rollout-every", "15", "--model-max-epochs", "2",
         "--updates-per-step", "1", "--curriculum", variant, "--curriculum-candidates", "30",
-        "--curriculum-rollouts", "2", "--curriculum-horizon", "3",
+        "--curriculum-rollouts", "2", "--curriculum-horizon", "3", "--curriculum-upper", "0.06",
     ]  # fmt: skip
     result = CliRunner().invoke(app, args, catch_exceptions=False)
     assert result.exit_code == 0, result.output
@@ -356,6 +356,21 @@ def test_each_variant_trains_end_to_end_through_the_cli(tmp_path: object, varian
     rec = read_curriculum_epoch(files[-1])
     assert rec.epoch == 1 and rec.variant == variant and len(rec.e_min) == 30
     assert len(rec.chosen) == goals["curriculum_goals"]
+    # --curriculum-upper moves the band's upper end (an ablation): recorded, and the band counted by it.
+    assert cfg["run"]["curriculum_upper"] == 0.06 and rec.eps_upper == 0.06
+    if variant != "no-difficulty":
+        assert goals["curriculum_in_band"] == int(((rec.e_min > 0.02) & (rec.e_min < 0.06)).sum())
+
+
+def test_curriculum_band_is_checked(tmp_path: object) -> None:
+    from dlotk.rl.trainer import TrainRunConfig
+
+    with pytest.raises(ValueError, match=r"below the curriculum band's upper end, --curriculum-upper 0\.015"):
+        TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, curriculum_upper=0.015)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"--curriculum-upper 0\.9 is out of range"):
+        TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, curriculum_upper=0.9)  # type: ignore[arg-type]
+    cfg = TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, curriculum_upper=0.06)  # type: ignore[arg-type]
+    assert cfg.curriculum_config(cfg.env_config()).eps_upper == 0.06
 
 
 def test_curriculum_option_is_checked() -> None:

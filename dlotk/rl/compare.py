@@ -94,6 +94,9 @@ def method_of(run: Mapping[str, Any]) -> str:
     if run.get("train_shield"):
         label += ", shielded exploration"
     eps = float(run.get("eps_rl", 0.02))
+    upper = float(run.get("curriculum_upper", 0.03))
+    if run.get("goal_generator") in ("full", "no-diversity") and abs(upper - 0.03) > 1e-12:
+        label += f", band {eps * 1e3:g}-{upper * 1e3:g} mm"
     if abs(eps - 0.02) > 1e-12:
         label += f", eps_RL {eps * 1e3:g} mm"
     return label

@@ -159,6 +159,9 @@ class TrainRunConfig:
         curriculum_candidates: The self-curriculum's M (candidate goals per epoch).
         curriculum_rollouts: Its K (imagined trajectories per candidate).
         curriculum_horizon: Imagined steps per trajectory.
+        curriculum_upper: Upper end ``eps_upper`` of the self-curriculum's difficulty band (m);
+            the band is ``(eps_RL, curriculum_upper)``. The paper's 30 mm by default; a wider
+            band is an ablation (issue 19).
         eval_every: Evaluate every this many epochs (and before the first); 0 disables it.
         eval_targets: Size of the periodic evaluation set.
         eval_envs: Evaluation episodes in flight.
@@ -215,6 +218,7 @@ class TrainRunConfig:
     curriculum_candidates: int = 5000
     curriculum_rollouts: int = 5
     curriculum_horizon: int = 20
+    curriculum_upper: float = 0.030
     eval_every: int = 1
     eval_targets: int = 50
     eval_envs: int = 16
@@ -277,10 +281,12 @@ class TrainRunConfig:
         for name, v, lo, hi in ranges:
             if not lo <= v <= hi:
                 raise ValueError(f"{name}={v} is out of range [{lo}, {hi}]")
-        if not (math.isfinite(self.eps_rl) and 1e-4 <= self.eps_rl < 0.03):
+        if not (math.isfinite(self.curriculum_upper) and 1e-3 < self.curriculum_upper <= 0.5):
+            raise ValueError(f"--curriculum-upper {self.curriculum_upper} is out of range (0.001, 0.5] m")
+        if not (math.isfinite(self.eps_rl) and 1e-4 <= self.eps_rl < self.curriculum_upper):
             raise ValueError(
-                f"--eps-rl {self.eps_rl} is out of range [0.0001, 0.03) m (it must stay below the "
-                "curriculum band's upper end, 30 mm)"
+                f"--eps-rl {self.eps_rl} is out of range [0.0001, {self.curriculum_upper:g}) m (it must stay "
+                f"below the curriculum band's upper end, --curriculum-upper {self.curriculum_upper:g})"
             )
         if self.unsafe_cost not in UNSAFE_COSTS:
             raise ValueError(f"unsafe_cost={self.unsafe_cost!r} is not one of {', '.join(UNSAFE_COSTS)}")
@@ -302,9 +308,9 @@ class TrainRunConfig:
             raise ValueError(f"hidden={self.hidden} must be positive layer widths")
 
     def curriculum_config(self, env_config: EnvConfig) -> CurriculumConfig:
-        """The self-curriculum's parameters: M, K and the horizon from here, ``eps_RL`` the env's.
+        """The self-curriculum's parameters: M, K, the horizon and ``eps_upper`` from here, ``eps_RL`` the env's.
 
-        ``eps_upper``, ``alpha`` and ``N_g`` are the paper's (30 mm, 0.8, 20). The variant is
+        ``alpha`` and ``N_g`` are the paper's (0.8, 20). The variant is
         :attr:`goal_generator` (``"full"`` stands in for ``"uniform"``, which uses none of it).
         """
         return CurriculumConfig(
@@ -312,6 +318,7 @@ class TrainRunConfig:
             n_rollouts=self.curriculum_rollouts,
             horizon=self.curriculum_horizon,
             eps_rl=env_config.reward.success_threshold,
+            eps_upper=self.curriculum_upper,
             variant=self.goal_generator if self.goal_generator in VARIANTS else "full",
         )
 
