@@ -16,6 +16,15 @@ MPC in lockstep (``dlotk eval`` runs a worker's share of a suite that way): one 
 ``--mpc-batch`` episodes at once (``act_batch``, random states and goals from the suite) is
 timed against one-episode decisions (``act``) of the same controller, interleaved in the same
 run; ``mpc_batch_speedup`` is ``batch * t_one / t_batch``, the episodes' throughput gain.
+
+Against the machine's own ceiling (:mod:`ceilings`): an MPC decision is ``iterations x
+horizon`` forward and input-gradient passes of one Bi-LSTM member; those matmuls are timed
+alone at the decision's shapes (one episode, and the lockstep batch) in the same run, and
+``mpc_one_efficiency`` / ``mpc_batch_efficiency`` are the time they would take over the
+decision's measured time. One episode's matmuls are matrix-vector products, bound by reading
+the weights from cache rather than by arithmetic, which the measured rate includes. The
+servo's 26 x 6 solve and the policy's 1-row forward pass have no arithmetic worth a ceiling:
+their latency is Python and dispatch.
 """
 
 from __future__ import annotations
@@ -29,8 +38,10 @@ import time
 import numpy as np
 import torch
 
+from ceilings import bilstm_input_grad_shapes, efficiency, machine, matmul_ceiling, scaled
 from dlotk.eval.runner import ControllerSpec
 from dlotk.eval.suites import resolve_suite
+from dlotk.models.lstm import stacked_weight
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import DLOShapeEnv
 from dlotk.sim.safety import safe_increment
@@ -60,8 +71,16 @@ def time_controller(name: str, suite_names: list[str], cases: int, steps: int) -
     return times
 
 
-def time_mpc_batch(batch: int, rounds: int) -> tuple[float, float]:
-    """Median seconds of one ``act`` (one episode) and one ``act_batch`` over ``batch`` episodes."""
+def mpc_floor(mpc: object, n: int) -> float:
+    """Seconds the matmuls of one MPC decision over ``n`` episodes take at their measured rates."""
+    model, cfg = mpc.model, mpc.config  # type: ignore[attr-defined]
+    K = stacked_weight(model.w_ih, model.w_hh, model.bias, model.compute_dtype).shape[1]
+    shapes = scaled(bilstm_input_grad_shapes(n, 2, K, model.config.hidden), cfg.iterations * cfg.horizon)
+    return matmul_ceiling(shapes, model.compute_dtype, model.device, seconds=0.2)["seconds"]
+
+
+def time_mpc_batch(batch: int, rounds: int) -> tuple[float, float, float, float]:
+    """Median seconds of one ``act`` (one episode) and one ``act_batch`` over ``batch`` episodes, and their matmul floors."""
     suite = resolve_suite("diverse")
     env_cfg = EnvConfig()
     mpc = ControllerSpec("mpc").resolved("diverse").build(env_cfg)
@@ -81,7 +100,7 @@ def time_mpc_batch(batch: int, rounds: int) -> tuple[float, float]:
         t0 = time.perf_counter()
         mpc.act_batch(obs, list(range(batch)))
         many.append(time.perf_counter() - t0)
-    return float(np.median(one)), float(np.median(many))
+    return float(np.median(one)), float(np.median(many)), mpc_floor(mpc, 1), mpc_floor(mpc, batch)
 
 
 def main() -> None:
@@ -114,7 +133,9 @@ def main() -> None:
         result[f"{key}_p99_ms"] = round(float(np.percentile(t, 99)), 3)
         result[f"{key}_decisions"] = len(t)
     if args.mpc_batch > 0:
-        t_one, t_batch = time_mpc_batch(args.mpc_batch, args.mpc_rounds)
+        t_one, t_batch, floor_one, floor_batch = time_mpc_batch(args.mpc_batch, args.mpc_rounds)
+        result["mpc_one_efficiency"] = efficiency(floor_one, t_one)
+        result["mpc_batch_efficiency"] = efficiency(floor_batch, t_batch)
         result["mpc_one_ms"] = round(t_one * 1e3, 1)
         result[f"mpc_batch{args.mpc_batch}_ms"] = round(t_batch * 1e3, 1)
         result["mpc_batch_speedup"] = round(args.mpc_batch * t_one / t_batch, 2)
@@ -124,7 +145,7 @@ def main() -> None:
         "load_avg_1min": round(os.getloadavg()[0], 2),
         "torch": torch.__version__,
         "python": platform.python_version(),
-        "cpu": platform.processor() or platform.machine(),
+        **machine(),
     }
     print(json.dumps(result))
 

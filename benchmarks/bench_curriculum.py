@@ -17,6 +17,11 @@ worst case, as in a real run. ``steps_run_fraction`` reports the share of the ``
 trajectory-steps that ran. Candidates are reached-looking shapes (the straight shape bent and
 shifted at random), ``X_ini`` the straight start. The last line printed is a JSON object with
 ``seconds_per_epoch`` (target <= 60 on two cores) and ``batched_speedup``.
+
+Against the machine's own ceiling (:mod:`ceilings`): the evaluation's matmuls (the elites'
+gate and head ``bmm`` per step, the policy's three layers) are timed alone at their shapes and
+dtype in the same run, and ``efficiency`` is the time they would take over the evaluation's
+measured time (target >= 0.6), printed with the CPU model and matrix features.
 """
 
 from __future__ import annotations
@@ -30,7 +35,9 @@ import time
 import numpy as np
 import torch
 
+from ceilings import bilstm_predict_shapes, efficiency, machine, matmul_ceiling, mlp_shapes, scaled
 from dlotk.models import Ensemble, EnsembleConfig
+from dlotk.models.lstm import stacked_weight
 from dlotk.rl import SAC, SACConfig
 from dlotk.rl.curriculum import CurriculumConfig, imagined_evaluation, sac_policy, select_goals
 from dlotk.sim.config import EnvConfig
@@ -70,7 +77,7 @@ def main() -> None:
     steps_run = [0]
 
     def policy(obs: torch.Tensor, noise: torch.Tensor) -> np.ndarray:
-        steps_run[0] += len(obs)  # one row per trajectory still running
+        steps_run[0] += len(obs)  # one row per trajectory still running, one call per step
         return acting(obs, noise) * args.action_scale
 
     cfg = CurriculumConfig(n_candidates=args.candidates, n_rollouts=args.rollouts, horizon=args.horizon)
@@ -109,8 +116,22 @@ def main() -> None:
         )
     one_at_a_time = (time.perf_counter() - t2) / n_base * cfg.n_candidates + t_select
 
+    # The ceiling: the matmuls of every trajectory-step that ran, at the full batch's shapes.
+    B, chunk = cfg.n_candidates * cfg.n_rollouts, model.config.predict_chunk
+    K = stacked_weight(model.w_ih, model.w_hh, model.bias, model.compute_dtype).shape[1]
+    H, n_el = model.config.hidden, model.config.n_elites
+    ens = scaled(bilstm_predict_shapes(chunk, chunk, 2 * n_el, K, H), steps_run[0] / chunk)
+    obs_dim = 2 * (2 * len(X0)) + 6
+    pol = scaled(mlp_shapes(B, [obs_dim, 256, 256, 12], backward=False), steps_run[0] / B)
+    ceil_ens = matmul_ceiling(ens, model.compute_dtype, model.device)
+    ceil_pol = matmul_ceiling(pol, torch.float32, model.device)
+    ideal = ceil_ens["seconds"] + ceil_pol["seconds"]
     result = {
         "seconds_per_epoch": round(batched, 2),
+        "efficiency": efficiency(ideal, t_eval),
+        "matmul_floor_s": round(ideal, 2),
+        "ensemble_ceiling_gflops": round(ceil_ens["gflops"], 1),
+        "achieved_gflops": round((ceil_ens["flops"] + ceil_pol["flops"]) / t_eval / 1e9, 1),
         "batched_speedup": round(one_at_a_time / batched, 1),
         "evaluation_s": round(t_eval, 2),
         "selection_s": round(t_select, 3),
@@ -130,6 +151,7 @@ def main() -> None:
         "load_avg_1min": round(os.getloadavg()[0], 2),
         "torch": torch.__version__,
         "python": platform.python_version(),
+        **machine(),
     }
     print(json.dumps(result))
 

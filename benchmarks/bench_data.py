@@ -15,15 +15,15 @@ Usage:
     python benchmarks/bench_data.py                  # 800 episodes x 250 steps = 200k steps
     python benchmarks/bench_data.py --episodes 40    # quick run
 
-The last line printed is one JSON object.
+The last line printed is one JSON object. Its ceiling (:mod:`ceilings`), measured in the same
+run: ``efficiency`` is the bytes per second of the touched cache load over this machine's
+read bandwidth (one summing pass over an array already in memory), printed with the CPU.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import tempfile
 import time
 from pathlib import Path
@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 import dlotk
+from ceilings import efficiency, machine, read_bandwidth
 from dlotk.logs.dataset import Dataset
 from dlotk.logs.types import REWARD_TERMS, EpisodeData
 from dlotk.logs.writer import write_episode
@@ -151,6 +152,7 @@ def main() -> None:
         load_touch_s = best_of(args.repeat, lambda: touch(ds.transitions().arrays()))
         npy_touch_s = best_of(args.repeat, lambda: touch(load_npy()))  # type: ignore[arg-type]
         check_s = best_of(1, ds.check)
+        read_gbs = read_bandwidth()
 
     result = {
         "benchmark": "bench_data",
@@ -168,8 +170,9 @@ def main() -> None:
         "npy_touch_steps_per_s": round(n_steps / npy_touch_s),
         "load_touch_vs_npy_touch": round(npy_touch_s / load_touch_s, 3),
         "check_steps_per_s": round(n_steps / check_s),
-        "cpu": platform.processor() or platform.machine(),
-        "cores": os.cpu_count(),
+        "efficiency": efficiency(npy_bytes / load_touch_s / 1e9, read_gbs),
+        "read_bandwidth_gbs": round(read_gbs, 2),
+        **machine(),
     }
     print(json.dumps(result))
 

@@ -15,6 +15,11 @@ Run: ``python benchmarks/bench_ensemble.py [--rounds 3] [--threads 0] [--compile
 This machine's speed drifts (shared cores), so the four are measured interleaved, round after
 round, and each keeps its best round. The last line printed is a JSON object with
 ``predict_speedup`` (target >= 5) and ``train_speedup`` (target >= 3).
+
+Against the machine's own ceiling (:mod:`ceilings`): the same run times ``torch.bmm`` on every
+matmul shape the ensemble multiplies, in its compute dtype, and prints ``predict_efficiency``
+and ``train_efficiency`` (the time those matmuls alone would take at their measured rates, over
+the measured time; target >= 0.7) with the CPU model and matrix features.
 """
 
 from __future__ import annotations
@@ -31,7 +36,9 @@ from dataclasses import replace
 import torch
 from torch import nn
 
+from ceilings import bilstm_predict_shapes, bilstm_train_shapes, efficiency, machine, matmul_ceiling
 from dlotk.models import Ensemble, EnsembleConfig, gaussian_nll
+from dlotk.models.lstm import stacked_weight
 
 
 def _rate(fn: Callable[[], None], seconds: float) -> float:
@@ -139,7 +146,21 @@ def main() -> None:
             rate = _rate(fn, args.seconds)
             best[name] = max(best[name], rate)
             print(f"round {r}: {name} {rate:.3f} calls/s", flush=True)
+    # The ceiling: every matmul shape of one prediction and one training step, at its own rate.
+    K = stacked_weight(model.w_ih, model.w_hh, model.bias, model.compute_dtype).shape[1]
+    H = args.hidden
+    pred = matmul_ceiling(
+        bilstm_predict_shapes(N, model.config.predict_chunk, 2 * n_el, K, H), model.compute_dtype, dev
+    )
+    train = matmul_ceiling(bilstm_train_shapes(Bt, 2 * E, K, H), model.compute_dtype, dev)
     result: dict[str, object] = {
+        "predict_efficiency": efficiency(pred["seconds"] * best["ours_predict"], 1.0),
+        "train_efficiency": efficiency(train["seconds"] * best["ours_train"], 1.0),
+        "predict_gflops": round(pred["flops"] * best["ours_predict"] / 1e9, 1),
+        "predict_ceiling_gflops": round(pred["gflops"], 1),
+        "train_gflops": round(train["flops"] * best["ours_train"] / 1e9, 1),
+        "train_ceiling_gflops": round(train["gflops"], 1),
+        "contraction_K": K,
         "predict_speedup": round(best["ours_predict"] / best["naive_predict"], 3),
         "train_speedup": round(best["ours_train"] / best["naive_train"], 3),
         "predict_states_per_s": round(best["ours_predict"] * N),
@@ -160,6 +181,7 @@ def main() -> None:
         "load_avg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else math.nan,
         "torch": torch.__version__,
         "python": platform.python_version(),
+        **machine(),
     }
     if model.compute_dtype != torch.float32:
         result.update(_accuracy(model))

@@ -14,7 +14,10 @@ cases of a shipped suite and reports, per camera frame, p50 and p99 of:
 * ``send``: the safety layer and the two arms' commands (simulated arms: the limits only);
 * ``work``: track + control + send of each frame, against the 33.3 ms of a 30 Hz camera.
 
-Nothing is compared against a baseline, so nothing here is a speed-up claim. One thread for
+Nothing is compared against a baseline, so nothing here is a speed-up claim, and the bound is
+the camera, not the CPU: ``work_p99_fraction_of_period`` is the loop's share of the frame period
+(its ceiling is 1); the tracker's and the controller's own ceilings are in ``bench_tracker.py``
+and ``bench_control.py``. The CPU model and features are printed with it. One thread for
 torch and OpenCV, as on a rig PC running the loop beside the camera driver. The last line is
 a JSON object with ``work_p99_ms``, ``work_p99_fraction_of_period``, ``track_p99_ms`` and
 ``control_p99_ms``.
@@ -25,9 +28,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import tempfile
 from pathlib import Path
+
+from ceilings import machine
 
 
 def main() -> None:
@@ -72,7 +76,7 @@ def main() -> None:
         "send_p99_ms": lat.get("send_p99_ms"), "work_p50_ms": lat.get("work_p50_ms"),
         "work_p99_ms": lat.get("work_p99_ms"), "work_p99_fraction_of_period": lat.get("work_p99_fraction_of_period"),
         "tracking_rms_mm": report.summary.get("tracking_rms_mm"), "successes": report.summary["successes"],
-        "cpu": platform.processor() or platform.machine(), "threads": 1,
+        "threads": 1, **machine(),
     }))  # fmt: skip
 
 

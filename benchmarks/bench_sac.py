@@ -16,6 +16,10 @@ and the sampling is part of what is timed:
 This machine's speed drifts (shared cores), so the two are measured interleaved, round after
 round, and each keeps its best round (the median is printed too). The last line is a JSON
 object with ``updates_vs_sb3`` (dlotk updates/s / sb3 updates/s, target >= 1.5).
+
+Against the machine's own ceiling (:mod:`ceilings`): every matmul one dlotk update executes
+(:func:`update_shapes`) is timed alone at its shape in the same run, and ``efficiency`` is the
+time they would take over the measured time of an update, with the CPU model and features.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from ceilings import MatmulShape, efficiency, machine, matmul_ceiling
 from dlotk.constants import ACTION_DIM, OBS_DIM
 from dlotk.rl import SAC, ReplayBuffer, SACConfig
 from dlotk.rl.sac import DEFAULT_ACTION_HIGH
@@ -106,6 +111,37 @@ def _dlotk_agent(data: dict[str, np.ndarray], seed: int, bf16: bool) -> Callable
     return run
 
 
+def update_shapes(n: int = 256, hidden: int = 256) -> list[MatmulShape]:
+    """The matmuls of one :meth:`dlotk.rl.SAC.update` at batch ``n`` (actor a 1-member, critics a 2-member bmm stack).
+
+    Forward: the actor on the next observations and the target critics (TD target), the actor
+    on the observations, the critics' pair pass (the observations' first-layer product shared
+    by the buffer's and the policy's actions). Backward: the critics' weight and input
+    gradients along the buffer-action pass, input gradients only along the policy's (detached
+    critic weights), the actor's weight and input gradients.
+    """
+    o, a, h = OBS_DIM, ACTION_DIM, hidden
+    actor = [(1.0, 1, n, o, h), (1.0, 1, n, h, h), (1.0, 1, n, h, 2 * a)]
+    critic = [(1.0, 2, n, o + a, h), (1.0, 2, n, h, h), (1.0, 2, n, h, 1)]
+    pair = [(1.0, 2, n, o, h), (2.0, 2, n, a, h), (2.0, 2, n, h, h), (2.0, 2, n, h, 1)]
+    critic_back = [
+        (1.0, 2, h, n, 1),
+        (1.0, 2, n, 1, h),
+        (1.0, 2, h, n, h),
+        (1.0, 2, n, h, h),
+        (1.0, 2, o + a, n, h),
+    ]
+    pi_back = [(1.0, 2, n, 1, h), (1.0, 2, n, h, h), (1.0, 2, n, h, a)]
+    actor_back = [
+        (1.0, 1, h, n, 2 * a),
+        (1.0, 1, n, 2 * a, h),
+        (1.0, 1, h, n, h),
+        (1.0, 1, n, h, h),
+        (1.0, 1, o, n, h),
+    ]
+    return actor + critic + actor + pair + critic_back + pi_back + actor_back
+
+
 def _rate(fn: Callable[[int], None], steps: int) -> float:
     t0 = time.perf_counter()
     fn(steps)
@@ -136,8 +172,12 @@ def main() -> None:
         print(f"round {r}: " + ", ".join(f"{k} {v[-1]:.1f}/s" for k, v in rates.items()), flush=True)
 
     best = {k: max(v) for k, v in rates.items()}
+    ceil = matmul_ceiling(update_shapes(), torch.float32, "cpu", seconds=0.2)
     result = {
         "updates_vs_sb3": round(best["dlotk"] / best["sb3"], 3),
+        "efficiency": efficiency(ceil["seconds"] * best["dlotk"], 1.0),
+        "update_matmul_floor_ms": round(ceil["seconds"] * 1e3, 3),
+        "update_gflop": round(ceil["flops"] / 1e9, 4),
         "dlotk_updates_per_s": round(best["dlotk"], 1),
         "sb3_updates_per_s": round(best["sb3"], 1),
         "median_ratio": round(
@@ -156,6 +196,7 @@ def main() -> None:
         # Another busy process on this 2-core machine stalls torch's OpenMP barriers and makes
         # both rates meaningless; the 1-minute load average says whether that happened.
         "loadavg_1min": round(os.getloadavg()[0], 2),
+        **machine(),
     }
     print(json.dumps(result))
 

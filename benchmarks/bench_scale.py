@@ -25,7 +25,8 @@ Usage:
     python benchmarks/bench_scale.py           # 40 episodes x 100 steps, 12 cases x 250 steps, M = 1000
     python benchmarks/bench_scale.py --episodes 16 --steps 25 --cases 6 --eval-steps 20 --candidates 200
 
-The last line printed is one JSON object.
+The last line printed is one JSON object. Its ceiling is linear scaling: ``*_efficiency`` is
+each two-core speed-up over 2, printed with the CPU model and features (:mod:`ceilings`).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ceilings import machine
 from dlotk.eval.evaluate import EvalConfig, evaluate
 from dlotk.logs.dataset import flush_cards
 from dlotk.sim.collect import CollectConfig, collect
@@ -177,6 +179,8 @@ def main() -> None:
                                            "ray2": round(n / tr, 3)}  # fmt: skip
             out[f"{name}_local2_speedup"] = round(t1 / t2, 3)
             out[f"{name}_ray2_speedup"] = round(t1 / tr, 3)
+            out[f"{name}_local2_efficiency"] = round(t1 / t2 / 2, 3)
+            out[f"{name}_ray2_efficiency"] = round(t1 / tr / 2, 3)
             overhead = max(0.0, (2 * tr - t1) / n)
             out[f"{name}_ray_task_overhead_s"] = round(overhead, 4)
             if name == "collect":
@@ -190,6 +194,7 @@ def main() -> None:
     ray.shutdown()
     out["local2_speedup"] = out["collect_local2_speedup"]
     out["ray2_speedup"] = out["collect_ray2_speedup"]
+    out |= machine()
     print(json.dumps(out))
 
 

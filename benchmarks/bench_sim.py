@@ -14,7 +14,10 @@ This machine's speed drifts from second to second (shared cores), so the three a
 interleaved, round after round; the headline ratios use each one's best round, and the
 medians of the ratios within each round are printed beside them. The last line printed is a
 JSON object with ``env_overhead`` (env time / raw time per control step, target <= 1.15) and
-``vec_speedup`` (vec-env steps/s / single-env steps/s, target >= 1.7).
+``vec_speedup`` (vec-env steps/s / single-env steps/s, target >= 1.7). Its ceilings
+(:mod:`ceilings`) are measured in the same run: ``efficiency`` is the env's rate over the raw
+physics' (1 / ``env_overhead``), ``vec_efficiency`` the vector env's speed-up over linear
+scaling across its threads; the CPU model and features are printed with them.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
+from ceilings import machine
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import DLOShapeEnv, VecDLOEnv
 from dlotk.sim.physics import yaw_quat
@@ -108,6 +112,9 @@ def main() -> None:
         "env_steps_per_s": round(best["env"], 1),
         "vec_env_steps_per_s": round(vec_steps, 1),
         "env_overhead": round(best["raw"] / best["env"], 3),
+        # The ceilings: the physics alone for one env, linear scaling over the threads for the vec env.
+        "efficiency": round(best["env"] / best["raw"], 3),
+        "vec_efficiency": round(vec_steps / best["env"] / nthread, 3),
         "vec_speedup": round(vec_steps / best["env"], 3),
         "env_overhead_median_round": round(float(np.median(overhead_rounds)), 3),
         "vec_speedup_median_round": round(float(np.median(speedup_rounds)), 3),
@@ -117,6 +124,7 @@ def main() -> None:
         "rounds": args.rounds,
         "machine": f"{platform.machine()} x{os.cpu_count()}",
         "mujoco": mujoco.__version__,
+        **machine(),
     }
     print(
         f"control steps/s: raw mj_step x{cfg.substeps} {best['raw']:.0f}, env.step {best['env']:.0f}, "

@@ -18,6 +18,12 @@ The tracker labels connected components only in the bounding box of the marker p
 baseline for that choice, labelling the whole frame, is timed on the same masks in the same
 run (``label_full_ms`` against ``label_crop_ms``). The last line printed is a JSON object with
 ``track_p50_ms``, ``track_p99_ms``, ``render_p50_ms``, ``render_p99_ms`` and ``rms_mm``.
+
+Its ceiling (:mod:`ceilings`), in the same run: the one pass over every pixel that any colour
+tracker makes, OpenCV's BGR to HSV conversion and the marker colour test (``inRange``) on the
+same frames and thread count; ``efficiency`` is that pass's median time over the tracker's, so
+it says how much of a frame's time goes to anything else (labelling, ordering, fitting). The
+CPU model and features are printed with it.
 """
 
 from __future__ import annotations
@@ -27,6 +33,8 @@ import json
 import os
 import platform
 import time
+
+from ceilings import efficiency, machine
 
 
 def main() -> None:
@@ -96,16 +104,22 @@ def main() -> None:
     # The labelling baseline on the same masks: whole frame against the marker pixels' box.
     tracker = MarkerTracker(TrackerConfig(), calibration, length)
     cfg = tracker.config
-    masks = []
-    for frames in cases:
-        for frame, _, _ in frames:
-            hsv = cv2.cvtColor(frame.image, cv2.COLOR_BGR2HSV)
-            mask = cv2.inRange(
-                hsv, np.array(cfg.hsv_ranges[0][0], np.uint8), np.array(cfg.hsv_ranges[0][1], np.uint8)
-            )
-            for lo, hi in cfg.hsv_ranges[1:]:
-                mask = cv2.bitwise_or(mask, cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8)))
-            masks.append(mask)
+    pixel_s: list[float] = []
+    for _ in range(args.rounds):
+        masks = []
+        for frames in cases:
+            for frame, _, _ in frames:
+                t0 = time.perf_counter()
+                hsv = cv2.cvtColor(frame.image, cv2.COLOR_BGR2HSV)
+                mask = cv2.inRange(
+                    hsv, np.array(cfg.hsv_ranges[0][0], np.uint8), np.array(cfg.hsv_ranges[0][1], np.uint8)
+                )
+                for lo, hi in cfg.hsv_ranges[1:]:
+                    mask = cv2.bitwise_or(
+                        mask, cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8))
+                    )
+                pixel_s.append(time.perf_counter() - t0)
+                masks.append(mask)
     full_s, crop_s = [], []
     for _ in range(args.rounds):
         for mask in masks:
@@ -133,6 +147,8 @@ def main() -> None:
         "lost_frames": n_lost,
         "label_full_ms": ms(full_s, 50),
         "label_crop_ms": ms(crop_s, 50),
+        "pixel_pass_p50_ms": ms(pixel_s, 50),
+        "efficiency": efficiency(float(np.median(pixel_s)), float(np.median(track_s))),
         "frames": len(render_s),
         "track_calls": len(track_s),
         "noise_std": args.noise,
@@ -142,6 +158,7 @@ def main() -> None:
         "load_avg_1min": round(os.getloadavg()[0], 2),
         "mujoco": mujoco.__version__,
         "opencv": cv2.__version__,
+        **machine(),
     }
     print(
         f"{len(render_s)} frames: render p50 {summary['render_p50_ms']} ms, track p50 {summary['track_p50_ms']} / "
