@@ -516,3 +516,26 @@ def test_compiled_kernels_never_exhaust_the_recompilation_budget(caplog: pytest.
             for b in (1, 2, 7, 100, 333):
                 model.predict_elites(X[: min(b, n)], dr[: min(b, n)])
     assert not [r for r in caplog.records if "recompile_limit" in r.getMessage()]
+
+
+@pytest.mark.parametrize(
+    ("features", "capability", "want"),
+    [
+        (["avx2", "fma"], "AVX2", torch.float32),  # Zen 3: bf16 emulated
+        (["avx512f", "avx2", "fma"], "AVX512", torch.float32),  # Skylake-SP: no bf16 units
+        (["avx512_bf16", "avx512f", "avx2", "fma"], "AVX512", torch.bfloat16),  # Zen 4, Cooper Lake
+        (["amx_bf16", "avx512_bf16", "avx512f", "avx2", "fma"], "AVX512", torch.bfloat16),  # Sapphire Rapids
+        (None, "AVX2", torch.float32),  # features unknown (not Linux)
+    ],
+)
+def test_auto_precision_follows_the_cpus_bf16_units(
+    monkeypatch: pytest.MonkeyPatch, features: list[str] | None, capability: str, want: torch.dtype
+) -> None:
+    import dlotk.models.ensemble as ens
+
+    monkeypatch.setattr(ens, "cpu", lambda: {"model": "test", "cores": 2, "features": features})
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
+    monkeypatch.setattr(torch.backends.mkldnn, "is_available", lambda: True)
+    assert ens.resolve_precision("auto", torch.device("cpu")) == want
+    assert ens.resolve_precision("fp32", torch.device("cpu")) == torch.float32
+    assert ens.cpu_has_amx() == (features is not None and "amx_bf16" in features)

@@ -38,6 +38,7 @@ from torch.nn import functional
 from dlotk.constants import ACTION_DIM, N_KEYPOINTS
 from dlotk.errors import DlotkError
 from dlotk.models.lstm import CellKernels, bilstm_head, compile_available, stacked_weight
+from dlotk.provenance import cpu
 
 FORMAT = "dlotk.ensemble"
 FORMAT_VERSION = 1
@@ -48,20 +49,23 @@ Precision = Literal["auto", "fp32", "bf16"]
 ArrayLike = Tensor | np.ndarray
 
 
-def cpu_has_amx() -> bool:
-    """Whether this CPU has AMX bf16 tiles (oneDNN then runs bf16 matmuls several times faster than fp32)."""
+BF16_UNITS = ("amx_bf16", "avx512_bf16")
+"""CPU features with bf16 matmul units: AMX tiles (Sapphire Rapids on), AVX512-BF16 dot products (Cooper Lake, Zen 4)."""
+
+
+def cpu_bf16_unit() -> str | None:
+    """The first of :data:`BF16_UNITS` this CPU has, or ``None`` (bf16 would be emulated, slower than fp32)."""
     cap = str(torch.backends.cpu.get_cpu_capability()).upper()
     if "AMX" in cap:
-        return True
+        return "amx_bf16"
     # torch reports only its vector ISA level (e.g. "AVX512") on some builds; ask the kernel.
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    return "amx_bf16" in line.split()
-    except OSError:
-        pass
-    return False
+    features = cpu()["features"] or []
+    return next((f for f in BF16_UNITS if f in features), None)
+
+
+def cpu_has_amx() -> bool:
+    """Whether this CPU has AMX bf16 tiles (oneDNN then runs bf16 matmuls several times faster than fp32)."""
+    return cpu_bf16_unit() == "amx_bf16"
 
 
 def resolve_device(device: str | torch.device) -> torch.device:
@@ -82,7 +86,11 @@ def resolve_device(device: str | torch.device) -> torch.device:
 
 
 def resolve_precision(precision: Precision, device: torch.device) -> torch.dtype:
-    """The recurrent matmul's dtype: bf16 on CUDA with bf16 support or on a CPU with AMX, else fp32."""
+    """The recurrent matmul's dtype: bf16 on CUDA with bf16 support or on a CPU with bf16 units, else fp32.
+
+    The CPU's units are :data:`BF16_UNITS` (AMX, or AVX512-BF16), through oneDNN. On a CPU with
+    neither (AVX2 and plain AVX-512 machines, e.g. Zen 3) bf16 is emulated and slower than fp32.
+    """
     if precision == "fp32":
         return torch.float32
     if precision == "bf16":
@@ -90,8 +98,8 @@ def resolve_precision(precision: Precision, device: torch.device) -> torch.dtype
     if device.type == "cuda":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float32
     if device.type == "cpu":
-        # Without AMX, bf16 on CPU is emulated and slower than fp32.
-        return torch.bfloat16 if cpu_has_amx() and torch.backends.mkldnn.is_available() else torch.float32
+        has_units = cpu_bf16_unit() is not None
+        return torch.bfloat16 if has_units and torch.backends.mkldnn.is_available() else torch.float32
     return torch.float32
 
 
@@ -103,8 +111,8 @@ class EnsembleConfig:
         n_members: Ensemble size B (paper: 7).
         n_elites: Elite count B' (paper: 5), chosen after each training round.
         hidden: LSTM hidden units per direction (paper: 256).
-        precision: ``"auto"`` (bf16 where the hardware has bf16 matmul units: AMX CPUs,
-            CUDA), ``"fp32"`` or ``"bf16"``. Only the per-step matmul uses it (recurrence,
+        precision: ``"auto"`` (bf16 where the hardware has bf16 matmul units: CPUs with AMX
+            or AVX512-BF16, CUDA; :func:`resolve_precision`), ``"fp32"`` or ``"bf16"``. Only the per-step matmul uses it (recurrence,
             input projection and bias stacked into one; in bf16 the input part is split into
             high and low halves, see :mod:`dlotk.models.lstm`); gate math, cell state and head
             are always fp32. At hidden 256, bf16 predictions are within about 2e-4 of fp32
