@@ -10,9 +10,8 @@ achieved / ceiling:
   m)``), best of several rounds. A workload's FLOPs divided by its time, over this rate, is the
   share of the matmul's own speed it reaches; elementwise kernels, Python and data movement
   are what lowers it.
-* :func:`copy_bandwidth`: GB/s of a large memory copy (bytes read plus bytes written), and
-  :func:`read_bandwidth`, of one summing pass: the ceilings of workloads that stream data
-  rather than compute on it (loading a dataset, converting camera frames).
+* :func:`read_bandwidth`: GB/s of one summing pass over a large array in memory, the ceiling
+  of workloads that stream data rather than compute on it (loading a dataset).
 
 :func:`machine` is the CPU record every benchmark's JSON carries: model, cores, the matrix
 features that decide these rates (AMX, AVX512-BF16, AVX-512, AVX2, FMA), torch's own view of
@@ -87,19 +86,6 @@ def bmm_rate(
     call()
     flops = 2.0 * max(batch, 1) * m * k * n
     return best_rate(call, seconds, rounds) * flops / 1e9
-
-
-def copy_bandwidth(nbytes: int = 256 << 20, rounds: int = 5) -> float:
-    """GB/s of copying ``nbytes`` between two preallocated arrays (read plus write), best round."""
-    src = np.ones(nbytes // 8, dtype=np.float64)
-    dst = np.empty_like(src)
-    np.copyto(dst, src)
-    best = 0.0
-    for _ in range(rounds):
-        t0 = time.perf_counter()
-        np.copyto(dst, src)
-        best = max(best, 2.0 * src.nbytes / (time.perf_counter() - t0))
-    return best / 1e9
 
 
 def read_bandwidth(nbytes: int = 256 << 20, rounds: int = 5) -> float:
