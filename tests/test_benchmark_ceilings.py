@@ -19,7 +19,7 @@ from dlotk.models import Ensemble, EnsembleConfig
 from dlotk.models.lstm import stacked_weight
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import ceilings  # noqa: E402
+import ceilings
 
 
 @pytest.fixture
