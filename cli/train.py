@@ -147,6 +147,16 @@ def model(
     typer.echo(f"elites {report.elites}; wrote {out / 'model.pt'}, report.json, members.md/.csv")
 
 
+def _candidates(value: str | None) -> int | str | None:
+    """``--curriculum-candidates``: a count, or ``auto``."""
+    if value is None or value == "auto":
+        return value
+    try:
+        return int(value)
+    except ValueError:
+        raise DlotkError(f"--curriculum-candidates {value!r} is not a number or 'auto'") from None
+
+
 def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
     from dlotk.rl.trainer import RunState, Trainer, TrainRunConfig
 
@@ -300,8 +310,16 @@ def mbpo(
         "--curriculum",
         help="Interaction goals: full (self-curriculum, the profiles' default) | no-difficulty | no-diversity | none (uniform from the buffer).",
     ),
-    curriculum_candidates: int | None = typer.Option(
-        None, "--curriculum-candidates", help="Self-curriculum M: candidate goals per epoch."
+    curriculum_candidates: str | None = typer.Option(
+        None,
+        "--curriculum-candidates",
+        help="Self-curriculum M: candidate goals per epoch, or 'auto' (the cpu profile's): as many as fit "
+        "--curriculum-budget at this machine's measured rate, chosen at the start and kept on resume.",
+    ),
+    curriculum_budget: float | None = typer.Option(
+        None,
+        "--curriculum-budget",
+        help="Seconds of goal selection an epoch that --curriculum-candidates auto aims for (60).",
     ),
     curriculum_rollouts: int | None = typer.Option(
         None, "--curriculum-rollouts", help="Self-curriculum K: imagined trajectories per candidate."
@@ -341,7 +359,8 @@ def mbpo(
         rollout_every=rollout_every, model_time_limit_s=model_time_limit, model_max_epochs=model_max_epochs,
         eval_every=eval_every, max_episode_steps=max_episode_steps, checkpoint_every_s=checkpoint_every,
         eps_rl=eps_rl, goal_generator="uniform" if curriculum == "none" else curriculum,  # None: the profile's
-        curriculum_candidates=curriculum_candidates, curriculum_rollouts=curriculum_rollouts,
+        curriculum_candidates=_candidates(curriculum_candidates), curriculum_budget_s=curriculum_budget,
+        curriculum_rollouts=curriculum_rollouts,
         curriculum_horizon=curriculum_horizon, curriculum_upper=curriculum_upper, backend=backend, address=address,
         task_candidates=task_candidates, visuals=visuals, unsafe_cost=unsafe_cost, unsafe_scale=unsafe_scale,
         train_shield=train_shield,

@@ -382,6 +382,60 @@ def test_curriculum_option_is_checked() -> None:
     assert result.exit_code == 2 and "--curriculum 'easy' is not one of" in result.output
 
 
+def test_affordable_candidates_follow_the_measured_rate() -> None:
+    from dlotk.models import Ensemble, EnsembleConfig
+    from dlotk.rl.curriculum import affordable_candidates
+
+    model = Ensemble(EnsembleConfig(n_members=3, n_elites=2, hidden=16, device="cpu", compile=False))
+    M, rec = affordable_candidates(model, 5, 20, 1e-6, floor=200, probe_states=64)
+    assert M == 200 and rec["candidates"] == 200 and rec["states_per_s"] > 0  # however fast: the floor
+    M, rec = affordable_candidates(model, 5, 20, 1e6, probe_states=64)
+    assert M == 5000 and rec["cap"] == 5000  # never more than the paper's M
+    # In between: a multiple of 100, within the budget by the rate it measured.
+    budget = 2000 * 100 / rec["states_per_s"]
+    M, rec = affordable_candidates(model, 5, 20, budget, floor=100, probe_states=64)
+    assert M % 100 == 0 and 100 <= M <= 5000 and rec["budget_s"] == budget
+    assert rec["estimated_s"] <= budget or M == 100
+    with pytest.raises(DlotkError, match="must be positive"):
+        affordable_candidates(model, 5, 20, float("nan"))
+
+
+def test_auto_candidates_are_measured_recorded_and_kept_on_resume(tmp_path: object) -> None:
+    import json
+    from pathlib import Path
+
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    run = Path(str(tmp_path)) / "auto"
+    args = [
+        "train", "mbpo", "--run-dir", str(run), "--epoch-steps", "30", "--random-steps", "40",
+        "--max-episode-steps", "20", "--eval-every", "0", "--device", "cpu", "--quiet",
+        "--rollout-batch", "64", "--rollout-every", "15", "--model-max-epochs", "2",
+        "--updates-per-step", "1", "--curriculum-rollouts", "2", "--curriculum-horizon", "3",
+        "--curriculum-budget", "5",
+    ]  # fmt: skip
+    result = CliRunner().invoke(app, [*args, "--epochs", "1"], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    cfg = json.loads((run / "config.json").read_text())
+    auto = cfg["curriculum_auto"]
+    assert cfg["run"]["curriculum_candidates"] == "auto" and cfg["run"]["curriculum_budget_s"] == 5.0
+    assert 200 <= auto["candidates"] <= 5000 and auto["states_per_s"] > 0 and auto["cpu"]["cores"]
+    # A resumed run keeps the M it started with (here set by hand to tell it from a new measure).
+    cfg["curriculum_auto"]["candidates"] = 7
+    (run / "config.json").write_text(json.dumps(cfg))
+    result = CliRunner().invoke(app, [*args, "--epochs", "2"], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    lines = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
+    assert lines[-1]["goals"]["curriculum_candidates"] == 7
+    assert json.loads((run / "config.json").read_text())["curriculum_auto"]["candidates"] == 7
+    bad = CliRunner().invoke(app, ["train", "mbpo", "--run-dir", str(run), "--curriculum-candidates", "lots"])
+    assert bad.exit_code != 0 and "--curriculum-candidates 'lots' is not a number or 'auto'" in bad.output
+    bad = CliRunner().invoke(app, [*args, "--curriculum-budget", "0"])
+    assert bad.exit_code != 0 and "--curriculum-budget 0.0 is out of range" in bad.output
+
+
 # -- the record: one MCAP file per epoch -------------------------------------------------------------
 
 

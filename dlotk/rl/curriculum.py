@@ -361,6 +361,77 @@ def sac_policy(agent: Any) -> Policy:
     return act
 
 
+PAPER_CANDIDATES = 5000
+"""The paper's ``M``: the most :func:`affordable_candidates` ever chooses."""
+
+
+def affordable_candidates(
+    model: Any,
+    n_rollouts: int,
+    horizon: int,
+    budget_s: float,
+    *,
+    floor: int = 200,
+    cap: int = PAPER_CANDIDATES,
+    probe_states: int = 1024,
+) -> tuple[int, dict[str, Any]]:
+    """The largest ``M`` whose imagined evaluation fits ``budget_s`` on this machine, from a measured rate.
+
+    An epoch's evaluation costs ``M K horizon`` elite-mean predictions at most (every
+    trajectory running the whole horizon, as with a trained policy that rarely ends early);
+    the ensemble's pass is almost all of it (the policy's MLP is about 0.3 % of the
+    arithmetic). So this times :meth:`~dlotk.models.ensemble.Ensemble.predict_elites` on
+    ``probe_states`` random states, the best of three after an untimed warm-up (which also
+    compiles the cell kernels), and divides. The rate depends on the CPU's matrix units (on
+    an AMX Xeon bf16 runs several times fp32; on Zen 3 fp32 is the floor), on the threads
+    and on what else runs, so the choice and the rate are recorded in the run's config.
+
+    Args:
+        model: The run's :class:`~dlotk.models.ensemble.Ensemble` (its weights do not matter).
+        n_rollouts: ``K``.
+        horizon: Imagined steps per trajectory.
+        budget_s: Seconds of goal selection an epoch to aim for.
+        floor: The fewest candidates chosen, however slow the machine (a band needs a pool).
+        cap: The most (the paper's ``M``).
+        probe_states: States per timed prediction.
+
+    Returns:
+        ``(M, record)``: ``M`` rounded down to a multiple of 100 within ``[floor, cap]``, and
+        what it came from (the rate, the budget, the estimated seconds at ``M``).
+    """
+    if not (np.isfinite(budget_s) and budget_s > 0):
+        raise DlotkError(f"curriculum budget {budget_s} s must be positive")
+    if not 1 <= floor <= cap:
+        raise DlotkError(f"need 1 <= floor ({floor}) <= cap ({cap})")
+    import time
+
+    from dlotk.sim.shapes import straight_shape
+
+    # Straight shapes, perturbed, and small actions: what the cost is does not depend on them.
+    rng = np.random.default_rng(0)
+    X = straight_shape(0.5)[None] + 0.02 * rng.standard_normal((probe_states, N_KEYPOINTS, 2))
+    dr = 0.005 * rng.standard_normal((probe_states, ACTION_DIM))
+    with torch.no_grad():
+        model.predict_elites(X, dr)  # warm-up: kernels compiled, buffers allocated
+        best = np.inf
+        for _ in range(3):
+            t0 = time.perf_counter()
+            model.predict_elites(X, dr)
+            best = min(best, time.perf_counter() - t0)
+    rate = probe_states / best  # elite-mean states per second
+    per_candidate = n_rollouts * horizon / rate
+    M = int(budget_s / per_candidate) // 100 * 100
+    M = max(floor, min(cap, M))
+    return M, {
+        "candidates": M,
+        "budget_s": float(budget_s),
+        "states_per_s": round(float(rate), 1),
+        "estimated_s": round(float(M * per_candidate), 1),
+        "floor": floor,
+        "cap": cap,
+    }
+
+
 CANDIDATES_PER_TASK = 250
 """Candidate goals per Ray task (1,250 trajectories at K = 5): 20 tasks for the paper's
 M = 5000, enough to balance a few machines' CPUs, each large enough that the per-task cost

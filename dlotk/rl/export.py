@@ -75,6 +75,8 @@ def run_record(run_dir: Path) -> dict[str, Any]:
         if last
         else None,
         "provenance": cfg.get("provenance", {}),
+        # --curriculum-candidates auto: the M chosen and the rate it came from.
+        "curriculum_auto": cfg.get("curriculum_auto"),
         "resumed_with": cfg.get("resumed_with", []),
         # The machine the run started on, and each one it was resumed on.
         "machine": describe_machine(cfg.get("provenance", {})),

@@ -53,7 +53,7 @@ from dlotk.errors import DlotkError
 from dlotk.logs.curriculum import epoch_path, write_curriculum_epoch
 from dlotk.logs.ops import first_difference, setup_of
 from dlotk.rl.buffers import ReplayBuffer, sample_mixed
-from dlotk.rl.curriculum import CANDIDATES_PER_TASK, VARIANTS, CurriculumConfig
+from dlotk.rl.curriculum import CANDIDATES_PER_TASK, PAPER_CANDIDATES, VARIANTS, CurriculumConfig
 from dlotk.rl.evaluate import EvalResult, EvalTargets, evaluate_policy, initial_errors, periodic_targets
 from dlotk.rl.goals import GENERATORS, GoalContext, make_goal_generator
 from dlotk.rl.sac import SAC, SACConfig
@@ -105,10 +105,14 @@ PROFILES: dict[str, dict[str, Any]] = {
         "eval_every": 2,
         # The self-curriculum: ahead of every ablation under both initial conditions on the
         # two-seed mean of the 21k-step ablation (README; from the straight start within the
-        # seeds' spread). The paper's M = 5000 and K = 5: one epoch's selection takes about 60 s on two threads
-        # (benchmarks/bench_curriculum.py), against about 130 s for the rest of the epoch.
+        # seeds' spread). K = 5 as in the paper; M as many as fit 60 s of goal selection an
+        # epoch at this machine's measured rate (affordable_candidates, recorded in
+        # config.json), against about 130 s for the rest of the epoch: the paper's 5000 on the
+        # AMX Xeon (about 60 s on two threads), about 1000 on Zen 3, where fp32 is the floor
+        # and 5000 would cost about 280 s an epoch (benchmarks/bench_curriculum.py).
         "goal_generator": "full",
-        "curriculum_candidates": 5000,
+        "curriculum_candidates": "auto",
+        "curriculum_budget_s": 60.0,
     },
 }
 # Model-free SAC keeps the usual one update per environment step in both profiles, and uniform
@@ -156,7 +160,11 @@ class TrainRunConfig:
         goal_generator: Where training goals come from: ``"uniform"`` (states of the real
             buffer, the paper's "no curriculum") or a self-curriculum variant, ``"full"``,
             ``"no-difficulty"``, ``"no-diversity"`` (MBPO only; :mod:`dlotk.rl.curriculum`).
-        curriculum_candidates: The self-curriculum's M (candidate goals per epoch).
+        curriculum_candidates: The self-curriculum's M (candidate goals per epoch), or
+            ``"auto"``: as many as fit ``curriculum_budget_s`` at this machine's measured rate
+            (:func:`~dlotk.rl.curriculum.affordable_candidates`), chosen when the run starts
+            and kept on resume (``config.json``'s ``curriculum_auto``).
+        curriculum_budget_s: Seconds of goal selection an epoch that ``"auto"`` aims for.
         curriculum_rollouts: Its K (imagined trajectories per candidate).
         curriculum_horizon: Imagined steps per trajectory.
         curriculum_upper: Upper end ``eps_upper`` of the self-curriculum's difficulty band (m);
@@ -215,7 +223,8 @@ class TrainRunConfig:
     model_max_epochs: int = 50
     model_time_limit_s: float | None = 30.0
     goal_generator: str = "uniform"
-    curriculum_candidates: int = 5000
+    curriculum_candidates: int | Literal["auto"] = 5000
+    curriculum_budget_s: float = 60.0
     curriculum_rollouts: int = 5
     curriculum_horizon: int = 20
     curriculum_upper: float = 0.030
@@ -273,7 +282,6 @@ class TrainRunConfig:
             ("eval_targets", self.eval_targets, 1, 100_000),
             ("eval_envs", self.eval_envs, 1, 1024),
             ("max_episode_steps", self.max_episode_steps, 1, 100_000),
-            ("curriculum_candidates", self.curriculum_candidates, 1, 10_000_000),
             ("curriculum_rollouts", self.curriculum_rollouts, 1, 1000),
             ("curriculum_horizon", self.curriculum_horizon, 1, 100_000),
             ("task_candidates", self.task_candidates, 1, 10_000_000),
@@ -281,6 +289,14 @@ class TrainRunConfig:
         for name, v, lo, hi in ranges:
             if not lo <= v <= hi:
                 raise ValueError(f"{name}={v} is out of range [{lo}, {hi}]")
+        if self.curriculum_candidates != "auto" and not (
+            isinstance(self.curriculum_candidates, int) and 1 <= self.curriculum_candidates <= 10_000_000
+        ):
+            raise ValueError(
+                f"--curriculum-candidates {self.curriculum_candidates!r} must be 'auto' or in range [1, 10000000]"
+            )
+        if not (math.isfinite(self.curriculum_budget_s) and 1.0 <= self.curriculum_budget_s <= 36_000.0):
+            raise ValueError(f"--curriculum-budget {self.curriculum_budget_s} is out of range [1, 36000] s")
         if not (math.isfinite(self.curriculum_upper) and 1e-3 < self.curriculum_upper <= 0.5):
             raise ValueError(f"--curriculum-upper {self.curriculum_upper} is out of range (0.001, 0.5] m")
         if not (math.isfinite(self.eps_rl) and 1e-4 <= self.eps_rl < self.curriculum_upper):
@@ -307,14 +323,21 @@ class TrainRunConfig:
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"hidden={self.hidden} must be positive layer widths")
 
-    def curriculum_config(self, env_config: EnvConfig) -> CurriculumConfig:
+    def curriculum_config(self, env_config: EnvConfig, n_candidates: int | None = None) -> CurriculumConfig:
         """The self-curriculum's parameters: M, K, the horizon and ``eps_upper`` from here, ``eps_RL`` the env's.
 
         ``alpha`` and ``N_g`` are the paper's (0.8, 20). The variant is
         :attr:`goal_generator` (``"full"`` stands in for ``"uniform"``, which uses none of it).
+
+        Args:
+            env_config: The run's environment.
+            n_candidates: ``M`` as resolved for ``"auto"`` (the trainer measures it); ignored
+                when :attr:`curriculum_candidates` is a number. Without it, ``"auto"`` gives
+                the paper's 5000.
         """
+        m = self.curriculum_candidates
         return CurriculumConfig(
-            n_candidates=self.curriculum_candidates,
+            n_candidates=m if isinstance(m, int) else (n_candidates or PAPER_CANDIDATES),
             n_rollouts=self.curriculum_rollouts,
             horizon=self.curriculum_horizon,
             eps_rl=env_config.reward.success_threshold,
@@ -613,6 +636,7 @@ class Trainer:
             self.targets.save(targets_path)
 
         self.agent = SAC(cfg.sac_config())
+        self.curriculum_auto: dict[str, Any] = {}
         self.model: Any = None
         self.synthetic: ReplayBuffer | None = None
         if cfg.algo == "mbpo":
@@ -624,7 +648,13 @@ class Trainer:
                 cfg.rollout_length, cfg.rollout_batch * rounds, cfg.retain_epochs, device=self.agent.device
             )
             self.model_gen = torch.Generator(device=self.model.device).manual_seed(cfg.seed)
-        self.goals = make_goal_generator(cfg.goal_generator, cfg.curriculum_config(self.env_config))
+        self.curriculum_auto = self._curriculum_auto(resumed)
+        if self.curriculum_auto:
+            resolved["curriculum_auto"] = self.curriculum_auto
+            _atomic_json(cfg_path, resolved)
+        self.goals = make_goal_generator(
+            cfg.goal_generator, cfg.curriculum_config(self.env_config, self.curriculum_auto.get("candidates"))
+        )
         self.real = ReplayBuffer(
             max(4096, cfg.random_steps + cfg.epoch_steps), grow=True, device=self.agent.device
         )
@@ -648,6 +678,26 @@ class Trainer:
         self.state.episodes = max(self.state.episodes, self.state.episodes_done + len(self.lost))
         self.state.sessions += 1
         return resumed
+
+    def _curriculum_auto(self, resumed: bool) -> dict[str, Any]:
+        """``M`` for ``--curriculum-candidates auto``: the resumed run's, else measured now ({} if unused).
+
+        A resumed run keeps the ``M`` it started with, whatever machine it continues on, so
+        that its epochs stay comparable; the machine it was measured on is on record with it.
+        """
+        cfg = self.config
+        if cfg.curriculum_candidates != "auto" or cfg.algo != "mbpo" or cfg.goal_generator not in VARIANTS:
+            return {}
+        previous = self._previous.get("curriculum_auto") if resumed else None
+        if isinstance(previous, dict) and isinstance(previous.get("candidates"), int):
+            return previous
+        from dlotk.provenance import cpu
+        from dlotk.rl.curriculum import affordable_candidates
+
+        _, record = affordable_candidates(
+            self.model, cfg.curriculum_rollouts, cfg.curriculum_horizon, cfg.curriculum_budget_s
+        )
+        return record | {"threads": cfg.threads, "cpu": cpu()}
 
     def _ensemble_config(self) -> Any:
         from dlotk.models.ensemble import EnsembleConfig
