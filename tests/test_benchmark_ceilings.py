@@ -86,3 +86,28 @@ def test_a_ceiling_is_a_positive_rate_and_efficiency_a_ratio() -> None:
     assert ceilings.scaled([(2.0, 0, 1, 2, 3)], 1.5) == [(3.0, 0, 1, 2, 3)]
     info = ceilings.machine()
     assert set(info) >= {"cpu_model", "cpu_features", "torch_threads"}
+
+
+def test_int8_recurrence_computes_the_fp32_recurrence_to_int8_accuracy() -> None:
+    """bench_int8's int8 variant is the fp32 inference with only ``h @ W_hh^T`` quantized."""
+    if "fbgemm" not in torch.backends.quantized.supported_engines:
+        pytest.skip("this torch build has no fbgemm engine")
+    import bench_int8
+
+    from dlotk.models import lstm
+
+    model = Ensemble(EnsembleConfig(n_members=2, n_elites=2, hidden=64, device="cpu", compile=False))
+    g = torch.Generator().manual_seed(0)
+    X = 0.05 * torch.randn(256, 13, 2, generator=g)
+    dr = 0.005 * torch.randn(256, 6, generator=g)
+    mean32, var32 = model.predict(X, dr)
+    real = lstm._infer
+    lstm._infer = bench_int8.Int8Recurrence()  # type: ignore[assignment]
+    try:
+        mean8, var8 = model.predict(X, dr)
+    finally:
+        lstm._infer = real
+    # Quantization noise, not another function: close, but not equal.
+    err = (mean8 - mean32).abs().max() / mean32.abs().max()
+    assert 0 < err < 0.05
+    assert torch.allclose(var8, var32, rtol=0.1)
