@@ -35,8 +35,7 @@ import numpy as np
 import torch
 
 from ceilings import best_rate, bmm_rate, efficiency, machine
-from dlotk.models import Ensemble
-from dlotk.models import lstm
+from dlotk.models import Ensemble, lstm
 from dlotk.rl.curriculum import CurriculumConfig, imagined_evaluation, sac_policy, select_goals
 from dlotk.rl.sac import load_policy
 from dlotk.sim.config import EnvConfig
@@ -137,14 +136,19 @@ def main() -> None:
     cands = _candidates(args.candidates, length, np.random.default_rng(0))
     X0, r0 = straight_shape(length), straight_pose(length)
     cfg = CurriculumConfig(
-        n_candidates=args.candidates, n_rollouts=args.rollouts, horizon=args.horizon, eps_upper=args.band_upper
+        n_candidates=args.candidates,
+        n_rollouts=args.rollouts,
+        horizon=args.horizon,
+        eps_upper=args.band_upper,
     )
 
     def evaluate() -> tuple[np.ndarray, np.ndarray, float]:
         best, out = np.inf, None
         for _ in range(args.repeats):
             t0 = time.perf_counter()
-            out = imagined_evaluation(model, policy, env, cands, X0, r0, args.rollouts, args.horizon, noise_seed=1)
+            out = imagined_evaluation(
+                model, policy, env, cands, X0, r0, args.rollouts, args.horizon, noise_seed=1
+            )
             best = min(best, time.perf_counter() - t0)
         assert out is not None
         return out[0], out[1], best
