@@ -423,7 +423,9 @@ def plot(
 MBPO_EXTRA = """
   dlotk train mbpo --curriculum none --run-dir runs/mbpo-uniform-s0
 
-Interaction goals (--curriculum): full, the self-curriculum and the default (M candidates from the real buffer, K imagined trajectories each through the elite-mean model, the difficulty band from eps_RL to --curriculum-upper (20-30 mm), weighted farthest point sampling of 20 goals); no-difficulty and no-diversity, its ablations; none, uniform from the buffer.
+Interaction goals (--curriculum): full, the self-curriculum and the default (M candidates from the real buffer, K imagined trajectories each through the elite-mean model, the difficulty band from eps_RL to --curriculum-upper (20-30 mm), weighted farthest point sampling of 20 goals); no-difficulty and no-diversity, its ablations; none, uniform from the buffer. M is 'auto' in the cpu profile: as many candidates as fit --curriculum-budget (60 s) of selection an epoch at the rate this machine measures when the run starts (the paper's 5000 on a CPU with bf16 units, about 1000 on an AVX2-only one), recorded in RUN/config.json and kept on resume; a number fixes it:
+
+  dlotk train mbpo --curriculum-candidates 5000 --run-dir runs/mbpo-m5000-s0
 
 With --backend ray the curriculum's imagined evaluation runs as Ray tasks (250 candidates a task, the epoch's model and policy sent once through the object store); every candidate has its own noise stream, so the goals are those of a local run up to float rounding:
 
