@@ -507,3 +507,56 @@ def test_a_moved_run_resumes_but_not_on_another_simulated_dlo(tmp_path: Path) ->
     args = _sac_args(moved, epochs=3, epoch_steps=30, random_steps=30, max_episode_steps=15)
     result = invoke(*args, "--threads", "1")
     one_line_error(result, "another simulated setup (env.material.imperfection is 0.0 vs 1e-05")
+
+
+def test_the_exported_command_trains_the_same_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """reproduce_command names every setting that differs from the profile; parsed back, it is the run."""
+    import shlex
+
+    import dlotk.rl.trainer as trainer_mod
+    from dlotk.rl.export import reproduce_command, unreproducible_settings
+    from dlotk.rl.trainer import TrainRunConfig
+
+    seen: list[TrainRunConfig] = []
+
+    class CapturedError(Exception):
+        pass
+
+    class Spy:
+        def __init__(self, cfg: TrainRunConfig) -> None:
+            seen.append(cfg)
+            raise CapturedError
+
+    monkeypatch.setattr(trainer_mod, "Trainer", Spy)
+    cases = [
+        TrainRunConfig.from_profile(
+            "mbpo", "cpu", tmp_path / "a", init="diverse", seed=3, curriculum_candidates=1000,
+            curriculum_upper=0.06, unsafe_cost="hold", unsafe_scale=2.0, train_shield=True,
+            updates_per_step=10, eps_rl=0.003, visuals=False, rollout_length=3, epochs=7,
+        ),
+        TrainRunConfig.from_profile("mbpo", "paper", tmp_path / "b", goal_generator="uniform", curriculum_budget_s=90.0),
+        TrainRunConfig.from_profile("sac", "cpu", tmp_path / "c", epoch_steps=300, max_episode_steps=120),
+    ]  # fmt: skip
+    for cfg in cases:
+        run = cfg.to_dict()
+        cmd = reproduce_command(run)
+        assert unreproducible_settings(run) == []
+        args = shlex.split(cmd)
+        assert args[:3] == ["dlotk", "train", cfg.algo]
+        with pytest.raises(CapturedError):
+            from typer.testing import CliRunner
+
+            from cli.main import app
+
+            CliRunner().invoke(app, args[1:], catch_exceptions=False)
+        back = seen[-1].to_dict()
+        assert {k: v for k, v in back.items() if k != "run_dir"} == {
+            k: v for k, v in run.items() if k != "run_dir"
+        }, cmd
+    # A setting no flag sets is named, not silently dropped.
+    import dataclasses
+
+    odd = dataclasses.replace(
+        TrainRunConfig.from_profile("mbpo", "cpu", tmp_path / "d", batch_size=64), model_time_limit_s=None
+    )
+    assert unreproducible_settings(odd.to_dict()) == ["batch_size", "model_time_limit_s"]

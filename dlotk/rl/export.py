@@ -28,8 +28,60 @@ def _is_export(side: Path) -> bool:
         return False
 
 
+FLAGS: dict[str, str] = {
+    "epoch_steps": "--epoch-steps",
+    "random_steps": "--random-steps",
+    "init_dataset": "--init-dataset",
+    "updates_per_step": "--updates-per-step",
+    "rollout_batch": "--rollout-batch",
+    "rollout_length": "--rollout-length",
+    "rollout_every": "--rollout-every",
+    "model_time_limit_s": "--model-time-limit",
+    "model_max_epochs": "--model-max-epochs",
+    "curriculum_candidates": "--curriculum-candidates",
+    "curriculum_budget_s": "--curriculum-budget",
+    "curriculum_rollouts": "--curriculum-rollouts",
+    "curriculum_horizon": "--curriculum-horizon",
+    "curriculum_upper": "--curriculum-upper",
+    "eval_every": "--eval-every",
+    "max_episode_steps": "--max-episode-steps",
+    "eps_rl": "--eps-rl",
+    "unsafe_cost": "--unsafe-cost",
+    "unsafe_scale": "--unsafe-scale",
+    "checkpoint_every_s": "--checkpoint-every",
+}
+"""The ``dlotk train`` flag of each run setting that one sets (the always-written ones and the
+switches aside); :func:`reproduce_command` writes those that differ from the profile's."""
+
+ALWAYS = ("init", "epochs", "seed", "threads", "device")
+"""Settings written in every command, whatever the profile says."""
+
+NOT_LEARNED = ("run_dir", "profile", "algo", "goal_generator", "backend", "address", "task_candidates")
+"""Settings that are not flags of their own here, or that change where the work runs, not what is learned."""
+
+
+def _profile_defaults(run: dict[str, Any]) -> dict[str, Any]:
+    from dlotk.rl.trainer import TrainRunConfig
+
+    return TrainRunConfig.from_profile(run["algo"], run.get("profile", "cpu"), Path("run")).to_dict()
+
+
+def unreproducible_settings(run: dict[str, Any]) -> list[str]:
+    """Settings of ``run`` that differ from its profile and that no ``dlotk train`` flag sets (Python API only)."""
+    base = _profile_defaults(run)
+    settable = {*FLAGS, *ALWAYS, *NOT_LEARNED, "train_shield", "visuals"}
+    differs = [k for k in run if k in base and run[k] != base[k]]
+    # A flag cannot say "none" (e.g. no model time limit in a cpu-profile run).
+    return sorted(k for k in differs if k not in settable or (k in FLAGS and run[k] is None))
+
+
 def reproduce_command(run: dict[str, Any]) -> str:
-    """The ``dlotk train`` command line that trains a run with this ``run`` config."""
+    """The ``dlotk train`` command line that trains a run with this ``run`` config.
+
+    Every setting that differs from the run's profile gets its flag (:data:`FLAGS`), so the
+    command trains the same run; :func:`unreproducible_settings` lists any that no flag sets.
+    """
+    base = _profile_defaults(run)
     parts = [f"dlotk train {run['algo']}"]
     if run["algo"] == "mbpo":
         gen = run.get("goal_generator", "full")
@@ -43,8 +95,13 @@ def reproduce_command(run: dict[str, Any]) -> str:
     ]
     if run.get("profile", "cpu") != "cpu":
         parts.append(f"--profile {run['profile']}")
-    if run.get("eps_rl", 0.02) != 0.02:
-        parts.append(f"--eps-rl {run['eps_rl']}")
+    for key, flag in FLAGS.items():
+        if key in run and run[key] is not None and run[key] != base.get(key):
+            parts.append(f"{flag} {run[key]}")
+    if run.get("train_shield", False) != base.get("train_shield"):
+        parts.append("--train-shield" if run["train_shield"] else "--no-train-shield")
+    if run.get("visuals", True) != base.get("visuals"):
+        parts.append("--visuals" if run["visuals"] else "--no-visuals")
     parts.append(f"--run-dir runs/{Path(run['run_dir']).name}")
     return " ".join(parts)
 
@@ -64,6 +121,7 @@ def run_record(run_dir: Path) -> dict[str, Any]:
         last = rows[-1] if rows else {}
     return {
         "command": reproduce_command(cfg["run"]),
+        "settings_without_flags": unreproducible_settings(cfg["run"]),
         "run": cfg["run"],
         "env_steps": int(float(last["env_steps"])) if last else None,
         "wall_clock_s": float(last["wall_s"]) if last else None,
