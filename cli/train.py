@@ -249,12 +249,12 @@ _RANDOM_STEPS = typer.Option(None, "--random-steps", help="Random-policy steps b
 _UNSAFE_COST = typer.Option(
     None,
     "--unsafe-cost",
-    help="What an unsafe end costs: none (the paper) | hold (holding the error to the time limit, discounted).",
+    help="What an unsafe end costs: none (the paper) | hold (holding the error to the time limit, discounted) | forever (holding it for ever, as the critic values staying).",
 )
 _UNSAFE_SCALE = typer.Option(
     None,
     "--unsafe-scale",
-    help="Multiply the hold cost (1: quitting costs exactly holding the error; 2: twice that). Needs --unsafe-cost hold.",
+    help="Multiply the unsafe-end cost (1: quitting costs exactly holding the error; 2: twice that). Needs --unsafe-cost hold or forever.",
 )
 _TRAIN_SHIELD = typer.Option(
     None,

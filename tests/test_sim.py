@@ -420,6 +420,25 @@ def test_hold_charges_an_unsafe_end_what_holding_its_error_would_cost() -> None:
         RewardConfig(unsafe_cost="always")
 
 
+def test_forever_charges_holding_the_error_for_ever_at_any_step() -> None:
+    # What SAC's critic, bootstrapping through the time limit, values staying at e: the same at
+    # every step, and above "hold", which shrinks as the time limit nears.
+    errors, codes = np.array([0.1, 0.1, 0.1]), np.array([2, 1, 0])
+    passed = np.ones((3, 4), dtype=bool)
+    forever = EpisodeRules(EnvConfig(max_steps=250, reward=RewardConfig(unsafe_cost="forever")))
+    hold = EpisodeRules(EnvConfig(max_steps=250, reward=RewardConfig(unsafe_cost="hold")))
+    for t in (1, 120, 240):
+        steps = np.full(3, t)
+        terms = forever.rewards(errors, passed, codes, steps)[1]["unsafe"]
+        np.testing.assert_allclose(terms, [-10 * 0.1 * 99, -10 * 0.1 * 99, 0.0], rtol=1e-12)
+        assert terms[0] < hold.rewards(errors, passed, codes, steps)[1]["unsafe"][0]
+    # Staying at e for ever from now returns what quitting now does.
+    reward = forever.rewards(errors, passed, codes, np.full(3, 10))[0]
+    assert reward[0] == pytest.approx(-10 * 0.1 / (1 - 0.99))
+    scaled = EpisodeRules(EnvConfig(reward=RewardConfig(unsafe_cost="forever", unsafe_scale=2.0)))
+    assert scaled.rewards(errors, passed, codes, np.full(3, 10))[1]["unsafe"][0] == pytest.approx(-2 * 99)
+
+
 def test_unsafe_scale_makes_quitting_strictly_worse_than_holding() -> None:
     # At scale 1 a policy that expects its error to grow gains by quitting; at 2 it never does
     # unless its error more than doubles.

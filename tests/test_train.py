@@ -467,6 +467,9 @@ def test_unsafe_cost_hold_is_logged_on_every_unsafe_end(tmp_path: Path) -> None:
     one_line_error(invoke("train", "sac", "--run-dir", str(tmp_path / "z"), *TINY, "--unsafe-cost", "hold",
                           "--unsafe-scale", "0.5"), "--unsafe-scale 0.5 is out of range")  # fmt: skip
     assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()
+    # "forever" (holding the error for ever) takes a scale too, and reaches the env's reward.
+    cfg = TrainRunConfig.from_profile("sac", "cpu", tmp_path / "f", unsafe_cost="forever", unsafe_scale=2.0)
+    assert cfg.env_config().reward.unsafe_cost == "forever" and cfg.env_config().reward.unsafe_scale == 2.0
 
 
 def test_shielded_exploration_sends_every_training_command_through_the_safety_layer(tmp_path: Path) -> None:

@@ -178,10 +178,11 @@ class TrainRunConfig:
             and the self-curriculum's difficulty band starts there. 20 mm (the paper's
             policy for the two-stage controller); the paper's RL-only baseline uses 3 mm.
         unsafe_cost: What an unsafe end costs (:class:`~dlotk.sim.config.RewardConfig`):
-            ``"none"``, the paper's reward, or ``"hold"``, the discounted cost of holding the
-            error to the time limit (a deviation from the paper; issue 19), with SAC's gamma.
-        unsafe_scale: Multiplier of the ``"hold"`` cost (1: quitting costs exactly holding the
-            error; above 1: strictly more). Only with ``unsafe_cost="hold"``.
+            ``"none"``, the paper's reward, ``"hold"``, the discounted cost of holding the
+            error to the time limit, or ``"forever"``, of holding it for ever (what the critic
+            values staying at; deviations from the paper, issue 19), with SAC's gamma.
+        unsafe_scale: Multiplier of that cost (1: quitting costs exactly holding the error;
+            above 1: strictly more). Not with ``unsafe_cost="none"``.
         train_shield: Send every training command (random phase and policy) through the
             safety layer (:func:`~dlotk.sim.safety.safe_increment`), the executed increment
             being what the buffers and logs hold: shielded exploration, an ablation (issue 19).
@@ -308,9 +309,9 @@ class TrainRunConfig:
             raise ValueError(f"unsafe_cost={self.unsafe_cost!r} is not one of {', '.join(UNSAFE_COSTS)}")
         if not (math.isfinite(self.unsafe_scale) and 1.0 <= self.unsafe_scale <= 100.0):
             raise ValueError(f"--unsafe-scale {self.unsafe_scale} is out of range [1, 100]")
-        if self.unsafe_scale != 1.0 and self.unsafe_cost != "hold":
+        if self.unsafe_scale != 1.0 and self.unsafe_cost == "none":
             raise ValueError(
-                f"--unsafe-scale {self.unsafe_scale} scales the hold cost; add --unsafe-cost hold"
+                f"--unsafe-scale {self.unsafe_scale} scales an unsafe-end cost; add --unsafe-cost hold or forever"
             )
         if not 0.0 <= self.synthetic_fraction <= 1.0:
             raise ValueError(f"synthetic_fraction={self.synthetic_fraction} must be in [0, 1]")
@@ -391,8 +392,9 @@ class TrainRunConfig:
         1 m RMS from another), discounted forever; at best every milestone and the success
         bonus, which an episode pays once each, so that no return exceeds their sum (SAC adds
         the entropy bonus's share, see :class:`~dlotk.rl.sac.SACConfig`). An unsafe end's
-        ``"hold"`` cost is at most ``unsafe_scale`` times holding 1 m for the steps left, so the
-        lower bound is that scale times the per-step worst, discounted forever. The first bound
+        ``"hold"`` cost is at most ``unsafe_scale`` times holding 1 m for the steps left, and
+        its ``"forever"`` cost that times holding it for ever after this step, so the lower
+        bound is that scale times the per-step worst, discounted forever. The first bound
         used here, the per-step best over ``1 - gamma``, was 100 times looser: two runs'
         critics drifted to Q = 1000 under it, against a true value below 14 + the entropy
         term.

@@ -68,8 +68,8 @@ def _default_boxes() -> tuple[WorkspaceBox, WorkspaceBox]:
     )
 
 
-UNSAFE_COSTS = ("none", "hold")
-"""What an unsafe end costs: nothing (the paper), or holding the current error to the time limit."""
+UNSAFE_COSTS = ("none", "hold", "forever")
+"""What an unsafe end costs: nothing (the paper), holding the current error to the time limit, or for ever."""
 
 
 @dataclass(frozen=True)
@@ -90,15 +90,22 @@ class RewardConfig:
     policy that expects its error to grow (an exploring one does) still gains by quitting;
     a scale above 1 makes quitting strictly worse than holding.
 
+    ``unsafe_cost="forever"`` charges holding ``e`` for ever, ``-error_weight * e * g / (1 - g)``
+    (times ``unsafe_scale``), whatever the step. That is what SAC's critic values staying at
+    ``e`` at: it bootstraps through the time limit (the observation has no clock), so under
+    ``"hold"``, whose cost shrinks as the time limit nears (to about 40 % of it with 50 steps
+    left), quitting late in an episode looks cheaper to the critic than staying, and in the
+    model's rollouts, which count steps from each branch, it looks dearer.
+
     Attributes:
         error_weight: Penalty per metre of shape error, per step.
         milestones: Error thresholds (m) that each pay ``milestone_bonus`` once per episode.
         milestone_bonus: Bonus per milestone passed.
         success_threshold: eps_RL (m); the episode succeeds (and terminates) below it.
         success_bonus: Bonus paid on success.
-        unsafe_cost: ``"none"`` (the paper's reward) or ``"hold"`` (see above).
-        unsafe_discount: The discount ``g`` of the ``"hold"`` cost (SAC's gamma).
-        unsafe_scale: Multiplier of the ``"hold"`` cost, in [1, 100]; 1 with ``"none"``.
+        unsafe_cost: ``"none"`` (the paper's reward), ``"hold"`` or ``"forever"`` (see above).
+        unsafe_discount: The discount ``g`` of those costs (SAC's gamma).
+        unsafe_scale: Multiplier of those costs, in [1, 100]; 1 with ``"none"``.
     """
 
     error_weight: float = 10.0
@@ -120,7 +127,7 @@ class RewardConfig:
         _check_range("reward unsafe_scale", self.unsafe_scale, 1.0, 100.0)
         if self.unsafe_cost == "none" and self.unsafe_scale != 1.0:
             raise ValueError(
-                f"reward unsafe_scale {self.unsafe_scale} scales the 'hold' cost; use unsafe_cost 'hold' with it"
+                f"reward unsafe_scale {self.unsafe_scale} scales an unsafe-end cost; use unsafe_cost 'hold' or 'forever' with it"
             )
         _check_range("reward error_weight", self.error_weight, 0.0, 1e6)
         _check_range("reward milestone_bonus", self.milestone_bonus, 0.0, 1e6)

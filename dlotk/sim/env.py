@@ -144,6 +144,11 @@ class EpisodeRules:
             left = np.maximum(self.config.max_steps - np.asarray(steps), 0)
             held = rc.error_weight * e * g * (1.0 - g**left) / (1.0 - g)
             unsafe = np.where(np.asarray(codes) > 0, -rc.unsafe_scale * held, 0.0)
+        elif rc.unsafe_cost == "forever":
+            # Holding e for ever: what the critic, bootstrapping through the time limit, values staying at.
+            g = rc.unsafe_discount
+            held = rc.error_weight * e * g / (1.0 - g)
+            unsafe = np.where(np.asarray(codes) > 0, -rc.unsafe_scale * held, 0.0)
         terms = {
             "error": -rc.error_weight * e,
             "milestone": rc.milestone_bonus * new.sum(axis=1),
