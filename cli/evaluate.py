@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from dlotk.cli.common import address_option, backend_option, one_line_errors, visuals_option
+from dlotk.constants import EPS_HANDOVER
 from dlotk.logs import SKIP_BAD_HELP
 
 if TYPE_CHECKING:
@@ -96,7 +97,7 @@ def eval_command(
     workers: int = typer.Option(2, "--workers", "-w", help="Processes the cases run in."),
     cases: int | None = typer.Option(None, "--cases", help="Only the first N cases of each suite."),
     max_steps: int = typer.Option(250, "--max-steps", help="Step limit per case (0.2 s each)."),
-    eps: float = typer.Option(0.03, "--eps", help="Two-stage switching threshold (m)."),
+    eps: float = typer.Option(EPS_HANDOVER, "--eps", help="Two-stage switching threshold (m)."),
     stall_steps: int = typer.Option(
         20,
         "--stall-steps",

@@ -13,6 +13,7 @@ from rich.live import Live
 from rich.text import Text
 
 from dlotk.cli.common import one_line_errors
+from dlotk.constants import EPS_HANDOVER
 
 HELP = """Run a controller on the rig (two UR arms, overhead camera) or on its simulated twin, logging every frame to MCAP.
 
@@ -49,7 +50,7 @@ def run_command(
         True, "--stop-on-success/--no-stop-on-success", help="End a target at the first decision below 10 mm."
     ),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the commands instead of sending them."),
-    eps: float = typer.Option(0.03, "--eps", help="Two-stage switching threshold (m)."),
+    eps: float = typer.Option(EPS_HANDOVER, "--eps", help="Two-stage switching threshold (m)."),
     stall_steps: int = typer.Option(
         20, "--stall-steps", help="Two-stage stall handover (0: the paper's rule)."
     ),

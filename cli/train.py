@@ -18,6 +18,7 @@ from rich.progress import (
 )
 
 from dlotk.cli.common import address_option, backend_option, one_line_errors, reflow, visuals_option
+from dlotk.constants import EPS_HANDOVER, EPS_RL
 from dlotk.errors import DlotkError
 from dlotk.logs import SKIP_BAD_HELP
 
@@ -271,7 +272,7 @@ _MAX_EP = typer.Option(None, "--max-episode-steps", help="Step limit per episode
 _EPS_RL = typer.Option(
     None,
     "--eps-rl",
-    help="Success threshold eps_RL in m (default 0.02; the paper's RL-only baseline: 0.003).",
+    help=f"Success threshold eps_RL in m (default {EPS_RL:g}; the paper's RL-only baseline: 0.003).",
 )
 _QUIET = typer.Option(False, "--quiet", "-q", help="No progress bar.")
 _CKPT_EVERY = typer.Option(
@@ -330,7 +331,7 @@ def mbpo(
     curriculum_upper: float | None = typer.Option(
         None,
         "--curriculum-upper",
-        help="Upper end of the difficulty band in m (the paper's 0.03; above --eps-rl).",
+        help=f"Upper end of the difficulty band in m (the paper's {EPS_HANDOVER:g}; above --eps-rl).",
     ),
     backend: str = backend_option(
         "this process", "Ray tasks", "Where the curriculum's imagined evaluation runs: "

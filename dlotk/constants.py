@@ -27,3 +27,12 @@ CABLE_END_SITE = "cable_end"
 GRASP_SITES = ("grasp_left", "grasp_right")
 
 ENV_ID = "dlotk/DLOShape-v0"
+
+# The paper's thresholds (metres), each written once: every default, help text and record
+# that means one of them refers to the name, so the copies cannot drift apart.
+EPS_RL = 0.02
+"""The RL task's success threshold eps_RL (Section IV-A), also the self-curriculum band's lower end."""
+EPS_HANDOVER = 0.03
+"""The two-stage controller's switching threshold eps (Section IV-C), also the band's upper end."""
+EPS_SUCCESS = 0.01
+"""Table I's success: the shape error below 10 mm within the episode."""

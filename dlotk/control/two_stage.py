@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from dlotk.constants import EPS_HANDOVER
 from dlotk.control.base import Controller, split_observation
 from dlotk.control.servo import ServoConfig, VisualServo
 from dlotk.sim.config import EnvConfig
@@ -48,7 +49,7 @@ class TwoStageConfig:
         servo: The second stage's parameters.
     """
 
-    eps: float = 0.03
+    eps: float = EPS_HANDOVER
     hysteresis: float = 0.01
     stall_steps: int = 20
     stall_improvement: float = 0.002

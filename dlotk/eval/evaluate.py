@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dlotk.constants import EPS_HANDOVER, EPS_SUCCESS
 from dlotk.errors import DlotkError
 from dlotk.eval.metrics import CaseResult
 from dlotk.eval.report import plot_case, table_rows, write_tables
@@ -88,8 +89,8 @@ class EvalConfig:
     workers: int = 2
     cases: int | None = None
     max_steps: int = 250
-    threshold: float = 0.01
-    eps: float = 0.03
+    threshold: float = EPS_SUCCESS
+    eps: float = EPS_HANDOVER
     stall_steps: int = 20
     shield: bool = True
     protocols: tuple[str, ...] = ()

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from dlotk.constants import EPS_HANDOVER
 from dlotk.eval.metrics import CaseResult, Summary, summarize
 
 COLUMNS = (
@@ -72,7 +73,9 @@ def write_tables(rows: list[list[str]], out: Path) -> tuple[Path, Path]:
     return md, path
 
 
-def plot_case(case_id: str, results: Sequence[CaseResult], out: Path, eps: float | None = 0.03) -> Path:
+def plot_case(
+    case_id: str, results: Sequence[CaseResult], out: Path, eps: float | None = EPS_HANDOVER
+) -> Path:
     """One case's error against time for each controller (paper Fig. 7 style) as a PNG.
 
     See :func:`case_figure` for what it shows.
@@ -86,7 +89,7 @@ def plot_case(case_id: str, results: Sequence[CaseResult], out: Path, eps: float
     return out
 
 
-def case_figure(case_id: str, results: Sequence[CaseResult], eps: float | None = 0.03) -> Any:
+def case_figure(case_id: str, results: Sequence[CaseResult], eps: float | None = EPS_HANDOVER) -> Any:
     """The figure of :func:`plot_case` (a matplotlib ``Figure``; the caller closes it).
 
     A marker shows where the two-stage controller's servo took over; dashed lines mark the

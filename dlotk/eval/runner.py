@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from dlotk.constants import EPS_HANDOVER, EPS_SUCCESS
 from dlotk.errors import DlotkError
 from dlotk.eval.metrics import CaseResult
 from dlotk.eval.suites import EvalCase, EvalSuite
@@ -76,7 +77,7 @@ class ControllerSpec:
 
     name: str
     policy: Path | None = None
-    eps: float = 0.03
+    eps: float = EPS_HANDOVER
     stall_steps: int = 20
 
     def __post_init__(self) -> None:
@@ -132,7 +133,7 @@ class RunConfig:
 
     env: EnvConfig
     max_steps: int = 250
-    threshold: float = 0.01
+    threshold: float = EPS_SUCCESS
     dataset: Path | None = None
     seed: int = 0
     meta: dict[str, Any] = field(default_factory=dict)

@@ -38,6 +38,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from dlotk.constants import EPS_SUCCESS
 from dlotk.errors import DlotkError
 from dlotk.eval.metrics import CaseResult
 from dlotk.eval.suites import EvalCase
@@ -69,7 +70,7 @@ class LoopConfig:
     decision_period: float = 0.2
     frame_period: float = 1.0 / 30.0
     max_steps: int = 250
-    threshold: float = 0.01
+    threshold: float = EPS_SUCCESS
     stop_on_success: bool = True
     max_lost_frames: int = 5
     frame_timeout: float = 1.0

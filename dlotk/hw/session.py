@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from dlotk.constants import EPS_HANDOVER
 from dlotk.errors import DlotkError
 from dlotk.eval.metrics import CaseResult
 from dlotk.eval.suites import EvalSuite, resolve_suite
@@ -101,7 +102,7 @@ class RigRunConfig:
     max_steps: int = 250
     stop_on_success: bool = True
     dry_run: bool = False
-    eps: float = 0.03
+    eps: float = EPS_HANDOVER
     stall_steps: int = 20
     image_every: int = 1
     faults: TwinFaults = field(default_factory=TwinFaults)

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from dlotk.constants import EPS_RL
 from dlotk.errors import DataError
 from dlotk.logs import schema
 from dlotk.logs.dataset import INDEX, Dataset, _entry
@@ -311,7 +312,7 @@ def _first(cfg: Mapping[str, Any], *keys: str) -> Any:
 
 
 def _success(e: Mapping[str, Any]) -> bool:
-    threshold = float(e.get("config", {}).get("env.reward.success_threshold", 0.02))
+    threshold = float(e.get("config", {}).get("env.reward.success_threshold", EPS_RL))
     return e.get("end_reason") == "success" or float(e.get("final_error", np.inf)) <= threshold
 
 

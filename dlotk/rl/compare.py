@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from dlotk.constants import EPS_HANDOVER, EPS_RL
 from dlotk.errors import DlotkError
 from dlotk.provenance import describe_machine
 from dlotk.rl.curves import save_figure, steps_to_reach
@@ -93,11 +94,11 @@ def method_of(run: Mapping[str, Any]) -> str:
             label += f" x{scale:g}"
     if run.get("train_shield"):
         label += ", shielded exploration"
-    eps = float(run.get("eps_rl", 0.02))
-    upper = float(run.get("curriculum_upper", 0.03))
-    if run.get("goal_generator") in ("full", "no-diversity") and abs(upper - 0.03) > 1e-12:
+    eps = float(run.get("eps_rl", EPS_RL))
+    upper = float(run.get("curriculum_upper", EPS_HANDOVER))
+    if run.get("goal_generator") in ("full", "no-diversity") and abs(upper - EPS_HANDOVER) > 1e-12:
         label += f", band {eps * 1e3:g}-{upper * 1e3:g} mm"
-    if abs(eps - 0.02) > 1e-12:
+    if abs(eps - EPS_RL) > 1e-12:
         label += f", eps_RL {eps * 1e3:g} mm"
     return label
 

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from dlotk.constants import ACTION_DIM, N_KEYPOINTS
+from dlotk.constants import ACTION_DIM, EPS_HANDOVER, EPS_RL, N_KEYPOINTS
 from dlotk.errors import DlotkError
 from dlotk.logs.curriculum import CurriculumRecord
 from dlotk.models.model_env import ElitePredictor, ModelEnv
@@ -74,8 +74,8 @@ class CurriculumConfig:
     n_candidates: int = 5000
     n_rollouts: int = 5
     horizon: int = 20
-    eps_rl: float = 0.020
-    eps_upper: float = 0.030
+    eps_rl: float = EPS_RL
+    eps_upper: float = EPS_HANDOVER
     alpha: float = 0.8
     n_goals: int = 20
     variant: str = "full"

@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from dlotk.constants import EPS_RL
 from dlotk.errors import DlotkError
 from dlotk.provenance import describe_machine
 
@@ -128,7 +129,7 @@ def run_record(run_dir: Path) -> dict[str, Any]:
         "final_eval": {
             "success_rate": float(last["success_rate"]),
             "mean_min_error_mm": float(last["mean_min_error_mm"]),
-            "eps_rl_m": cfg["run"].get("eps_rl", 0.02),
+            "eps_rl_m": cfg["run"].get("eps_rl", EPS_RL),
         }
         if last
         else None,

@@ -48,7 +48,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from dlotk.constants import N_KEYPOINTS
+from dlotk.constants import EPS_HANDOVER, EPS_RL, N_KEYPOINTS
 from dlotk.errors import DlotkError
 from dlotk.logs.curriculum import epoch_path, write_curriculum_epoch
 from dlotk.logs.ops import first_difference, setup_of
@@ -228,12 +228,12 @@ class TrainRunConfig:
     curriculum_budget_s: float = 60.0
     curriculum_rollouts: int = 5
     curriculum_horizon: int = 20
-    curriculum_upper: float = 0.030
+    curriculum_upper: float = EPS_HANDOVER
     eval_every: int = 1
     eval_targets: int = 50
     eval_envs: int = 16
     max_episode_steps: int = 250
-    eps_rl: float = 0.02
+    eps_rl: float = EPS_RL
     unsafe_cost: str = "none"
     unsafe_scale: float = 1.0
     train_shield: bool = False

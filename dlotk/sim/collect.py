@@ -38,7 +38,7 @@ class CollectConfig:
         steps: Step limit per episode (the env truncates there).
         init: Initial condition.
         seed: Base seed; episode ``j`` uses ``(seed, j)``.
-        workers: Physics threads (this machine has 2 cores).
+        workers: Physics threads (at most the machine's cores).
         explorer: ``"random"`` (uniform increments) or ``"scripted"`` (safe random walk).
         stiffness_scale: Multiplies the DLO's bending stiffness.
         shape_bank: Dataset of diverse shapes for ``init="diverse"``.

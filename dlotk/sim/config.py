@@ -28,6 +28,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from dlotk.constants import EPS_RL
 from dlotk.sim.model import MaterialParams
 
 InitMode = Literal["straight", "diverse"]
@@ -111,7 +112,7 @@ class RewardConfig:
     error_weight: float = 10.0
     milestones: tuple[float, ...] = (0.10, 0.07, 0.05, 0.03)
     milestone_bonus: float = 1.0
-    success_threshold: float = 0.02
+    success_threshold: float = EPS_RL
     success_bonus: float = 10.0
     unsafe_cost: str = "none"
     unsafe_discount: float = 0.99
