@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import inspect
 import re
-from collections.abc import Callable, Mapping
+import types
+import typing
+from collections.abc import Callable, Collection, Mapping
 from typing import Any, ParamSpec, TypeVar
 
 import typer
 
 from dlotk.errors import DlotkError
+from dlotk.settings import flags_of
 
 P = ParamSpec("P")
 R = TypeVar("R")
@@ -129,3 +133,53 @@ def address_option(cpus: str) -> Any:
     return typer.Option(
         None, "--address", help=f"Ray cluster address (default: a local cluster of {cpus} CPUs)."
     )
+
+
+def config_parameters(
+    config_cls: type, command: str, profile_set: Collection[str] = ()
+) -> list[inspect.Parameter]:
+    """The typer options of ``command``, one per field of ``config_cls`` declared with a flag.
+
+    Everything an option says (its flag, help, switch form) comes from the field's
+    :class:`~dlotk.settings.Flag`; nothing is written here again. A field that a profile sets
+    defaults to ``None`` (the profile's value), any other to the field's own default.
+
+    Args:
+        config_cls: A config dataclass whose fields use :func:`dlotk.settings.setting`.
+        command: The command's name, for flags that only some commands have.
+        profile_set: Fields that a profile sets.
+    """
+    hints = typing.get_type_hints(config_cls)
+    defaults = {f.name: f.default for f in dataclasses.fields(config_cls)}
+    params = []
+    for name, flag in flags_of(config_cls).items():
+        if flag.commands and command not in flag.commands:
+            continue
+        default = None if name in profile_set else defaults[name]
+        if flag.off:
+            kind: Any = bool
+        elif flag.parse is not None:
+            kind = str
+        else:
+            args = [a for a in typing.get_args(hints[name]) if a is not type(None)]
+            base = (
+                args[0] if typing.get_origin(hints[name]) in (typing.Union, types.UnionType) else hints[name]
+            )
+            kind = str if typing.get_origin(base) is typing.Literal else base
+        annotation = kind | None if default is None else kind
+        option = typer.Option(default, flag.decls(), help=flag.help)
+        params.append(
+            inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=annotation)
+        )
+    return params
+
+
+def parse_settings(config_cls: type, values: Mapping[str, Any]) -> dict[str, Any]:
+    """``values`` as the config takes them: each text option through its flag's ``parse``."""
+    flags = flags_of(config_cls)
+    out = dict(values)
+    for k, v in values.items():
+        parse = flags[k].parse if k in flags else None
+        if parse is not None and v is not None:
+            out[k] = parse(v)
+    return out

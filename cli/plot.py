@@ -7,7 +7,6 @@ from pathlib import Path
 import typer
 
 from dlotk.cli.common import one_line_errors, reflow
-from dlotk.cli.train import plot as train_plot
 from dlotk.errors import DlotkError
 from dlotk.outputs import claim_stem
 
@@ -31,10 +30,13 @@ Examples:
 
 CURVES_HELP = """Compare runs at one step budget (Fig. 5): PNG, Markdown and CSV.
 
-The same as `dlotk train plot`: runs grouped by initial condition and method (model-free SAC,
-or MBPO with its --curriculum), seeds averaged with their range shaded, read at one
-environment-step budget (--budget; default, the most every run has reached): success rate,
-best success, mean minimum error, wall-clock, and the steps to reach the first run's method.
+Runs are grouped by initial condition and method (model-free SAC, or MBPO with its
+--curriculum); seeds of a group are averaged, their range shaded. Every curve is read at one
+environment-step budget (--budget; default, the most every run has reached). The table gives
+each group's success rate (eps_RL = 20 mm), best success, mean minimum error and training
+wall-clock at the budget, and the steps it needs to reach the success of the first run's
+method (the baseline) under the same initial condition. Also writes OUT-runs.csv (per run) and
+OUT-curves.csv (each group's mean curve).
 
 Examples:
 
@@ -52,8 +54,8 @@ def curriculum(
     title: str = typer.Option("", "--title", help="Figure title."),
 ) -> None:
     """Plot a run's curriculum (see CURRICULUM_HELP)."""
-    from dlotk.logs.curriculum import read_curriculum_epoch
-    from dlotk.rl.curves import curriculum_rows, plot_curriculum, write_curriculum_table
+    from dlotk.logs.curriculum import curriculum_rows, read_curriculum_epoch
+    from dlotk.rl.curves import plot_curriculum, write_curriculum_table
 
     if not 1 <= panels <= 12:
         raise DlotkError(f"--panels {panels} is out of range [1, 12]")
@@ -72,5 +74,24 @@ def curriculum(
     print(f"wrote {png}, {md_path}, {csv_path}")
 
 
+@one_line_errors
+def curves(
+    runs: list[Path] = typer.Argument(..., help="Run directories; the first names the baseline method."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output stem: OUT.png, OUT.md, OUT.csv, OUT-*.csv."),
+    budget: int | None = typer.Option(
+        None, "--budget", help="Environment steps to compare at (default: the most every run has reached)."
+    ),
+    title: str = typer.Option("", "--title", help="Figure title."),
+) -> None:
+    """Compare learning curves (see CURVES_HELP)."""
+    from dlotk.rl.compare import compare_runs, comparison_paths, load_run_curve, write_comparison
+
+    claim_stem(out, "dlotk plot curves", comparison_paths(out))
+    comp = compare_runs([load_run_curve(r) for r in runs], budget)
+    paths = write_comparison(comp, out, title)
+    typer.echo(paths[1].read_text(), nl=False)
+    typer.echo("wrote " + ", ".join(str(p) for p in paths))
+
+
 app.command("curriculum", help=reflow(CURRICULUM_HELP))(curriculum)
-app.command("curves", help=reflow(CURVES_HELP))(train_plot)  # one command under two names
+app.command("curves", help=reflow(CURVES_HELP))(curves)

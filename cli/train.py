@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import inspect
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -17,13 +19,12 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from dlotk.cli.common import address_option, backend_option, one_line_errors, reflow, visuals_option
-from dlotk.constants import EPS_HANDOVER, EPS_RL
-from dlotk.errors import DlotkError
+from dlotk.cli.common import config_parameters, one_line_errors, parse_settings, reflow
 from dlotk.logs import SKIP_BAD_HELP
+from dlotk.rl.run_config import PROFILES, SAC_OVERRIDES, Algo, TrainRunConfig
 
 app = typer.Typer(
-    help="Train the dynamics ensemble (model), MBPO policies (mbpo), model-free SAC (sac); plot curves (plot).",
+    help="Train the dynamics ensemble (model), MBPO policies (mbpo), model-free SAC (sac); export a policy (export).",
     no_args_is_help=True,
 )
 
@@ -58,23 +59,6 @@ Examples:
   dlotk train {algo} --profile paper --init diverse --seed 1 --device cuda --run-dir runs/{algo}-paper
 
   dlotk train {algo} --epochs 2 --epoch-steps 200 --random-steps 200 --run-dir runs/tiny
-"""
-
-PLOT_HELP = """Compare runs at one step budget (Fig. 5): PNG, Markdown and CSV.
-
-Runs are grouped by initial condition and method (model-free SAC, or MBPO with its
---curriculum); seeds of a group are averaged, their range shaded. Every curve is read at one
-environment-step budget (--budget; default, the most every run has reached). The table gives
-each group's success rate (eps_RL = 20 mm), best success, mean minimum error and training
-wall-clock at the budget, and the steps it needs to reach the success of the first run's
-method (the baseline) under the same initial condition. Also writes OUT-runs.csv (per run) and
-OUT-curves.csv (each group's mean curve).
-
-Examples:
-
-  dlotk train plot runs/sac-s0 runs/mbpo-s0 --out runs/compare
-
-  dlotk train plot runs/sac-s* runs/mbpo-s* runs/mbpo-full-s* --budget 20000 --out runs/fig5
 """
 
 
@@ -148,18 +132,8 @@ def model(
     typer.echo(f"elites {report.elites}; wrote {out / 'model.pt'}, report.json, members.md/.csv")
 
 
-def _candidates(value: str | None) -> int | str | None:
-    """``--curriculum-candidates``: a count, or ``auto``."""
-    if value is None or value == "auto":
-        return value
-    try:
-        return int(value)
-    except ValueError:
-        raise DlotkError(f"--curriculum-candidates {value!r} is not a number or 'auto'") from None
-
-
 def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
-    from dlotk.rl.trainer import RunState, Trainer, TrainRunConfig
+    from dlotk.rl.trainer import RunState, Trainer
 
     profile = options.pop("profile")
     cfg = TrainRunConfig.from_profile(algo, profile, run_dir, **options)  # type: ignore[arg-type]
@@ -239,186 +213,31 @@ _RUN_DIR = typer.Option(
     "-r",
     help="Run directory (new or empty; an existing run of this command in it is resumed).",
 )
-_PROFILE = typer.Option("cpu", "--profile", help="cpu (two cores) | paper.")
-_INIT = typer.Option("straight", "--init", help="Initial condition: straight | diverse.")
-_EPOCHS = typer.Option(None, "--epochs", help="Epochs (default: the profile's).")
-_SEED = typer.Option(0, "--seed", help="Seed of everything in the run.")
-_DEVICE = typer.Option("auto", "--device", help="auto (CUDA when present) | cpu | cuda.")
-_THREADS = typer.Option(2, "--threads", help="Torch and physics threads.")
-_EPOCH_STEPS = typer.Option(None, "--epoch-steps", help="Environment steps per epoch.")
-_RANDOM_STEPS = typer.Option(None, "--random-steps", help="Random-policy steps before the first epoch.")
-_UNSAFE_COST = typer.Option(
-    None,
-    "--unsafe-cost",
-    help="What an unsafe end costs: none (the paper) | hold (holding the error to the time limit, discounted) | forever (holding it for ever, as the critic values staying).",
-)
-_UNSAFE_SCALE = typer.Option(
-    None,
-    "--unsafe-scale",
-    help="Multiply the unsafe-end cost (1: quitting costs exactly holding the error; 2: twice that). Needs --unsafe-cost hold or forever.",
-)
-_TRAIN_SHIELD = typer.Option(
-    None,
-    "--train-shield/--no-train-shield",
-    help="Send every training command through the safety layer (shielded exploration; evaluation stays raw).",
-)
-_VISUALS = visuals_option()
-_INIT_DATASET = typer.Option(
-    None, "--init-dataset", help="Dataset loaded into the real buffer instead of the random phase."
-)
-_UPDATES = typer.Option(None, "--updates-per-step", help="SAC updates per environment step (G).")
-_EVAL_EVERY = typer.Option(None, "--eval-every", help="Evaluate every N epochs (0: never).")
-_MAX_EP = typer.Option(None, "--max-episode-steps", help="Step limit per episode (default 250).")
-_EPS_RL = typer.Option(
-    None,
-    "--eps-rl",
-    help=f"Success threshold eps_RL in m (default {EPS_RL:g}; the paper's RL-only baseline: 0.003).",
-)
 _QUIET = typer.Option(False, "--quiet", "-q", help="No progress bar.")
-_CKPT_EVERY = typer.Option(
-    None, "--checkpoint-every", help="Least seconds between checkpoints at episode ends (default 60)."
-)
 
 
-@one_line_errors
-def mbpo(
-    run_dir: Path = _RUN_DIR,
-    profile: str = _PROFILE,
-    init: str = _INIT,
-    epochs: int | None = _EPOCHS,
-    seed: int = _SEED,
-    device: str = _DEVICE,
-    threads: int = _THREADS,
-    epoch_steps: int | None = _EPOCH_STEPS,
-    random_steps: int | None = _RANDOM_STEPS,
-    init_dataset: Path | None = _INIT_DATASET,
-    updates_per_step: int | None = _UPDATES,
-    rollout_batch: int | None = typer.Option(None, "--rollout-batch", help="Rollouts per rollout round."),
-    rollout_length: int | None = typer.Option(None, "--rollout-length", help="Model steps per rollout."),
-    rollout_every: int | None = typer.Option(
-        None, "--rollout-every", help="Env steps between rollout rounds."
-    ),
-    model_time_limit: float | None = typer.Option(
-        None,
-        "--model-time-limit",
-        help="Cap per model round (s); a process's first round also compiles kernels first (not counted).",
-    ),
-    model_max_epochs: int | None = typer.Option(
-        None, "--model-max-epochs", help="Cap on model epochs a round."
-    ),
-    curriculum: str | None = typer.Option(
-        None,
-        "--curriculum",
-        help="Interaction goals: full (self-curriculum, the profiles' default) | no-difficulty | no-diversity | none (uniform from the buffer).",
-    ),
-    curriculum_candidates: str | None = typer.Option(
-        None,
-        "--curriculum-candidates",
-        help="Self-curriculum M: candidate goals per epoch, or 'auto' (the cpu profile's): as many as fit "
-        "--curriculum-budget at this machine's measured rate, chosen at the start and kept on resume.",
-    ),
-    curriculum_budget: float | None = typer.Option(
-        None,
-        "--curriculum-budget",
-        help="Seconds of goal selection an epoch that --curriculum-candidates auto aims for (60).",
-    ),
-    curriculum_rollouts: int | None = typer.Option(
-        None, "--curriculum-rollouts", help="Self-curriculum K: imagined trajectories per candidate."
-    ),
-    curriculum_horizon: int | None = typer.Option(
-        None, "--curriculum-horizon", help="Imagined steps per trajectory."
-    ),
-    curriculum_upper: float | None = typer.Option(
-        None,
-        "--curriculum-upper",
-        help=f"Upper end of the difficulty band in m (the paper's {EPS_HANDOVER:g}; above --eps-rl).",
-    ),
-    backend: str = backend_option(
-        "this process", "Ray tasks", "Where the curriculum's imagined evaluation runs: "
-    ),
-    address: str | None = address_option("--threads"),
-    task_candidates: int | None = typer.Option(
-        None, "--task-candidates", help="Candidate goals per Ray task (250; the goals do not depend on it)."
-    ),
-    eval_every: int | None = _EVAL_EVERY,
-    max_episode_steps: int | None = _MAX_EP,
-    eps_rl: float | None = _EPS_RL,
-    unsafe_cost: str | None = _UNSAFE_COST,
-    unsafe_scale: float | None = _UNSAFE_SCALE,
-    train_shield: bool | None = _TRAIN_SHIELD,
-    checkpoint_every: float | None = _CKPT_EVERY,
-    visuals: bool = _VISUALS,
-    quiet: bool = _QUIET,
-) -> None:
-    """Train with MBPO (see RUN_HELP)."""
-    if curriculum not in (None, "full", "no-difficulty", "no-diversity", "none"):
-        raise DlotkError(f"--curriculum {curriculum!r} is not one of full, no-difficulty, no-diversity, none")
-    _run(
-        "mbpo", run_dir, quiet, profile=profile, init=init, epochs=epochs, seed=seed, device=device,
-        threads=threads, epoch_steps=epoch_steps, random_steps=random_steps, init_dataset=init_dataset,
-        updates_per_step=updates_per_step, rollout_batch=rollout_batch, rollout_length=rollout_length,
-        rollout_every=rollout_every, model_time_limit_s=model_time_limit, model_max_epochs=model_max_epochs,
-        eval_every=eval_every, max_episode_steps=max_episode_steps, checkpoint_every_s=checkpoint_every,
-        eps_rl=eps_rl, goal_generator="uniform" if curriculum == "none" else curriculum,  # None: the profile's
-        curriculum_candidates=_candidates(curriculum_candidates), curriculum_budget_s=curriculum_budget,
-        curriculum_rollouts=curriculum_rollouts,
-        curriculum_horizon=curriculum_horizon, curriculum_upper=curriculum_upper, backend=backend, address=address,
-        task_candidates=task_candidates, visuals=visuals, unsafe_cost=unsafe_cost, unsafe_scale=unsafe_scale,
-        train_shield=train_shield,
-    )  # fmt: skip
+def train_command(algo: Algo) -> Callable[..., None]:
+    """``dlotk train ALGO``: one option per :class:`~dlotk.rl.run_config.TrainRunConfig` setting it has.
+
+    The options are built from the config's field declarations (flag, help, switch form), so a
+    setting is declared once; a setting a profile sets defaults to the profile's value.
+    """
+
+    def command(run_dir: Path, quiet: bool, **settings: Any) -> None:
+        _run(algo, run_dir, quiet, **parse_settings(TrainRunConfig, settings))
+
+    profile_set = {k for overlay in (*PROFILES.values(), SAC_OVERRIDES) for k in overlay}
+    first = inspect.Parameter("run_dir", inspect.Parameter.KEYWORD_ONLY, default=_RUN_DIR, annotation=Path)
+    last = inspect.Parameter("quiet", inspect.Parameter.KEYWORD_ONLY, default=_QUIET, annotation=bool)
+    options = config_parameters(TrainRunConfig, algo, profile_set)
+    command.__signature__ = inspect.Signature([first, *options, last])  # type: ignore[attr-defined]
+    command.__name__ = command.__qualname__ = algo
+    command.__doc__ = f"Train with {algo} (see RUN_HELP)."
+    return one_line_errors(command)
 
 
-@one_line_errors
-def sac(
-    run_dir: Path = _RUN_DIR,
-    profile: str = _PROFILE,
-    init: str = _INIT,
-    epochs: int | None = _EPOCHS,
-    seed: int = _SEED,
-    device: str = _DEVICE,
-    threads: int = _THREADS,
-    epoch_steps: int | None = _EPOCH_STEPS,
-    random_steps: int | None = _RANDOM_STEPS,
-    init_dataset: Path | None = _INIT_DATASET,
-    updates_per_step: int | None = _UPDATES,
-    eval_every: int | None = _EVAL_EVERY,
-    max_episode_steps: int | None = _MAX_EP,
-    eps_rl: float | None = _EPS_RL,
-    unsafe_cost: str | None = _UNSAFE_COST,
-    unsafe_scale: float | None = _UNSAFE_SCALE,
-    train_shield: bool | None = _TRAIN_SHIELD,
-    checkpoint_every: float | None = _CKPT_EVERY,
-    visuals: bool = _VISUALS,
-    quiet: bool = _QUIET,
-) -> None:
-    """Train model-free SAC on real transitions only (see RUN_HELP)."""
-    _run(
-        "sac", run_dir, quiet, profile=profile, init=init, epochs=epochs, seed=seed, device=device,
-        threads=threads, epoch_steps=epoch_steps, random_steps=random_steps, init_dataset=init_dataset,
-        updates_per_step=updates_per_step, eval_every=eval_every, max_episode_steps=max_episode_steps,
-        checkpoint_every_s=checkpoint_every, eps_rl=eps_rl, visuals=visuals, unsafe_cost=unsafe_cost,
-        unsafe_scale=unsafe_scale, train_shield=train_shield,
-    )  # fmt: skip
-
-
-@one_line_errors
-def plot(
-    runs: list[Path] = typer.Argument(..., help="Run directories; the first names the baseline method."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output stem: OUT.png, OUT.md, OUT.csv, OUT-*.csv."),
-    budget: int | None = typer.Option(
-        None, "--budget", help="Environment steps to compare at (default: the most every run has reached)."
-    ),
-    title: str = typer.Option("", "--title", help="Figure title."),
-) -> None:
-    """Compare learning curves (see PLOT_HELP)."""
-    from dlotk.outputs import claim_stem
-    from dlotk.rl.compare import compare_runs, comparison_paths, load_run_curve, write_comparison
-
-    claim_stem(out, "dlotk train plot", comparison_paths(out))
-    comp = compare_runs([load_run_curve(r) for r in runs], budget)
-    paths = write_comparison(comp, out, title)
-    typer.echo(paths[1].read_text(), nl=False)
-    typer.echo("wrote " + ", ".join(str(p) for p in paths))
+mbpo = train_command("mbpo")
+sac = train_command("sac")
 
 
 MBPO_EXTRA = """
@@ -461,9 +280,8 @@ def export(
 
 
 HELP = {"model": MODEL_HELP, "mbpo": RUN_HELP.format(how="with MBPO: model rollouts from the Bi-LSTM ensemble", algo="mbpo") + MBPO_EXTRA,
-        "sac": RUN_HELP.format(how="model-free, on real transitions only (the baseline)", algo="sac"), "plot": PLOT_HELP}  # fmt: skip
+        "sac": RUN_HELP.format(how="model-free, on real transitions only (the baseline)", algo="sac")}  # fmt: skip
 app.command("model", help=reflow(HELP["model"]))(model)
 app.command("mbpo", help=reflow(HELP["mbpo"]))(mbpo)
 app.command("sac", help=reflow(HELP["sac"]))(sac)
-app.command("plot", help=reflow(HELP["plot"]))(plot)
 app.command("export", help=reflow(EXPORT_HELP))(export)

@@ -36,3 +36,7 @@ EPS_HANDOVER = 0.03
 """The two-stage controller's switching threshold eps (Section IV-C), also the band's upper end."""
 EPS_SUCCESS = 0.01
 """Table I's success: the shape error below 10 mm within the episode."""
+GAMMA = 0.99
+"""The discount: SAC's, and the unsafe-end cost's (what the critic values staying at)."""
+PAPER_CANDIDATES = 5000
+"""The self-curriculum's M, candidate goals per epoch (Section IV-C; K = 5 beside it)."""

@@ -30,8 +30,6 @@ from dlotk.errors import DlotkError
 BACKENDS = ("local", "ray")
 MAX_ATTEMPTS = 3
 """Attempts per task before a worker death fails the run."""
-DIE_ENV = "DLOTK_TEST_DIE_ONCE"
-"""Test hook: a file path; the first worker to find that file removes it and dies mid-episode."""
 
 
 def check_backend(backend: str, address: str | None) -> None:
@@ -66,27 +64,13 @@ class Retry:
     reason: str
 
 
-def die_if_asked() -> None:
-    """Test hook (see :data:`DIE_ENV`): exit this worker process at once, as a kill would."""
-    import os
-
-    flag = os.environ.get(DIE_ENV)
-    if not flag:
-        return
-    try:
-        os.remove(flag)  # only one worker wins the file
-    except OSError:
-        return
-    os._exit(1)
-
-
 def _connect(ray: Any, address: str | None, num_cpus: int) -> bool:
     """Connect to ``address`` (or start a local cluster on loopback); True if this call started Ray."""
     if ray.is_initialized():
         return False
     if address is None:
         # A private local cluster with 127.0.0.1 as its node IP. Ray 2.61's GCS and raylet still
-        # listen on every interface of the host (README, "Scale-out"): the tests and
+        # listen on every interface of the host (docs/scale-out.md): the tests and
         # bench_scale.py run it in a loopback-only network namespace.
         ray.init(address="local", num_cpus=num_cpus, include_dashboard=False,
                  _node_ip_address="127.0.0.1", log_to_driver=False, configure_logging=False)  # fmt: skip

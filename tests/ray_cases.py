@@ -12,7 +12,7 @@ only that episode, which is rerun under its id.
 from __future__ import annotations
 
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -24,10 +24,52 @@ from typer.testing import CliRunner
 from dlotk.cli.main import app
 from dlotk.eval.evaluate import EvalConfig, evaluate
 from dlotk.logs.dataset import Dataset
-from dlotk.scale import DIE_ENV
 from dlotk.sim.collect import CollectConfig, collect
 
 FIELDS = ("t", "X", "r", "goal", "error", "dr", "reward", "terminated", "truncated")
+
+
+def die_once_hook(flag: str) -> Callable[[], None]:
+    """A Ray worker setup hook: the first worker to find ``flag`` removes it and exits at once.
+
+    It dies as a kill would, where a real death costs most: in collection past half an
+    episode (its fifth command of an 8-step episode, four steps written), in the curriculum's
+    imagined evaluation as a task starts its rollouts. The hook patches the worker's own copy
+    of the two modules, so production code carries no test hook.
+    """
+
+    def hook() -> None:
+        import os
+
+        import dlotk.rl.curriculum as curriculum
+        import dlotk.sim.collect as collect
+
+        def die_if_flagged() -> None:
+            try:
+                os.remove(flag)  # only one worker wins the file
+            except OSError:
+                return
+            os._exit(1)
+
+        class DyingExplorer(collect.Explorer):  # type: ignore[misc,valid-type]
+            calls = 0
+
+            def act(self, obs: Any) -> Any:
+                self.calls += 1
+                if self.calls == 5:
+                    die_if_flagged()
+                return super().act(obs)
+
+        evaluation = curriculum.imagined_evaluation
+
+        def dying_evaluation(*args: Any, **kwargs: Any) -> Any:
+            die_if_flagged()
+            return evaluation(*args, **kwargs)
+
+        collect.Explorer = DyingExplorer  # type: ignore[misc]
+        curriculum.imagined_evaluation = dying_evaluation  # type: ignore[assignment]
+
+    return hook
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +82,7 @@ def die_flag(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
         include_dashboard=False,
         _node_ip_address="127.0.0.1",
         log_to_driver=False,
-        runtime_env={"env_vars": {DIE_ENV: str(flag)}},
+        runtime_env={"worker_process_setup_hook": die_once_hook(str(flag))},
     )
     yield flag
     ray.shutdown()

@@ -1,4 +1,4 @@
-"""Comparing runs at one step budget (``dlotk plot curves``, ``dlotk train plot``)."""
+"""Comparing runs at one step budget (``dlotk plot curves``)."""
 
 from __future__ import annotations
 

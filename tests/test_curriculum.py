@@ -273,7 +273,8 @@ def _context(epoch: int, model: object, seed: int = 0) -> object:
 
 
 def test_generator_chooses_reached_shapes_and_resumes_with_them() -> None:
-    from dlotk.rl.goals import make_goal_generator, reached_shapes
+    from dlotk.rl.curriculum import make_goal_generator
+    from dlotk.rl.goals import reached_shapes
 
     cfg = CurriculumConfig(n_candidates=50, n_rollouts=2, horizon=3, n_goals=5)
     ctx = _context(0, TranslatingElites())
@@ -301,7 +302,8 @@ def test_generator_chooses_reached_shapes_and_resumes_with_them() -> None:
 
 
 def test_generator_before_the_first_epoch_and_without_a_model() -> None:
-    from dlotk.rl.goals import make_goal_generator, reached_shapes
+    from dlotk.rl.curriculum import make_goal_generator
+    from dlotk.rl.goals import reached_shapes
 
     gen = make_goal_generator("full", CurriculumConfig(n_candidates=10, n_rollouts=1, horizon=2))
     ctx = _context(-1, TranslatingElites())
@@ -313,7 +315,7 @@ def test_generator_before_the_first_epoch_and_without_a_model() -> None:
 
 
 def test_model_free_training_refuses_a_curriculum(tmp_path: object) -> None:
-    from dlotk.rl.trainer import TrainRunConfig
+    from dlotk.rl.run_config import TrainRunConfig
 
     with pytest.raises(ValueError, match="model-free"):
         TrainRunConfig.from_profile("sac", "cpu", tmp_path, goal_generator="full")  # type: ignore[arg-type]
@@ -363,14 +365,15 @@ def test_each_variant_trains_end_to_end_through_the_cli(tmp_path: object, varian
 
 
 def test_curriculum_band_is_checked(tmp_path: object) -> None:
-    from dlotk.rl.trainer import TrainRunConfig
+    from dlotk.rl.curriculum import curriculum_config
+    from dlotk.rl.run_config import TrainRunConfig
 
-    with pytest.raises(ValueError, match=r"below the curriculum band's upper end, --curriculum-upper 0\.015"):
+    with pytest.raises(ValueError, match=r"below the curriculum band's upper end, curriculum_upper=0\.015"):
         TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, curriculum_upper=0.015)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match=r"--curriculum-upper 0\.9 is out of range"):
+    with pytest.raises(ValueError, match=r"curriculum_upper=0\.9 is out of range"):
         TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, curriculum_upper=0.9)  # type: ignore[arg-type]
     cfg = TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, curriculum_upper=0.06)  # type: ignore[arg-type]
-    assert cfg.curriculum_config(cfg.env_config()).eps_upper == 0.06
+    assert curriculum_config(cfg, cfg.env_config()).eps_upper == 0.06
 
 
 def test_curriculum_option_is_checked() -> None:

@@ -40,7 +40,8 @@ from dlotk.logs import schema
 from dlotk.logs.dataset import Dataset
 from dlotk.logs.reader import read_episode
 from dlotk.sim.config import EnvConfig
-from dlotk.sim.env import DLOShapeEnv, EpisodeRules
+from dlotk.sim.env import DLOShapeEnv
+from dlotk.sim.rules import EpisodeRules
 
 REPO = Path(__file__).resolve().parents[1]
 RIGS = REPO / "datasets" / "rigs"

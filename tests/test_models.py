@@ -13,7 +13,7 @@ from dlotk.errors import DlotkError
 from dlotk.models import Ensemble, EnsembleConfig, ModelEnv, TrainConfig, fit
 from dlotk.models.lstm import CellKernels, bilstm, bilstm_head, compile_available, fast_sigmoid, fast_tanh
 from dlotk.sim.config import EnvConfig
-from dlotk.sim.env import EpisodeRules
+from dlotk.sim.rules import EpisodeRules
 from dlotk.sim.shapes import shape_error, straight_shape
 
 SIGMA = 1e-3

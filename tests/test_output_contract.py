@@ -100,7 +100,6 @@ CASES = [
     ("model-file", ["train", "model", "{w}/ds", "-q", "--out", "{w}/file"], "is a file"),
     ("export-file", ["train", "export", "{w}/sacrun", "--out", "{w}/file"], "not written by"),
     ("export-folder", ["train", "export", "{w}/sacrun", "--out", "{w}/junk"], "is a folder"),
-    ("plot-file", ["train", "plot", "{w}/sacrun", "--out", "{w}/file"], "is a file"),
     ("plot-curves-file", ["plot", "curves", "{w}/sacrun", "--out", "{w}/file"], "is a file"),
     ("plot-curriculum-file", ["plot", "curriculum", "{w}/mbporun", "--out", "{w}/file"], "is a file"),
     ("replay-file", ["replay", "{w}/ds", "--out", "{w}/notrerun.rrd"], "not written by"),

@@ -17,10 +17,11 @@ from dlotk.constants import ENV_ID, N_KEYPOINTS
 from dlotk.errors import DlotkError, GoalError
 from dlotk.logs.dataset import Dataset
 from dlotk.sim.config import EnvConfig, RewardConfig, WorkspaceBox
-from dlotk.sim.env import DLOShapeEnv, EpisodeRules, VecDLOEnv, straight_pose
+from dlotk.sim.env import DLOShapeEnv, VecDLOEnv, straight_pose
 from dlotk.sim.explore import Explorer
 from dlotk.sim.model import MaterialParams, build_model
 from dlotk.sim.physics import BatchSim
+from dlotk.sim.rules import EpisodeRules
 from dlotk.sim.shapes import load_goals, shape_error, straight_shape, validate_goal
 
 
@@ -368,7 +369,7 @@ def test_overhead_camera_renders_the_dlo() -> None:
 
 
 def test_batched_rules_agree_with_one_state_at_a_time() -> None:
-    from dlotk.sim.env import FAILURES, EpisodeRules
+    from dlotk.sim.rules import FAILURES, EpisodeRules
 
     rules = EpisodeRules(EnvConfig())
     rng = np.random.default_rng(0)
@@ -486,7 +487,7 @@ def test_a_diverging_step_is_resimulated_finer_and_never_corrupts_the_clock(
 
 
 def test_an_unstable_step_terminates_as_sim_unstable() -> None:
-    from dlotk.sim.env import EpisodeRules
+    from dlotk.sim.rules import EpisodeRules
 
     rules = EpisodeRules(EnvConfig())
     ep = rules.new_episode(straight_shape(0.5))

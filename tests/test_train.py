@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -20,10 +21,11 @@ from dlotk.logs.dataset import Dataset
 from dlotk.models.ensemble import Ensemble
 from dlotk.provenance import describe_machine, provenance
 from dlotk.rl.buffers import ReplayBuffer
+from dlotk.rl.curriculum import curriculum_config
 from dlotk.rl.evaluate import EvalTargets, evaluate_policy, periodic_targets
 from dlotk.rl.goals import UniformBufferGoals
+from dlotk.rl.run_config import TrainRunConfig
 from dlotk.rl.sac import load_policy
-from dlotk.rl.trainer import TrainRunConfig
 from dlotk.sim.bank import load_shape_bank
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.shapes import shape_error, straight_shape
@@ -115,21 +117,21 @@ def test_run_config_validation_and_profiles(tmp_path: Path) -> None:
         ({"epochs": 0}, "epochs"),
         ({"synthetic_fraction": 1.5}, "synthetic_fraction"),
         ({"model_elites": 9}, "model_elites"),
-        ({"init": "curly"}, "--init"),
+        ({"init": "curly"}, "init='curly' is not one of straight, diverse"),
         ({"model_time_limit_s": -1.0}, "model_time_limit_s"),
-        ({"eps_rl": 0.03}, "--eps-rl"),
-        ({"eps_rl": float("nan")}, "--eps-rl"),
+        ({"eps_rl": 0.03}, "eps_rl=0.03 must stay below"),
+        ({"eps_rl": float("nan")}, "eps_rl=nan is out of range"),
     ):
         with pytest.raises(ValueError, match=needle):
             TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, **bad)
-    with pytest.raises(ValueError, match="--profile"):
+    with pytest.raises(ValueError, match="profile='gpu' is not one of paper, cpu"):
         TrainRunConfig.from_profile("mbpo", "gpu", tmp_path)  # type: ignore[arg-type]
     # eps_RL is the env's success threshold and the curriculum band's lower end.
     fine = TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, eps_rl=0.003)
     assert (
         fine.env_config().reward.success_threshold
         == 0.003
-        == fine.curriculum_config(fine.env_config()).eps_rl
+        == curriculum_config(fine, fine.env_config()).eps_rl
     )
     assert cpu.env_config().reward.success_threshold == 0.02
 
@@ -261,7 +263,7 @@ def test_sac_end_to_end_and_plot(tmp_path: Path) -> None:
     one_line_error(
         invoke("train", "export", str(run), "--model", "--out", str(tmp_path / "m.pt")), "model.pt"
     )
-    result = invoke("train", "plot", str(run), str(run), "--out", str(tmp_path / "cmp"))
+    result = invoke("plot", "curves", str(run), str(run), "--out", str(tmp_path / "cmp"))
     assert result.exit_code == 0, result.output
     assert (tmp_path / "cmp.png").exists() and "| run |" in (tmp_path / "cmp.md").read_text()
 
@@ -317,7 +319,7 @@ def test_train_rejects_bad_options(tmp_path: Path, args: list[str], needle: str)
 
 
 @pytest.mark.parametrize(
-    "command", [["train"], ["train", "model"], ["train", "mbpo"], ["train", "sac"], ["train", "plot"]]
+    "command", [["train"], ["train", "model"], ["train", "mbpo"], ["train", "sac"], ["train", "export"]]
 )
 def test_train_commands_have_help_with_examples(command: list[str]) -> None:
     result = invoke(*command, "--help")
@@ -518,7 +520,7 @@ def test_the_exported_command_trains_the_same_run(tmp_path: Path, monkeypatch: p
 
     import dlotk.rl.trainer as trainer_mod
     from dlotk.rl.export import reproduce_command, unreproducible_settings
-    from dlotk.rl.trainer import TrainRunConfig
+    from dlotk.rl.run_config import TrainRunConfig
 
     seen: list[TrainRunConfig] = []
 
@@ -563,3 +565,82 @@ def test_the_exported_command_trains_the_same_run(tmp_path: Path, monkeypatch: p
         TrainRunConfig.from_profile("mbpo", "cpu", tmp_path / "d", batch_size=64), model_time_limit_s=None
     )
     assert unreproducible_settings(odd.to_dict()) == ["batch_size", "model_time_limit_s"]
+
+
+def _setting_values(algo: str) -> Any:
+    """A hypothesis strategy of random overrides of every learned setting ``dlotk train ALGO`` has a flag for."""
+    from hypothesis import strategies as st
+
+    from dlotk.rl.run_config import FLAGS
+
+    draws: dict[str, Any] = {}
+    for name, flag in FLAGS.items():
+        if not flag.learned or (flag.commands and algo not in flag.commands) or name == "profile":
+            continue
+        if flag.off:
+            draws[name] = st.booleans()
+        elif name == "curriculum_candidates":
+            draws[name] = st.one_of(st.just("auto"), st.integers(1, 20_000))
+        elif flag.choices:
+            draws[name] = st.sampled_from(flag.choices).map(flag.parse or (lambda v: v))
+        elif name == "init_dataset":
+            draws[name] = st.just(Path("data/init"))
+        elif isinstance(TrainRunConfig.__dataclass_fields__[name].default, int):
+            draws[name] = st.integers(int(flag.lo or 0), int(min(flag.hi or 1e6, 1e6)))
+        else:
+            draws[name] = st.floats(flag.lo or 1e-3, min(flag.hi or 1e6, 1e6), allow_nan=False)
+    return st.fixed_dictionaries({}, optional=draws)
+
+
+def test_the_recorded_command_parses_back_to_the_run_for_random_overrides(tmp_path: Path) -> None:
+    """The property of issue 21: for random overrides, the export's command parsed back is the run's config."""
+    import shlex
+
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+    from typer.testing import CliRunner
+
+    import dlotk.rl.trainer as trainer_mod
+    from cli.main import app
+    from dlotk.errors import DlotkError
+    from dlotk.rl.export import reproduce_command, unreproducible_settings
+
+    seen: list[TrainRunConfig] = []
+
+    class CapturedError(Exception):
+        pass
+
+    class Spy:
+        def __init__(self, cfg: TrainRunConfig) -> None:
+            seen.append(cfg)
+            raise CapturedError
+
+    tried = {"valid": 0}
+
+    @settings(max_examples=80, deadline=None, derandomize=True)
+    @given(
+        st.sampled_from(["mbpo", "sac"]).flatmap(
+            lambda a: st.tuples(st.just(a), st.sampled_from(["cpu", "paper"]), _setting_values(a))
+        )
+    )
+    def check(case: tuple[str, str, dict[str, Any]]) -> None:
+        algo, profile, overrides = case
+        try:
+            cfg = TrainRunConfig.from_profile(algo, profile, tmp_path / "run", **overrides)  # type: ignore[arg-type]
+        except (ValueError, DlotkError):
+            return  # an invalid combination (e.g. eps_RL above the band): the config refuses it
+        tried["valid"] += 1
+        run = cfg.to_dict()
+        assert unreproducible_settings(run) == []
+        args = shlex.split(reproduce_command(run))
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(trainer_mod, "Trainer", Spy)
+            with pytest.raises(CapturedError):
+                CliRunner().invoke(app, args[1:], catch_exceptions=False)
+        back = seen[-1].to_dict()
+        assert {k: v for k, v in back.items() if k != "run_dir"} == {
+            k: v for k, v in run.items() if k != "run_dir"
+        }
+
+    check()
+    assert tried["valid"] >= 20  # the property was checked on many valid configs, not vacuously

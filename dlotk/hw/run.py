@@ -47,7 +47,8 @@ from dlotk.hw.rig import Rig, RigObservation, Watchdog
 from dlotk.hw.twin import TwinWorld
 from dlotk.logs import schema
 from dlotk.sim.config import EnvConfig
-from dlotk.sim.env import EpisodeRules, make_observation
+from dlotk.sim.env import make_observation
+from dlotk.sim.rules import EpisodeRules
 from dlotk.sim.shapes import shape_error
 
 

@@ -19,7 +19,7 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import pyarrow as pa
@@ -33,13 +33,33 @@ from dlotk.logs.reader import read_episode
 if TYPE_CHECKING:
     import torch
 
-    from dlotk.logs.dataset import Dataset
-
 CACHE_VERSION = 1
 CACHE_DIR = Path(".cache") / "transitions"
 MANIFEST = "manifest.json"
 MAX_SHARDS = 8
 """Above this many shards they are merged into one (no MCAP file is re-read for that)."""
+
+
+class CachedDataset(Protocol):
+    """What the cache reads of a dataset (:class:`dlotk.logs.dataset.Dataset` has it).
+
+    A protocol rather than the class, so that the dataset can build its cache through this
+    module without the two importing each other.
+    """
+
+    @property
+    def root(self) -> Path:
+        """The dataset folder."""
+        ...
+
+    def entries(self) -> dict[str, dict[str, Any]]:
+        """Index entries of the complete, readable episodes by id."""
+        ...
+
+    def readable_ids(self, skip_bad: bool = False, *, offer_skip: bool = True) -> list[str]:
+        """Ids of the complete episodes, or an error naming an unreadable one."""
+        ...
+
 
 _X = (N_KEYPOINTS, 2)
 _R = (N_GRIPPERS, POSE_DIM)
@@ -238,7 +258,9 @@ def _write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
     os.replace(tmp, folder / MANIFEST)
 
 
-def update_cache(ds: Dataset, skip_bad: bool = False, *, offer_skip: bool = True) -> list[dict[str, Any]]:
+def update_cache(
+    ds: CachedDataset, skip_bad: bool = False, *, offer_skip: bool = True
+) -> list[dict[str, Any]]:
     """Bring the cache of ``ds`` up to date and return its shard list (see module docstring).
 
     Args:
@@ -308,7 +330,7 @@ def _merge(folder: Path, shards: list[dict[str, Any]], name: str) -> dict[str, A
     }
 
 
-def load_transitions(ds: Dataset, skip_bad: bool = False, *, offer_skip: bool = True) -> Transitions:
+def load_transitions(ds: CachedDataset, skip_bad: bool = False, *, offer_skip: bool = True) -> Transitions:
     """Update the cache of ``ds`` if stale, then load all its transitions (see :class:`Transitions`).
 
     Args:

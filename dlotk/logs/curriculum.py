@@ -20,6 +20,7 @@ The schema is its own protobuf file (``dlotk/curriculum.proto``), stored in ever
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -41,6 +42,7 @@ from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DataError
 from dlotk.logs import schema
 from dlotk.logs.writer import point_cloud
+from dlotk.sim.shapes import shape_error
 
 CURRICULUM_SCHEMA = "dlotk.CurriculumEpoch"
 CURRICULUM_VERSION = 1
@@ -271,3 +273,28 @@ def read_curriculum_epoch(path: Path | str) -> CurriculumRecord:
         chosen=np.array(found.chosen, dtype=np.int64),
         init_X=np.array(found.init_X, dtype=np.float64).reshape(M, N_KEYPOINTS, 2),
     )
+
+
+def curriculum_rows(records: Sequence[CurriculumRecord]) -> list[dict[str, float]]:
+    """One row per epoch: how many candidates fell in the band, and where the chosen goals lie.
+
+    ``goal_distance_mm`` is the mean shape error (RMS over keypoints) of the chosen goals from
+    the initial shape their first imagined trajectory started from, the paper's Fig. 6 measure.
+    """
+    rows = []
+    for rec in sorted(records, key=lambda r: r.epoch):
+        ch = np.asarray(rec.chosen, dtype=np.int64)
+        band = (rec.e_min > rec.eps_rl) & (rec.e_min < rec.eps_upper)
+        dist = shape_error(rec.candidates[ch], rec.init_X[ch]) if len(ch) else np.array([np.nan])
+        rows.append(
+            {
+                "epoch": float(rec.epoch),
+                "candidates": float(len(rec.e_min)),
+                "in_band": float(np.count_nonzero(band)),
+                "goals": float(len(ch)),
+                "goal_distance_mm": float(np.mean(dist) * 1e3),
+                "goal_e_min_mm": float(np.mean(rec.e_min[ch]) * 1e3) if len(ch) else np.nan,
+                "goal_sigma2_mm2": float(np.mean(rec.sigma2[ch]) * 1e6) if len(ch) else np.nan,
+            }
+        )
+    return rows

@@ -29,18 +29,16 @@ from collections import Counter
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import dlotk
 from dlotk.errors import DataError
 from dlotk.logs import types
+from dlotk.logs.cache import Transitions, load_transitions
 from dlotk.logs.card import CARD
 from dlotk.logs.reader import episode_info, read_episode
 from dlotk.logs.types import EpisodeData
 from dlotk.logs.writer import PARTIAL_SUFFIX, EpisodeInfo, EpisodeWriter
-
-if TYPE_CHECKING:
-    from dlotk.logs.cache import Transitions
 
 FORMAT = "dlotk-dataset"
 FORMAT_VERSION = 1
@@ -626,8 +624,6 @@ class Dataset:
         Raises:
             DataError: Some episode file is unreadable; nothing is skipped silently.
         """
-        from dlotk.logs.cache import load_transitions
-
         return load_transitions(self, skip_bad, offer_skip=offer_skip)
 
     # ------------------------------------------------------------------ reports

@@ -46,7 +46,7 @@ from torch import Tensor
 from dlotk.constants import ACTION_DIM, N_KEYPOINTS, OBS_DIM
 from dlotk.errors import DlotkError
 from dlotk.sim.config import EnvConfig
-from dlotk.sim.env import EpisodeRules
+from dlotk.sim.rules import EpisodeRules
 
 Mode = Literal["random_elite", "elite_mean"]
 
@@ -153,7 +153,7 @@ class ModelEnv:
             ``(obs (B, 58) float32, reward (B,) float32, terminated (B,) bool, truncated (B,)
             bool, info)`` as tensors on the model's device; ``info`` holds ``error`` (m),
             ``variance`` (m^2), ``reward_terms`` (by name), ``is_success``, ``failure_code``
-            (codes into :data:`dlotk.sim.env.FAILURES`), ``dr`` (the clipped action),
+            (codes into :data:`dlotk.sim.rules.FAILURES`), ``dr`` (the clipped action),
             ``member`` (elite position per sample in ``random_elite`` mode, else -1) and
             ``done`` (samples that had ended before this step).
         """

@@ -30,21 +30,20 @@ candidates at all, every candidate is in the pool.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from dlotk.constants import ACTION_DIM, EPS_HANDOVER, EPS_RL, N_KEYPOINTS
+from dlotk.constants import ACTION_DIM, EPS_HANDOVER, EPS_RL, N_KEYPOINTS, PAPER_CANDIDATES
 from dlotk.errors import DlotkError
 from dlotk.logs.curriculum import CurriculumRecord
 from dlotk.models.model_env import ElitePredictor, ModelEnv
+from dlotk.rl.goals import GENERATORS, VARIANTS, GoalGenerator, UniformBufferGoals, reached_shapes
+from dlotk.rl.run_config import CANDIDATES_PER_TASK, TrainRunConfig
 from dlotk.sim.config import EnvConfig
-
-VARIANTS = ("full", "no-difficulty", "no-diversity")
-"""Curriculum variants that choose goals by imagined evaluation (``none`` is the uniform generator)."""
 
 Policy = Callable[[Tensor, Tensor], "Tensor | np.ndarray"]
 """Actions ``(B, 6)`` in env units for observations ``(B, 58)`` and standard normal noise
@@ -361,10 +360,6 @@ def sac_policy(agent: Any) -> Policy:
     return act
 
 
-PAPER_CANDIDATES = 5000
-"""The paper's ``M``: the most :func:`affordable_candidates` ever chooses."""
-
-
 def affordable_candidates(
     model: Any,
     n_rollouts: int,
@@ -432,11 +427,6 @@ def affordable_candidates(
     }
 
 
-CANDIDATES_PER_TASK = 250
-"""Candidate goals per Ray task (1,250 trajectories at K = 5): 20 tasks for the paper's
-M = 5000, enough to balance a few machines' CPUs, each large enough that the per-task cost
-(scheduling, the model rebuilt once per worker and epoch) stays small against its work."""
-
 _WORKER_MODELS: dict[str, tuple[Any, Any, EnvConfig]] = {}
 """The model, policy and env config a Ray worker last rebuilt, by the epoch's token."""
 
@@ -454,9 +444,7 @@ def _imagine_task(
     """One Ray task of :func:`evaluate_candidates`: :func:`imagined_evaluation` of ``ids``."""
     from dlotk.models.ensemble import Ensemble
     from dlotk.rl.sac import policy_from_state
-    from dlotk.scale import die_if_asked
 
-    die_if_asked()
     token = shared["token"]
     if token not in _WORKER_MODELS:
         _WORKER_MODELS.clear()  # only the current epoch's weights are ever asked for again
@@ -575,8 +563,6 @@ class SelfCurriculumGoals:
 
     def begin_epoch(self, context: Any) -> dict[str, float]:
         """Choose this epoch's goals by imagined evaluation; returns the selection's statistics."""
-        from dlotk.rl.goals import reached_shapes
-
         if context.model is None:
             raise DlotkError(
                 f"curriculum {self.name!r} evaluates goals with the dynamics model: use it with "
@@ -631,8 +617,6 @@ class SelfCurriculumGoals:
     def sample(self, real: Any, rng: np.random.Generator) -> np.ndarray | None:
         """A goal drawn uniformly from the epoch's chosen set (uniform from ``real`` if none)."""
         if len(self.goals) == 0:
-            from dlotk.rl.goals import UniformBufferGoals
-
             return UniformBufferGoals().sample(real, rng)
         return np.array(self.goals[int(rng.integers(len(self.goals)))], dtype=np.float64)
 
@@ -645,3 +629,45 @@ class SelfCurriculumGoals:
         if state.get("name") != self.name:
             raise DlotkError(f"checkpoint holds goal generator {state.get('name')!r}, not {self.name!r}")
         self.goals = np.asarray(state["goals"], dtype=np.float64).reshape(-1, N_KEYPOINTS, 2)
+
+
+def make_goal_generator(name: str, curriculum: CurriculumConfig | None = None) -> GoalGenerator:
+    """The generator called ``name`` (one of :data:`GENERATORS`).
+
+    Args:
+        name: ``"uniform"`` or a variant of :data:`VARIANTS`.
+        curriculum: The self-curriculum's parameters (paper defaults when ``None``); its
+            ``variant`` is replaced by ``name``.
+    """
+    if name == "uniform":
+        return UniformBufferGoals()
+    if name in GENERATORS:
+        base = curriculum or CurriculumConfig()
+        return SelfCurriculumGoals(replace(base, variant=name))
+    raise ValueError(f"goal generator {name!r} is not one of {', '.join(GENERATORS)}")
+
+
+def curriculum_config(
+    run: TrainRunConfig, env_config: EnvConfig, n_candidates: int | None = None
+) -> CurriculumConfig:
+    """The self-curriculum's parameters of a run: M, K, the horizon and ``eps_upper`` from ``run``, ``eps_RL`` the env's.
+
+    ``alpha`` and ``N_g`` are the paper's (0.8, 20). The variant is the run's
+    ``goal_generator`` (``"full"`` stands in for ``"uniform"``, which uses none of it).
+
+    Args:
+        run: The run's configuration.
+        env_config: The run's environment.
+        n_candidates: ``M`` as resolved for ``"auto"`` (the trainer measures it); ignored
+            when ``run.curriculum_candidates`` is a number. Without it, ``"auto"`` gives
+            the paper's 5000.
+    """
+    m = run.curriculum_candidates
+    return CurriculumConfig(
+        n_candidates=m if isinstance(m, int) else (n_candidates or PAPER_CANDIDATES),
+        n_rollouts=run.curriculum_rollouts,
+        horizon=run.curriculum_horizon,
+        eps_rl=env_config.reward.success_threshold,
+        eps_upper=run.curriculum_upper,
+        variant=run.goal_generator if run.goal_generator in VARIANTS else "full",
+    )

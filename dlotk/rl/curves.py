@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from dlotk.logs.curriculum import curriculum_rows
+
 CURVE_COLUMNS = (
     "epoch",
     "env_steps",
@@ -135,35 +137,8 @@ CURRICULUM_COLUMNS = (
 )
 
 
-def curriculum_rows(records: Sequence[Any]) -> list[dict[str, float]]:
-    """One row per epoch: how many candidates fell in the band, and where the chosen goals lie.
-
-    ``goal_distance_mm`` is the mean shape error (RMS over keypoints) of the chosen goals from
-    the initial shape their first imagined trajectory started from, the paper's Fig. 6 measure.
-    """
-    from dlotk.sim.shapes import shape_error
-
-    rows = []
-    for rec in sorted(records, key=lambda r: r.epoch):
-        ch = np.asarray(rec.chosen, dtype=np.int64)
-        band = (rec.e_min > rec.eps_rl) & (rec.e_min < rec.eps_upper)
-        dist = shape_error(rec.candidates[ch], rec.init_X[ch]) if len(ch) else np.array([np.nan])
-        rows.append(
-            {
-                "epoch": float(rec.epoch),
-                "candidates": float(len(rec.e_min)),
-                "in_band": float(np.count_nonzero(band)),
-                "goals": float(len(ch)),
-                "goal_distance_mm": float(np.mean(dist) * 1e3),
-                "goal_e_min_mm": float(np.mean(rec.e_min[ch]) * 1e3) if len(ch) else np.nan,
-                "goal_sigma2_mm2": float(np.mean(rec.sigma2[ch]) * 1e6) if len(ch) else np.nan,
-            }
-        )
-    return rows
-
-
 def write_curriculum_table(rows: Sequence[Mapping[str, float]], stem: Path) -> tuple[Path, Path]:
-    """``stem.csv`` and ``stem.md`` of :func:`curriculum_rows` (atomically)."""
+    """``stem.csv`` and ``stem.md`` of :func:`~dlotk.logs.curriculum.curriculum_rows` (atomically)."""
     stem = Path(stem)
     csv_path, md_path = stem.with_suffix(".csv"), stem.with_suffix(".md")
     tmp = csv_path.with_name(csv_path.name + ".tmp")

@@ -26,8 +26,9 @@ import numpy as np
 
 from dlotk.constants import N_KEYPOINTS, OBS_DIM
 from dlotk.errors import DlotkError
+from dlotk.sim.bank import ShapeBank
 from dlotk.sim.config import EnvConfig, InitMode
-from dlotk.sim.env import ShapeBank, VecDLOEnv
+from dlotk.sim.env import VecDLOEnv
 from dlotk.sim.shapes import shape_error
 
 if TYPE_CHECKING:

@@ -17,6 +17,8 @@ from typing import Any
 from dlotk.constants import EPS_RL
 from dlotk.errors import DlotkError
 from dlotk.provenance import describe_machine
+from dlotk.rl.run_config import FLAGS, TrainRunConfig
+from dlotk.settings import Flag
 
 CREATED_BY = "dlotk train export"
 """What an export's ``FILE.json`` records as its maker (an existing export is replaced)."""
@@ -29,80 +31,40 @@ def _is_export(side: Path) -> bool:
         return False
 
 
-FLAGS: dict[str, str] = {
-    "epoch_steps": "--epoch-steps",
-    "random_steps": "--random-steps",
-    "init_dataset": "--init-dataset",
-    "updates_per_step": "--updates-per-step",
-    "rollout_batch": "--rollout-batch",
-    "rollout_length": "--rollout-length",
-    "rollout_every": "--rollout-every",
-    "model_time_limit_s": "--model-time-limit",
-    "model_max_epochs": "--model-max-epochs",
-    "curriculum_candidates": "--curriculum-candidates",
-    "curriculum_budget_s": "--curriculum-budget",
-    "curriculum_rollouts": "--curriculum-rollouts",
-    "curriculum_horizon": "--curriculum-horizon",
-    "curriculum_upper": "--curriculum-upper",
-    "eval_every": "--eval-every",
-    "max_episode_steps": "--max-episode-steps",
-    "eps_rl": "--eps-rl",
-    "unsafe_cost": "--unsafe-cost",
-    "unsafe_scale": "--unsafe-scale",
-    "checkpoint_every_s": "--checkpoint-every",
-}
-"""The ``dlotk train`` flag of each run setting that one sets (the always-written ones and the
-switches aside); :func:`reproduce_command` writes those that differ from the profile's."""
-
-ALWAYS = ("init", "epochs", "seed", "threads", "device")
-"""Settings written in every command, whatever the profile says."""
-
-NOT_LEARNED = ("run_dir", "profile", "algo", "goal_generator", "backend", "address", "task_candidates")
-"""Settings that are not flags of their own here, or that change where the work runs, not what is learned."""
-
-
 def _profile_defaults(run: dict[str, Any]) -> dict[str, Any]:
-    from dlotk.rl.trainer import TrainRunConfig
+    """What a command that names no setting trains: the run's profile, and the default profile's name."""
+    base = TrainRunConfig.from_profile(run["algo"], run.get("profile", "cpu"), Path("run")).to_dict()
+    return {**base, "profile": TrainRunConfig.__dataclass_fields__["profile"].default}
 
-    return TrainRunConfig.from_profile(run["algo"], run.get("profile", "cpu"), Path("run")).to_dict()
+
+def _command_flags(algo: str) -> dict[str, Flag]:
+    """The settings a ``dlotk train ALGO`` flag sets and that change what the run learns."""
+    return {k: f for k, f in FLAGS.items() if f.learned and (not f.commands or algo in f.commands)}
 
 
 def unreproducible_settings(run: dict[str, Any]) -> list[str]:
     """Settings of ``run`` that differ from its profile and that no ``dlotk train`` flag sets (Python API only)."""
     base = _profile_defaults(run)
-    settable = {*FLAGS, *ALWAYS, *NOT_LEARNED, "train_shield", "visuals"}
-    differs = [k for k in run if k in base and run[k] != base[k]]
+    flags = _command_flags(run["algo"])
+    where = {k for k, f in FLAGS.items() if not f.learned}  # where the work ran, not what it learned
+    differs = [k for k in run if k in base and k not in ("run_dir", "algo") and run[k] != base[k]]
     # A flag cannot say "none" (e.g. no model time limit in a cpu-profile run).
-    return sorted(k for k in differs if k not in settable or (k in FLAGS and run[k] is None))
+    return sorted(k for k in differs if k not in where and (k not in flags or run[k] is None))
 
 
 def reproduce_command(run: dict[str, Any]) -> str:
     """The ``dlotk train`` command line that trains a run with this ``run`` config.
 
-    Every setting that differs from the run's profile gets its flag (:data:`FLAGS`), so the
-    command trains the same run; :func:`unreproducible_settings` lists any that no flag sets.
+    Every setting that differs from the run's profile gets its flag (the config's field
+    declarations, :data:`~dlotk.rl.run_config.FLAGS`), and the ones marked ``always`` are
+    written anyway, so the command trains the same run; :func:`unreproducible_settings` lists
+    any that no flag sets.
     """
     base = _profile_defaults(run)
     parts = [f"dlotk train {run['algo']}"]
-    if run["algo"] == "mbpo":
-        gen = run.get("goal_generator", "full")
-        parts.append(f"--curriculum {'none' if gen == 'uniform' else gen}")
-    parts += [
-        f"--init {run['init']}",
-        f"--epochs {run['epochs']}",
-        f"--seed {run['seed']}",
-        f"--threads {run['threads']}",
-        f"--device {run['device']}",
-    ]
-    if run.get("profile", "cpu") != "cpu":
-        parts.append(f"--profile {run['profile']}")
-    for key, flag in FLAGS.items():
-        if key in run and run[key] is not None and run[key] != base.get(key):
-            parts.append(f"{flag} {run[key]}")
-    if run.get("train_shield", False) != base.get("train_shield"):
-        parts.append("--train-shield" if run["train_shield"] else "--no-train-shield")
-    if run.get("visuals", True) != base.get("visuals"):
-        parts.append("--visuals" if run["visuals"] else "--no-visuals")
+    for key, flag in _command_flags(run["algo"]).items():
+        if key in run and run[key] is not None and (flag.always or run[key] != base.get(key)):
+            parts.append(flag.argument(run[key]))
     parts.append(f"--run-dir runs/{Path(run['run_dir']).name}")
     return " ".join(parts)
 

@@ -13,7 +13,7 @@ DLO shape reached in an earlier real transition, drawn uniformly from the real b
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
@@ -24,7 +24,6 @@ from dlotk.errors import DlotkError
 if TYPE_CHECKING:
     from dlotk.models.ensemble import Ensemble
     from dlotk.rl.buffers import ReplayBuffer
-    from dlotk.rl.curriculum import CurriculumConfig
     from dlotk.rl.sac import SAC
     from dlotk.sim.config import EnvConfig
 
@@ -123,23 +122,8 @@ class UniformBufferGoals:
             raise DlotkError(f"checkpoint holds goal generator {state.get('name')!r}, not {self.name!r}")
 
 
-GENERATORS = ("uniform", "full", "no-difficulty", "no-diversity")
+VARIANTS = ("full", "no-difficulty", "no-diversity")
+"""The self-curriculum's variants (:mod:`dlotk.rl.curriculum`): the paper's, and its two ablations."""
+
+GENERATORS = ("uniform", *VARIANTS)
 """Goal generators by name: ``uniform`` (the paper's "no curriculum") and the self-curriculum's variants."""
-
-
-def make_goal_generator(name: str, curriculum: CurriculumConfig | None = None) -> GoalGenerator:
-    """The generator called ``name`` (one of :data:`GENERATORS`).
-
-    Args:
-        name: ``"uniform"`` or a variant of :data:`dlotk.rl.curriculum.VARIANTS`.
-        curriculum: The self-curriculum's parameters (paper defaults when ``None``); its
-            ``variant`` is replaced by ``name``.
-    """
-    if name == "uniform":
-        return UniformBufferGoals()
-    if name in GENERATORS:
-        from dlotk.rl.curriculum import CurriculumConfig, SelfCurriculumGoals
-
-        base = curriculum or CurriculumConfig()
-        return SelfCurriculumGoals(replace(base, variant=name))
-    raise ValueError(f"goal generator {name!r} is not one of {', '.join(GENERATORS)}")

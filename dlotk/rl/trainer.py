@@ -43,377 +43,65 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
 
-from dlotk.constants import EPS_HANDOVER, EPS_RL, N_KEYPOINTS
+from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DlotkError
 from dlotk.logs.curriculum import epoch_path, write_curriculum_epoch
 from dlotk.logs.ops import first_difference, setup_of
 from dlotk.rl.buffers import ReplayBuffer, sample_mixed
-from dlotk.rl.curriculum import CANDIDATES_PER_TASK, PAPER_CANDIDATES, VARIANTS, CurriculumConfig
+from dlotk.rl.curriculum import curriculum_config, make_goal_generator
 from dlotk.rl.evaluate import EvalResult, EvalTargets, evaluate_policy, initial_errors, periodic_targets
-from dlotk.rl.goals import GENERATORS, GoalContext, make_goal_generator
+from dlotk.rl.goals import VARIANTS, GoalContext
+from dlotk.rl.run_config import PROFILES, RESUMABLE_CHANGES, TrainRunConfig
 from dlotk.rl.sac import SAC, SACConfig
-from dlotk.scale import check_backend, ray_session
-from dlotk.sim.config import UNSAFE_COSTS, EnvConfig, InitMode, RewardConfig
-from dlotk.sim.env import FAILURES, VecDLOEnv
+from dlotk.scale import ray_session
+from dlotk.sim.env import VecDLOEnv
 from dlotk.sim.explore import Explorer
+from dlotk.sim.rules import FAILURES
 from dlotk.sim.safety import safe_increment
 
-Algo = Literal["mbpo", "sac"]
-Profile = Literal["cpu", "paper"]
 CHECKPOINT_VERSION = 1
 
-PROFILES: dict[str, dict[str, Any]] = {
-    # The paper's settings where it states them (B=7, B'=5, hidden 256, 99 % synthetic, 3000
-    # steps per epoch), MBPO's defaults (Janner et al. 2019) where it does not: 5000 random
-    # steps, 20 updates per env step, 400 rollouts per env step in rounds of 250 steps,
-    # rollout length 1, one epoch of rollouts retained, the model trained to convergence.
-    "paper": {
-        "epochs": 100,
-        "epoch_steps": 3000,
-        "random_steps": 5000,
-        "updates_per_step": 20,
-        "rollout_every": 250,
-        "rollout_batch": 100_000,
-        "rollout_length": 1,
-        "retain_epochs": 1,
-        "model_max_epochs": 200,
-        "model_time_limit_s": None,
-        "eval_every": 1,
-        "goal_generator": "full",  # the paper's self-curriculum (MBPO; model-free SAC: uniform)
-        "curriculum_candidates": 5000,  # the paper's M = 5000, K = 5
-    },
-    # Two CPU cores: a third of the epoch, 4x fewer updates per step, 40x fewer but 5x longer
-    # rollouts (20k imagined steps per epoch instead of 1.2M), the model's training capped at
-    # 30 s a round (it continues from the previous round's weights), evaluation every 2 epochs.
-    "cpu": {
-        "epochs": 30,
-        "epoch_steps": 1000,
-        "random_steps": 1000,
-        "updates_per_step": 5,
-        "rollout_every": 250,
-        "rollout_batch": 1000,
-        "rollout_length": 5,
-        "retain_epochs": 5,
-        "model_max_epochs": 50,
-        "model_time_limit_s": 30.0,
-        # An evaluation is up to 50 x 250 simulated steps, about 40 s on one core.
-        "eval_every": 2,
-        # The self-curriculum: ahead of every ablation under both initial conditions on the
-        # two-seed mean of the 21k-step ablation (README; from the straight start within the
-        # seeds' spread). K = 5 as in the paper; M as many as fit 60 s of goal selection an
-        # epoch at this machine's measured rate (affordable_candidates, recorded in
-        # config.json), against about 130 s for the rest of the epoch: the paper's 5000 on the
-        # AMX Xeon (about 60 s on two threads), about 1000 on Zen 3, where fp32 is the floor
-        # and 5000 would cost about 280 s an epoch (benchmarks/bench_curriculum.py).
-        "goal_generator": "full",
-        "curriculum_candidates": "auto",
-        "curriculum_budget_s": 60.0,
-    },
-}
-# Model-free SAC keeps the usual one update per environment step in both profiles, and uniform
-# goals (the self-curriculum needs the dynamics model).
-SAC_OVERRIDES: dict[str, Any] = {"updates_per_step": 1, "goal_generator": "uniform"}
-RESUMABLE_CHANGES = (
-    "epochs", "device", "threads", "checkpoint_every_s", "eval_envs", "backend", "address", "task_candidates",
-    "visuals", "run_dir",  # a run folder moved or copied elsewhere resumes where it is
-)  # fmt: skip
-"""Settings a resumed run may change; any other difference means another run."""
 
+def sac_config(run: TrainRunConfig) -> SACConfig:
+    """The agent's configuration for a run.
 
-@dataclass(frozen=True)
-class TrainRunConfig:
-    """Configuration of ``dlotk train mbpo`` / ``dlotk train sac``; validated on creation.
+    Two guards against a critic divergence (seen in MBPO runs on the CPU profile, where
+    Q grew to 5e4 within two epochs, or to 1e3 against a looser bound): the Bellman
+    target is clamped to the values the reward allows, and the critics' gradient norm is
+    clipped at 20 (on this task it is 4.5 at the median and below 9 in 200 updates of a
+    healthy run).
 
-    Build it with :meth:`from_profile`, which fills in a profile's settings.
-
-    Attributes:
-        algo: ``"mbpo"`` or ``"sac"`` (model-free: real transitions only).
-        run_dir: The run directory (created; an existing run in it is resumed).
-        profile: ``"cpu"`` or ``"paper"`` (see :data:`PROFILES`).
-        init: Initial condition of every training and evaluation episode.
-        epochs: Epochs to train (a resumed run may raise it).
-        seed: Seed of everything: networks, episodes, goals, rollouts, batches.
-        device: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``.
-        threads: Torch threads and evaluation physics threads.
-        epoch_steps: Environment steps per epoch.
-        random_steps: Random-policy steps before the first epoch (skipped with ``init_dataset``).
-        init_dataset: A dataset (e.g. from ``dlotk collect --explorer random``) loaded into the
-            real buffer instead of the random-policy phase.
-        updates_per_step: SAC gradient updates per environment step (G).
-        batch_size: SAC batch size.
-        hidden: SAC hidden layer widths.
-        synthetic_fraction: Share of synthetic transitions in each SAC batch (MBPO).
-        rollout_every: Environment steps between rollout rounds (MBPO).
-        rollout_batch: Rollouts started per round (MBPO).
-        rollout_length: Model steps per rollout (MBPO).
-        retain_epochs: Epochs of rollouts the synthetic buffer keeps (MBPO).
-        model_members: Ensemble size B.
-        model_elites: Elites B'.
-        model_hidden: LSTM hidden units.
-        model_max_epochs: Cap on the passes over the data per model round.
-        model_time_limit_s: Cap on a model round's time (``None``: none).
-        goal_generator: Where training goals come from: ``"uniform"`` (states of the real
-            buffer, the paper's "no curriculum") or a self-curriculum variant, ``"full"``,
-            ``"no-difficulty"``, ``"no-diversity"`` (MBPO only; :mod:`dlotk.rl.curriculum`).
-        curriculum_candidates: The self-curriculum's M (candidate goals per epoch), or
-            ``"auto"``: as many as fit ``curriculum_budget_s`` at this machine's measured rate
-            (:func:`~dlotk.rl.curriculum.affordable_candidates`), chosen when the run starts
-            and kept on resume (``config.json``'s ``curriculum_auto``).
-        curriculum_budget_s: Seconds of goal selection an epoch that ``"auto"`` aims for.
-        curriculum_rollouts: Its K (imagined trajectories per candidate).
-        curriculum_horizon: Imagined steps per trajectory.
-        curriculum_upper: Upper end ``eps_upper`` of the self-curriculum's difficulty band (m);
-            the band is ``(eps_RL, curriculum_upper)``. The paper's 30 mm by default; a wider
-            band is an ablation (issue 19).
-        eval_every: Evaluate every this many epochs (and before the first); 0 disables it.
-        eval_targets: Size of the periodic evaluation set.
-        eval_envs: Evaluation episodes in flight.
-        max_episode_steps: Step limit of an episode.
-        eps_rl: The task's success threshold eps_RL (m): an episode succeeds and ends below it,
-            and the self-curriculum's difficulty band starts there. 20 mm (the paper's
-            policy for the two-stage controller); the paper's RL-only baseline uses 3 mm.
-        unsafe_cost: What an unsafe end costs (:class:`~dlotk.sim.config.RewardConfig`):
-            ``"none"``, the paper's reward, ``"hold"``, the discounted cost of holding the
-            error to the time limit, or ``"forever"``, of holding it for ever (what the critic
-            values staying at; deviations from the paper, issue 19), with SAC's gamma.
-        unsafe_scale: Multiplier of that cost (1: quitting costs exactly holding the error;
-            above 1: strictly more). Not with ``unsafe_cost="none"``.
-        train_shield: Send every training command (random phase and policy) through the
-            safety layer (:func:`~dlotk.sim.safety.safe_increment`), the executed increment
-            being what the buffers and logs hold: shielded exploration, an ablation (issue 19).
-            Periodic evaluation always sends the policy's raw commands (the paper's protocol).
-        checkpoint_every_s: Least time between checkpoints at episode ends.
-        visuals: Also log the Foxglove topics in training and evaluation episodes, so that an
-            episode file draws in rerun or Foxglove by itself (about 2.3x the size; ``dlotk
-            replay`` draws either). It does not change what is learned, so a resumed run may
-            change it.
-        backend: Where the self-curriculum's imagined evaluation runs: ``"local"`` (this
-            process, one batch) or ``"ray"`` (tasks on a Ray cluster; the same goals up to
-            float rounding, :func:`dlotk.rl.curriculum.evaluate_candidates`).
-        address: The Ray cluster's address (``None``: a local cluster of ``threads`` CPUs).
-        task_candidates: Candidate goals per Ray task (the statistics do not depend on it).
+    The bounds: per step at worst ``-error_weight x 1 m`` (no shape in the workspace is
+    1 m RMS from another), discounted forever; at best every milestone and the success
+    bonus, which an episode pays once each, so that no return exceeds their sum (SAC adds
+    the entropy bonus's share, see :class:`~dlotk.rl.sac.SACConfig`). An unsafe end's
+    ``"hold"`` cost is at most ``unsafe_scale`` times holding 1 m for the steps left, and
+    its ``"forever"`` cost that times holding it for ever after this step, so the lower
+    bound is that scale times the per-step worst, discounted forever. The first bound
+    used here, the per-step best over ``1 - gamma``, was 100 times looser: two runs'
+    critics drifted to Q = 1000 under it, against a true value below 14 + the entropy
+    term.
     """
-
-    algo: Algo
-    run_dir: Path
-    profile: Profile = "cpu"
-    init: InitMode = "straight"
-    epochs: int = 30
-    seed: int = 0
-    device: str = "auto"
-    threads: int = 2
-    epoch_steps: int = 1000
-    random_steps: int = 1000
-    init_dataset: Path | None = None
-    updates_per_step: int = 5
-    batch_size: int = 256
-    hidden: tuple[int, ...] = (256, 256)
-    synthetic_fraction: float = 0.99
-    rollout_every: int = 250
-    rollout_batch: int = 1000
-    rollout_length: int = 5
-    retain_epochs: int = 5
-    model_members: int = 7
-    model_elites: int = 5
-    model_hidden: int = 256
-    model_max_epochs: int = 50
-    model_time_limit_s: float | None = 30.0
-    goal_generator: str = "uniform"
-    curriculum_candidates: int | Literal["auto"] = 5000
-    curriculum_budget_s: float = 60.0
-    curriculum_rollouts: int = 5
-    curriculum_horizon: int = 20
-    curriculum_upper: float = EPS_HANDOVER
-    eval_every: int = 1
-    eval_targets: int = 50
-    eval_envs: int = 16
-    max_episode_steps: int = 250
-    eps_rl: float = EPS_RL
-    unsafe_cost: str = "none"
-    unsafe_scale: float = 1.0
-    train_shield: bool = False
-    checkpoint_every_s: float = 60.0
-    visuals: bool = True
-    backend: str = "local"
-    address: str | None = None
-    task_candidates: int = CANDIDATES_PER_TASK
-
-    def __post_init__(self) -> None:
-        if self.algo not in ("mbpo", "sac"):
-            raise ValueError(f"algo={self.algo!r} is not one of mbpo, sac")
-        if self.profile not in PROFILES:
-            raise ValueError(f"--profile {self.profile!r} is not one of {', '.join(PROFILES)}")
-        if self.init not in ("straight", "diverse"):
-            raise ValueError(f"--init {self.init!r} is not one of straight, diverse")
-        if self.goal_generator not in GENERATORS:
-            raise ValueError(f"goal generator {self.goal_generator!r} is not one of {', '.join(GENERATORS)}")
-        if self.algo == "sac" and self.goal_generator != "uniform":
-            raise ValueError(
-                f"the {self.goal_generator!r} curriculum evaluates goals with the dynamics model, which "
-                "model-free SAC does not have: use `dlotk train mbpo`, or uniform goals with sac"
-            )
-        check_backend(self.backend, self.address)
-        if self.backend == "ray" and self.goal_generator not in VARIANTS:
-            raise ValueError(
-                "--backend ray runs the self-curriculum's imagined evaluation on Ray, and "
-                f"{self.goal_generator!r} goals have none: drop --backend, or train mbpo with a curriculum"
-            )
-        ranges: tuple[tuple[str, int, int, int], ...] = (
-            ("epochs", self.epochs, 1, 1_000_000),
-            ("seed", self.seed, 0, 2**31 - 1),
-            ("threads", self.threads, 1, 256),
-            ("epoch_steps", self.epoch_steps, 1, 10_000_000),
-            ("random_steps", self.random_steps, 0, 10_000_000),
-            ("updates_per_step", self.updates_per_step, 0, 1000),
-            ("batch_size", self.batch_size, 1, 1_000_000),
-            ("rollout_every", self.rollout_every, 1, 10_000_000),
-            ("rollout_batch", self.rollout_batch, 1, 10_000_000),
-            ("rollout_length", self.rollout_length, 1, 1000),
-            ("retain_epochs", self.retain_epochs, 1, 1000),
-            ("model_members", self.model_members, 1, 1024),
-            ("model_elites", self.model_elites, 1, self.model_members),
-            ("model_hidden", self.model_hidden, 1, 8192),
-            ("model_max_epochs", self.model_max_epochs, 1, 100_000),
-            ("eval_every", self.eval_every, 0, 1_000_000),
-            ("eval_targets", self.eval_targets, 1, 100_000),
-            ("eval_envs", self.eval_envs, 1, 1024),
-            ("max_episode_steps", self.max_episode_steps, 1, 100_000),
-            ("curriculum_rollouts", self.curriculum_rollouts, 1, 1000),
-            ("curriculum_horizon", self.curriculum_horizon, 1, 100_000),
-            ("task_candidates", self.task_candidates, 1, 10_000_000),
-        )
-        for name, v, lo, hi in ranges:
-            if not lo <= v <= hi:
-                raise ValueError(f"{name}={v} is out of range [{lo}, {hi}]")
-        if self.curriculum_candidates != "auto" and not (
-            isinstance(self.curriculum_candidates, int) and 1 <= self.curriculum_candidates <= 10_000_000
-        ):
-            raise ValueError(
-                f"--curriculum-candidates {self.curriculum_candidates!r} must be 'auto' or in range [1, 10000000]"
-            )
-        if not (math.isfinite(self.curriculum_budget_s) and 1.0 <= self.curriculum_budget_s <= 36_000.0):
-            raise ValueError(f"--curriculum-budget {self.curriculum_budget_s} is out of range [1, 36000] s")
-        if not (math.isfinite(self.curriculum_upper) and 1e-3 < self.curriculum_upper <= 0.5):
-            raise ValueError(f"--curriculum-upper {self.curriculum_upper} is out of range (0.001, 0.5] m")
-        if not (math.isfinite(self.eps_rl) and 1e-4 <= self.eps_rl < self.curriculum_upper):
-            raise ValueError(
-                f"--eps-rl {self.eps_rl} is out of range [0.0001, {self.curriculum_upper:g}) m (it must stay "
-                f"below the curriculum band's upper end, --curriculum-upper {self.curriculum_upper:g})"
-            )
-        if self.unsafe_cost not in UNSAFE_COSTS:
-            raise ValueError(f"unsafe_cost={self.unsafe_cost!r} is not one of {', '.join(UNSAFE_COSTS)}")
-        if not (math.isfinite(self.unsafe_scale) and 1.0 <= self.unsafe_scale <= 100.0):
-            raise ValueError(f"--unsafe-scale {self.unsafe_scale} is out of range [1, 100]")
-        if self.unsafe_scale != 1.0 and self.unsafe_cost == "none":
-            raise ValueError(
-                f"--unsafe-scale {self.unsafe_scale} scales an unsafe-end cost; add --unsafe-cost hold or forever"
-            )
-        if not 0.0 <= self.synthetic_fraction <= 1.0:
-            raise ValueError(f"synthetic_fraction={self.synthetic_fraction} must be in [0, 1]")
-        if self.model_time_limit_s is not None and not (
-            math.isfinite(self.model_time_limit_s) and self.model_time_limit_s > 0
-        ):
-            raise ValueError(f"model_time_limit_s={self.model_time_limit_s} must be positive or None")
-        if not (math.isfinite(self.checkpoint_every_s) and self.checkpoint_every_s > 0):
-            raise ValueError(f"checkpoint_every_s={self.checkpoint_every_s} must be positive")
-        if not self.hidden or any(h < 1 for h in self.hidden):
-            raise ValueError(f"hidden={self.hidden} must be positive layer widths")
-
-    def curriculum_config(self, env_config: EnvConfig, n_candidates: int | None = None) -> CurriculumConfig:
-        """The self-curriculum's parameters: M, K, the horizon and ``eps_upper`` from here, ``eps_RL`` the env's.
-
-        ``alpha`` and ``N_g`` are the paper's (0.8, 20). The variant is
-        :attr:`goal_generator` (``"full"`` stands in for ``"uniform"``, which uses none of it).
-
-        Args:
-            env_config: The run's environment.
-            n_candidates: ``M`` as resolved for ``"auto"`` (the trainer measures it); ignored
-                when :attr:`curriculum_candidates` is a number. Without it, ``"auto"`` gives
-                the paper's 5000.
-        """
-        m = self.curriculum_candidates
-        return CurriculumConfig(
-            n_candidates=m if isinstance(m, int) else (n_candidates or PAPER_CANDIDATES),
-            n_rollouts=self.curriculum_rollouts,
-            horizon=self.curriculum_horizon,
-            eps_rl=env_config.reward.success_threshold,
-            eps_upper=self.curriculum_upper,
-            variant=self.goal_generator if self.goal_generator in VARIANTS else "full",
-        )
-
-    @classmethod
-    def from_profile(cls, algo: Algo, profile: Profile, run_dir: Path, **overrides: Any) -> TrainRunConfig:
-        """A configuration from a profile, with ``overrides`` (``None`` values are ignored)."""
-        if profile not in PROFILES:
-            raise ValueError(f"--profile {profile!r} is not one of {', '.join(PROFILES)}")
-        settings = dict(PROFILES[profile])
-        if algo == "sac":
-            settings |= SAC_OVERRIDES
-        settings |= {k: v for k, v in overrides.items() if v is not None}
-        return cls(algo=algo, run_dir=Path(run_dir), profile=profile, **settings)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict."""
-        d = asdict(self)
-        d["run_dir"] = str(self.run_dir)
-        d["init_dataset"] = str(self.init_dataset) if self.init_dataset is not None else None
-        d["hidden"] = list(self.hidden)
-        return d
-
-    def env_config(self) -> EnvConfig:
-        """The environment every training and evaluation episode runs in."""
-        return EnvConfig(
-            init=self.init,
-            max_steps=self.max_episode_steps,
-            terminate_on_success=True,
-            reward=RewardConfig(
-                success_threshold=self.eps_rl,
-                unsafe_cost=self.unsafe_cost,
-                unsafe_discount=SACConfig.gamma,
-                unsafe_scale=self.unsafe_scale,
-            ),
-        )
-
-    def sac_config(self) -> SACConfig:
-        """The agent's configuration.
-
-        Two guards against a critic divergence (seen in MBPO runs on the CPU profile, where
-        Q grew to 5e4 within two epochs, or to 1e3 against a looser bound): the Bellman
-        target is clamped to the values the reward allows, and the critics' gradient norm is
-        clipped at 20 (on this task it is 4.5 at the median and below 9 in 200 updates of a
-        healthy run).
-
-        The bounds: per step at worst ``-error_weight x 1 m`` (no shape in the workspace is
-        1 m RMS from another), discounted forever; at best every milestone and the success
-        bonus, which an episode pays once each, so that no return exceeds their sum (SAC adds
-        the entropy bonus's share, see :class:`~dlotk.rl.sac.SACConfig`). An unsafe end's
-        ``"hold"`` cost is at most ``unsafe_scale`` times holding 1 m for the steps left, and
-        its ``"forever"`` cost that times holding it for ever after this step, so the lower
-        bound is that scale times the per-step worst, discounted forever. The first bound
-        used here, the per-step best over ``1 - gamma``, was 100 times looser: two runs'
-        critics drifted to Q = 1000 under it, against a true value below 14 + the entropy
-        term.
-        """
-        env = self.env_config()
-        rc = env.reward
-        gamma = SACConfig.gamma
-        r_min = -rc.error_weight * 1.0 * rc.unsafe_scale
-        episode_max = rc.milestone_bonus * len(rc.milestones) + rc.success_bonus
-        high = (env.max_step_pos, env.max_step_pos, env.max_step_yaw) * 2
-        return SACConfig(
-            action_high=high,
-            hidden=self.hidden,
-            batch_size=self.batch_size,
-            device=self.device,
-            seed=self.seed,
-            q_bounds=(r_min / (1 - gamma), episode_max),
-            max_grad_norm=20.0,
-        )
+    env = run.env_config()
+    rc = env.reward
+    gamma = SACConfig.gamma
+    r_min = -rc.error_weight * 1.0 * rc.unsafe_scale
+    episode_max = rc.milestone_bonus * len(rc.milestones) + rc.success_bonus
+    high = (env.max_step_pos, env.max_step_pos, env.max_step_yaw) * 2
+    return SACConfig(
+        action_high=high,
+        hidden=run.hidden,
+        batch_size=run.batch_size,
+        device=run.device,
+        seed=run.seed,
+        q_bounds=(r_min / (1 - gamma), episode_max),
+        max_grad_norm=20.0,
+    )
 
 
 @dataclass
@@ -596,7 +284,7 @@ class Trainer:
             "command": f"dlotk train {cfg.algo}",
             "run": cfg.to_dict(),
             "env": self.env_config.to_dict(),
-            "sac": cfg.sac_config().to_dict(),
+            "sac": sac_config(cfg).to_dict(),
             "ensemble": self._ensemble_config().to_dict() if cfg.algo == "mbpo" else None,
             "provenance": provenance(),
         }
@@ -637,7 +325,7 @@ class Trainer:
         if not targets_path.exists():
             self.targets.save(targets_path)
 
-        self.agent = SAC(cfg.sac_config())
+        self.agent = SAC(sac_config(cfg))
         self.curriculum_auto: dict[str, Any] = {}
         self.model: Any = None
         self.synthetic: ReplayBuffer | None = None
@@ -655,7 +343,8 @@ class Trainer:
             resolved["curriculum_auto"] = self.curriculum_auto
             _atomic_json(cfg_path, resolved)
         self.goals = make_goal_generator(
-            cfg.goal_generator, cfg.curriculum_config(self.env_config, self.curriculum_auto.get("candidates"))
+            cfg.goal_generator,
+            curriculum_config(cfg, self.env_config, self.curriculum_auto.get("candidates")),
         )
         self.real = ReplayBuffer(
             max(4096, cfg.random_steps + cfg.epoch_steps), grow=True, device=self.agent.device

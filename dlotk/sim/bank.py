@@ -1,15 +1,36 @@
-"""Loading the bank of diverse reachable shapes that the "diverse" initial condition samples."""
+"""The bank of diverse reachable shapes that the "diverse" initial condition samples."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
+import numpy as np
+
 from dlotk.errors import DlotkError
 from dlotk.sim.config import EnvConfig
-from dlotk.sim.env import EpisodeRules, ShapeBank
+from dlotk.sim.rules import EpisodeRules
 
 SHIPPED_BANK = "diverse_shapes"
+
+
+class ShapeBank:
+    """Diverse reachable DLO states ``(X, r)`` used as initial conditions."""
+
+    def __init__(self, X: np.ndarray, r: np.ndarray, source: str) -> None:
+        if len(X) == 0:
+            raise DlotkError(f"shape bank {source} holds no states; collect some with `dlotk collect`")
+        self.X = X
+        self.r = r
+        self.source = source
+
+    def __len__(self) -> int:
+        return len(self.X)
+
+    def sample(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:
+        """A random state ``(X, r, index)``."""
+        i = int(rng.integers(len(self.X)))
+        return self.X[i], self.r[i], i
 
 
 def datasets_dir() -> Path:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from dlotk.constants import OBS_DIM
-from dlotk.scale import check_backend, die_if_asked, ray_session
+from dlotk.scale import check_backend, ray_session
 from dlotk.sim.config import EnvConfig, InitMode
 from dlotk.sim.env import VecDLOEnv
 from dlotk.sim.explore import ExploreMode, Explorer
@@ -362,8 +362,6 @@ def run_episode(config: CollectConfig, j: int, episode_id: str, base_meta: dict[
             w.step(venv.sim.time(0), venv.X[0], venv.sim.pose[0], venv.episodes[0].goal, info["error"],
                    info["dr"], float(rew[0]), info["reward_terms"], bool(term[0]), bool(trunc[0]),
                    ainfo["stage"])  # fmt: skip
-            if steps == max(1, config.steps // 2):
-                die_if_asked()  # test hook: a worker killed mid-episode
             if term[0] or trunc[0]:
                 w.close(info["end_reason"])
                 return steps, str(info["end_reason"])

@@ -3,7 +3,7 @@
 :func:`safe_increment` changes a requested increment so that the next pose keeps a one-step
 margin inside each gripper's workspace box and the DLO is not pulled further once the grippers
 are near the stretch limit (or the DLO is already taut). The same rules the env uses to end an
-episode (:class:`~dlotk.sim.env.EpisodeRules`) are enforced before the step instead of judged
+episode (:class:`~dlotk.sim.rules.EpisodeRules`) are enforced before the step instead of judged
 after it. Exploration uses it with ``mode="reflect"`` (a component that would leave a box is
 turned around, so the random walk bounces off the walls); controllers with ``mode="clip"``
 (the component is cut at the margin). Either way the result is within the per-step bounds.
