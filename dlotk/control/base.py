@@ -33,6 +33,25 @@ class Controller(Protocol):
         ...
 
 
+@runtime_checkable
+class BatchController(Controller, Protocol):
+    """A controller that decides for several episodes in one call (gradient MPC).
+
+    The evaluation runner drives a worker's cases in lockstep through it: ``reset_batch``
+    starts them, ``act_batch`` decides for those still running (their indices ``rows``).
+    """
+
+    def reset_batch(self, goals: list[np.ndarray | None]) -> None:
+        """Start one episode per goal."""
+        ...
+
+    def act_batch(
+        self, observations: list[np.ndarray], rows: list[int]
+    ) -> tuple[list[np.ndarray], list[dict[str, Any]]]:
+        """One decision for each of the episodes ``rows``."""
+        ...
+
+
 def split_observation(observation: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(X (13, 2), r (2, 3), goal (13, 2))`` of one flat observation ``(58,)``.
 

@@ -29,16 +29,21 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from dlotk.constants import EPS_HANDOVER, EPS_SUCCESS
+from dlotk.control.base import BatchController, Controller
 from dlotk.errors import DlotkError
 from dlotk.eval.metrics import CaseResult
 from dlotk.eval.suites import EvalCase, EvalSuite
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.safety import safe_increment
+
+if TYPE_CHECKING:
+    from dlotk.logs.writer import EpisodeWriter
+    from dlotk.sim.env import DLOShapeEnv
 
 CONTROLLERS = ("two-stage", "rl", "servo", "mpc")
 BATCHED = ("mpc",)
@@ -103,7 +108,7 @@ class ControllerSpec:
                 "or restore datasets/policies/ (see datasets/README.md)"
             )
 
-    def build(self, env_config: EnvConfig) -> Any:
+    def build(self, env_config: EnvConfig) -> Controller:
         """The controller (on the CPU)."""
         from dlotk.control import GradientMPC, TwoStage, TwoStageConfig, VisualServo
         from dlotk.rl.sac import SACPolicyController, load_policy
@@ -142,7 +147,12 @@ class RunConfig:
 
 
 def run_case(
-    controller: Any, spec_name: str, case: EvalCase, cfg: RunConfig, env: Any, writer: Any = None
+    controller: Controller,
+    spec_name: str,
+    case: EvalCase,
+    cfg: RunConfig,
+    env: DLOShapeEnv,
+    writer: EpisodeWriter | None = None,
 ) -> CaseResult:
     """One episode of ``controller`` on ``case`` (logged through ``writer`` when given)."""
     (r,) = run_lockstep(controller, spec_name, [case], cfg, [env], [writer])
@@ -150,12 +160,12 @@ def run_case(
 
 
 def run_lockstep(
-    controller: Any,
+    controller: Controller,
     spec_name: str,
     cases: list[EvalCase],
     cfg: RunConfig,
-    envs: list[Any],
-    writers: list[Any],
+    envs: list[DLOShapeEnv],
+    writers: list[EpisodeWriter | None],
 ) -> list[CaseResult]:
     """Episodes of ``cases`` side by side, one env (and writer or ``None``) each.
 
@@ -166,8 +176,8 @@ def run_lockstep(
     batch's time.
     """
     n = len(cases)
-    batched = hasattr(controller, "act_batch")
-    if batched:
+    batched = isinstance(controller, BatchController)
+    if isinstance(controller, BatchController):
         controller.reset_batch([c.goal for c in cases])
     executed = getattr(controller, "executed", None)
     if n > 1 and not batched and executed is not None:
@@ -189,7 +199,7 @@ def run_lockstep(
     running = list(range(n))
     for _ in range(cfg.max_steps):
         t0 = time.perf_counter()
-        if batched:
+        if isinstance(controller, BatchController):
             drs, ainfos = controller.act_batch([obs[i] for i in running], running)
         else:
             dr, ainfo = controller.act(obs[running[0]])
@@ -219,12 +229,12 @@ def run_lockstep(
             break
     out = []
     for i, case in enumerate(cases):
-        if writers[i] is not None:
-            writers[i].close(ends[i])
+        w = writers[i]
+        if w is not None:
+            w.close(ends[i])
         out.append(CaseResult(
             case.case_id, spec_name, np.asarray(errors[i]), stages[i], ends[i], cfg.env.control_period,
-            cfg.threshold, case.tags, np.asarray(decide[i]),
-            writers[i].episode_id if writers[i] is not None else "",
+            cfg.threshold, case.tags, np.asarray(decide[i]), w.episode_id if w is not None else "",
         ))  # fmt: skip
     return out
 

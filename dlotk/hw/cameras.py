@@ -19,17 +19,16 @@ counts frames the capture thread received, so a gap counts frames the loop did n
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any, Literal
 
 import cv2
 import numpy as np
 
 from dlotk.hw.base import Camera, Device, Frame, HardwareError, StaleFrameError, fresh_frame, require
+from dlotk.hw.config import CameraConfig
 
 logger = logging.getLogger(__name__)
 
@@ -39,72 +38,6 @@ CameraKind = Literal["opencv", "realsense"]
 def _one_line(exc: BaseException) -> str:
     text = " ".join(str(exc).split())
     return text or type(exc).__name__
-
-
-@dataclass(frozen=True)
-class CameraConfig:
-    """What a camera is asked to deliver.
-
-    Attributes:
-        width: Image width (px).
-        height: Image height (px).
-        fps: Frame rate requested (Hz).
-        device: OpenCV's device: a camera index (``0``) or a path or URL (``"/dev/video2"``).
-        serial: RealSense serial number; ``None`` takes the first camera found.
-        auto_exposure: Turn auto-exposure on or off; ``None`` leaves the device's setting.
-        exposure: Manual exposure in the device's own units (the RealSense colour sensor's
-            ``exposure`` option; OpenCV's ``CAP_PROP_EXPOSURE``, 100 microseconds on V4L2);
-            setting it turns auto-exposure off.
-        stall_timeout: Seconds without a frame after which the capture thread gives up and
-            the next read raises; also the longest wait for the first frame on connect.
-    """
-
-    width: int = 640
-    height: int = 480
-    fps: int = 30
-    device: int | str = 0
-    serial: str | None = None
-    auto_exposure: bool | None = None
-    exposure: float | None = None
-    stall_timeout: float = 2.0
-
-    def __post_init__(self) -> None:
-        for name, value, hi in (
-            ("width", self.width, 8192),
-            ("height", self.height, 8192),
-            ("fps", self.fps, 1000),
-        ):
-            if not (isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= hi):
-                raise ValueError(f"camera {name}={value!r} must be an integer in [1, {hi}]")
-        if isinstance(self.device, bool) or not (
-            (isinstance(self.device, int) and self.device >= 0)
-            or (isinstance(self.device, str) and self.device)
-        ):
-            raise ValueError(f"camera device={self.device!r} must be an index >= 0 or a non-empty path")
-        if self.serial is not None and not (isinstance(self.serial, str) and self.serial.strip()):
-            raise ValueError(f"camera serial={self.serial!r} must be a non-empty string or None")
-        if self.auto_exposure not in (None, True, False):
-            raise ValueError(f"camera auto_exposure={self.auto_exposure!r} must be True, False or None")
-        if self.exposure is not None:
-            if not (
-                isinstance(self.exposure, int | float) and math.isfinite(self.exposure) and self.exposure > 0
-            ):
-                raise ValueError(f"camera exposure={self.exposure!r} must be a positive number or None")
-            if self.auto_exposure is True:
-                raise ValueError("camera exposure is set, so auto_exposure must be False or None, not True")
-        if not (
-            isinstance(self.stall_timeout, int | float)
-            and math.isfinite(self.stall_timeout)
-            and 0.05 <= self.stall_timeout <= 60
-        ):
-            raise ValueError(f"camera stall_timeout={self.stall_timeout!r} s is out of range [0.05, 60]")
-
-    @property
-    def manual_exposure(self) -> bool | None:
-        """Whether auto-exposure is to be turned off (True), on (False), or left alone (None)."""
-        if self.exposure is not None:
-            return True
-        return None if self.auto_exposure is None else not self.auto_exposure
 
 
 _Grab = tuple[np.ndarray, int | None]

@@ -29,18 +29,308 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
+import numpy as np
+
+from dlotk.constants import EPS_SUCCESS, N_KEYPOINTS
 from dlotk.errors import DlotkError
+from dlotk.hw.base import HardwareError
 from dlotk.hw.limits import ArmLimits
-from dlotk.hw.run import LoopConfig
 from dlotk.sim.config import EnvConfig, WorkspaceBox
+
+if TYPE_CHECKING:
+    from dlotk.hw.sim_camera import SimCameraConfig
 
 SIM_TWIN = "sim-twin"
 """The ``--rig`` value that selects the simulated twin."""
 
 ArmDriver = Literal["ur", "sim"]
 CameraKind = Literal["realsense", "opencv", "sim"]
+
+
+HSVRange = tuple[tuple[int, int, int], tuple[int, int, int]]
+
+RED_HSV: tuple[HSVRange, ...] = (((0, 90, 60), (10, 255, 255)), ((170, 90, 60), (179, 255, 255)))
+"""OpenCV HSV ranges (H in [0, 179], S and V in [0, 255]) of the red markers, both sides of
+hue 0. Rendered markers have S of 100-255 and V of 110-255; the twin's grey gripper, white
+table and blue cable have S below 60 or H near 110."""
+
+StreamMode = Literal["servoL", "speedL"]
+
+
+def _finite_vector(name: str, value: Any, size: int) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    if arr.shape != (size,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}={value!r} must be {size} finite numbers")
+    return arr
+
+
+def _check_range(name: str, value: float, lo: float, hi: float) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and lo <= value <= hi):
+        raise ValueError(f"{name}={value!r} is out of range [{lo:g}, {hi:g}]")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """How one episode on the rig runs.
+
+    Attributes:
+        decision_period: Seconds between controller decisions (the simulator's control period).
+        frame_period: Seconds per camera frame.
+        max_steps: Decisions before the episode ends (``time_limit``).
+        threshold: Success threshold on the tracked error (m).
+        stop_on_success: End the episode at the first decision below the threshold.
+        max_lost_frames: Frames in a row without usable tracking before a safety stop.
+        frame_timeout: Seconds to wait for a frame before a safety stop.
+        image_every: Log every n-th camera frame as JPEG (0: none).
+        jpeg_quality: JPEG quality of logged frames (1-100).
+    """
+
+    decision_period: float = 0.2
+    frame_period: float = 1.0 / 30.0
+    max_steps: int = 250
+    threshold: float = EPS_SUCCESS
+    stop_on_success: bool = True
+    max_lost_frames: int = 5
+    frame_timeout: float = 1.0
+    image_every: int = 1
+    jpeg_quality: int = 80
+
+    def __post_init__(self) -> None:
+        for name, lo, hi in (("decision_period", 1e-3, 10.0), ("frame_period", 1e-3, 1.0),
+                             ("threshold", 1e-5, 1.0), ("frame_timeout", 1e-3, 60.0)):  # fmt: skip
+            v = getattr(self, name)
+            if not (math.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"{name}={v!r} is out of range [{lo:g}, {hi:g}]")
+        if self.frame_period > self.decision_period + 1e-9:
+            raise ValueError(
+                f"frame_period {self.frame_period:g} s is longer than decision_period {self.decision_period:g} s"
+            )
+        if not 1 <= self.max_steps <= 1_000_000:
+            raise ValueError(f"max_steps={self.max_steps} is out of range [1, 1000000]")
+        if not 0 <= self.max_lost_frames <= 10_000:
+            raise ValueError(f"max_lost_frames={self.max_lost_frames} is out of range [0, 10000]")
+        if not 0 <= self.image_every <= 10_000:
+            raise ValueError(f"image_every={self.image_every} is out of range [0, 10000]")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality={self.jpeg_quality} is out of range [1, 100]")
+
+    @property
+    def frames_per_decision(self) -> int:
+        """Camera frames per decision (at least one)."""
+        return max(1, round(self.decision_period / self.frame_period))
+
+
+@dataclass(frozen=True)
+class URArmConfig:
+    """How one UR arm is reached, where it stands and how it is streamed to.
+
+    Attributes:
+        host: The robot's IP address or host name.
+        base_pose: Planar pose ``(x, y, yaw)`` of the robot's base frame in the table frame
+            (m, m, rad); the base is assumed upright on the table.
+        tool_z: Fixed height of the tool centre point in the base frame (m).
+        tool_tilt: Fixed tilt as a rotation vector in the base frame: the tool's orientation
+            when its yaw is 0. The default ``(pi, 0, 0)`` points the tool straight down.
+        mode: ``"servoL"`` (stream target poses) or ``"speedL"`` (stream tool velocities).
+        lookahead_time: servoL's lookahead time (s), UR's range [0.03, 0.2]; longer is
+            smoother and lags more.
+        gain: servoL's proportional gain, UR's range [100, 2000].
+        speed: Tool speed passed to servoL (m/s); current ur_rtde ignores it.
+        acceleration: Tool acceleration (m/s^2) of speedL (servoL ignores it).
+        stop_deceleration: Deceleration of :meth:`URArm.stop` (m/s^2).
+        frequency: RTDE frequency (Hz); ``None`` takes the robot's default (500 on e-Series,
+            125 on CB3).
+        z_tolerance: Largest distance (m) between the measured tool height and ``tool_z``
+            before streaming is refused: the first target would jump the tool there.
+        tilt_tolerance: The same for the tool's tilt (rad).
+        watchdog_hz: If set, the control script stops the arm when no command arrives for
+            ``1 / watchdog_hz`` seconds (ur_rtde's ``setWatchdog``); every
+            :meth:`URArm.send_action` kicks it. Set it below the loop rate; a pause in the
+            commands longer than that (a reset between episodes) stops the script, and the
+            next command fails until the arm is reconnected.
+    """
+
+    host: str
+    base_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    tool_z: float = 0.2
+    tool_tilt: tuple[float, float, float] = (math.pi, 0.0, 0.0)
+    mode: StreamMode = "servoL"
+    lookahead_time: float = 0.1
+    gain: float = 300.0
+    speed: float = 0.25
+    acceleration: float = 0.5
+    stop_deceleration: float = 2.0
+    frequency: float | None = None
+    z_tolerance: float = 0.01
+    tilt_tolerance: float = 0.05
+    watchdog_hz: float | None = None
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.host, str) and self.host.strip()):
+            raise ValueError(f"host={self.host!r} must be a non-empty IP address or host name")
+        _finite_vector("base_pose", self.base_pose, 3)
+        _check_range("tool_z", self.tool_z, -2.0, 2.0)
+        _finite_vector("tool_tilt", self.tool_tilt, 3)
+        if self.mode not in ("servoL", "speedL"):
+            raise ValueError(f"mode={self.mode!r} is not one of 'servoL', 'speedL'")
+        _check_range("lookahead_time", self.lookahead_time, 0.03, 0.2)
+        _check_range("gain", self.gain, 100.0, 2000.0)
+        _check_range("speed", self.speed, 1e-3, 3.0)
+        _check_range("acceleration", self.acceleration, 1e-3, 15.0)
+        _check_range("stop_deceleration", self.stop_deceleration, 1e-2, 15.0)
+        if self.frequency is not None:
+            _check_range("frequency", self.frequency, 1.0, 500.0)
+        _check_range("z_tolerance", self.z_tolerance, 1e-4, 0.1)
+        _check_range("tilt_tolerance", self.tilt_tolerance, 1e-4, 0.5)
+        if self.watchdog_hz is not None:
+            _check_range("watchdog_hz", self.watchdog_hz, 0.1, 500.0)
+
+
+# --- frame maps -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """What a camera is asked to deliver.
+
+    Attributes:
+        width: Image width (px).
+        height: Image height (px).
+        fps: Frame rate requested (Hz).
+        device: OpenCV's device: a camera index (``0``) or a path or URL (``"/dev/video2"``).
+        serial: RealSense serial number; ``None`` takes the first camera found.
+        auto_exposure: Turn auto-exposure on or off; ``None`` leaves the device's setting.
+        exposure: Manual exposure in the device's own units (the RealSense colour sensor's
+            ``exposure`` option; OpenCV's ``CAP_PROP_EXPOSURE``, 100 microseconds on V4L2);
+            setting it turns auto-exposure off.
+        stall_timeout: Seconds without a frame after which the capture thread gives up and
+            the next read raises; also the longest wait for the first frame on connect.
+    """
+
+    width: int = 640
+    height: int = 480
+    fps: int = 30
+    device: int | str = 0
+    serial: str | None = None
+    auto_exposure: bool | None = None
+    exposure: float | None = None
+    stall_timeout: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name, value, hi in (
+            ("width", self.width, 8192),
+            ("height", self.height, 8192),
+            ("fps", self.fps, 1000),
+        ):
+            if not (isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= hi):
+                raise ValueError(f"camera {name}={value!r} must be an integer in [1, {hi}]")
+        if isinstance(self.device, bool) or not (
+            (isinstance(self.device, int) and self.device >= 0)
+            or (isinstance(self.device, str) and self.device)
+        ):
+            raise ValueError(f"camera device={self.device!r} must be an index >= 0 or a non-empty path")
+        if self.serial is not None and not (isinstance(self.serial, str) and self.serial.strip()):
+            raise ValueError(f"camera serial={self.serial!r} must be a non-empty string or None")
+        if self.auto_exposure not in (None, True, False):
+            raise ValueError(f"camera auto_exposure={self.auto_exposure!r} must be True, False or None")
+        if self.exposure is not None:
+            if not (
+                isinstance(self.exposure, int | float) and math.isfinite(self.exposure) and self.exposure > 0
+            ):
+                raise ValueError(f"camera exposure={self.exposure!r} must be a positive number or None")
+            if self.auto_exposure is True:
+                raise ValueError("camera exposure is set, so auto_exposure must be False or None, not True")
+        if not (
+            isinstance(self.stall_timeout, int | float)
+            and math.isfinite(self.stall_timeout)
+            and 0.05 <= self.stall_timeout <= 60
+        ):
+            raise ValueError(f"camera stall_timeout={self.stall_timeout!r} s is out of range [0.05, 60]")
+
+    @property
+    def manual_exposure(self) -> bool | None:
+        """Whether auto-exposure is to be turned off (True), on (False), or left alone (None)."""
+        if self.exposure is not None:
+            return True
+        return None if self.auto_exposure is None else not self.auto_exposure
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Segmentation thresholds, blob filters and tracking limits of :class:`MarkerTracker`.
+
+    Attributes:
+        hsv_ranges: One to four ``((h, s, v) low, (h, s, v) high)`` ranges, inclusive, in
+            OpenCV's HSV (H in [0, 179]); a pixel in any range is marker-coloured.
+        min_area_px: Smallest blob kept (px), after the opening.
+        max_area_px: Largest blob kept (px).
+        min_fill: Smallest ratio of a blob's area to its bounding box's (a disc is 0.79; a
+            thin streak, such as a red reflection along the cable, is lower).
+        max_aspect: Largest ratio of the bounding box's long side to its short side.
+        kernel_px: Side of the square opening kernel (px); 1 disables the opening.
+        max_jump: Farthest a marker may move from its predicted position between two frames (m).
+        lost_after: A marker unseen in this many consecutive frames makes the tracking lost.
+        n_markers: Markers on the DLO, both ends included.
+        max_gap: Longest link (in marker spacings) of the chain when ordering from scratch; a
+            blob farther than that from all others is not part of the cable.
+    """
+
+    hsv_ranges: tuple[HSVRange, ...] = RED_HSV
+    min_area_px: int = 8
+    max_area_px: int = 600
+    min_fill: float = 0.35
+    max_aspect: float = 3.0
+    kernel_px: int = 3
+    max_jump: float = 0.02
+    lost_after: int = 5
+    n_markers: int = N_KEYPOINTS
+    max_gap: float = 2.6
+
+    def __post_init__(self) -> None:
+        ranges = self.hsv_ranges
+        if not (isinstance(ranges, tuple) and 1 <= len(ranges) <= 4):
+            raise HardwareError(
+                f"tracker hsv_ranges must be a tuple of 1 to 4 (low, high) ranges, got {ranges!r}"
+            )
+        for k, pair in enumerate(ranges):
+            ok = isinstance(pair, tuple) and len(pair) == 2 and all(len(t) == 3 for t in pair)
+            if not ok:
+                raise HardwareError(f"tracker hsv_ranges[{k}]={pair!r} must be ((h, s, v), (h, s, v))")
+            for t in pair:
+                h, s, v = t
+                if not (
+                    all(isinstance(c, int) for c in t) and 0 <= h <= 179 and 0 <= s <= 255 and 0 <= v <= 255
+                ):
+                    raise HardwareError(
+                        f"tracker hsv_ranges[{k}]={pair!r}: H must be in [0, 179], S and V in [0, 255] (integers)"
+                    )
+            if any(lo > hi for lo, hi in zip(pair[0], pair[1], strict=True)):
+                raise HardwareError(f"tracker hsv_ranges[{k}]={pair!r}: each low must be <= its high")
+        ints = {
+            "min_area_px": (self.min_area_px, 1, 10**6),
+            "max_area_px": (self.max_area_px, 1, 10**7),
+            "kernel_px": (self.kernel_px, 1, 31),
+            "lost_after": (self.lost_after, 1, 10**6),
+            "n_markers": (self.n_markers, 3, 1000),
+        }
+        for name, (value, lo, hi) in ints.items():
+            if not (isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi):
+                raise HardwareError(f"tracker {name}={value!r} must be an integer in [{lo}, {hi}]")
+        if self.max_area_px < self.min_area_px:
+            raise HardwareError(
+                f"tracker max_area_px={self.max_area_px} must be >= min_area_px={self.min_area_px}"
+            )
+        floats = {
+            "min_fill": (self.min_fill, 0.0, 1.0),
+            "max_aspect": (self.max_aspect, 1.0, 100.0),
+            "max_jump": (self.max_jump, 1e-4, 1.0),
+            "max_gap": (self.max_gap, 1.0, 10.0),
+        }
+        for name, (number, low, high) in floats.items():
+            if not (isinstance(number, (int, float)) and math.isfinite(number) and low <= number <= high):
+                raise HardwareError(f"tracker {name}={number!r} must be in [{low:g}, {high:g}]")
 
 
 class RigConfigError(DlotkError):
@@ -63,7 +353,7 @@ class ArmSpec:
     box: WorkspaceBox
     max_speed: float = 0.05
     max_yaw_rate: float = 0.25
-    ur: Any = None
+    ur: URArmConfig | None = None
 
     def __post_init__(self) -> None:
         if self.driver not in ("ur", "sim"):
@@ -98,8 +388,8 @@ class RigConfig:
     name: str
     arms: tuple[ArmSpec, ArmSpec]
     camera_kind: CameraKind
-    camera: Any
-    tracker: Any
+    camera: CameraConfig | SimCameraConfig
+    tracker: TrackerConfig
     calibration: Path | None = None
     loop: LoopConfig = field(default_factory=LoopConfig)
     dlo_length: float = 0.5
@@ -227,8 +517,6 @@ def _arm(name: str, table: dict[str, Any], where: str) -> ArmSpec:
     box = _convert(WorkspaceBox, own.pop("box"), f"{where}.box")
     ur = None
     if driver == "ur":
-        from dlotk.hw.ur import URArmConfig
-
         # Checked here, not by from_table: its list of valid keys would leave out the arm's
         # own (driver, box, max_speed, max_yaw_rate) and so mislead whoever mistyped one.
         valid = sorted(
@@ -276,9 +564,6 @@ def load_rig_config(path: Path | str) -> RigConfig:
     kind = cam.pop("kind", None)
     if kind not in ("realsense", "opencv"):
         raise RigConfigError(f"{name}: camera.kind: expected 'realsense' or 'opencv', got {kind!r}")
-    from dlotk.hw.cameras import CameraConfig
-    from dlotk.hw.tracker import TrackerConfig
-
     camera = from_table(CameraConfig, cam, f"{name}: camera")
     tracker = from_table(TrackerConfig, dict(top.get("tracker", {})), f"{name}: tracker")
     loop_table = dict(top.get("loop", {}))

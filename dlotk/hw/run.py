@@ -38,69 +38,20 @@ from typing import Any
 import cv2
 import numpy as np
 
-from dlotk.constants import EPS_SUCCESS
+from dlotk.control.base import Controller
 from dlotk.errors import DlotkError
 from dlotk.eval.metrics import CaseResult
 from dlotk.eval.suites import EvalCase
 from dlotk.hw.base import HardwareError, SafetyStopError
+from dlotk.hw.config import LoopConfig
 from dlotk.hw.rig import Rig, RigObservation, Watchdog
 from dlotk.hw.twin import TwinWorld
 from dlotk.logs import schema
+from dlotk.logs.writer import EpisodeWriter
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import make_observation
 from dlotk.sim.rules import EpisodeRules
 from dlotk.sim.shapes import shape_error
-
-
-@dataclass(frozen=True)
-class LoopConfig:
-    """How one episode on the rig runs.
-
-    Attributes:
-        decision_period: Seconds between controller decisions (the simulator's control period).
-        frame_period: Seconds per camera frame.
-        max_steps: Decisions before the episode ends (``time_limit``).
-        threshold: Success threshold on the tracked error (m).
-        stop_on_success: End the episode at the first decision below the threshold.
-        max_lost_frames: Frames in a row without usable tracking before a safety stop.
-        frame_timeout: Seconds to wait for a frame before a safety stop.
-        image_every: Log every n-th camera frame as JPEG (0: none).
-        jpeg_quality: JPEG quality of logged frames (1-100).
-    """
-
-    decision_period: float = 0.2
-    frame_period: float = 1.0 / 30.0
-    max_steps: int = 250
-    threshold: float = EPS_SUCCESS
-    stop_on_success: bool = True
-    max_lost_frames: int = 5
-    frame_timeout: float = 1.0
-    image_every: int = 1
-    jpeg_quality: int = 80
-
-    def __post_init__(self) -> None:
-        for name, lo, hi in (("decision_period", 1e-3, 10.0), ("frame_period", 1e-3, 1.0),
-                             ("threshold", 1e-5, 1.0), ("frame_timeout", 1e-3, 60.0)):  # fmt: skip
-            v = getattr(self, name)
-            if not (math.isfinite(v) and lo <= v <= hi):
-                raise ValueError(f"{name}={v!r} is out of range [{lo:g}, {hi:g}]")
-        if self.frame_period > self.decision_period + 1e-9:
-            raise ValueError(
-                f"frame_period {self.frame_period:g} s is longer than decision_period {self.decision_period:g} s"
-            )
-        if not 1 <= self.max_steps <= 1_000_000:
-            raise ValueError(f"max_steps={self.max_steps} is out of range [1, 1000000]")
-        if not 0 <= self.max_lost_frames <= 10_000:
-            raise ValueError(f"max_lost_frames={self.max_lost_frames} is out of range [0, 10000]")
-        if not 0 <= self.image_every <= 10_000:
-            raise ValueError(f"image_every={self.image_every} is out of range [0, 10000]")
-        if not 1 <= self.jpeg_quality <= 100:
-            raise ValueError(f"jpeg_quality={self.jpeg_quality} is out of range [1, 100]")
-
-    @property
-    def frames_per_decision(self) -> int:
-        """Camera frames per decision (at least one)."""
-        return max(1, round(self.decision_period / self.frame_period))
 
 
 @dataclass
@@ -132,11 +83,11 @@ StatusFn = Callable[[dict[str, Any]], None]
 
 def run_episode(
     rig: Rig,
-    controller: Any,
+    controller: Controller,
     case: EvalCase,
     env: EnvConfig,
     cfg: LoopConfig,
-    writer: Any = None,
+    writer: EpisodeWriter | None = None,
     world: TwinWorld | None = None,
     status: StatusFn | None = None,
     name: str = "rig",

@@ -27,9 +27,18 @@ from dlotk.constants import EPS_HANDOVER
 from dlotk.errors import DlotkError
 from dlotk.eval.metrics import CaseResult
 from dlotk.eval.suites import EvalSuite, resolve_suite
-from dlotk.hw.config import SIM_TWIN, ArmSpec, RigConfig, load_rig_config, plain
+from dlotk.hw.config import (
+    SIM_TWIN,
+    ArmSpec,
+    CameraConfig,
+    LoopConfig,
+    RigConfig,
+    TrackerConfig,
+    load_rig_config,
+    plain,
+)
 from dlotk.hw.rig import Rig
-from dlotk.hw.run import LoopConfig, RigEpisode, StatusFn, calibration_bytes, run_episode, twin_result
+from dlotk.hw.run import RigEpisode, StatusFn, calibration_bytes, run_episode, twin_result
 from dlotk.hw.twin import ArmFaults, TwinWorld
 from dlotk.logs import schema
 from dlotk.sim.config import EnvConfig
@@ -141,7 +150,6 @@ class RigRunConfig:
 def sim_twin_config(faults: TwinFaults | None = None, base: EnvConfig | None = None) -> RigConfig:
     """The twin's rig configuration: the simulator's boxes, a 640x480 camera at 30 Hz."""
     from dlotk.hw.sim_camera import SimCameraConfig
-    from dlotk.hw.tracker import TrackerConfig
 
     faults = faults or TwinFaults()
     env = base or EnvConfig()
@@ -183,10 +191,11 @@ def open_rig(
     period = rig_cfg.loop.frame_period
     faults = faults or TwinFaults()
     if rig_cfg.is_twin:
-        from dlotk.hw.sim_camera import SimCamera
+        from dlotk.hw.sim_camera import SimCamera, SimCameraConfig
         from dlotk.hw.twin import SimArm
 
         world = TwinWorld(env, period)
+        assert isinstance(rig_cfg.camera, SimCameraConfig)  # the twin's rig is built with one
         camera = SimCamera(world.model, world.render_data, rig_cfg.camera, name="twin_overhead")
         calibration = camera.calibration()
         arms = (
@@ -201,13 +210,15 @@ def open_rig(
 
     assert rig_cfg.calibration is not None
     calibration = Calibration.load(rig_cfg.calibration)
+    assert isinstance(rig_cfg.camera, CameraConfig)  # a hardware rig file's [camera] table
     hw_camera = make_camera(rig_cfg.camera_kind, "overhead", rig_cfg.camera)  # type: ignore[arg-type]
     ur_arms = []
     for i, (name, spec) in enumerate(zip(("left", "right"), rig_cfg.arms, strict=True)):
-        if spec.driver != "ur":
+        if spec.driver != "ur" or spec.ur is None:
             raise DlotkError(f"{rig_cfg.source}: arms.{name}.driver = 'sim' needs --rig sim-twin")
         # The calibration, not the rig file, says where each base is: it is what was measured.
-        ur_cfg = replace(spec.ur, base_pose=tuple(float(v) for v in calibration.arm_bases[i]))
+        x, y, yaw = (float(v) for v in calibration.arm_bases[i])
+        ur_cfg = replace(spec.ur, base_pose=(x, y, yaw))
         ur_arms.append(URArm(name, ur_cfg, spec.limits, period))
     tracker = MarkerTracker(rig_cfg.tracker, calibration, rig_cfg.dlo_length)
     return Rig((ur_arms[0], ur_arms[1]), hw_camera, tracker, env, dry_run, echo), None, calibration

@@ -37,98 +37,15 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dlotk.constants import N_KEYPOINTS
 from dlotk.hw.base import Frame, HardwareError
 from dlotk.hw.calibration import Calibration
-
-HSVRange = tuple[tuple[int, int, int], tuple[int, int, int]]
-
-RED_HSV: tuple[HSVRange, ...] = (((0, 90, 60), (10, 255, 255)), ((170, 90, 60), (179, 255, 255)))
-"""OpenCV HSV ranges (H in [0, 179], S and V in [0, 255]) of the red markers, both sides of
-hue 0. Rendered markers have S of 100-255 and V of 110-255; the twin's grey gripper, white
-table and blue cable have S below 60 or H near 110."""
+from dlotk.hw.config import TrackerConfig
 
 LINK_RANGE = (0.6, 1.04)
 """Distances between neighbouring markers, in spacings, that :meth:`MarkerTracker.track`
 accepts for a marker found only by ordering. The DLO is inextensible, so a chord is at most one
 spacing (0.78-1.0 over the diverse suite's shapes and random moves from them); the 4 % above
 is room for the centroids' error (below 0.5 mm each)."""
-
-
-@dataclass(frozen=True)
-class TrackerConfig:
-    """Segmentation thresholds, blob filters and tracking limits of :class:`MarkerTracker`.
-
-    Attributes:
-        hsv_ranges: One to four ``((h, s, v) low, (h, s, v) high)`` ranges, inclusive, in
-            OpenCV's HSV (H in [0, 179]); a pixel in any range is marker-coloured.
-        min_area_px: Smallest blob kept (px), after the opening.
-        max_area_px: Largest blob kept (px).
-        min_fill: Smallest ratio of a blob's area to its bounding box's (a disc is 0.79; a
-            thin streak, such as a red reflection along the cable, is lower).
-        max_aspect: Largest ratio of the bounding box's long side to its short side.
-        kernel_px: Side of the square opening kernel (px); 1 disables the opening.
-        max_jump: Farthest a marker may move from its predicted position between two frames (m).
-        lost_after: A marker unseen in this many consecutive frames makes the tracking lost.
-        n_markers: Markers on the DLO, both ends included.
-        max_gap: Longest link (in marker spacings) of the chain when ordering from scratch; a
-            blob farther than that from all others is not part of the cable.
-    """
-
-    hsv_ranges: tuple[HSVRange, ...] = RED_HSV
-    min_area_px: int = 8
-    max_area_px: int = 600
-    min_fill: float = 0.35
-    max_aspect: float = 3.0
-    kernel_px: int = 3
-    max_jump: float = 0.02
-    lost_after: int = 5
-    n_markers: int = N_KEYPOINTS
-    max_gap: float = 2.6
-
-    def __post_init__(self) -> None:
-        ranges = self.hsv_ranges
-        if not (isinstance(ranges, tuple) and 1 <= len(ranges) <= 4):
-            raise HardwareError(
-                f"tracker hsv_ranges must be a tuple of 1 to 4 (low, high) ranges, got {ranges!r}"
-            )
-        for k, pair in enumerate(ranges):
-            ok = isinstance(pair, tuple) and len(pair) == 2 and all(len(t) == 3 for t in pair)
-            if not ok:
-                raise HardwareError(f"tracker hsv_ranges[{k}]={pair!r} must be ((h, s, v), (h, s, v))")
-            for t in pair:
-                h, s, v = t
-                if not (
-                    all(isinstance(c, int) for c in t) and 0 <= h <= 179 and 0 <= s <= 255 and 0 <= v <= 255
-                ):
-                    raise HardwareError(
-                        f"tracker hsv_ranges[{k}]={pair!r}: H must be in [0, 179], S and V in [0, 255] (integers)"
-                    )
-            if any(lo > hi for lo, hi in zip(pair[0], pair[1], strict=True)):
-                raise HardwareError(f"tracker hsv_ranges[{k}]={pair!r}: each low must be <= its high")
-        ints = {
-            "min_area_px": (self.min_area_px, 1, 10**6),
-            "max_area_px": (self.max_area_px, 1, 10**7),
-            "kernel_px": (self.kernel_px, 1, 31),
-            "lost_after": (self.lost_after, 1, 10**6),
-            "n_markers": (self.n_markers, 3, 1000),
-        }
-        for name, (value, lo, hi) in ints.items():
-            if not (isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi):
-                raise HardwareError(f"tracker {name}={value!r} must be an integer in [{lo}, {hi}]")
-        if self.max_area_px < self.min_area_px:
-            raise HardwareError(
-                f"tracker max_area_px={self.max_area_px} must be >= min_area_px={self.min_area_px}"
-            )
-        floats = {
-            "min_fill": (self.min_fill, 0.0, 1.0),
-            "max_aspect": (self.max_aspect, 1.0, 100.0),
-            "max_jump": (self.max_jump, 1e-4, 1.0),
-            "max_gap": (self.max_gap, 1.0, 10.0),
-        }
-        for name, (number, low, high) in floats.items():
-            if not (isinstance(number, (int, float)) and math.isfinite(number) and low <= number <= high):
-                raise HardwareError(f"tracker {name}={number!r} must be in [{low:g}, {high:g}]")
 
 
 @dataclass(frozen=True, eq=False)

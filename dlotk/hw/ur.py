@@ -30,18 +30,16 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from dlotk.hw.base import Device, HardwareError, require
+from dlotk.hw.config import URArmConfig
 from dlotk.hw.limits import ArmLimits
 
 logger = logging.getLogger(__name__)
-
-StreamMode = Literal["servoL", "speedL"]
 
 ControlFactory = Callable[[str, float], Any]
 """``(host, frequency) -> RTDEControlInterface``-like object; ``frequency = -1`` is the robot's default."""
@@ -68,87 +66,6 @@ def _one_line(exc: BaseException) -> str:
     """An exception's message on one line (vendor messages often span several)."""
     text = " ".join(str(exc).split())
     return text or type(exc).__name__
-
-
-def _finite_vector(name: str, value: Any, size: int) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64).reshape(-1)
-    if arr.shape != (size,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}={value!r} must be {size} finite numbers")
-    return arr
-
-
-def _check_range(name: str, value: float, lo: float, hi: float) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value) and lo <= value <= hi):
-        raise ValueError(f"{name}={value!r} is out of range [{lo:g}, {hi:g}]")
-
-
-@dataclass(frozen=True)
-class URArmConfig:
-    """How one UR arm is reached, where it stands and how it is streamed to.
-
-    Attributes:
-        host: The robot's IP address or host name.
-        base_pose: Planar pose ``(x, y, yaw)`` of the robot's base frame in the table frame
-            (m, m, rad); the base is assumed upright on the table.
-        tool_z: Fixed height of the tool centre point in the base frame (m).
-        tool_tilt: Fixed tilt as a rotation vector in the base frame: the tool's orientation
-            when its yaw is 0. The default ``(pi, 0, 0)`` points the tool straight down.
-        mode: ``"servoL"`` (stream target poses) or ``"speedL"`` (stream tool velocities).
-        lookahead_time: servoL's lookahead time (s), UR's range [0.03, 0.2]; longer is
-            smoother and lags more.
-        gain: servoL's proportional gain, UR's range [100, 2000].
-        speed: Tool speed passed to servoL (m/s); current ur_rtde ignores it.
-        acceleration: Tool acceleration (m/s^2) of speedL (servoL ignores it).
-        stop_deceleration: Deceleration of :meth:`URArm.stop` (m/s^2).
-        frequency: RTDE frequency (Hz); ``None`` takes the robot's default (500 on e-Series,
-            125 on CB3).
-        z_tolerance: Largest distance (m) between the measured tool height and ``tool_z``
-            before streaming is refused: the first target would jump the tool there.
-        tilt_tolerance: The same for the tool's tilt (rad).
-        watchdog_hz: If set, the control script stops the arm when no command arrives for
-            ``1 / watchdog_hz`` seconds (ur_rtde's ``setWatchdog``); every
-            :meth:`URArm.send_action` kicks it. Set it below the loop rate; a pause in the
-            commands longer than that (a reset between episodes) stops the script, and the
-            next command fails until the arm is reconnected.
-    """
-
-    host: str
-    base_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    tool_z: float = 0.2
-    tool_tilt: tuple[float, float, float] = (math.pi, 0.0, 0.0)
-    mode: StreamMode = "servoL"
-    lookahead_time: float = 0.1
-    gain: float = 300.0
-    speed: float = 0.25
-    acceleration: float = 0.5
-    stop_deceleration: float = 2.0
-    frequency: float | None = None
-    z_tolerance: float = 0.01
-    tilt_tolerance: float = 0.05
-    watchdog_hz: float | None = None
-
-    def __post_init__(self) -> None:
-        if not (isinstance(self.host, str) and self.host.strip()):
-            raise ValueError(f"host={self.host!r} must be a non-empty IP address or host name")
-        _finite_vector("base_pose", self.base_pose, 3)
-        _check_range("tool_z", self.tool_z, -2.0, 2.0)
-        _finite_vector("tool_tilt", self.tool_tilt, 3)
-        if self.mode not in ("servoL", "speedL"):
-            raise ValueError(f"mode={self.mode!r} is not one of 'servoL', 'speedL'")
-        _check_range("lookahead_time", self.lookahead_time, 0.03, 0.2)
-        _check_range("gain", self.gain, 100.0, 2000.0)
-        _check_range("speed", self.speed, 1e-3, 3.0)
-        _check_range("acceleration", self.acceleration, 1e-3, 15.0)
-        _check_range("stop_deceleration", self.stop_deceleration, 1e-2, 15.0)
-        if self.frequency is not None:
-            _check_range("frequency", self.frequency, 1.0, 500.0)
-        _check_range("z_tolerance", self.z_tolerance, 1e-4, 0.1)
-        _check_range("tilt_tolerance", self.tilt_tolerance, 1e-4, 0.5)
-        if self.watchdog_hz is not None:
-            _check_range("watchdog_hz", self.watchdog_hz, 0.1, 500.0)
-
-
-# --- frame maps -------------------------------------------------------------------------------
 
 
 def wrap_angle(angle: float, centre: float = 0.0) -> float:
