@@ -81,6 +81,117 @@ StatusFn = Callable[[dict[str, Any]], None]
 """Called every frame with ``step``, ``stage``, ``error`` (m), ``lost`` and ``frame``."""
 
 
+class _Recorder:
+    """What one rig episode records, frame by frame and step by step.
+
+    The episode file (when a writer is given), the error curves, stages, decision and frame
+    timings, and, on the twin, the true shape and the tracker's error against it.
+
+    Args:
+        rig: The connected rig (its ``dry_run`` is logged with every frame).
+        cfg: The loop settings (which frames carry a JPEG).
+        goal: The target shape.
+        writer: The episode's writer, or ``None``.
+        world: The twin's world (true shapes, the simulated clock), or ``None``.
+        status: Called every frame with ``step``, ``stage``, ``error``, ``lost``, ``frame``.
+    """
+
+    def __init__(
+        self,
+        rig: Rig,
+        cfg: LoopConfig,
+        goal: np.ndarray,
+        writer: EpisodeWriter | None,
+        world: TwinWorld | None,
+        status: StatusFn | None,
+    ) -> None:
+        self.rig, self.cfg, self.goal, self.writer, self.world, self.status = (
+            rig,
+            cfg,
+            goal,
+            writer,
+            world,
+            status,
+        )
+        self.errors: list[float] = []
+        self.true_errors: list[float] = []
+        self.stages: list[str] = []
+        self.decide: list[float] = []
+        self.times: list[tuple[float, float, float, float]] = []
+        self.rms: list[float] = []
+        self.n_frames = 0
+        self.clock0: float | None = None
+
+    def clock(self, obs: RigObservation) -> float:
+        """Seconds since the episode's first frame (the twin's simulated clock on the twin)."""
+        now = self.world.time if self.world is not None else obs.frame.stamp
+        if self.clock0 is None:
+            self.clock0 = now
+        return max(0.0, now - self.clock0)
+
+    def _errors(self, e: float) -> None:
+        self.errors.append(e)
+        if self.world is not None:
+            self.true_errors.append(float(shape_error(self.world.X, self.goal)))
+
+    def start(self, obs: RigObservation) -> None:
+        """The first observation: the episode's reset and its frame 0."""
+        X, r = obs.tracking.X, obs.r
+        self._errors(float(shape_error(X, self.goal)))
+        if self.writer is not None:
+            self.writer.reset(self.clock(obs), X, r, self.goal, self.errors[-1])
+        zero = np.zeros((2, 3))
+        self.frame(0, obs, zero, zero, 0.0, 0.0, "")
+
+    def frame(self, step: int, obs: RigObservation, requested: np.ndarray, sent: np.ndarray,
+              control_s: float, send_s: float, stage: str) -> None:  # fmt: skip
+        """One camera frame: its tracking, the command shares requested and sent, the timings."""
+        tr = obs.tracking
+        t = self.clock(obs)
+        self.times.append((obs.capture_s, obs.track_s, control_s, send_s))
+        fields: dict[str, Any] = {
+            "step": step, "wall_time": obs.frame.wall_time, "frame_index": obs.frame.index, "X": tr.X,
+            "visible": tr.visible, "pixels": tr.pixels, "lost": bool(tr.lost), "lost_reason": tr.reason,
+            "r": obs.r, "requested": requested, "sent": sent, "capture_s": obs.capture_s,
+            "track_s": obs.track_s, "control_s": control_s, "send_s": send_s, "stage": stage,
+            "dry_run": self.rig.dry_run,
+        }  # fmt: skip
+        if self.world is not None:
+            fields["true_X"] = self.world.X
+            self.rms.append(float(np.sqrt(np.mean(np.sum((tr.X - self.world.X) ** 2, axis=1)))))
+        if self.writer is not None:
+            self.writer.rig_frame(t, fields)
+            if self.cfg.image_every and self.n_frames % self.cfg.image_every == 0:
+                quality = [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality]
+                ok, jpg = cv2.imencode(".jpg", obs.frame.image, quality)
+                if ok:
+                    self.writer.image(t, jpg.tobytes())
+        self.n_frames += 1
+        if self.status is not None:
+            self.status({"step": step, "stage": stage, "error": self.errors[-1] if self.errors else math.nan,
+                         "lost": bool(tr.lost), "frame": obs.frame.index})  # fmt: skip
+
+    def step(self, obs: RigObservation, e: float, total: np.ndarray, reward: float,
+             terms: dict[str, float], term: bool, trunc: bool, stage: str) -> None:  # fmt: skip
+        """One decision's outcome: the tracked error after it and the episode's step record."""
+        self._errors(e)
+        self.stages.append(stage)
+        if self.writer is not None:
+            self.writer.step(self.clock(obs), obs.tracking.X, obs.r, self.goal, e, total, reward, terms,
+                             term, trunc, stage)  # fmt: skip
+
+    def finish(self, case: EvalCase, name: str, end: str, message: str) -> RigEpisode:
+        """Close the episode file with ``end`` and sum the episode up."""
+        cfg, writer = self.cfg, self.writer
+        path = writer.close(end) if writer is not None else None
+        result = CaseResult(
+            case.case_id, name, np.asarray(self.errors), self.stages, end, cfg.decision_period, cfg.threshold,
+            case.tags, np.asarray(self.decide), writer.episode_id if writer is not None else "",
+        )  # fmt: skip
+        return RigEpisode(result, np.asarray(self.true_errors), end, message,
+                          np.asarray(self.times).reshape(-1, 4), np.asarray(self.rms), path)  # fmt: skip
+
+
 def run_episode(
     rig: Rig,
     controller: Controller,
@@ -116,49 +227,7 @@ def run_episode(
     # state; on the rig a person may have moved it), and act on stale markers meanwhile.
     rig.tracker.reset()
     executed = getattr(controller, "executed", None)
-    errors: list[float] = []
-    true_errors: list[float] = []
-    stages: list[str] = []
-    decide: list[float] = []
-    times: list[tuple[float, float, float, float]] = []
-    rms: list[float] = []
-    n_frames = 0
-    clock0: float | None = None
-
-    def clock(obs: RigObservation) -> float:
-        nonlocal clock0
-        now = world.time if world is not None else obs.frame.stamp
-        if clock0 is None:
-            clock0 = now
-        return max(0.0, now - clock0)
-
-    def log_frame(step: int, obs: RigObservation, requested: np.ndarray, sent: np.ndarray,
-                  control_s: float, send_s: float, stage: str) -> None:  # fmt: skip
-        nonlocal n_frames
-        tr = obs.tracking
-        t = clock(obs)
-        times.append((obs.capture_s, obs.track_s, control_s, send_s))
-        fields: dict[str, Any] = {
-            "step": step, "wall_time": obs.frame.wall_time, "frame_index": obs.frame.index, "X": tr.X,
-            "visible": tr.visible, "pixels": tr.pixels, "lost": bool(tr.lost), "lost_reason": tr.reason,
-            "r": obs.r, "requested": requested, "sent": sent, "capture_s": obs.capture_s,
-            "track_s": obs.track_s, "control_s": control_s, "send_s": send_s, "stage": stage,
-            "dry_run": rig.dry_run,
-        }  # fmt: skip
-        if world is not None:
-            fields["true_X"] = world.X
-            rms.append(float(np.sqrt(np.mean(np.sum((tr.X - world.X) ** 2, axis=1)))))
-        if writer is not None:
-            writer.rig_frame(t, fields)
-            if cfg.image_every and n_frames % cfg.image_every == 0:
-                ok, jpg = cv2.imencode(".jpg", obs.frame.image, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
-                if ok:
-                    writer.image(t, jpg.tobytes())
-        n_frames += 1
-        if status is not None:
-            status({"step": step, "stage": stage, "error": errors[-1] if errors else math.nan,
-                    "lost": bool(tr.lost), "frame": obs.frame.index})  # fmt: skip
-
+    rec = _Recorder(rig, cfg, goal, writer, world, status)
     end, message = "time_limit", ""
     try:
         obs = rig.observe(cfg.frame_timeout)
@@ -168,21 +237,15 @@ def run_episode(
         if writer is not None:
             writer.abort(keep=False)
         raise
-    zero = np.zeros((2, 3))
     try:
         X, r = obs.tracking.X, obs.r
-        errors.append(float(shape_error(X, goal)))
-        if world is not None:
-            true_errors.append(float(shape_error(world.X, goal)))
-        if writer is not None:
-            writer.reset(clock(obs), X, r, goal, errors[-1])
-        log_frame(0, obs, zero, zero, 0.0, 0.0, "")
+        rec.start(obs)
         # Checked after observation 0 is logged: a stop on the first frame (max_lost_frames = 0
         # and no tracking) left a writer with nothing to close, which raised ValueError
         # ("close() before reset()") in place of the safety stop and kept no episode.
         usable = watchdog.check(obs)
         controller.reset(goal)
-        if cfg.stop_on_success and errors[-1] < cfg.threshold:
+        if cfg.stop_on_success and rec.errors[-1] < cfg.threshold:
             end = "success"
         for step in range(cfg.max_steps if end != "success" else 0):
             t0 = time.perf_counter()
@@ -194,7 +257,7 @@ def run_episode(
                 # stops the rig if no usable frame comes in time.
                 dr, stage = np.zeros((2, 3)), "hold"
             control_s = time.perf_counter() - t0
-            decide.append(control_s)
+            rec.decide.append(control_s)
             # A hold sends nothing at all (the shield would add its inward push near the limit).
             safe = rig.shield(r, dr) if stage != "hold" else np.zeros((2, 3))
             share = safe / k
@@ -205,7 +268,7 @@ def run_episode(
                 send_s = time.perf_counter() - t1
                 total += sent
                 obs = rig.observe(cfg.frame_timeout)
-                log_frame(step, obs, share, sent, control_s if j == 0 else 0.0, send_s, stage)
+                rec.frame(step, obs, share, sent, control_s if j == 0 else 0.0, send_s, stage)
                 usable = watchdog.check(obs)
             if executed is not None and stage != "hold":
                 executed(total)
@@ -213,13 +276,9 @@ def run_episode(
             e = float(shape_error(X, goal))
             reward, term, trunc, infos = rules.outcomes(np.array([e]), r[None], None, [ep])
             info = infos[0]
-            errors.append(e)
-            stages.append(stage)
-            if world is not None:
-                true_errors.append(float(shape_error(world.X, goal)))
-            if writer is not None:
-                writer.step(clock(obs), X, r, goal, e, total, float(reward[0]), info["reward_terms"],
-                            bool(term[0]), bool(trunc[0]), stage)  # fmt: skip
+            rec.step(
+                obs, e, total, float(reward[0]), info["reward_terms"], bool(term[0]), bool(trunc[0]), stage
+            )
             if term[0] or trunc[0]:
                 end = info["end_reason"] or "time_limit"
                 break
@@ -242,13 +301,8 @@ def run_episode(
         raise
     finally:
         rig.stop()
-    path = writer.close(end) if writer is not None else None
-    result = CaseResult(
-        case.case_id, name, np.asarray(errors), stages, end, cfg.decision_period, cfg.threshold,
-        case.tags, np.asarray(decide), writer.episode_id if writer is not None else "",
-    )  # fmt: skip
-    out = RigEpisode(result, np.asarray(true_errors), end, message, np.asarray(times).reshape(-1, 4),
-                     np.asarray(rms), path)  # fmt: skip
+    out = rec.finish(case, name, end, message)
+    path = out.path
     if end == "interrupted":
         raise DlotkError(f"interrupted by Ctrl-C; both arms stopped and the episode was saved to {path}")
     return out
