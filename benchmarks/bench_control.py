@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from ceilings import bilstm_input_grad_shapes, efficiency, machine, matmul_ceiling, scaled
+from dlotk.control.base import BatchController
 from dlotk.eval.runner import ControllerSpec
 from dlotk.eval.suites import resolve_suite
 from dlotk.models.lstm import stacked_weight
@@ -84,6 +85,7 @@ def time_mpc_batch(batch: int, rounds: int) -> tuple[float, float, float, float]
     suite = resolve_suite("diverse")
     env_cfg = EnvConfig()
     mpc = ControllerSpec("mpc").resolved("diverse").build(env_cfg)
+    assert isinstance(mpc, BatchController)
     cases = [suite.cases[i % len(suite)] for i in range(batch)]
     obs = [np.concatenate([c.init_X.reshape(-1), c.init_r.reshape(-1), c.goal.reshape(-1)]) for c in cases]
     mpc.reset_batch([c.goal for c in cases])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from collections import Counter
 from pathlib import Path
 
 import typer
@@ -18,6 +17,7 @@ from rich.progress import (
 )
 
 from dlotk.cli.common import address_option, backend_option, one_line_errors, visuals_option
+from dlotk.progress import Progress as ProgressReport
 
 HELP = """Collect random or scripted exploration episodes into a dataset (one MCAP file per episode).
 
@@ -107,10 +107,11 @@ def collect(
     ) as bar:
         task = bar.add_task("collect", total=cfg.episodes, live="")
 
-        def progress(done: int, steps_done: int, reasons: Counter[str]) -> None:
+        def progress(p: ProgressReport) -> None:
+            steps_done = p.live["steps"]
             rate = steps_done / max(time.perf_counter() - t0, 1e-9)
-            ends = " ".join(f"{k}={v}" for k, v in sorted(reasons.items()))
-            bar.update(task, completed=done, live=f"{steps_done} steps  {rate:.0f} steps/s  {ends}")
+            ends = " ".join(f"{k}={v}" for k, v in sorted(p.live["ends"].items()))
+            bar.update(task, completed=p.done, live=f"{steps_done} steps  {rate:.0f} steps/s  {ends}")
 
         summary = run_collect(plan, progress)
     ends = ", ".join(f"{v} {k}" for k, v in sorted(summary.end_reasons.items()))

@@ -264,7 +264,7 @@ def suite(
     ) as bar:  # fmt: skip
         task = bar.add_task("suite", total=cases, live="")
         s = generate_suite(
-            cfg, lambda done, attempts: bar.update(task, completed=done, live=f"{attempts} draws")
+            cfg, lambda p: bar.update(task, completed=p.done, live=f"{p.live['attempts']} draws")
         )
     n_opp = sum("opposite_curvature" in c.tags for c in s.cases)
     errs = sorted(c.initial_error * 1e3 for c in s.cases)
@@ -318,7 +318,7 @@ def export(
             path,
             out,
             video=not no_video,
-            progress=lambda done, _n: bar.update(task, completed=done),
+            progress=lambda p: bar.update(task, completed=p.done),
             skip_bad=skip_bad,
         )
     video = f"{rep.videos} videos" if rep.videos else f"no video ({rep.video_note})"
@@ -360,7 +360,7 @@ def import_(
         console=Console(stderr=True), disable=quiet or n <= 3,  # a bar only for more than a few episodes
     ) as bar:  # fmt: skip
         task = bar.add_task("import", total=n)
-        ds = import_lerobot(path, out, progress=lambda done, _n: bar.update(task, completed=done))
+        ds = import_lerobot(path, out, progress=lambda p: bar.update(task, completed=p.done))
     i = ds.info()
     typer.echo(
         f"wrote dlotk dataset {ds.root}: {i.episodes} episodes, {i.steps} steps, {_size(i.total_bytes)}"

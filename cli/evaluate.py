@@ -13,6 +13,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from dlotk.cli.common import address_option, backend_option, one_line_errors, visuals_option
 from dlotk.constants import EPS_HANDOVER
 from dlotk.logs import SKIP_BAD_HELP
+from dlotk.progress import Progress as ProgressReport
 
 if TYPE_CHECKING:
     from dlotk.eval.evaluate import EvalConfig, EvalReport
@@ -58,18 +59,18 @@ def _run(cfg: EvalConfig, quiet: bool, suites: list[EvalSuite] | None = None) ->
 
     plan = prepare(cfg, suites)  # every input is checked before the bar opens
     console = Console(stderr=True)
-    counts = {"done": 0, "ok": 0}
+    counts = {"ok": 0}
     with _progress_bar(console, quiet) as bar:
         task = bar.add_task("eval", total=plan.n_episodes, live="")
 
-        def progress(label: str, r: CaseResult) -> None:
-            counts["done"] += 1
+        def progress(p: ProgressReport) -> None:
+            r: CaseResult = p.item
             counts["ok"] += int(r.success)
             bar.update(
                 task,
-                advance=1,
-                live=f"{label}: {r.case_id} min {r.min_error * 1e3:.1f} mm ({r.end_reason})  "
-                f"{counts['ok']}/{counts['done']} below 10 mm",
+                completed=p.done,
+                live=f"{p.phase}: {r.case_id} min {r.min_error * 1e3:.1f} mm ({r.end_reason})  "
+                f"{counts['ok']}/{p.done} below 10 mm",
             )
 
         return evaluate(plan, progress)

@@ -14,6 +14,7 @@ from rich.text import Text
 
 from dlotk.cli.common import one_line_errors
 from dlotk.constants import EPS_HANDOVER
+from dlotk.progress import Progress as ProgressReport
 
 HELP = """Run a controller on the rig (two UR arms, overhead camera) or on its simulated twin, logging every frame to MCAP.
 
@@ -83,12 +84,12 @@ def run_command(
     line = Text("")
     with Live(line, console=console, transient=True, auto_refresh=False) as live:
 
-        def status(s: dict[str, object]) -> None:
-            e = s["error"]
+        def status(p: ProgressReport) -> None:
+            e = p.live["error"]
             err = f"{float(e) * 1e3:6.1f} mm" if isinstance(e, float) and math.isfinite(e) else "   -   "
-            lost = "  [red]tracking lost[/red]" if s["lost"] else ""
+            lost = "  [red]tracking lost[/red]" if p.live["lost"] else ""
             live.update(Text.from_markup(
-                f"step {s['step']:>4}  stage {s['stage'] or '-':<6}  error {err}  frame {s['frame']}{lost}"
+                f"step {p.done:>4}  stage {p.phase or '-':<6}  error {err}  frame {p.live['frame']}{lost}"
             ), refresh=True)  # fmt: skip
 
         report = run_rig(cfg, None if quiet else status, echo=lambda m: console.print(m, highlight=False))

@@ -21,6 +21,7 @@ from rich.progress import (
 
 from dlotk.cli.common import config_parameters, one_line_errors, parse_settings, reflow
 from dlotk.logs import SKIP_BAD_HELP
+from dlotk.progress import Progress as ProgressReport
 from dlotk.rl.run_config import PROFILES, SAC_OVERRIDES, Algo, TrainRunConfig
 
 app = typer.Typer(
@@ -133,7 +134,7 @@ def model(
 
 
 def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
-    from dlotk.rl.trainer import RunState, Trainer
+    from dlotk.rl.trainer import Trainer
 
     profile = options.pop("profile")
     cfg = TrainRunConfig.from_profile(algo, profile, run_dir, **options)  # type: ignore[arg-type]
@@ -160,7 +161,8 @@ def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
     ) as bar:  # fmt: skip
         task = bar.add_task("train", total=total, phase=f"{algo} starting", live="")
 
-        def progress(phase: str, st: RunState, live: dict[str, float]) -> None:
+        def progress(p: ProgressReport) -> None:
+            phase, st, live = p.phase, p.item, p.live
             shown = [f"epoch {min(st.epoch + 1, cfg.epochs)}/{cfg.epochs}"]
             for key, fmt in (
                 ("eval_success", "eval {:.0%}"),

@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from dlotk.eval.report import plot_case, table_rows, write_tables
 from dlotk.eval.runner import CONTROLLERS, ControllerSpec, RunConfig, run_suite, stiffer
 from dlotk.eval.suites import EvalSuite, resolve_suite
 from dlotk.outputs import claim_folder
+from dlotk.progress import Progress, ProgressFn
 from dlotk.scale import check_backend, ray_session, require_ray
 from dlotk.sim.config import EnvConfig
 
@@ -181,10 +181,6 @@ class EvalReport:
     retried: list[str] = field(default_factory=list)
 
 
-ProgressFn = Callable[[str, CaseResult], None]
-"""Called after each episode with the group's label and its result."""
-
-
 @dataclass
 class EvalPlan:
     """An evaluation checked and ready to run: its suites and controller recipes.
@@ -280,7 +276,8 @@ def evaluate(
 
     Args:
         config: What to run and where to write, or a :func:`prepare`'d plan.
-        progress: Called after every episode.
+        progress: Called after every episode: the episodes done of all, the group's label as
+            the phase and the episode's :class:`~dlotk.eval.metrics.CaseResult` as the item.
         suites: Suites already built (e.g. the demo's selection), instead of ``config.suites``.
 
     With ``backend="ray"`` the cluster is joined (or a local one started) after the inputs
@@ -304,6 +301,7 @@ def _evaluate(plan: EvalPlan, progress: ProgressFn | None) -> EvalReport:
     config.out.mkdir(parents=True, exist_ok=True)
     ds = Dataset.create(config.out / "episodes", meta={"created_by": "dlotk eval"}, exist_ok=True)
     meta = {"command": config.command, **provenance()}
+    finished = [0]  # episodes of the whole evaluation, for one progress count over every group
     record = {
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in config.__dict__.items()},
         "suites": [
@@ -336,9 +334,10 @@ def _evaluate(plan: EvalPlan, progress: ProgressFn | None) -> EvalReport:
                         run_cfg = RunConfig(env, config.max_steps, config.threshold, ds.root, config.seed,
                                             {**meta, **where}, shield, config.visuals)  # fmt: skip
 
-                        def report(r: CaseResult, label: str = label) -> None:
+                        def report(event: Progress, label: str = label) -> None:
+                            finished[0] += 1
                             if progress is not None:
-                                progress(label, r)
+                                progress(Progress(finished[0], plan.n_episodes, label, item=event.item))
 
                         t0 = time.perf_counter()
                         again: list[str] = []

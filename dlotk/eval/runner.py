@@ -38,6 +38,7 @@ from dlotk.control.base import BatchController, Controller
 from dlotk.errors import DlotkError
 from dlotk.eval.metrics import CaseResult
 from dlotk.eval.suites import EvalCase, EvalSuite
+from dlotk.progress import Progress, ProgressFn
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.safety import safe_increment
 
@@ -295,9 +296,6 @@ def _split(jobs: list[Any], parts: int) -> list[list[Any]]:
     return [c for c in out if c]
 
 
-ProgressFn = Callable[[CaseResult], None]
-
-
 def run_suite(
     spec: ControllerSpec,
     suite: EvalSuite,
@@ -324,15 +322,21 @@ def run_suite(
     # A batched controller runs its share of the cases side by side: one task per worker.
     # Any other gets one task per case, so a free worker takes the next and slow cases do not queue.
     tasks = _split(jobs, workers) if spec.batched else [[job] for job in jobs]
+    finished = [0]
+
+    def report(r: CaseResult) -> None:
+        finished[0] += 1
+        if progress is not None:
+            progress(Progress(finished[0], len(suite), spec.name, item=r))
+
     if backend == "ray":
-        return _run_ray(spec, suite, cfg, tasks, workers, progress, address, retried)
+        return _run_ray(spec, suite, cfg, tasks, workers, report, address, retried)
     if workers == 1:
         results = []
         for task in tasks:  # in this process, so the progress bar moves with every task
             for r in _worker(spec, task, cfg, threads=1):
                 results.append(r)
-                if progress is not None:
-                    progress(r)
+                report(r)
         return results
     ctx = mp.get_context("spawn")  # fork after torch's threads start can deadlock
     by_case: dict[str, CaseResult] = {}
@@ -341,8 +345,7 @@ def run_suite(
         for p in pending:
             for r in p.get():
                 by_case[r.case_id] = r
-                if progress is not None:
-                    progress(r)
+                report(r)
     return [by_case[c.case_id] for c in suite.cases]
 
 
@@ -352,7 +355,7 @@ def _run_ray(
     cfg: RunConfig,
     tasks: list[list[tuple[EvalCase, str | None]]],
     workers: int,
-    progress: ProgressFn | None,
+    report: Callable[[CaseResult], None],
     address: str | None,
     retried: list[str] | None,
 ) -> list[CaseResult]:
@@ -380,9 +383,8 @@ def _run_ray(
         args[i] = (spec, rerun, cfg)
 
     def on_result(i: int, res: list[CaseResult]) -> None:
-        if progress is not None:
-            for r in res:
-                progress(r)
+        for r in res:
+            report(r)
 
     results, _ = run_ray(_worker, args, address=address, num_cpus=workers, on_result=on_result,
                          before_retry=before_retry)  # fmt: skip

@@ -37,6 +37,7 @@ import numpy as np
 from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DlotkError, GoalError
 from dlotk.logs.types import REWARD_TERMS
+from dlotk.progress import Progress, ProgressFn
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import DLOShapeEnv, straight_pose
 from dlotk.sim.explore import Explorer
@@ -411,10 +412,6 @@ def _generate_case(
     return trace, init_step
 
 
-ProgressFn = Callable[[int, int], None]
-"""Called after each case with (cases done, attempts so far)."""
-
-
 def generate_suite(cfg: SuiteConfig, progress: ProgressFn | None = None) -> EvalSuite:
     """Simulate and log every case of a suite into ``cfg.out`` (see the module docstring).
 
@@ -480,7 +477,7 @@ def generate_suite(cfg: SuiteConfig, progress: ProgressFn | None = None) -> Eval
         tags = ("opposite_curvature",) if opposite_curvature(init_X, goal) else ()
         cases.append(EvalCase(f"{cfg.kind}-{j:02d}", init_X, init_r, goal, tags, ids[j], init_step))
         if progress is not None:
-            progress(j + 1, attempts)
+            progress(Progress(j + 1, cfg.cases, "suite", {"attempts": attempts}))
     suite = EvalSuite(
         cfg.kind,
         cfg.kind,

@@ -30,7 +30,6 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -48,6 +47,7 @@ from dlotk.hw.rig import Rig, RigObservation, Watchdog
 from dlotk.hw.twin import TwinWorld
 from dlotk.logs import schema
 from dlotk.logs.writer import EpisodeWriter
+from dlotk.progress import Progress, ProgressFn
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import make_observation
 from dlotk.sim.rules import EpisodeRules
@@ -77,10 +77,6 @@ class RigEpisode:
     path: Path | None = None
 
 
-StatusFn = Callable[[dict[str, Any]], None]
-"""Called every frame with ``step``, ``stage``, ``error`` (m), ``lost`` and ``frame``."""
-
-
 class _Recorder:
     """What one rig episode records, frame by frame and step by step.
 
@@ -93,7 +89,8 @@ class _Recorder:
         goal: The target shape.
         writer: The episode's writer, or ``None``.
         world: The twin's world (true shapes, the simulated clock), or ``None``.
-        status: Called every frame with ``step``, ``stage``, ``error``, ``lost``, ``frame``.
+        status: Called every frame: the decisions done of ``max_steps``, the stage as the phase,
+            and ``error`` (m), ``lost`` and the frame's index as live figures.
     """
 
     def __init__(
@@ -103,7 +100,7 @@ class _Recorder:
         goal: np.ndarray,
         writer: EpisodeWriter | None,
         world: TwinWorld | None,
-        status: StatusFn | None,
+        status: ProgressFn | None,
     ) -> None:
         self.rig, self.cfg, self.goal, self.writer, self.world, self.status = (
             rig,
@@ -168,8 +165,9 @@ class _Recorder:
                     self.writer.image(t, jpg.tobytes())
         self.n_frames += 1
         if self.status is not None:
-            self.status({"step": step, "stage": stage, "error": self.errors[-1] if self.errors else math.nan,
-                         "lost": bool(tr.lost), "frame": obs.frame.index})  # fmt: skip
+            live = {"error": self.errors[-1] if self.errors else math.nan, "lost": bool(tr.lost),
+                    "frame": obs.frame.index}  # fmt: skip
+            self.status(Progress(step, self.cfg.max_steps, stage, live))
 
     def step(self, obs: RigObservation, e: float, total: np.ndarray, reward: float,
              terms: dict[str, float], term: bool, trunc: bool, stage: str) -> None:  # fmt: skip
@@ -200,7 +198,7 @@ def run_episode(
     cfg: LoopConfig,
     writer: EpisodeWriter | None = None,
     world: TwinWorld | None = None,
-    status: StatusFn | None = None,
+    status: ProgressFn | None = None,
     name: str = "rig",
 ) -> RigEpisode:
     """One episode of ``controller`` towards ``case.goal`` on a connected rig.

@@ -38,9 +38,10 @@ from dlotk.hw.config import (
     plain,
 )
 from dlotk.hw.rig import Rig
-from dlotk.hw.run import RigEpisode, StatusFn, calibration_bytes, run_episode, twin_result
+from dlotk.hw.run import RigEpisode, calibration_bytes, run_episode, twin_result
 from dlotk.hw.twin import ArmFaults, TwinWorld
 from dlotk.logs import schema
+from dlotk.progress import ProgressFn
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import make_observation
 
@@ -256,7 +257,7 @@ def _latency(episodes: list[RigEpisode], frame_period: float) -> dict[str, Any]:
 
 
 def run_rig(
-    config: RigRunConfig, status: StatusFn | None = None, echo: Callable[[str], Any] = print
+    config: RigRunConfig, status: ProgressFn | None = None, echo: Callable[[str], Any] = print
 ) -> RunReport:
     """Run ``config`` (see :class:`RigRunConfig`); every target is one logged episode.
 
@@ -297,7 +298,7 @@ def run_rig(
 
 def _run_connected(
     config: RigRunConfig, rig_cfg: RigConfig, env: EnvConfig, suite: EvalSuite, spec: Any, controller: Any,
-    rig: Rig, world: TwinWorld | None, calibration: Any, loop: LoopConfig, status: StatusFn | None,
+    rig: Rig, world: TwinWorld | None, calibration: Any, loop: LoopConfig, status: ProgressFn | None,
     echo: Callable[[str], Any],
 ) -> RunReport:  # fmt: skip
     """The part of :func:`run_rig` that runs on a connected rig."""

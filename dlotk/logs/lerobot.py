@@ -53,7 +53,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -70,6 +69,7 @@ from dlotk.logs.dataset import Dataset
 from dlotk.logs.types import REWARD_TERMS, EpisodeData
 from dlotk.logs.writer import config_to_json, write_episode
 from dlotk.outputs import claim_folder
+from dlotk.progress import Progress, ProgressFn
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -92,8 +92,6 @@ STATE_NAMES = [f"kp{i}_{c}" for i in range(N_KEYPOINTS) for c in "xy"] + [
 ]
 GOAL_NAMES = [f"goal_kp{i}_{c}" for i in range(N_KEYPOINTS) for c in "xy"]
 ACTION_NAMES = [f"{s}_d{c}" for s in _SIDES for c in _POSE]
-
-Progress = Callable[[int, int], None]
 
 
 @dataclass(frozen=True)
@@ -321,7 +319,7 @@ def export_lerobot(
     out_dir: Path | str,
     *,
     video: bool = True,
-    progress: Progress | None = None,
+    progress: ProgressFn | None = None,
     skip_bad: bool = False,
 ) -> ExportReport:
     """Write a dlotk dataset as a LeRobot v3.0 dataset (see the module docstring for the mapping).
@@ -330,7 +328,7 @@ def export_lerobot(
         dataset_path: A dlotk dataset folder.
         out_dir: The LeRobot folder to create; it must not exist (or be empty).
         video: Write camera frames as video when every episode has them.
-        progress: Called with ``(episodes done, episodes)`` after each episode.
+        progress: Called with the episodes done of all after each episode.
         skip_bad: Leave unreadable episode files out, with a warning each, instead of failing.
 
     Raises:
@@ -429,7 +427,7 @@ def export_lerobot(
             ep_rows.append(row)
             total += n
             if progress is not None:
-                progress(i + 1, len(ids))
+                progress(Progress(i + 1, len(ids), "export"))
 
         features = _features(video_shape if use_video else None, fps)
         data = _data_table(columns, features)
@@ -566,7 +564,7 @@ def import_lerobot(
     lerobot_dir: Path | str,
     out_dataset: Path | str,
     *,
-    progress: Progress | None = None,
+    progress: ProgressFn | None = None,
 ) -> Dataset:
     """Rebuild a dlotk dataset from a LeRobot v3.0 dataset written by :func:`export_lerobot`.
 
@@ -577,7 +575,7 @@ def import_lerobot(
     Args:
         lerobot_dir: The LeRobot folder.
         out_dataset: The dlotk dataset to create (a new or empty folder).
-        progress: Called with ``(episodes done, episodes)`` after each episode.
+        progress: Called with the episodes done of all after each episode.
 
     Raises:
         DataError: Not a LeRobot v3 dataset, not one exported by dlotk, or ``out_dataset`` not empty.
@@ -654,7 +652,7 @@ def import_lerobot(
             images = _read_video(vpath)
         _write(ds, ep, images)
         if progress is not None:
-            progress(j + 1, len(episodes))
+            progress(Progress(j + 1, len(episodes), "import"))
     return ds
 
 

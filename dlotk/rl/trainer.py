@@ -40,7 +40,6 @@ import math
 import os
 import shutil
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -52,6 +51,7 @@ from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DlotkError
 from dlotk.logs.curriculum import epoch_path, write_curriculum_epoch
 from dlotk.logs.ops import first_difference, setup_of
+from dlotk.progress import Progress, ProgressFn
 from dlotk.rl.buffers import ReplayBuffer, sample_mixed
 from dlotk.rl.curriculum import curriculum_config, make_goal_generator
 from dlotk.rl.evaluate import EvalResult, EvalTargets, evaluate_policy, initial_errors, periodic_targets
@@ -148,10 +148,6 @@ class TrainSummary:
     lost_episodes: list[str]
     complete: bool = False
     """The run was already complete: nothing was trained or written."""
-
-
-ProgressFn = Callable[[str, RunState, dict[str, float]], None]
-"""Called as ``progress(phase, state, live)``; phase is random, train, model, rollout, eval or done."""
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
@@ -457,8 +453,11 @@ class Trainer:
         self._mark = now
 
     def _report(self, phase: str) -> None:
+        # phase: random, train, model, rollout, eval or done; done counts environment steps.
         if self.progress is not None:
-            self.progress(phase, self.state, self._live)
+            cfg = self.config
+            total = (0 if cfg.init_dataset is not None else cfg.random_steps) + cfg.epochs * cfg.epoch_steps
+            self.progress(Progress(self.state.env_steps, total, phase, dict(self._live), item=self.state))
 
     # ------------------------------------------------------------------ environment
     def _episode_meta(self) -> dict[str, Any]:

@@ -13,7 +13,6 @@ import math
 import signal
 import threading
 from collections import Counter
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from dlotk.constants import OBS_DIM
+from dlotk.progress import Progress, ProgressFn
 from dlotk.scale import check_backend, ray_session
 from dlotk.sim.config import EnvConfig, InitMode
 from dlotk.sim.env import VecDLOEnv
@@ -122,10 +122,6 @@ class CollectSummary:
     interrupted: bool = False
     retried: list[str] = field(default_factory=list)
     """Episodes rerun (same id) because their Ray worker died mid-episode."""
-
-
-ProgressFn = Callable[[int, int, Counter[str]], None]
-"""Called after every finished episode with (episodes done, steps done, end reasons)."""
 
 
 def episode_seed(seed: int, index: int) -> int:
@@ -303,7 +299,11 @@ def _collect(plan: CollectPlan, progress: ProgressFn | None) -> CollectSummary:
                     done += 1
                     slot_ep[s] = None
                     if progress is not None:
-                        progress(done, steps_done, reasons)
+                        progress(
+                            Progress(
+                                done, config.episodes, "collect", {"steps": steps_done, "ends": dict(reasons)}
+                            )
+                        )
                     if pending:
                         start(int(s))
         if stop.requested:
@@ -385,7 +385,9 @@ def _collect_ray(
         count["steps"] += res[0]
         reasons[res[1]] += 1
         if progress is not None:
-            progress(count["done"], count["steps"], reasons)
+            progress(
+                Progress(count["done"], len(ids), "collect", {"steps": count["steps"], "ends": dict(reasons)})
+            )
 
     def before_retry(i: int) -> None:
         retried.append(ids[i])
