@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import inspect
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import typer
 from rich.console import Console
@@ -16,8 +19,9 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from dlotk.cli.common import address_option, backend_option, one_line_errors, visuals_option
+from dlotk.cli.common import config_parameters, one_line_errors, parse_settings
 from dlotk.progress import Progress as ProgressReport
+from dlotk.sim.collect import CollectConfig
 
 HELP = """Collect random or scripted exploration episodes into a dataset (one MCAP file per episode).
 
@@ -39,58 +43,12 @@ An existing --out is appended to only if it is a dataset of dlotk collect with t
 """
 
 
-@one_line_errors
-def collect(
-    out: Path = typer.Option(
-        ..., "--out", "-o", help="Dataset folder (created, or a dataset of dlotk collect appended to)."
-    ),
-    episodes: int = typer.Option(10, "--episodes", "-n", help="Number of episodes."),
-    steps: int = typer.Option(100, "--steps", help="Step limit per episode (0.2 s each)."),
-    init: str = typer.Option("straight", "--init", help="Initial condition: straight | diverse."),
-    seed: int = typer.Option(0, "--seed", help="Base seed; episode j uses (seed, j)."),
-    workers: int = typer.Option(2, "--workers", "-w", help="Physics threads (cores)."),
-    explorer: str = typer.Option(
-        "scripted", "--explorer", help="random | scripted (safe smooth random walk)."
-    ),
-    stiffness_scale: float = typer.Option(1.0, "--stiffness-scale", help="Multiply the bending stiffness."),
-    shape_bank: Path | None = typer.Option(
-        None, "--shape-bank", help="Dataset of diverse shapes for --init diverse (default: the shipped one)."
-    ),
-    goals: Path | None = typer.Option(
-        None,
-        "--goals",
-        help="Target shapes (.npy (N,13,2) or .csv, 26 numbers a line); episode j logs goal j mod N.",
-    ),
-    visuals: bool = visuals_option(),
-    allow_mixed: bool = typer.Option(
-        False,
-        "--allow-mixed",
-        help="Append to a dataset whose episodes have another setup (material, boxes, step bounds) or --init.",
-    ),
-    backend: str = backend_option("threads here", "one Ray task per episode"),
-    address: str | None = address_option("--workers"),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
-) -> None:
+def _collect(out: Path, quiet: bool, **settings: Any) -> None:
     """Collect exploration episodes (see HELP)."""
-    from dlotk.sim.collect import CollectConfig, prepare
     from dlotk.sim.collect import collect as run_collect
+    from dlotk.sim.collect import prepare
 
-    cfg = CollectConfig(
-        out=out,
-        episodes=episodes,
-        steps=steps,
-        init=init,  # type: ignore[arg-type]  # validated by CollectConfig
-        seed=seed,
-        workers=workers,
-        explorer=explorer,  # type: ignore[arg-type]
-        stiffness_scale=stiffness_scale,
-        shape_bank=str(shape_bank) if shape_bank is not None else None,
-        goals=goals,
-        visuals=visuals,
-        backend=backend,
-        address=address,
-        allow_mixed=allow_mixed,
-    )
+    cfg = CollectConfig(out=out, **settings)
     plan = prepare(cfg)  # every input and the output folder are checked before the bar opens
     console = Console(stderr=True)
     t0 = time.perf_counter()
@@ -130,3 +88,32 @@ def collect(
         f"wrote {len(summary.episode_ids)} episodes ({summary.steps} steps; {ends}) to {summary.dataset} "
         f"in {time.perf_counter() - t0:.1f} s"
     )
+
+
+def _command() -> Callable[..., None]:
+    """``dlotk collect``: one option per :class:`~dlotk.sim.collect.CollectConfig` setting."""
+    first = inspect.Parameter(
+        "out",
+        inspect.Parameter.KEYWORD_ONLY,
+        default=typer.Option(
+            ..., "--out", "-o", help="Dataset folder (created, or a dataset of dlotk collect appended to)."
+        ),
+        annotation=Path,
+    )
+    last = inspect.Parameter(
+        "quiet",
+        inspect.Parameter.KEYWORD_ONLY,
+        default=typer.Option(False, "--quiet", "-q", help="No progress bar."),
+        annotation=bool,
+    )
+
+    def command(out: Path, quiet: bool, **settings: Any) -> None:
+        _collect(out, quiet, **parse_settings(CollectConfig, settings))
+
+    command.__signature__ = inspect.Signature([first, *config_parameters(CollectConfig, "collect"), last])  # type: ignore[attr-defined]
+    command.__name__ = command.__qualname__ = "collect"
+    command.__doc__ = "Collect exploration episodes (see HELP)."
+    return one_line_errors(command)
+
+
+collect = _command()

@@ -167,7 +167,7 @@ def config_parameters(
             )
             kind = str if typing.get_origin(base) is typing.Literal else base
         annotation = kind | None if default is None else kind
-        option = typer.Option(default, flag.decls(), help=flag.help)
+        option = typer.Option(default, *flag.decls(), help=flag.help)
         params.append(
             inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=annotation)
         )

@@ -27,6 +27,7 @@ class Flag:
     Attributes:
         name: The long option (``"--epoch-steps"``); for a switch its positive form.
         help: The option's help text.
+        short: A one-letter alias (``"-n"``), or ``None``.
         lo: Least allowed value of a number (inclusive), or ``None``.
         hi: Largest allowed value of a number (inclusive), or ``None``.
         commands: The commands that have the option (empty: every command the config serves).
@@ -41,6 +42,7 @@ class Flag:
 
     name: str
     help: str
+    short: str | None = None
     lo: float | None = None
     hi: float | None = None
     commands: tuple[str, ...] = ()
@@ -51,9 +53,10 @@ class Flag:
     always: bool = False
     learned: bool = True
 
-    def decls(self) -> str:
-        """The declaration typer takes (``"--visuals/--no-visuals"`` for a switch)."""
-        return f"{self.name}/{self.off}" if self.off else self.name
+    def decls(self) -> tuple[str, ...]:
+        """The declarations typer takes (``"--visuals/--no-visuals"`` for a switch, then the alias)."""
+        long = f"{self.name}/{self.off}" if self.off else self.name
+        return (long, self.short) if self.short else (long,)
 
     def argument(self, value: Any) -> str:
         """``value`` on a command line: ``--flag VALUE``, or the switch's form."""

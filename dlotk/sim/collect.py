@@ -9,11 +9,10 @@ and on Ray (``backend="ray"``, see :mod:`dlotk.scale`), where every episode is o
 
 from __future__ import annotations
 
-import math
 import signal
 import threading
 from collections import Counter
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -21,11 +20,25 @@ import numpy as np
 
 from dlotk.constants import OBS_DIM
 from dlotk.progress import Progress, ProgressFn
-from dlotk.scale import check_backend, ray_session
+from dlotk.scale import BACKENDS, check_backend, ray_session
+from dlotk.settings import check_ranges, flags_of, setting
 from dlotk.sim.config import EnvConfig, InitMode
 from dlotk.sim.env import VecDLOEnv
 from dlotk.sim.explore import ExploreMode, Explorer
 from dlotk.sim.shapes import load_goals
+
+_COMMAND_ORDER = (
+    "episodes",
+    "steps",
+    "init",
+    "explorer",
+    "seed",
+    "stiffness_scale",
+    "shape_bank",
+    "goals",
+    "visuals",
+)
+"""The settings in a collection's recorded command, in the order it has always written them."""
 
 
 @dataclass(frozen=True)
@@ -54,53 +67,85 @@ class CollectConfig:
     """
 
     out: Path
-    episodes: int = 10
-    steps: int = 100
-    init: InitMode = "straight"
-    seed: int = 0
-    workers: int = 2
-    explorer: ExploreMode = "scripted"
-    stiffness_scale: float = 1.0
-    shape_bank: str | None = None
-    goals: Path | None = None
-    visuals: bool = True
-    backend: str = "local"
-    address: str | None = None
-    allow_mixed: bool = False
+    episodes: int = setting(
+        10, "--episodes", "Number of episodes.", short="-n", lo=1, hi=1_000_000, always=True
+    )
+    steps: int = setting(
+        100, "--steps", "Step limit per episode (0.2 s each).", lo=1, hi=100_000, always=True
+    )
+    init: InitMode = setting(
+        "straight",
+        "--init",
+        "Initial condition: straight | diverse.",
+        choices=("straight", "diverse"),
+        always=True,
+    )
+    seed: int = setting(0, "--seed", "Base seed; episode j uses (seed, j).", lo=0, hi=2**63 - 1, always=True)
+    workers: int = setting(
+        2, "--workers", "Physics threads (cores).", short="-w", lo=1, hi=256, learned=False
+    )
+    explorer: ExploreMode = setting(
+        "scripted", "--explorer", "random | scripted (safe smooth random walk).", choices=("random", "scripted"),
+        always=True,
+    )  # fmt: skip
+    stiffness_scale: float = setting(
+        1.0, "--stiffness-scale", "Multiply the bending stiffness.", lo=1e-3, hi=1e3, show=lambda v: f"{v:g}"
+    )
+    shape_bank: str | None = setting(
+        None, "--shape-bank", "Dataset of diverse shapes for --init diverse (default: the shipped one)."
+    )
+    goals: Path | None = setting(
+        None,
+        "--goals",
+        "Target shapes (.npy (N,13,2) or .csv, 26 numbers a line); episode j logs goal j mod N.",
+    )
+    visuals: bool = setting(
+        True,
+        "--visuals",
+        "Also log the Foxglove topics (cable, target, grippers), so rerun and Foxglove draw an "
+        "episode file by itself; --no-visuals keeps the training record only (2.3x smaller).",
+        off="--no-visuals",
+    )
+    backend: str = setting(
+        "local",
+        "--backend",
+        "local (threads here) | ray (one Ray task per episode; pip install 'dlotk\\[ray]').",
+        choices=BACKENDS,
+        learned=False,
+    )
+    address: str | None = setting(
+        None, "--address", "Ray cluster address (default: a local cluster of --workers CPUs).", learned=False
+    )
+    allow_mixed: bool = setting(
+        False,
+        "--allow-mixed",
+        "Append to a dataset whose episodes have another setup (material, boxes, step bounds) or --init.",
+        learned=False,
+    )
     env: EnvConfig = field(default_factory=lambda: EnvConfig(terminate_on_success=False))
 
     def __post_init__(self) -> None:
-        if not 1 <= self.episodes <= 1_000_000:
-            raise ValueError(f"--episodes {self.episodes} is out of range [1, 1000000]")
-        if not 1 <= self.steps <= 100_000:
-            raise ValueError(f"--steps {self.steps} is out of range [1, 100000]")
-        if not 1 <= self.workers <= 256:
-            raise ValueError(f"--workers {self.workers} is out of range [1, 256]")
-        if not 0 <= self.seed < 2**63:
-            raise ValueError(f"--seed {self.seed} must be a non-negative integer")
-        if self.init not in ("straight", "diverse"):
-            raise ValueError(f"--init {self.init!r} is not one of straight, diverse")
-        if self.explorer not in ("random", "scripted"):
-            raise ValueError(f"--explorer {self.explorer!r} is not one of random, scripted")
-        if not (math.isfinite(self.stiffness_scale) and 1e-3 <= self.stiffness_scale <= 1e3):
-            raise ValueError(f"--stiffness-scale {self.stiffness_scale} is out of range [0.001, 1000]")
+        check_ranges(self)
+        for name in ("init", "explorer"):
+            choices = flags_of(CollectConfig)[name].choices
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name}={getattr(self, name)!r} is not one of {', '.join(choices)}")
         check_backend(self.backend, self.address)
 
     def command_line(self) -> str:
         """The ``dlotk collect`` command that makes these episodes again (the card shows it).
 
-        Workers and backend are left out: the episodes do not depend on them.
+        Every setting that changes the episodes gets its flag (the declared ones always, the
+        rest where they differ from the default); workers, backend and the mixing permission
+        are left out: the episodes do not depend on them.
         """
-        parts = ["dlotk collect", f"--episodes {self.episodes}", f"--steps {self.steps}",
-                 f"--init {self.init}", f"--explorer {self.explorer}", f"--seed {self.seed}"]  # fmt: skip
-        if self.stiffness_scale != 1.0:
-            parts.append(f"--stiffness-scale {self.stiffness_scale:g}")
-        if self.shape_bank is not None:
-            parts.append(f"--shape-bank {self.shape_bank}")
-        if self.goals is not None:
-            parts.append(f"--goals {self.goals}")
-        if not self.visuals:
-            parts.append("--no-visuals")
+        defaults = {f.name: f.default for f in fields(CollectConfig)}
+        flags = flags_of(CollectConfig)
+        parts = ["dlotk collect"]
+        for name in _COMMAND_ORDER:
+            value, flag = getattr(self, name), flags[name]
+            if flag.always or (value is not None and value != defaults[name]):
+                parts.append(flag.argument(value))
         return " ".join([*parts, f"--out {self.out}"])
 
     def env_config(self) -> EnvConfig:
