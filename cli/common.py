@@ -156,15 +156,17 @@ def config_parameters(
         if flag.commands and command not in flag.commands:
             continue
         default = None if name in profile_set else defaults[name]
+        hint = hints[name]
         if flag.off:
             kind: Any = bool
         elif flag.parse is not None:
             kind = str
+        elif typing.get_origin(hint) is tuple:  # a repeatable option: a list on the command line
+            kind = list[typing.get_args(hint)[0]]  # type: ignore[misc]
+            default = list(default) if isinstance(default, tuple) else None
         else:
-            args = [a for a in typing.get_args(hints[name]) if a is not type(None)]
-            base = (
-                args[0] if typing.get_origin(hints[name]) in (typing.Union, types.UnionType) else hints[name]
-            )
+            args = [a for a in typing.get_args(hint) if a is not type(None)]
+            base = args[0] if typing.get_origin(hint) in (typing.Union, types.UnionType) else hint
             kind = str if typing.get_origin(base) is typing.Literal else base
         annotation = kind | None if default is None else kind
         option = typer.Option(default, *flag.decls(), help=flag.help)
@@ -182,4 +184,6 @@ def parse_settings(config_cls: type, values: Mapping[str, Any]) -> dict[str, Any
         parse = flags[k].parse if k in flags else None
         if parse is not None and v is not None:
             out[k] = parse(v)
+        elif isinstance(v, list):  # a repeatable option's values, as the config's tuple
+            out[k] = tuple(v)
     return out

@@ -2,21 +2,22 @@
 
 from __future__ import annotations
 
+import inspect
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from dlotk.cli.common import address_option, backend_option, one_line_errors, visuals_option
-from dlotk.constants import EPS_HANDOVER
-from dlotk.logs import SKIP_BAD_HELP
+from dlotk.cli.common import config_parameters, one_line_errors, parse_settings
+from dlotk.eval.evaluate import EvalConfig
 from dlotk.progress import Progress as ProgressReport
 
 if TYPE_CHECKING:
-    from dlotk.eval.evaluate import EvalConfig, EvalReport
+    from dlotk.eval.evaluate import EvalReport
     from dlotk.eval.metrics import CaseResult
     from dlotk.eval.suites import EvalSuite
 
@@ -76,70 +77,39 @@ def _run(cfg: EvalConfig, quiet: bool, suites: list[EvalSuite] | None = None) ->
         return evaluate(plan, progress)
 
 
-@one_line_errors
-def eval_command(
-    controller: list[str] = typer.Option(
-        ["two-stage"], "--controller", "-c", help="two-stage | mpc | servo | rl; repeat to compare."
-    ),
-    suite: list[str] = typer.Option(
-        ["straight"], "--suite", "-s", help="straight | diverse | a suite folder | a target file; repeatable."
-    ),
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder (new or empty; created)."),
-    stiffness_scale: list[float] = typer.Option(
-        [1.0], "--stiffness-scale", help="Bending-stiffness multiplier; repeat for several (e.g. 1 and 10)."
-    ),
-    policy: Path | None = typer.Option(
-        None, "--policy", help="Policy of two-stage (and rl); default: shipped."
-    ),
-    rl_policy: Path | None = typer.Option(
-        None, "--rl-policy", help="Policy of rl; default: the shipped RL-only one."
-    ),
-    model: Path | None = typer.Option(None, "--model", help="Ensemble of mpc; default: the shipped one."),
-    workers: int = typer.Option(2, "--workers", "-w", help="Processes the cases run in."),
-    cases: int | None = typer.Option(None, "--cases", help="Only the first N cases of each suite."),
-    max_steps: int = typer.Option(250, "--max-steps", help="Step limit per case (0.2 s each)."),
-    eps: float = typer.Option(EPS_HANDOVER, "--eps", help="Two-stage switching threshold (m)."),
-    stall_steps: int = typer.Option(
-        20,
-        "--stall-steps",
-        help="Two-stage: the servo takes over after N steps without progress (0: the paper's rule alone).",
-    ),
-    shield: bool = typer.Option(
-        True,
-        "--shield/--no-shield",
-        help="The rig's safety layer on every command (--no-shield: the paper's raw commands).",
-    ),
-    protocol: list[str] = typer.Option(
-        [],
-        "--protocol",
-        help="toolkit (safety layer, stall handover) | paper (raw commands, the paper's rule alone); "
-        "repeat to run both in one table (instead of --shield/--stall-steps).",
-    ),
-    plots: bool = typer.Option(True, "--plots/--no-plots", help="Per-case error-curve PNGs."),
-    replay: bool = typer.Option(True, "--replay/--no-replay", help="The rerun recording OUT/replay.rrd."),
-    visuals: bool = visuals_option(),
-    skip_bad: bool = typer.Option(False, "--skip-bad", help=SKIP_BAD_HELP),
-    backend: str = backend_option("processes here", "Ray tasks"),
-    address: str | None = address_option("--workers"),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
-) -> None:
+def _eval(out: Path, quiet: bool, **settings: Any) -> None:
     """Evaluate controllers (see HELP)."""
-    from dlotk.eval.evaluate import EvalConfig
-
-    cfg = EvalConfig(
-        out=out, controllers=tuple(controller), suites=tuple(suite), stiffness_scales=tuple(stiffness_scale),
-        policy=policy, rl_policy=rl_policy, model=model, workers=workers, cases=cases, max_steps=max_steps,
-        eps=eps, stall_steps=stall_steps, shield=shield, protocols=tuple(protocol), plots=plots, replay=replay,
-        backend=backend,
-        address=address, visuals=visuals, skip_bad=skip_bad,
-    )  # fmt: skip
+    cfg = EvalConfig(out=out, **settings)
     t0 = time.perf_counter()
     report = _run(cfg, quiet)
     typer.echo(report.markdown)
     if report.retried:
         typer.echo(f"retried {len(report.retried)} cases whose Ray worker died: {', '.join(report.retried)}")
-    wrote = ["results.md, results.csv", "episodes/"] + ["curves/"] * plots + ["replay.rrd"] * replay
+    wrote = ["results.md, results.csv", "episodes/"] + ["curves/"] * cfg.plots + ["replay.rrd"] * cfg.replay
     typer.echo(f"wrote {out}/{', '.join(wrote)} in {time.perf_counter() - t0:.0f} s")
+
+
+def _command() -> Callable[..., None]:
+    """``dlotk eval``: one option per :class:`~dlotk.eval.evaluate.EvalConfig` setting."""
+    first = inspect.Parameter(
+        "out", inspect.Parameter.KEYWORD_ONLY, annotation=Path,
+        default=typer.Option(..., "--out", "-o", help="Output folder (new or empty; created)."),
+    )  # fmt: skip
+    last = inspect.Parameter(
+        "quiet", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
+        default=typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    )  # fmt: skip
+
+    def command(out: Path, quiet: bool, **settings: Any) -> None:
+        _eval(out, quiet, **parse_settings(EvalConfig, settings))
+
+    command.__signature__ = inspect.Signature([first, *config_parameters(EvalConfig, "eval"), last])  # type: ignore[attr-defined]
+    command.__name__ = command.__qualname__ = "eval_command"
+    command.__doc__ = "Evaluate controllers (see HELP)."
+    return one_line_errors(command)
+
+
+eval_command = _command()
 
 
 DEMO_HELP = """The main job in one command: the two-stage controller (shipped policies) against the servo alone.

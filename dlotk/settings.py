@@ -82,13 +82,16 @@ def check_ranges(config: Any) -> None:
         ValueError: ``field=value is out of range [lo, hi]`` for the first one outside.
     """
     for name, flag in flags_of(type(config)).items():
-        value = getattr(config, name)
-        if (flag.lo is None and flag.hi is None) or value is None or isinstance(value, (str, bool)):
+        if flag.lo is None and flag.hi is None:
             continue
         lo = -math.inf if flag.lo is None else flag.lo
         hi = math.inf if flag.hi is None else flag.hi
-        if not (math.isfinite(value) and lo <= value <= hi):
-            raise ValueError(f"{name}={value} is out of range [{_number(lo)}, {_number(hi)}]")
+        value = getattr(config, name)
+        for v in value if isinstance(value, tuple) else (value,):  # a repeatable option: each value
+            if v is None or isinstance(v, (str, bool)):
+                continue
+            if not (math.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"{name}={v} is out of range [{_number(lo)}, {_number(hi)}]")
 
 
 def _number(x: float) -> str:

@@ -101,3 +101,13 @@ def test_a_loop_through_a_function_level_import_is_found() -> None:
     assert loops(import_graph(sources)) == [["dlotk.a", "dlotk.b", "dlotk.c"]]
     sources["dlotk.c"] = ""
     assert loops(import_graph(sources)) == []
+
+
+def test_the_command_line_starts_without_torch() -> None:
+    """``dlotk --help`` builds every command from the configs without importing torch (seconds saved)."""
+    import subprocess
+    import sys
+
+    code = "import sys, dlotk.cli.main; assert 'torch' not in sys.modules, 'torch was imported'"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]

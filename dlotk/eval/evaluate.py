@@ -26,9 +26,11 @@ from dlotk.eval.metrics import CaseResult
 from dlotk.eval.report import plot_case, table_rows, write_tables
 from dlotk.eval.runner import CONTROLLERS, ControllerSpec, RunConfig, run_suite, stiffer
 from dlotk.eval.suites import EvalSuite, resolve_suite
+from dlotk.logs import SKIP_BAD_HELP
 from dlotk.outputs import claim_folder
 from dlotk.progress import Progress, ProgressFn
-from dlotk.scale import check_backend, ray_session, require_ray
+from dlotk.scale import BACKENDS, check_backend, ray_session, require_ray
+from dlotk.settings import check_ranges, setting
 from dlotk.sim.config import EnvConfig
 
 PROTOCOLS = {"toolkit": (True, 20), "paper": (False, 0)}
@@ -80,59 +82,80 @@ class EvalConfig:
     """
 
     out: Path
-    controllers: tuple[str, ...] = ("two-stage",)
-    suites: tuple[str, ...] = ("straight",)
-    stiffness_scales: tuple[float, ...] = (1.0,)
-    policy: Path | None = None
-    rl_policy: Path | None = None
-    model: Path | None = None
-    workers: int = 2
-    cases: int | None = None
-    max_steps: int = 250
+    controllers: tuple[str, ...] = setting(
+        ("two-stage",), "--controller", "two-stage | mpc | servo | rl; repeat to compare.", short="-c",
+        choices=CONTROLLERS,
+    )  # fmt: skip
+    suites: tuple[str, ...] = setting(
+        ("straight",),
+        "--suite",
+        "straight | diverse | a suite folder | a target file; repeatable.",
+        short="-s",
+    )
+    stiffness_scales: tuple[float, ...] = setting(
+        (1.0,), "--stiffness-scale", "Bending-stiffness multiplier; repeat for several (e.g. 1 and 10).",
+        lo=1e-3, hi=1e3,
+    )  # fmt: skip
+    policy: Path | None = setting(None, "--policy", "Policy of two-stage (and rl); default: shipped.")
+    rl_policy: Path | None = setting(None, "--rl-policy", "Policy of rl; default: the shipped RL-only one.")
+    model: Path | None = setting(None, "--model", "Ensemble of mpc; default: the shipped one.")
+    workers: int = setting(2, "--workers", "Processes the cases run in.", short="-w", lo=1, hi=256)
+    cases: int | None = setting(None, "--cases", "Only the first N cases of each suite.", lo=1, hi=10**9)
+    max_steps: int = setting(250, "--max-steps", "Step limit per case (0.2 s each).", lo=1, hi=100_000)
     threshold: float = EPS_SUCCESS
-    eps: float = EPS_HANDOVER
-    stall_steps: int = 20
-    shield: bool = True
-    protocols: tuple[str, ...] = ()
-    plots: bool = True
-    replay: bool = True
+    eps: float = setting(EPS_HANDOVER, "--eps", "Two-stage switching threshold (m).", lo=1e-4, hi=0.999)
+    stall_steps: int = setting(
+        20, "--stall-steps",
+        "Two-stage: the servo takes over after N steps without progress (0: the paper's rule alone).",
+        lo=0, hi=100_000,
+    )  # fmt: skip
+    shield: bool = setting(
+        True, "--shield", "The rig's safety layer on every command (--no-shield: the paper's raw commands).",
+        off="--no-shield",
+    )  # fmt: skip
+    protocols: tuple[str, ...] = setting(
+        (), "--protocol",
+        "toolkit (safety layer, stall handover) | paper (raw commands, the paper's rule alone); "
+        "repeat to run both in one table (instead of --shield/--stall-steps).",
+        choices=tuple(PROTOCOLS),
+    )  # fmt: skip
+    plots: bool = setting(True, "--plots", "Per-case error-curve PNGs.", off="--no-plots")
+    replay: bool = setting(True, "--replay", "The rerun recording OUT/replay.rrd.", off="--no-replay")
     seed: int = 0
-    backend: str = "local"
-    address: str | None = None
+    backend: str = setting(
+        "local", "--backend", "local (processes here) | ray (Ray tasks; pip install 'dlotk\\[ray]').",
+        choices=BACKENDS,
+    )  # fmt: skip
+    address: str | None = setting(
+        None, "--address", "Ray cluster address (default: a local cluster of --workers CPUs)."
+    )
     command: str = "dlotk eval"
-    visuals: bool = True
-    skip_bad: bool = False
+    visuals: bool = setting(
+        True, "--visuals",
+        "Also log the Foxglove topics (cable, target, grippers), so rerun and Foxglove draw an episode "
+        "file by itself; --no-visuals keeps the training record only (2.3x smaller).",
+        off="--no-visuals",
+    )  # fmt: skip
+    skip_bad: bool = setting(False, "--skip-bad", SKIP_BAD_HELP)
 
     def __post_init__(self) -> None:
         if not self.controllers:
             raise ValueError("give at least one --controller")
         for c in self.controllers:
             if c not in CONTROLLERS:
-                raise ValueError(f"--controller {c!r} is not one of {', '.join(CONTROLLERS)}")
+                raise ValueError(f"controllers={c!r} is not one of {', '.join(CONTROLLERS)}")
         if len(set(self.controllers)) != len(self.controllers):
-            raise ValueError(f"--controller lists a controller twice: {', '.join(self.controllers)}")
+            raise ValueError(f"controllers= lists a controller twice: {', '.join(self.controllers)}")
         if not self.suites:
             raise ValueError("give at least one --suite")
-        for s in self.stiffness_scales:
-            if not (math.isfinite(s) and 1e-3 <= s <= 1e3):
-                raise ValueError(f"--stiffness-scale {s} is out of range [0.001, 1000]")
-        if not 1 <= self.workers <= 256:
-            raise ValueError(f"--workers {self.workers} is out of range [1, 256]")
-        if self.cases is not None and self.cases < 1:
-            raise ValueError(f"--cases {self.cases} must be >= 1")
-        if not 1 <= self.max_steps <= 100_000:
-            raise ValueError(f"--max-steps {self.max_steps} is out of range [1, 100000]")
+        check_ranges(self)
         if not (math.isfinite(self.threshold) and 0 < self.threshold < 1):
-            raise ValueError(f"--threshold {self.threshold} is out of range (0, 1) m")
-        if not (math.isfinite(self.eps) and 0 < self.eps < 1):
-            raise ValueError(f"--eps {self.eps} is out of range (0, 1) m")
-        if not 0 <= self.stall_steps <= 100_000:
-            raise ValueError(f"--stall-steps {self.stall_steps} is out of range [0, 100000]")
+            raise ValueError(f"threshold={self.threshold} is out of range (0, 1) m")
         for p in self.protocols:
             if p not in PROTOCOLS:
-                raise ValueError(f"--protocol {p!r} is not one of {', '.join(PROTOCOLS)}")
+                raise ValueError(f"protocols={p!r} is not one of {', '.join(PROTOCOLS)}")
         if len(set(self.protocols)) != len(self.protocols):
-            raise ValueError(f"--protocol lists a protocol twice: {', '.join(self.protocols)}")
+            raise ValueError(f"protocols= lists a protocol twice: {', '.join(self.protocols)}")
         if self.protocols and (not self.shield or self.stall_steps != PROTOCOLS["toolkit"][1]):
             raise ValueError(
                 "--protocol sets the safety layer and the stall handover itself; leave out --no-shield and --stall-steps"
