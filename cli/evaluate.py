@@ -92,13 +92,17 @@ def _eval(out: Path, quiet: bool, **settings: Any) -> None:
 def _command() -> Callable[..., None]:
     """``dlotk eval``: one option per :class:`~dlotk.eval.evaluate.EvalConfig` setting."""
     first = inspect.Parameter(
-        "out", inspect.Parameter.KEYWORD_ONLY, annotation=Path,
+        "out",
+        inspect.Parameter.KEYWORD_ONLY,
+        annotation=Path,
         default=typer.Option(..., "--out", "-o", help="Output folder (new or empty; created)."),
-    )  # fmt: skip
+    )
     last = inspect.Parameter(
-        "quiet", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
+        "quiet",
+        inspect.Parameter.KEYWORD_ONLY,
+        annotation=bool,
         default=typer.Option(False, "--quiet", "-q", help="No progress bar."),
-    )  # fmt: skip
+    )
 
     def command(out: Path, quiet: bool, **settings: Any) -> None:
         _eval(out, quiet, **parse_settings(EvalConfig, settings))

@@ -83,9 +83,12 @@ class EvalConfig:
 
     out: Path
     controllers: tuple[str, ...] = setting(
-        ("two-stage",), "--controller", "two-stage | mpc | servo | rl; repeat to compare.", short="-c",
+        ("two-stage",),
+        "--controller",
+        "two-stage | mpc | servo | rl; repeat to compare.",
+        short="-c",
         choices=CONTROLLERS,
-    )  # fmt: skip
+    )
     suites: tuple[str, ...] = setting(
         ("straight",),
         "--suite",
@@ -93,9 +96,12 @@ class EvalConfig:
         short="-s",
     )
     stiffness_scales: tuple[float, ...] = setting(
-        (1.0,), "--stiffness-scale", "Bending-stiffness multiplier; repeat for several (e.g. 1 and 10).",
-        lo=1e-3, hi=1e3,
-    )  # fmt: skip
+        (1.0,),
+        "--stiffness-scale",
+        "Bending-stiffness multiplier; repeat for several (e.g. 1 and 10).",
+        lo=1e-3,
+        hi=1e3,
+    )
     policy: Path | None = setting(None, "--policy", "Policy of two-stage (and rl); default: shipped.")
     rl_policy: Path | None = setting(None, "--rl-policy", "Policy of rl; default: the shipped RL-only one.")
     model: Path | None = setting(None, "--model", "Ensemble of mpc; default: the shipped one.")
@@ -105,37 +111,45 @@ class EvalConfig:
     threshold: float = EPS_SUCCESS
     eps: float = setting(EPS_HANDOVER, "--eps", "Two-stage switching threshold (m).", lo=1e-4, hi=0.999)
     stall_steps: int = setting(
-        20, "--stall-steps",
+        20,
+        "--stall-steps",
         "Two-stage: the servo takes over after N steps without progress (0: the paper's rule alone).",
-        lo=0, hi=100_000,
-    )  # fmt: skip
+        lo=0,
+        hi=100_000,
+    )
     shield: bool = setting(
-        True, "--shield", "The rig's safety layer on every command (--no-shield: the paper's raw commands).",
+        True,
+        "--shield",
+        "The rig's safety layer on every command (--no-shield: the paper's raw commands).",
         off="--no-shield",
-    )  # fmt: skip
+    )
     protocols: tuple[str, ...] = setting(
-        (), "--protocol",
+        (),
+        "--protocol",
         "toolkit (safety layer, stall handover) | paper (raw commands, the paper's rule alone); "
         "repeat to run both in one table (instead of --shield/--stall-steps).",
         choices=tuple(PROTOCOLS),
-    )  # fmt: skip
+    )
     plots: bool = setting(True, "--plots", "Per-case error-curve PNGs.", off="--no-plots")
     replay: bool = setting(True, "--replay", "The rerun recording OUT/replay.rrd.", off="--no-replay")
     seed: int = 0
     backend: str = setting(
-        "local", "--backend", "local (processes here) | ray (Ray tasks; pip install 'dlotk\\[ray]').",
+        "local",
+        "--backend",
+        "local (processes here) | ray (Ray tasks; pip install 'dlotk\\[ray]').",
         choices=BACKENDS,
-    )  # fmt: skip
+    )
     address: str | None = setting(
         None, "--address", "Ray cluster address (default: a local cluster of --workers CPUs)."
     )
     command: str = "dlotk eval"
     visuals: bool = setting(
-        True, "--visuals",
+        True,
+        "--visuals",
         "Also log the Foxglove topics (cable, target, grippers), so rerun and Foxglove draw an episode "
         "file by itself; --no-visuals keeps the training record only (2.3x smaller).",
         off="--no-visuals",
-    )  # fmt: skip
+    )
     skip_bad: bool = setting(False, "--skip-bad", SKIP_BAD_HELP)
 
     def __post_init__(self) -> None:

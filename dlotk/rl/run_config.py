@@ -83,9 +83,17 @@ PROFILES: dict[str, dict[str, Any]] = {
 # goals (the self-curriculum needs the dynamics model).
 SAC_OVERRIDES: dict[str, Any] = {"updates_per_step": 1, "goal_generator": "uniform"}
 RESUMABLE_CHANGES = (
-    "epochs", "device", "threads", "checkpoint_every_s", "eval_envs", "backend", "address", "task_candidates",
-    "visuals", "run_dir",  # a run folder moved or copied elsewhere resumes where it is
-)  # fmt: skip
+    "epochs",
+    "device",
+    "threads",
+    "checkpoint_every_s",
+    "eval_envs",
+    "backend",
+    "address",
+    "task_candidates",
+    "visuals",
+    "run_dir",  # a run folder moved or copied elsewhere resumes where it is
+)
 """Settings a resumed run may change; any other difference means another run."""
 
 
@@ -264,9 +272,13 @@ class TrainRunConfig:
         commands=("mbpo",),
     )
     curriculum_rollouts: int = setting(
-        5, "--curriculum-rollouts", "Self-curriculum K: imagined trajectories per candidate.", lo=1, hi=1000,
+        5,
+        "--curriculum-rollouts",
+        "Self-curriculum K: imagined trajectories per candidate.",
+        lo=1,
+        hi=1000,
         commands=("mbpo",),
-    )  # fmt: skip
+    )
     curriculum_horizon: int = setting(
         20, "--curriculum-horizon", "Imagined steps per trajectory.", lo=1, hi=100_000, commands=("mbpo",)
     )

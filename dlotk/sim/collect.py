@@ -85,9 +85,12 @@ class CollectConfig:
         2, "--workers", "Physics threads (cores).", short="-w", lo=1, hi=256, learned=False
     )
     explorer: ExploreMode = setting(
-        "scripted", "--explorer", "random | scripted (safe smooth random walk).", choices=("random", "scripted"),
+        "scripted",
+        "--explorer",
+        "random | scripted (safe smooth random walk).",
+        choices=("random", "scripted"),
         always=True,
-    )  # fmt: skip
+    )
     stiffness_scale: float = setting(
         1.0, "--stiffness-scale", "Multiply the bending stiffness.", lo=1e-3, hi=1e3, show=lambda v: f"{v:g}"
     )
