@@ -54,7 +54,7 @@ def curriculum(
     title: str = typer.Option("", "--title", help="Figure title."),
 ) -> None:
     """Plot a run's curriculum (see CURRICULUM_HELP)."""
-    from dlotk.logs.curriculum import curriculum_rows, read_curriculum_epoch
+    from dlotk.logs.curriculum_record import curriculum_rows, read_curriculum_epoch
     from dlotk.rl.curves import plot_curriculum, write_curriculum_table
 
     if not 1 <= panels <= 12:

@@ -129,8 +129,8 @@ def _is_curriculum(path: Path) -> bool:
 
 
 def _replay_curriculum(path: Path, out: Path | None, spawn: bool) -> None:
-    from dlotk.logs.curriculum import read_curriculum_epoch
-    from dlotk.viz.curriculum import curriculum_to_recording
+    from dlotk.logs.curriculum_record import read_curriculum_epoch
+    from dlotk.viz.curriculum_view import curriculum_to_recording
 
     files = sorted(path.glob("epoch-*.mcap")) if path.is_dir() else [path]
     records = [read_curriculum_epoch(f) for f in files]

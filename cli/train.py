@@ -92,7 +92,7 @@ def model(
     """Fit the dynamics ensemble (see MODEL_HELP)."""
     from dlotk.models.ensemble import EnsembleConfig
     from dlotk.models.fit_dataset import FitDatasetConfig, fit_dataset, load_fit_data, member_rows
-    from dlotk.models.train import TrainConfig
+    from dlotk.models.fitting import FitConfig
 
     cfg = FitDatasetConfig(
         datasets=tuple(datasets),
@@ -101,7 +101,7 @@ def model(
             n_members=members, n_elites=elites, hidden=hidden, device=device, seed=seed,
             precision=precision,  # type: ignore[arg-type]  # validated by EnsembleConfig
         ),
-        train=TrainConfig(
+        train=FitConfig(
             max_epochs=max_epochs, patience=patience, time_limit_s=time_limit, holdout_fraction=holdout, seed=seed
         ),
         skip_bad=skip_bad,

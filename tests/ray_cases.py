@@ -219,7 +219,7 @@ def test_imagined_evaluation_on_ray_equals_local_and_survives_a_dead_worker(die_
 def test_train_mbpo_curriculum_on_ray_chooses_the_local_goals(tmp_path: Path, die_flag: Path) -> None:
     import json
 
-    from dlotk.logs.curriculum import epoch_path, read_curriculum_epoch
+    from dlotk.logs.curriculum_record import epoch_path, read_curriculum_epoch
 
     tiny = ["--epochs", "2", "--epoch-steps", "30", "--random-steps", "40", "--max-episode-steps", "20",
             "--eval-every", "0", "--device", "cpu", "--quiet", "--rollout-batch", "64", "--rollout-every", "15",

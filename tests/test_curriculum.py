@@ -351,7 +351,7 @@ def test_each_variant_trains_end_to_end_through_the_cli(tmp_path: object, varian
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["run"]["goal_generator"] == variant and cfg["run"]["curriculum_horizon"] == 3
     # One record per epoch, with what was chosen.
-    from dlotk.logs.curriculum import read_curriculum_epoch
+    from dlotk.logs.curriculum_record import read_curriculum_epoch
 
     files = sorted((run / "curriculum").glob("epoch-*.mcap"))
     assert [f.name for f in files] == ["epoch-0000.mcap", "epoch-0001.mcap"]
@@ -443,7 +443,7 @@ def test_auto_candidates_are_measured_recorded_and_kept_on_resume(tmp_path: obje
 
 
 def _record(M: int = 40, seed: int = 0) -> object:
-    from dlotk.logs.curriculum import CurriculumRecord
+    from dlotk.logs.curriculum_record import CurriculumRecord
 
     rng = np.random.default_rng(seed)
     cands = START[None] + rng.normal(0, 0.03, (M, 13, 2))
@@ -461,7 +461,7 @@ def test_curriculum_record_round_trips_bit_exactly_and_rerun_reads_it(tmp_path: 
     import sys
     from pathlib import Path
 
-    from dlotk.logs.curriculum import epoch_path, read_curriculum_epoch, write_curriculum_epoch
+    from dlotk.logs.curriculum_record import epoch_path, read_curriculum_epoch, write_curriculum_epoch
 
     rec = _record()
     path = write_curriculum_epoch(epoch_path(Path(str(tmp_path)), 3), rec)
@@ -491,7 +491,7 @@ def test_curriculum_record_round_trips_bit_exactly_and_rerun_reads_it(tmp_path: 
 def test_bad_curriculum_files_give_one_line_errors(tmp_path: object) -> None:
     from pathlib import Path
 
-    from dlotk.logs.curriculum import read_curriculum_epoch, write_curriculum_epoch
+    from dlotk.logs.curriculum_record import read_curriculum_epoch, write_curriculum_epoch
 
     root = Path(str(tmp_path))
     path = write_curriculum_epoch(root / "epoch-0001.mcap", _record())
@@ -512,7 +512,7 @@ def test_plot_curriculum_draws_the_epochs_and_tabulates_them(tmp_path: object) -
     from typer.testing import CliRunner
 
     from cli.main import app
-    from dlotk.logs.curriculum import epoch_path, write_curriculum_epoch
+    from dlotk.logs.curriculum_record import epoch_path, write_curriculum_epoch
 
     run = Path(str(tmp_path)) / "run"
     for epoch in range(5):
@@ -560,7 +560,7 @@ def test_replay_of_a_curriculum_folder_is_a_valid_rerun_recording(tmp_path: obje
     from typer.testing import CliRunner
 
     from cli.main import app
-    from dlotk.logs.curriculum import epoch_path, write_curriculum_epoch
+    from dlotk.logs.curriculum_record import epoch_path, write_curriculum_epoch
 
     run = Path(str(tmp_path)) / "run"
     for epoch in range(3):

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from dlotk.errors import DlotkError
-from dlotk.models import Ensemble, EnsembleConfig, ModelEnv, TrainConfig, fit
+from dlotk.models import Ensemble, EnsembleConfig, FitConfig, ModelEnv, fit
 from dlotk.models.lstm import CellKernels, bilstm, bilstm_head, compile_available, fast_sigmoid, fast_tanh
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.rules import EpisodeRules
@@ -211,9 +211,7 @@ def test_compiled_exact_and_fast_math_agree_in_fp32() -> None:
 
 def test_learns_toy_dynamics_mean_and_noise() -> None:
     model = Ensemble(small(n_members=3, n_elites=2, hidden=32))
-    report = fit(
-        model, toy_data(3000, seed=0), TrainConfig(lr=3e-3, batch_size=128, max_epochs=40, patience=8)
-    )
+    report = fit(model, toy_data(3000, seed=0), FitConfig(lr=3e-3, batch_size=128, max_epochs=40, patience=8))
     assert report.n_train == 2400 and report.n_holdout == 600
     first, best = np.array(report.history[0]), np.array(report.holdout_nll)
     assert np.all(best < first - 1.0), (first, best)
@@ -236,7 +234,7 @@ def test_elites_are_the_best_holdout_members() -> None:
 
     model = Ensemble(small(n_members=5, n_elites=3, seed=2))
     report = fit(
-        model, toy_data(600, seed=3), TrainConfig(max_epochs=4, batch_size=64), epoch_callback=sabotage
+        model, toy_data(600, seed=3), FitConfig(max_epochs=4, batch_size=64), epoch_callback=sabotage
     )
     assert not set(sabotaged) & set(report.elites)
     order = np.argsort(report.holdout_nll, kind="stable")[:3]
@@ -259,7 +257,7 @@ def test_early_stopping_restores_each_members_best_weights() -> None:
     report = fit(
         model,
         toy_data(800, seed=5),
-        TrainConfig(max_epochs=6, patience=10, batch_size=64),
+        FitConfig(max_epochs=6, patience=10, batch_size=64),
         epoch_callback=perturb,
     )
     assert report.stopped_by == "max_epochs" and report.epochs == 6
@@ -275,7 +273,7 @@ def test_early_stopping_restores_each_members_best_weights() -> None:
 
 def test_time_cap_stops_early() -> None:
     model = Ensemble(small(n_members=2, n_elites=1))
-    report = fit(model, toy_data(2000, seed=6), TrainConfig(max_epochs=50, batch_size=32, time_limit_s=1e-3))
+    report = fit(model, toy_data(2000, seed=6), FitConfig(max_epochs=50, batch_size=32, time_limit_s=1e-3))
     assert report.stopped_by == "time_limit"
     assert report.epochs < 50
 
@@ -284,7 +282,7 @@ def test_time_cap_counts_the_scoring_ahead_and_reports_setup(monkeypatch: pytest
     # A fake clock that moves only when the model works: the first batch "compiles" for 50 s,
     # every later batch takes 1 s and every holdout scoring 3 s. `--model-time-limit 10` gave a
     # 28.9 s round: the cap was checked after a batch, and the scoring after it was not counted.
-    import dlotk.models.train as train_mod
+    import dlotk.models.fitting as train_mod
 
     now = [0.0]
     monkeypatch.setattr(train_mod, "_clock", lambda: now[0])
@@ -302,7 +300,7 @@ def test_time_cap_counts_the_scoring_ahead_and_reports_setup(monkeypatch: pytest
     monkeypatch.setattr(model, "loss", timed_loss)
     monkeypatch.setattr(model, "eval_score", timed_score)
     # 1600 training rows in batches of 400: 4 batches an epoch.
-    report = fit(model, toy_data(2000, seed=6), TrainConfig(max_epochs=50, batch_size=400, time_limit_s=10.0))
+    report = fit(model, toy_data(2000, seed=6), FitConfig(max_epochs=50, batch_size=400, time_limit_s=10.0))
     assert report.stopped_by == "time_limit"
     assert report.setup_time_s == pytest.approx(53.0)  # the initial scoring and the compiling batch
     assert report.wall_time_s - report.setup_time_s <= 10.0
@@ -314,7 +312,7 @@ def test_training_is_reproducible_per_seed() -> None:
     runs = []
     for seed in (0, 0, 1):
         model = Ensemble(small(n_members=2, n_elites=1, hidden=8))
-        report = fit(model, data, TrainConfig(max_epochs=3, batch_size=64, seed=seed))
+        report = fit(model, data, FitConfig(max_epochs=3, batch_size=64, seed=seed))
         runs.append((torch.cat([p.detach().reshape(-1) for p in model.parameters()]), report.history))
     assert torch.equal(runs[0][0], runs[1][0]) and runs[0][1] == runs[1][1]
     assert not torch.equal(runs[0][0], runs[2][0])
@@ -338,7 +336,7 @@ def test_normaliser_statistics_in_float64() -> None:
 
 def test_save_load_predicts_bit_identically(tmp_path) -> None:
     model = Ensemble(small(n_members=3, n_elites=2, precision="bf16", seed=5))
-    fit(model, toy_data(300, seed=8), TrainConfig(max_epochs=2, batch_size=64))
+    fit(model, toy_data(300, seed=8), FitConfig(max_epochs=2, batch_size=64))
     path = tmp_path / "ens.pt"
     model.save(path)
     loaded = Ensemble.load(path)
@@ -357,9 +355,9 @@ def test_configs_refuse_bad_values() -> None:
     with pytest.raises(ValueError, match="n_elites"):
         EnsembleConfig(n_members=3, n_elites=4)
     with pytest.raises(ValueError, match="holdout_fraction"):
-        TrainConfig(holdout_fraction=1.0)
+        FitConfig(holdout_fraction=1.0)
     with pytest.raises(ValueError, match="time_limit_s"):
-        TrainConfig(time_limit_s=0)
+        FitConfig(time_limit_s=0)
 
 
 # -- model env ----------------------------------------------------------------------------------
@@ -512,7 +510,7 @@ def test_compiled_kernels_never_exhaust_the_recompilation_budget(caplog: pytest.
     with caplog.at_level(logging.WARNING, logger="torch._dynamo"):
         for n in (200, 330):
             X, dr = rng.normal(size=(n, 13, 2)) * 0.1, rng.normal(size=(n, 2, 3)) * 0.01
-            fit(model, (X, dr, X + 1e-3), TrainConfig(max_epochs=2, batch_size=64))
+            fit(model, (X, dr, X + 1e-3), FitConfig(max_epochs=2, batch_size=64))
             for b in (1, 2, 7, 100, 333):
                 model.predict_elites(X[: min(b, n)], dr[: min(b, n)])
     assert not [r for r in caplog.records if "recompile_limit" in r.getMessage()]

@@ -22,8 +22,8 @@ from dlotk.models.ensemble import Ensemble
 from dlotk.provenance import describe_machine, provenance
 from dlotk.rl.buffers import ReplayBuffer
 from dlotk.rl.curriculum import curriculum_config
-from dlotk.rl.evaluate import EvalTargets, evaluate_policy, periodic_targets
 from dlotk.rl.goals import UniformBufferGoals
+from dlotk.rl.periodic import PeriodicTargets, evaluate_policy, periodic_targets
 from dlotk.rl.run_config import TrainRunConfig
 from dlotk.rl.sac import load_policy
 from dlotk.sim.bank import load_shape_bank
@@ -82,18 +82,18 @@ def test_periodic_targets_are_fixed_and_valid(tmp_path: Path) -> None:
     assert np.all(shape_error(d.init_X, d.goals) > 0)  # never the start itself
     assert not np.array_equal(a.goals, d.goals)
     d.save(tmp_path / "t.npz")
-    e = EvalTargets.load(tmp_path / "t.npz")
+    e = PeriodicTargets.load(tmp_path / "t.npz")
     assert e.init == "diverse" and np.array_equal(e.goals, d.goals) and np.array_equal(e.init_r, d.init_r)
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     with pytest.raises(Exception, match="delete it to redraw"):
-        EvalTargets.load(tmp_path / "bad.npz")
+        PeriodicTargets.load(tmp_path / "bad.npz")
 
 
 def test_evaluation_counts_successes_and_logs_episodes(tmp_path: Path) -> None:
     # Goals: the straight start itself (reached by standing still) and a far bank shape (not).
     bank = load_shape_bank()
     far = bank.X[int(np.argmax(shape_error(bank.X, straight_shape(0.5)[None])))]
-    targets = EvalTargets("straight", np.stack([straight_shape(0.5), far, straight_shape(0.5)]))
+    targets = PeriodicTargets("straight", np.stack([straight_shape(0.5), far, straight_shape(0.5)]))
     ds = Dataset.create(tmp_path / "eval")
     res = evaluate_policy(
         lambda o: np.zeros((len(o), 6)), targets, EnvConfig(max_steps=5), n_envs=2, dataset=ds

@@ -10,7 +10,7 @@ from typing import Any
 
 from dlotk.errors import DlotkError
 from dlotk.models.ensemble import Ensemble, EnsembleConfig
-from dlotk.models.train import TrainConfig, TrainReport, fit
+from dlotk.models.fitting import FitConfig, FitReport, fit
 
 
 @dataclass(frozen=True)
@@ -28,7 +28,7 @@ class FitDatasetConfig:
     datasets: tuple[Path, ...]
     out: Path
     ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
-    train: TrainConfig = field(default_factory=TrainConfig)
+    train: FitConfig = field(default_factory=FitConfig)
     skip_bad: bool = False
 
     def __post_init__(self) -> None:
@@ -51,7 +51,7 @@ CREATED_BY = "dlotk train model"
 """What ``report.json`` records as its maker."""
 
 
-def member_rows(report: TrainReport) -> list[dict[str, Any]]:
+def member_rows(report: FitReport) -> list[dict[str, Any]]:
     """One row per member: holdout NLL, MSE, best epoch, elite rank."""
     rank = {m: i for i, m in enumerate(report.elites)}
     return [
@@ -91,12 +91,12 @@ def load_fit_data(config: FitDatasetConfig) -> tuple[Any, Any, Any]:
 
 def fit_dataset(
     config: FitDatasetConfig, epoch_callback: Any = None, data: tuple[Any, Any, Any] | None = None
-) -> tuple[Ensemble, TrainReport]:
+) -> tuple[Ensemble, FitReport]:
     """Train an ensemble on the pooled transitions and write the model and its report.
 
     Args:
         config: Datasets, output folder and settings.
-        epoch_callback: Passed to :func:`dlotk.models.train.fit` (progress display).
+        epoch_callback: Passed to :func:`dlotk.models.fitting.fit` (progress display).
         data: What :func:`load_fit_data` returned (default: loaded and checked here).
 
     Returns:

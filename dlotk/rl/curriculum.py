@@ -39,7 +39,7 @@ from torch import Tensor
 
 from dlotk.constants import ACTION_DIM, EPS_HANDOVER, EPS_RL, N_KEYPOINTS, PAPER_CANDIDATES
 from dlotk.errors import DlotkError
-from dlotk.logs.curriculum import CurriculumRecord
+from dlotk.logs.curriculum_record import CurriculumRecord
 from dlotk.models.model_env import ElitePredictor, ModelEnv
 from dlotk.rl.goals import GENERATORS, VARIANTS, GoalGenerator, UniformBufferGoals, reached_shapes
 from dlotk.rl.run_config import CANDIDATES_PER_TASK, TrainRunConfig
@@ -549,7 +549,7 @@ class SelfCurriculumGoals:
     draws the epoch's interaction goals uniformly from the chosen set. Before the first epoch
     (the random-policy phase), or with nothing chosen, goals come uniformly from the buffer as
     in the ``none`` variant. The last selection is kept in :attr:`record` (a
-    :class:`~dlotk.logs.curriculum.CurriculumRecord`) for the run's log.
+    :class:`~dlotk.logs.curriculum_record.CurriculumRecord`) for the run's log.
 
     Args:
         config: The curriculum's parameters; its ``variant`` names the generator.

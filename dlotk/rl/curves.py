@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from dlotk.logs.curriculum import curriculum_rows
+from dlotk.logs.curriculum_record import curriculum_rows
 
 CURVE_COLUMNS = (
     "epoch",
@@ -138,7 +138,7 @@ CURRICULUM_COLUMNS = (
 
 
 def write_curriculum_table(rows: Sequence[Mapping[str, float]], stem: Path) -> tuple[Path, Path]:
-    """``stem.csv`` and ``stem.md`` of :func:`~dlotk.logs.curriculum.curriculum_rows` (atomically)."""
+    """``stem.csv`` and ``stem.md`` of :func:`~dlotk.logs.curriculum_record.curriculum_rows` (atomically)."""
     stem = Path(stem)
     csv_path, md_path = stem.with_suffix(".csv"), stem.with_suffix(".md")
     tmp = csv_path.with_name(csv_path.name + ".tmp")
@@ -164,7 +164,7 @@ def plot_curriculum(records: Sequence[Any], path: Path, panels: int = 4, title: 
     ``e_min``, with the number of candidates in the difficulty band as bars.
 
     Args:
-        records: :class:`~dlotk.logs.curriculum.CurriculumRecord` of a run, any order.
+        records: :class:`~dlotk.logs.curriculum_record.CurriculumRecord` of a run, any order.
         path: The PNG to write.
         panels: How many epochs to draw (evenly spread from the first to the last).
         title: Figure title.

@@ -49,13 +49,19 @@ import torch
 
 from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DlotkError
-from dlotk.logs.curriculum import epoch_path, write_curriculum_epoch
+from dlotk.logs.curriculum_record import epoch_path, write_curriculum_epoch
 from dlotk.logs.ops import first_difference, setup_of
 from dlotk.progress import Progress, ProgressFn
 from dlotk.rl.buffers import ReplayBuffer, sample_mixed
 from dlotk.rl.curriculum import curriculum_config, make_goal_generator
-from dlotk.rl.evaluate import EvalResult, EvalTargets, evaluate_policy, initial_errors, periodic_targets
 from dlotk.rl.goals import VARIANTS, GoalContext
+from dlotk.rl.periodic import (
+    PeriodicResult,
+    PeriodicTargets,
+    evaluate_policy,
+    initial_errors,
+    periodic_targets,
+)
 from dlotk.rl.run_config import PROFILES, RESUMABLE_CHANGES, TrainRunConfig
 from dlotk.rl.sac import SAC, SACConfig
 from dlotk.scale import ray_session
@@ -292,7 +298,7 @@ class Trainer:
             resolved["resumed_with"] = [*previous.get("resumed_with", []), provenance()]
         targets_path = self.root / "eval_targets.npz"
         if targets_path.exists():
-            self.targets = EvalTargets.load(targets_path)
+            self.targets = PeriodicTargets.load(targets_path)
         else:
             from dlotk.sim.bank import load_shape_bank
 
@@ -582,7 +588,7 @@ class Trainer:
         self._epoch_log["sac_updates"] = self._epoch_log.get("sac_updates", 0) + n
 
     def _train_model(self) -> None:
-        from dlotk.models.train import TrainConfig, fit
+        from dlotk.models.fitting import FitConfig, fit
 
         cfg = self.config
         self._report("model")
@@ -590,7 +596,7 @@ class Trainer:
         X = self.real.obs[:n, : 2 * N_KEYPOINTS].reshape(n, N_KEYPOINTS, 2)
         X_next = self.real.next_obs[:n, : 2 * N_KEYPOINTS].reshape(n, N_KEYPOINTS, 2)
         dr = self.real.action[:n].reshape(n, 2, 3)
-        tc = TrainConfig(
+        tc = FitConfig(
             max_epochs=cfg.model_max_epochs,
             time_limit_s=cfg.model_time_limit_s,
             seed=int(self.rng.integers(2**31)),
@@ -655,7 +661,7 @@ class Trainer:
         self._live["model_var_mm2"] = var_sum / max(added, 1) * 1e6
 
     # ------------------------------------------------------------------ evaluation
-    def _evaluate(self, epochs_done: int) -> EvalResult:
+    def _evaluate(self, epochs_done: int) -> PeriodicResult:
         self._tick()
         self._report("eval")
         t0 = time.perf_counter()

@@ -15,7 +15,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from dlotk.logs.curriculum import CurriculumRecord, curriculum_rows
+from dlotk.logs.curriculum_record import CurriculumRecord, curriculum_rows
 from dlotk.viz.replay import to_view, write_recording
 
 EPOCH = "epoch"

@@ -57,7 +57,7 @@ class TransitionLike(Protocol):
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class FitConfig:
     """One training round of the ensemble.
 
     Attributes:
@@ -72,7 +72,7 @@ class TrainConfig:
             the cell kernels (on one busy CPU core: 23 s with Inductor's disk cache warm,
             99 s cold), which a 30 s cap would otherwise spend whole, leaving the first model
             of a run one epoch (seen in training). That setup is reported on its own
-            (:attr:`TrainReport.setup_time_s`); the rest of the round, the final holdout
+            (:attr:`FitReport.setup_time_s`); the rest of the round, the final holdout
             scoring included, stays within the cap: a batch that would not fit is not begun.
         seed: Seed of the split, bootstraps and shuffles.
         weight_decay: Decoupled weight decay (AdamW) on the network weights; the log-variance
@@ -118,7 +118,7 @@ class TrainConfig:
 
 
 @dataclass
-class TrainReport:
+class FitReport:
     """What a training round did.
 
     Attributes:
@@ -201,9 +201,9 @@ def _copy_members(model: Ensemble, store: list[Tensor], members: Tensor, to_stor
 def fit(
     model: Ensemble,
     data: TransitionLike | tuple[Any, Any, Any],
-    config: TrainConfig | None = None,
+    config: FitConfig | None = None,
     epoch_callback: Any = None,
-) -> TrainReport:
+) -> FitReport:
     """Train every member on its own bootstrap sample; restore each one's best weights; pick elites.
 
     Args:
@@ -215,12 +215,12 @@ def fit(
             and before its holdout evaluation (for logging; tests use it to perturb weights).
 
     Returns:
-        A :class:`TrainReport`.
+        A :class:`FitReport`.
 
     Raises:
         DlotkError: Data of the wrong shape, non-finite, or too little of it to split.
     """
-    config = config or TrainConfig()
+    config = config or FitConfig()
     t0 = t_limit = _clock()
     X, dr, X_next = _arrays(data)
     n = len(X)
@@ -290,7 +290,7 @@ def fit(
             nll_sum += nll.double().cpu()
             done += 1
             if epoch == 1 and b == 0:
-                t_limit = _clock()  # compilation done (see TrainConfig.time_limit_s)
+                t_limit = _clock()  # compilation done (see FitConfig.time_limit_s)
             else:
                 batch_s = _clock() - tb
         if done == 0:
@@ -327,7 +327,7 @@ def fit(
     model.eval()
     elites = torch.argsort(best, stable=True)[: model.config.n_elites]
     model.set_elites(elites)
-    return TrainReport(
+    return FitReport(
         holdout_nll=best_nll.tolist(),
         holdout_mse=best_mse.tolist(),
         elites=elites.tolist(),

@@ -42,7 +42,7 @@ Policy = Callable[[np.ndarray], np.ndarray]
 
 
 @dataclass(frozen=True)
-class EvalTargets:
+class PeriodicTargets:
     """A fixed evaluation set.
 
     Attributes:
@@ -76,7 +76,7 @@ class EvalTargets:
         tmp.replace(path)
 
     @classmethod
-    def load(cls, path: Path) -> EvalTargets:
+    def load(cls, path: Path) -> PeriodicTargets:
         """Read :meth:`save`'s file."""
         try:
             z = np.load(path)
@@ -98,7 +98,7 @@ class EvalTargets:
 
 def periodic_targets(
     init: InitMode, bank: ShapeBank, n: int = 50, seed: int = PERIODIC_EVAL_SEED
-) -> EvalTargets:
+) -> PeriodicTargets:
     """The fixed periodic-evaluation set for ``init`` (see the module docstring).
 
     Args:
@@ -116,18 +116,18 @@ def periodic_targets(
     rng = np.random.default_rng([seed, 0 if init == "straight" else 1])
     goal_idx = rng.choice(len(bank), size=n, replace=n > len(bank))
     if init == "straight":
-        return EvalTargets("straight", bank.X[goal_idx].copy(), source=bank.source)
+        return PeriodicTargets("straight", bank.X[goal_idx].copy(), source=bank.source)
     if init != "diverse":
         raise DlotkError(f"init={init!r} is not one of 'straight', 'diverse'")
     start_idx = rng.integers(0, len(bank) - 1, size=n)
     start_idx = np.where(start_idx >= goal_idx, start_idx + 1, start_idx)  # never the goal itself
-    return EvalTargets(
+    return PeriodicTargets(
         "diverse", bank.X[goal_idx].copy(), bank.X[start_idx].copy(), bank.r[start_idx].copy(), bank.source
     )
 
 
 @dataclass
-class EvalResult:
+class PeriodicResult:
     """Outcome of one evaluation.
 
     Attributes:
@@ -153,7 +153,7 @@ class EvalResult:
 
 def evaluate_policy(
     policy: Policy,
-    targets: EvalTargets,
+    targets: PeriodicTargets,
     config: EnvConfig,
     n_envs: int = 16,
     nthread: int = 2,
@@ -161,7 +161,7 @@ def evaluate_policy(
     meta: dict[str, Any] | None = None,
     seed: int = 0,
     visuals: bool = False,
-) -> EvalResult:
+) -> PeriodicResult:
     """Run ``policy`` once towards every target, ``n_envs`` episodes at a time.
 
     Args:
@@ -245,7 +245,7 @@ def evaluate_policy(
         for w in writers:
             if w is not None:
                 w.abort()
-    return EvalResult(
+    return PeriodicResult(
         success_rate=float(success.mean()),
         mean_min_error=float(min_err.mean()),
         mean_final_error=float(final_err.mean()),
@@ -257,7 +257,7 @@ def evaluate_policy(
     )
 
 
-def initial_errors(targets: EvalTargets, length: float) -> np.ndarray:
+def initial_errors(targets: PeriodicTargets, length: float) -> np.ndarray:
     """Error of each target's initial shape to its goal (m): how hard the set is."""
     from dlotk.sim.shapes import straight_shape
 
