@@ -318,27 +318,7 @@ class EnsembleMLP(nn.Module):
             detach: Use detached weights, so gradients reach ``x`` but not the parameters
                 (the actor loss backpropagates through the critics without touching them).
         """
-        if self.members == 1:
-            # One network (the actor): plain matrix products. bmm with a batch of one goes
-            # through the batched-GEMM path, forward and backward, for nothing.
-            return self._single(x, detach)[None]
         return self._layers(x.expand(self.members, *x.shape), 0, detach)
-
-    def _single(self, h: torch.Tensor, detach: bool) -> torch.Tensor:
-        """:meth:`_layers` of a one-member stack on ``h`` ``(B, in)``, as ``mm``: ``(B, out)``."""
-        last = len(self.weights) - 1
-        for i in range(last + 1):
-            w, b = self.weights[i][0], self.biases[i][0]
-            if detach:
-                w, b = w.detach(), b.detach()
-            if i < last:
-                h = torch.mm(h, w).add_(b).relu_()  # in place, as in _layers
-            elif not torch.is_autocast_enabled(h.device.type):
-                h = torch.addmm(b, h, w)
-            else:
-                with torch.autocast(h.device.type, enabled=False):
-                    h = torch.addmm(b, h.float(), w)
-        return h
 
     def _layers(self, h: torch.Tensor, start: int, detach: bool) -> torch.Tensor:
         """Layers ``start, start + 1, ...`` on ``h`` ``(members, B, width)``."""
