@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import inspect
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +17,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from dlotk.cli.common import config_parameters, one_line_errors, parse_settings
+from dlotk.cli.common import config_command
 from dlotk.progress import Progress as ProgressReport
 from dlotk.sim.collect import CollectConfig
 
@@ -90,30 +88,15 @@ def _collect(out: Path, quiet: bool, **settings: Any) -> None:
     )
 
 
-def _command() -> Callable[..., None]:
-    """``dlotk collect``: one option per :class:`~dlotk.sim.collect.CollectConfig` setting."""
-    first = inspect.Parameter(
+collect = config_command(
+    CollectConfig,
+    "collect",
+    _collect,
+    (
         "out",
-        inspect.Parameter.KEYWORD_ONLY,
-        default=typer.Option(
+        typer.Option(
             ..., "--out", "-o", help="Dataset folder (created, or a dataset of dlotk collect appended to)."
         ),
-        annotation=Path,
-    )
-    last = inspect.Parameter(
-        "quiet",
-        inspect.Parameter.KEYWORD_ONLY,
-        default=typer.Option(False, "--quiet", "-q", help="No progress bar."),
-        annotation=bool,
-    )
-
-    def command(out: Path, quiet: bool, **settings: Any) -> None:
-        _collect(out, quiet, **parse_settings(CollectConfig, settings))
-
-    command.__signature__ = inspect.Signature([first, *config_parameters(CollectConfig, "collect"), last])  # type: ignore[attr-defined]
-    command.__name__ = command.__qualname__ = "collect"
-    command.__doc__ = "Collect exploration episodes (see HELP)."
-    return one_line_errors(command)
-
-
-collect = _command()
+    ),
+    "Collect exploration episodes (see HELP).",
+)

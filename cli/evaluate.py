@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import inspect
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -12,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from dlotk.cli.common import config_parameters, one_line_errors, parse_settings
+from dlotk.cli.common import config_command, one_line_errors
 from dlotk.eval.evaluate import EvalConfig
 from dlotk.progress import Progress as ProgressReport
 
@@ -89,31 +87,13 @@ def _eval(out: Path, quiet: bool, **settings: Any) -> None:
     typer.echo(f"wrote {out}/{', '.join(wrote)} in {time.perf_counter() - t0:.0f} s")
 
 
-def _command() -> Callable[..., None]:
-    """``dlotk eval``: one option per :class:`~dlotk.eval.evaluate.EvalConfig` setting."""
-    first = inspect.Parameter(
-        "out",
-        inspect.Parameter.KEYWORD_ONLY,
-        annotation=Path,
-        default=typer.Option(..., "--out", "-o", help="Output folder (new or empty; created)."),
-    )
-    last = inspect.Parameter(
-        "quiet",
-        inspect.Parameter.KEYWORD_ONLY,
-        annotation=bool,
-        default=typer.Option(False, "--quiet", "-q", help="No progress bar."),
-    )
-
-    def command(out: Path, quiet: bool, **settings: Any) -> None:
-        _eval(out, quiet, **parse_settings(EvalConfig, settings))
-
-    command.__signature__ = inspect.Signature([first, *config_parameters(EvalConfig, "eval"), last])  # type: ignore[attr-defined]
-    command.__name__ = command.__qualname__ = "eval_command"
-    command.__doc__ = "Evaluate controllers (see HELP)."
-    return one_line_errors(command)
-
-
-eval_command = _command()
+eval_command = config_command(
+    EvalConfig,
+    "eval",
+    _eval,
+    ("out", typer.Option(..., "--out", "-o", help="Output folder (new or empty; created).")),
+    "Evaluate controllers (see HELP).",
+)
 
 
 DEMO_HELP = """The main job in one command: the two-stage controller (shipped policies) against the servo alone.

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -19,7 +18,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from dlotk.cli.common import config_parameters, one_line_errors, parse_settings, reflow
+from dlotk.cli.common import config_command, one_line_errors, reflow
 from dlotk.logs import SKIP_BAD_HELP
 from dlotk.progress import Progress as ProgressReport
 from dlotk.rl.run_config import PROFILES, SAC_OVERRIDES, Algo, TrainRunConfig
@@ -215,7 +214,6 @@ _RUN_DIR = typer.Option(
     "-r",
     help="Run directory (new or empty; an existing run of this command in it is resumed).",
 )
-_QUIET = typer.Option(False, "--quiet", "-q", help="No progress bar.")
 
 
 def train_command(algo: Algo) -> Callable[..., None]:
@@ -224,18 +222,15 @@ def train_command(algo: Algo) -> Callable[..., None]:
     The options are built from the config's field declarations (flag, help, switch form), so a
     setting is declared once; a setting a profile sets defaults to the profile's value.
     """
-
-    def command(run_dir: Path, quiet: bool, **settings: Any) -> None:
-        _run(algo, run_dir, quiet, **parse_settings(TrainRunConfig, settings))
-
     profile_set = {k for overlay in (*PROFILES.values(), SAC_OVERRIDES) for k in overlay}
-    first = inspect.Parameter("run_dir", inspect.Parameter.KEYWORD_ONLY, default=_RUN_DIR, annotation=Path)
-    last = inspect.Parameter("quiet", inspect.Parameter.KEYWORD_ONLY, default=_QUIET, annotation=bool)
-    options = config_parameters(TrainRunConfig, algo, profile_set)
-    command.__signature__ = inspect.Signature([first, *options, last])  # type: ignore[attr-defined]
-    command.__name__ = command.__qualname__ = algo
-    command.__doc__ = f"Train with {algo} (see RUN_HELP)."
-    return one_line_errors(command)
+    return config_command(
+        TrainRunConfig,
+        algo,
+        lambda run_dir, quiet, **settings: _run(algo, run_dir, quiet, **settings),
+        ("run_dir", _RUN_DIR),
+        f"Train with {algo} (see RUN_HELP).",
+        profile_set,
+    )
 
 
 mbpo = train_command("mbpo")
