@@ -105,37 +105,6 @@ def reflow(text: str) -> str:
     return "\n\n".join(out)
 
 
-def backend_option(local: str, ray: str, what: str = "") -> Any:
-    """The ``--backend local|ray`` option of the commands that can run on Ray.
-
-    Args:
-        local: What the local backend does (``"threads here"``).
-        ray: What runs as Ray tasks.
-        what: A lead-in naming the work that moves (``"Where X runs: "``).
-    """
-    # "\[" keeps rich markup from reading "[ray]" as a style tag and dropping it.
-    return typer.Option(
-        "local", "--backend", help=f"{what}local ({local}) | ray ({ray}; pip install 'dlotk\\[ray]')."
-    )
-
-
-def visuals_option() -> Any:
-    """The ``--visuals/--no-visuals`` option of every command that logs episodes."""
-    return typer.Option(
-        True,
-        "--visuals/--no-visuals",
-        help="Also log the Foxglove topics (cable, target, grippers), so rerun and Foxglove draw an "
-        "episode file by itself; --no-visuals keeps the training record only (2.3x smaller).",
-    )
-
-
-def address_option(cpus: str) -> Any:
-    """The ``--address`` option: a Ray cluster, else a local one of ``cpus`` (a flag) CPUs."""
-    return typer.Option(
-        None, "--address", help=f"Ray cluster address (default: a local cluster of {cpus} CPUs)."
-    )
-
-
 def config_parameters(
     config_cls: type, command: str, profile_set: Collection[str] = ()
 ) -> list[inspect.Parameter]:

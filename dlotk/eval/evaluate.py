@@ -26,7 +26,7 @@ from dlotk.eval.metrics import CaseResult
 from dlotk.eval.report import plot_case, table_rows, write_tables
 from dlotk.eval.runner import CONTROLLERS, ControllerSpec, RunConfig, run_suite, stiffer
 from dlotk.eval.suites import EvalSuite, resolve_suite
-from dlotk.logs import SKIP_BAD_HELP
+from dlotk.logs import SKIP_BAD_HELP, VISUALS_HELP
 from dlotk.outputs import claim_folder
 from dlotk.progress import Progress, ProgressFn
 from dlotk.scale import BACKENDS, check_backend, ray_session, require_ray
@@ -143,13 +143,7 @@ class EvalConfig:
         None, "--address", "Ray cluster address (default: a local cluster of --workers CPUs)."
     )
     command: str = "dlotk eval"
-    visuals: bool = setting(
-        True,
-        "--visuals",
-        "Also log the Foxglove topics (cable, target, grippers), so rerun and Foxglove draw an episode "
-        "file by itself; --no-visuals keeps the training record only (2.3x smaller).",
-        off="--no-visuals",
-    )
+    visuals: bool = setting(True, "--visuals", VISUALS_HELP, off="--no-visuals")
     skip_bad: bool = setting(False, "--skip-bad", SKIP_BAD_HELP)
 
     def __post_init__(self) -> None:

@@ -13,6 +13,7 @@ from typing import Any, Literal
 
 from dlotk.constants import EPS_HANDOVER, EPS_RL, GAMMA
 from dlotk.errors import DlotkError
+from dlotk.logs import VISUALS_HELP
 from dlotk.rl.goals import GENERATORS, VARIANTS
 from dlotk.scale import BACKENDS, check_backend
 from dlotk.settings import check_ranges, flags_of, setting
@@ -25,11 +26,6 @@ CANDIDATES_PER_TASK = 250
 """Candidate goals per Ray task (1,250 trajectories at K = 5): 20 tasks for the paper's
 M = 5000, enough to balance a few machines' CPUs, each large enough that the per-task cost
 (scheduling, the model rebuilt once per worker and epoch) stays small against its work."""
-
-VISUALS_HELP = (
-    "Also log the Foxglove topics (cable, target, grippers), so rerun and Foxglove draw an "
-    "episode file by itself; --no-visuals keeps the training record only (2.3x smaller)."
-)
 
 
 def _curriculum_from_flag(value: str) -> str:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from dlotk.constants import OBS_DIM
+from dlotk.logs import VISUALS_HELP
 from dlotk.progress import Progress, ProgressFn
 from dlotk.scale import BACKENDS, check_backend, ray_session
 from dlotk.settings import check_ranges, flags_of, setting
@@ -102,13 +103,7 @@ class CollectConfig:
         "--goals",
         "Target shapes (.npy (N,13,2) or .csv, 26 numbers a line); episode j logs goal j mod N.",
     )
-    visuals: bool = setting(
-        True,
-        "--visuals",
-        "Also log the Foxglove topics (cable, target, grippers), so rerun and Foxglove draw an "
-        "episode file by itself; --no-visuals keeps the training record only (2.3x smaller).",
-        off="--no-visuals",
-    )
+    visuals: bool = setting(True, "--visuals", VISUALS_HELP, off="--no-visuals")
     backend: str = setting(
         "local",
         "--backend",
