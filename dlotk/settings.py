@@ -2,7 +2,7 @@
 
 A command's config dataclass declares each field that a user sets with :func:`setting`; from
 those declarations alone the command line is built (:func:`dlotk.cli.common.config_options`),
-the ranges are checked (:func:`check_ranges`), and a run's record writes the command that sets
+the ranges and choices are checked (:func:`check_settings`), and a run's record writes the command that sets
 it again (:func:`dlotk.rl.export.reproduce_command`). Nothing about a flag is written twice.
 
 The library speaks in fields: validation errors name ``field=value``, and the command line
@@ -75,19 +75,29 @@ def flags_of(cls: type) -> dict[str, Flag]:
     return {f.name: f.metadata[FLAG] for f in fields(cls) if FLAG in f.metadata}
 
 
-def check_ranges(config: Any) -> None:
-    """Check every numeric setting of ``config`` against its declared range.
+def check_settings(config: Any) -> None:
+    """Check every declared setting of ``config``: numbers against their range, text against its choices.
+
+    A setting whose flag parses its text (``Flag.parse``) holds the parsed value, so its
+    choices, which are the flag's, are left to the config. A repeatable option (a tuple
+    field) is checked value by value.
 
     Raises:
-        ValueError: ``field=value is out of range [lo, hi]`` for the first one outside.
+        ValueError: ``field=value is out of range [lo, hi]`` or ``field='value' is not one
+            of ...`` for the first one outside.
     """
     for name, flag in flags_of(type(config)).items():
+        value = getattr(config, name)
+        values = value if isinstance(value, tuple) else (value,)
+        if flag.choices and flag.parse is None:
+            for v in values:
+                if v not in flag.choices:
+                    raise ValueError(f"{name}={v!r} is not one of {', '.join(flag.choices)}")
         if flag.lo is None and flag.hi is None:
             continue
         lo = -math.inf if flag.lo is None else flag.lo
         hi = math.inf if flag.hi is None else flag.hi
-        value = getattr(config, name)
-        for v in value if isinstance(value, tuple) else (value,):  # a repeatable option: each value
+        for v in values:
             if v is None or isinstance(v, (str, bool)):
                 continue
             if not (math.isfinite(v) and lo <= v <= hi):

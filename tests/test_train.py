@@ -583,6 +583,8 @@ def _setting_values(algo: str) -> Any:
             draws[name] = st.one_of(st.just("auto"), st.integers(1, 20_000))
         elif flag.choices:
             draws[name] = st.sampled_from(flag.choices).map(flag.parse or (lambda v: v))
+        elif name == "device":  # free text (cuda:N allowed), checked where the agent is built
+            draws[name] = st.sampled_from(["auto", "cpu", "cuda", "cuda:1"])
         elif name == "init_dataset":
             draws[name] = st.just(Path("data/init"))
         elif isinstance(TrainRunConfig.__dataclass_fields__[name].default, int):

@@ -30,7 +30,7 @@ from dlotk.logs import SKIP_BAD_HELP, VISUALS_HELP
 from dlotk.outputs import claim_folder
 from dlotk.progress import Progress, ProgressFn
 from dlotk.scale import BACKENDS, check_backend, ray_session, require_ray
-from dlotk.settings import check_ranges, setting
+from dlotk.settings import check_settings, setting
 from dlotk.sim.config import EnvConfig
 
 PROTOCOLS = {"toolkit": (True, 20), "paper": (False, 0)}
@@ -149,26 +149,20 @@ class EvalConfig:
     def __post_init__(self) -> None:
         if not self.controllers:
             raise ValueError("give at least one --controller")
-        for c in self.controllers:
-            if c not in CONTROLLERS:
-                raise ValueError(f"controllers={c!r} is not one of {', '.join(CONTROLLERS)}")
-        if len(set(self.controllers)) != len(self.controllers):
-            raise ValueError(f"controllers= lists a controller twice: {', '.join(self.controllers)}")
         if not self.suites:
             raise ValueError("give at least one --suite")
-        check_ranges(self)
+        check_backend(self.backend, self.address)
+        check_settings(self)  # ranges, and the controllers' and protocols' names
+        if len(set(self.controllers)) != len(self.controllers):
+            raise ValueError(f"controllers= lists a controller twice: {', '.join(self.controllers)}")
         if not (math.isfinite(self.threshold) and 0 < self.threshold < 1):
             raise ValueError(f"threshold={self.threshold} is out of range (0, 1) m")
-        for p in self.protocols:
-            if p not in PROTOCOLS:
-                raise ValueError(f"protocols={p!r} is not one of {', '.join(PROTOCOLS)}")
         if len(set(self.protocols)) != len(self.protocols):
             raise ValueError(f"protocols= lists a protocol twice: {', '.join(self.protocols)}")
         if self.protocols and (not self.shield or self.stall_steps != PROTOCOLS["toolkit"][1]):
             raise ValueError(
                 "--protocol sets the safety layer and the stall handover itself; leave out --no-shield and --stall-steps"
             )
-        check_backend(self.backend, self.address)
 
     def conditions(self) -> list[tuple[str, bool, int]]:
         """Each protocol to run, as ``(name, shield, stall_steps)``."""

@@ -16,7 +16,7 @@ from dlotk.errors import DlotkError
 from dlotk.logs import VISUALS_HELP
 from dlotk.rl.goals import GENERATORS, VARIANTS
 from dlotk.scale import BACKENDS, check_backend
-from dlotk.settings import check_ranges, flags_of, setting
+from dlotk.settings import check_settings, flags_of, setting
 from dlotk.sim.config import UNSAFE_COSTS, EnvConfig, InitMode, RewardConfig
 
 Algo = Literal["mbpo", "sac"]
@@ -197,7 +197,6 @@ class TrainRunConfig:
         "auto",
         "--device",
         "auto (CUDA when present) | cpu | cuda.",
-        choices=("auto", "cpu", "cuda"),
         always=True,
     )
     threads: int = setting(2, "--threads", "Torch and physics threads.", lo=1, hi=256, always=True)
@@ -357,10 +356,6 @@ class TrainRunConfig:
     def __post_init__(self) -> None:
         if self.algo not in ("mbpo", "sac"):
             raise ValueError(f"algo={self.algo!r} is not one of mbpo, sac")
-        for name in ("profile", "init", "device", "unsafe_cost"):
-            choices = FLAGS[name].choices
-            if getattr(self, name) not in choices:
-                raise ValueError(f"{name}={getattr(self, name)!r} is not one of {', '.join(choices)}")
         if self.goal_generator not in GENERATORS:
             raise ValueError(f"goal_generator={self.goal_generator!r} is not one of {', '.join(GENERATORS)}")
         if self.algo == "sac" and self.goal_generator != "uniform":
@@ -378,7 +373,7 @@ class TrainRunConfig:
             raise ValueError(
                 f"curriculum_candidates={self.curriculum_candidates!r} must be a count or 'auto'"
             )
-        check_ranges(self)
+        check_settings(self)
         # The settings no flag sets (Python API only) have their ranges here.
         ranges: tuple[tuple[str, int, int, int], ...] = (
             ("batch_size", self.batch_size, 1, 1_000_000),

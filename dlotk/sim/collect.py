@@ -22,7 +22,7 @@ from dlotk.constants import OBS_DIM
 from dlotk.logs import VISUALS_HELP
 from dlotk.progress import Progress, ProgressFn
 from dlotk.scale import BACKENDS, check_backend, ray_session
-from dlotk.settings import check_ranges, flags_of, setting
+from dlotk.settings import check_settings, flags_of, setting
 from dlotk.sim.config import EnvConfig, InitMode
 from dlotk.sim.env import VecDLOEnv
 from dlotk.sim.explore import ExploreMode, Explorer
@@ -123,12 +123,8 @@ class CollectConfig:
     env: EnvConfig = field(default_factory=lambda: EnvConfig(terminate_on_success=False))
 
     def __post_init__(self) -> None:
-        check_ranges(self)
-        for name in ("init", "explorer"):
-            choices = flags_of(CollectConfig)[name].choices
-            if getattr(self, name) not in choices:
-                raise ValueError(f"{name}={getattr(self, name)!r} is not one of {', '.join(choices)}")
         check_backend(self.backend, self.address)
+        check_settings(self)
 
     def command_line(self) -> str:
         """The ``dlotk collect`` command that makes these episodes again (the card shows it).
