@@ -92,11 +92,17 @@ collect = config_command(
     CollectConfig,
     "collect",
     _collect,
-    (
-        "out",
-        typer.Option(
-            ..., "--out", "-o", help="Dataset folder (created, or a dataset of dlotk collect appended to)."
-        ),
-    ),
+    [
+        (
+            "out",
+            typer.Option(
+                ...,
+                "--out",
+                "-o",
+                help="Dataset folder (created, or a dataset of dlotk collect appended to).",
+            ),
+            Path,
+        )
+    ],
     "Collect exploration episodes (see HELP).",
 )

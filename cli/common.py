@@ -8,8 +8,7 @@ import inspect
 import re
 import types
 import typing
-from collections.abc import Callable, Collection, Mapping
-from pathlib import Path
+from collections.abc import Callable, Collection, Mapping, Sequence
 from typing import Any, ParamSpec, TypeVar
 
 import typer
@@ -163,37 +162,40 @@ def config_command(
     config_cls: type,
     command: str,
     run: Callable[..., None],
-    target: tuple[str, Any],
+    targets: Sequence[tuple[str, Any, Any]],
     doc: str,
     profile_set: Collection[str] = (),
 ) -> Callable[..., None]:
     """A typer command whose options are ``config_cls``'s declared settings (:func:`config_parameters`).
 
-    The command takes its target first (the output folder or run directory), then one option
-    per setting, then ``--quiet``, and calls ``run(target, quiet, **settings)`` with the
-    settings as the config takes them (:func:`parse_settings`); errors are one line
+    The command takes its targets first (the inputs and the output folder or run directory),
+    then one option per setting, then ``--quiet``, and calls ``run(*targets, quiet, **settings)``
+    with the settings as the config takes them (:func:`parse_settings`); errors are one line
     (:func:`one_line_errors`), with field names written as the flags.
 
     Args:
         config_cls: The command's config dataclass.
         command: The command's name (for flags only some commands have).
         run: What the command does.
-        target: ``(parameter name, its typer option)``, a path.
+        targets: ``(parameter name, its typer argument or option, its annotation)`` each.
         doc: The command's one-line docstring.
         profile_set: Fields a profile sets (their options default to the profile's value).
     """
-    name, option = target
-    first = inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=Path)
+    heads = [
+        inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=annotation)
+        for name, option, annotation in targets
+    ]
     quiet = inspect.Parameter(
         "quiet", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
         default=typer.Option(False, "--quiet", "-q", help="No progress bar."),
     )  # fmt: skip
 
     def body(**values: Any) -> None:
-        head, q = values.pop(name), values.pop("quiet")
-        run(head, q, **parse_settings(config_cls, values))
+        head = [values.pop(p.name) for p in heads]
+        q = values.pop("quiet")
+        run(*head, q, **parse_settings(config_cls, values))
 
-    params = [first, *config_parameters(config_cls, command, profile_set), quiet]
+    params = [*heads, *config_parameters(config_cls, command, profile_set), quiet]
     body.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
     body.__name__ = body.__qualname__ = command.replace("-", "_")
     body.__doc__ = doc

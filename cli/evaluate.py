@@ -91,7 +91,7 @@ eval_command = config_command(
     EvalConfig,
     "eval",
     _eval,
-    ("out", typer.Option(..., "--out", "-o", help="Output folder (new or empty; created).")),
+    [("out", typer.Option(..., "--out", "-o", help="Output folder (new or empty; created)."), Path)],
     "Evaluate controllers (see HELP).",
 )
 

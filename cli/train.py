@@ -19,7 +19,7 @@ from rich.progress import (
 )
 
 from dlotk.cli.common import config_command, one_line_errors, reflow
-from dlotk.logs import SKIP_BAD_HELP
+from dlotk.models.config import FitDatasetConfig
 from dlotk.progress import Progress as ProgressReport
 from dlotk.rl.run_config import PROFILES, SAC_OVERRIDES, Algo, TrainRunConfig
 
@@ -62,63 +62,25 @@ Examples:
 """
 
 
-@one_line_errors
-def model(
-    datasets: list[Path] = typer.Argument(..., help="Dataset folders (their transitions are pooled)."),
-    out: Path = typer.Option(
-        ...,
-        "--out",
-        "-o",
-        help="Output folder for model.pt and the report (new, empty or an earlier model's).",
-    ),
-    members: int = typer.Option(7, "--members", help="Ensemble size B."),
-    elites: int = typer.Option(5, "--elites", help="Elites B' (best holdout NLL)."),
-    hidden: int = typer.Option(256, "--hidden", help="LSTM hidden units per direction."),
-    max_epochs: int = typer.Option(200, "--max-epochs", help="Cap on passes over the data."),
-    patience: int = typer.Option(
-        5, "--patience", help="Epochs without holdout improvement before a member stops."
-    ),
-    time_limit: float | None = typer.Option(
-        None, "--time-limit", help="Cap on training time (s), after the first batch (kernel compilation)."
-    ),
-    holdout: float = typer.Option(0.2, "--holdout", help="Holdout fraction."),
-    seed: int = typer.Option(0, "--seed", help="Seed of weights, split and bootstraps."),
-    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
-    precision: str = typer.Option("auto", "--precision", help="auto (bf16 on AMX/CUDA) | fp32 | bf16."),
-    skip_bad: bool = typer.Option(False, "--skip-bad", help=SKIP_BAD_HELP),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
-) -> None:
+def _model(datasets: list[Path], out: Path, quiet: bool, **settings: Any) -> None:
     """Fit the dynamics ensemble (see MODEL_HELP)."""
-    from dlotk.models.ensemble import EnsembleConfig
-    from dlotk.models.fit_dataset import FitDatasetConfig, fit_dataset, load_fit_data, member_rows
-    from dlotk.models.fitting import FitConfig
+    from dlotk.models.fit_dataset import fit_dataset, load_fit_data, member_rows
 
-    cfg = FitDatasetConfig(
-        datasets=tuple(datasets),
-        out=out,
-        ensemble=EnsembleConfig(
-            n_members=members, n_elites=elites, hidden=hidden, device=device, seed=seed,
-            precision=precision,  # type: ignore[arg-type]  # validated by EnsembleConfig
-        ),
-        train=FitConfig(
-            max_epochs=max_epochs, patience=patience, time_limit_s=time_limit, holdout_fraction=holdout, seed=seed
-        ),
-        skip_bad=skip_bad,
-    )  # fmt: skip
+    cfg = FitDatasetConfig(datasets=tuple(datasets), out=out, **settings)
     data = load_fit_data(cfg)  # datasets and output folder checked before the bar opens
     console = Console(stderr=True)
     with Progress(
         TextColumn("[bold]model"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[live]}"),
         TimeElapsedColumn(), console=console, disable=quiet,
     ) as bar:  # fmt: skip
-        task = bar.add_task("fit", total=max_epochs, live="")
+        task = bar.add_task("fit", total=cfg.max_epochs, live="")
 
         def on_epoch(epoch: int, _model: Any) -> None:
             bar.update(task, completed=epoch, live=f"epoch {epoch}")
 
         _, report = fit_dataset(cfg, on_epoch, data)
     typer.echo(
-        f"trained {members} members on {report.n_train} transitions ({report.n_holdout} held out): "
+        f"trained {cfg.members} members on {report.n_train} transitions ({report.n_holdout} held out): "
         f"{report.epochs} epochs, stopped by {report.stopped_by}, {report.wall_time_s:.1f} s "
         f"({report.setup_time_s:.1f} s of it setup and kernel compilation, outside --time-limit)"
     )
@@ -130,6 +92,27 @@ def model(
             f"| {r['member']} | {r['holdout_nll']:.4f} | {r['holdout_mse']:.4f} | {r['best_epoch']} | {elite} |"
         )
     typer.echo(f"elites {report.elites}; wrote {out / 'model.pt'}, report.json, members.md/.csv")
+
+
+model = config_command(
+    FitDatasetConfig,
+    "model",
+    _model,
+    [
+        ("datasets", typer.Argument(..., help="Dataset folders (their transitions are pooled)."), list[Path]),
+        (
+            "out",
+            typer.Option(
+                ...,
+                "--out",
+                "-o",
+                help="Output folder for model.pt and the report (new, empty or an earlier model's).",
+            ),
+            Path,
+        ),
+    ],
+    "Fit the dynamics ensemble (see MODEL_HELP).",
+)
 
 
 def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
@@ -227,7 +210,7 @@ def train_command(algo: Algo) -> Callable[..., None]:
         TrainRunConfig,
         algo,
         lambda run_dir, quiet, **settings: _run(algo, run_dir, quiet, **settings),
-        ("run_dir", _RUN_DIR),
+        [("run_dir", _RUN_DIR, Path)],
         f"Train with {algo} (see RUN_HELP).",
         profile_set,
     )

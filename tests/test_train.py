@@ -286,6 +286,21 @@ def test_train_model_reports_members_and_elites(tmp_path: Path) -> None:
     one_line_error(invoke("train", "model", str(tmp_path / "nope"), "--out", str(out)), "does not exist")
 
 
+def test_train_model_options_are_its_config_and_name_the_flags(tmp_path: Path) -> None:
+    """``dlotk train model`` is built from FitDatasetConfig; its defaults are the model configs' own."""
+    from dlotk.models.config import EnsembleConfig, FitConfig, FitDatasetConfig
+    from dlotk.settings import flags_of
+
+    cfg = FitDatasetConfig(datasets=(tmp_path,), out=tmp_path / "m")
+    assert cfg.ensemble == EnsembleConfig() and cfg.train == FitConfig()
+    text = invoke("train", "model", "--help").output
+    assert all(flag.name in text for flag in flags_of(FitDatasetConfig).values())
+    src = str(tmp_path)
+    one_line_error(invoke("train", "model", src, "--out", str(tmp_path / "m"), "--elites", "9"), "--elites 9")
+    one_line_error(invoke("train", "model", src, "--out", str(tmp_path / "m"), "--precision", "fp8"), "'fp8'")
+    assert not (tmp_path / "m").exists()
+
+
 def test_train_backend_options_are_checked(tmp_path: Path) -> None:
     run = str(tmp_path / "r")
     one_line_error(

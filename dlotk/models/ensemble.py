@@ -26,9 +26,9 @@ A constant feature (std below 1e-8, e.g. yaw never used) gets std 1.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import fields, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
@@ -37,6 +37,7 @@ from torch.nn import functional
 
 from dlotk.constants import ACTION_DIM, N_KEYPOINTS
 from dlotk.errors import DlotkError
+from dlotk.models.config import EnsembleConfig, Precision
 from dlotk.models.lstm import CellKernels, bilstm_head, compile_available, stacked_weight
 from dlotk.provenance import cpu
 
@@ -45,7 +46,6 @@ FORMAT_VERSION = 1
 N_FEATURES = 2 + ACTION_DIM
 """Inputs per keypoint: its (x, y) and the action (6)."""
 
-Precision = Literal["auto", "fp32", "bf16"]
 ArrayLike = Tensor | np.ndarray
 
 
@@ -101,72 +101,6 @@ def resolve_precision(precision: Precision, device: torch.device) -> torch.dtype
         has_units = cpu_bf16_unit() is not None
         return torch.bfloat16 if has_units and torch.backends.mkldnn.is_available() else torch.float32
     return torch.float32
-
-
-@dataclass(frozen=True)
-class EnsembleConfig:
-    """Shape and numerics of the ensemble; saved with every checkpoint.
-
-    Attributes:
-        n_members: Ensemble size B (paper: 7).
-        n_elites: Elite count B' (paper: 5), chosen after each training round.
-        hidden: LSTM hidden units per direction (paper: 256).
-        precision: ``"auto"`` (bf16 where the hardware has bf16 matmul units: CPUs with AMX
-            or AVX512-BF16, CUDA; :func:`resolve_precision`), ``"fp32"`` or ``"bf16"``. Only the per-step matmul uses it (recurrence,
-            input projection and bias stacked into one; in bf16 the input part is split into
-            high and low halves, see :mod:`dlotk.models.lstm`); gate math, cell state and head
-            are always fp32. At hidden 256, bf16 predictions are within about 2e-4 of fp32
-            (normalised units, 7 members, 1024 random states).
-        device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``, ``"cuda:1"``, ...
-        compile: Fuse the elementwise LSTM cell with ``torch.compile`` (``"auto"``: when a
-            compiler for the device is present). Costs a few seconds once per process
-            (cached on disk afterwards), and about 3x less time per step on a CPU.
-        min_logvar_init: Initial lower log-variance bound (normalised units).
-        max_logvar_init: Initial upper log-variance bound (normalised units).
-        logvar_bound_weight: Weight of the penalty ``sum(max) - sum(min)`` on the bounds.
-        predict_chunk: Samples per chunk in :meth:`Ensemble.predict`, which bounds the memory
-            of the input projections of all 13 steps. 1024: for the curriculum's 25,000-sample
-            batches, chunk sizes 512-4096 ran within this machine's noise of each other.
-        seed: Seed of the weight initialisation.
-    """
-
-    n_members: int = 7
-    n_elites: int = 5
-    hidden: int = 256
-    precision: Precision = "auto"
-    device: str = "auto"
-    compile: bool | Literal["auto"] = "auto"
-    min_logvar_init: float = -10.0
-    max_logvar_init: float = 0.5
-    logvar_bound_weight: float = 0.01
-    predict_chunk: int = 1024
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if not 1 <= self.n_members <= 1024:
-            raise ValueError(f"n_members={self.n_members} must be in [1, 1024]")
-        if not 1 <= self.n_elites <= self.n_members:
-            raise ValueError(f"n_elites={self.n_elites} must be in [1, n_members={self.n_members}]")
-        if not 1 <= self.hidden <= 8192:
-            raise ValueError(f"hidden={self.hidden} must be in [1, 8192]")
-        if self.precision not in ("auto", "fp32", "bf16"):
-            raise ValueError(f"precision={self.precision!r} is not one of 'auto', 'fp32', 'bf16'")
-        if self.compile not in ("auto", True, False):
-            raise ValueError(f"compile={self.compile!r} is not one of 'auto', True, False")
-        if not (math.isfinite(self.min_logvar_init) and math.isfinite(self.max_logvar_init)):
-            raise ValueError("log-variance bounds must be finite")
-        if self.min_logvar_init >= self.max_logvar_init:
-            raise ValueError(
-                f"min_logvar_init={self.min_logvar_init} must be below max_logvar_init={self.max_logvar_init}"
-            )
-        if not (math.isfinite(self.logvar_bound_weight) and self.logvar_bound_weight >= 0):
-            raise ValueError(f"logvar_bound_weight={self.logvar_bound_weight} must be finite and >= 0")
-        if self.predict_chunk < 1:
-            raise ValueError(f"predict_chunk={self.predict_chunk} must be >= 1")
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain dict (for checkpoints and logs)."""
-        return asdict(self)
 
 
 def _as_tensor(a: ArrayLike, device: torch.device, dtype: torch.dtype = torch.float32) -> Tensor:

@@ -4,48 +4,16 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from dlotk.errors import DlotkError
-from dlotk.models.ensemble import Ensemble, EnsembleConfig
-from dlotk.models.fitting import FitConfig, FitReport, fit
+from dlotk.models.config import FitDatasetConfig
+from dlotk.models.ensemble import Ensemble
+from dlotk.models.fitting import FitReport, fit
 
-
-@dataclass(frozen=True)
-class FitDatasetConfig:
-    """What ``dlotk train model`` does; validated on creation.
-
-    Attributes:
-        datasets: One or more dataset folders whose transitions are pooled.
-        out: Folder for ``model.pt`` (``Ensemble.load``), ``report.json`` and ``members.md/.csv``.
-        ensemble: Ensemble shape and numerics.
-        train: The training round.
-        skip_bad: Leave unreadable episode files out (a warning each) instead of failing.
-    """
-
-    datasets: tuple[Path, ...]
-    out: Path
-    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
-    train: FitConfig = field(default_factory=FitConfig)
-    skip_bad: bool = False
-
-    def __post_init__(self) -> None:
-        if not self.datasets:
-            raise ValueError("give at least one dataset folder")
-        for d in self.datasets:
-            p = Path(d)
-            if p.is_file():
-                raise DlotkError(
-                    f"{d} is a file, not a dataset folder; give the folder holding dataset.json "
-                    f"(for an episode file, the folder above its episodes/ folder: {p.parent.parent})"
-                    if p.parent.name == "episodes"
-                    else f"{d} is a file, not a dataset folder; give the folder holding dataset.json"
-                )
-            if not p.exists():
-                raise DlotkError(f"dataset {d} does not exist; collect one with `dlotk collect --out {d}`")
-
+__all__ = ["CREATED_BY", "FitDatasetConfig", "fit_dataset", "load_fit_data", "member_rows"]
 
 CREATED_BY = "dlotk train model"
 """What ``report.json`` records as its maker."""

@@ -35,13 +35,14 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from dlotk.errors import DlotkError
+from dlotk.models.config import FitConfig
 from dlotk.models.ensemble import Ensemble
 
 # The clock of the time cap; a module attribute so a test can drive the cap with a fake clock.
@@ -54,67 +55,6 @@ class TransitionLike(Protocol):
     X: Any
     dr: Any
     X_next: Any
-
-
-@dataclass(frozen=True)
-class FitConfig:
-    """One training round of the ensemble.
-
-    Attributes:
-        lr: Adam learning rate.
-        batch_size: Samples per member per step.
-        max_epochs: Upper bound on epochs (passes over each member's bootstrap sample).
-        patience: Epochs without holdout improvement after which a member is done.
-        holdout_fraction: Fraction of transitions held out for early stopping and elites.
-        holdout_metric: ``"nll"`` (default) or ``"mse"``: the score for early stopping and elites.
-        time_limit_s: Cap on the round's training time in seconds (``None``: no cap). The
-            clock starts after the first training batch: the first calls of a process compile
-            the cell kernels (on one busy CPU core: 23 s with Inductor's disk cache warm,
-            99 s cold), which a 30 s cap would otherwise spend whole, leaving the first model
-            of a run one epoch (seen in training). That setup is reported on its own
-            (:attr:`FitReport.setup_time_s`); the rest of the round, the final holdout
-            scoring included, stays within the cap: a batch that would not fit is not begun.
-        seed: Seed of the split, bootstraps and shuffles.
-        weight_decay: Decoupled weight decay (AdamW) on the network weights; the log-variance
-            bounds are not decayed (their own penalty keeps them tight).
-        eval_batch_size: Samples per forward pass when scoring the holdout.
-        min_improvement: Relative improvement of the holdout score that counts as better
-            (0: any decrease).
-    """
-
-    lr: float = 1e-3
-    batch_size: int = 256
-    max_epochs: int = 200
-    patience: int = 5
-    holdout_fraction: float = 0.2
-    holdout_metric: Literal["nll", "mse"] = "nll"
-    time_limit_s: float | None = None
-    seed: int = 0
-    weight_decay: float = 1e-5
-    eval_batch_size: int = 4096
-    min_improvement: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.lr) and 0 < self.lr < 1):
-            raise ValueError(f"lr={self.lr} must be in (0, 1)")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size={self.batch_size} must be >= 1")
-        if self.max_epochs < 1:
-            raise ValueError(f"max_epochs={self.max_epochs} must be >= 1")
-        if self.patience < 1:
-            raise ValueError(f"patience={self.patience} must be >= 1")
-        if not 0 < self.holdout_fraction < 1:
-            raise ValueError(f"holdout_fraction={self.holdout_fraction} must be in (0, 1)")
-        if self.holdout_metric not in ("nll", "mse"):
-            raise ValueError(f"holdout_metric={self.holdout_metric!r} is not one of 'nll', 'mse'")
-        if self.time_limit_s is not None and not (math.isfinite(self.time_limit_s) and self.time_limit_s > 0):
-            raise ValueError(f"time_limit_s={self.time_limit_s} must be positive (or None for no cap)")
-        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
-            raise ValueError(f"weight_decay={self.weight_decay} must be >= 0")
-        if self.eval_batch_size < 1:
-            raise ValueError(f"eval_batch_size={self.eval_batch_size} must be >= 1")
-        if not 0 <= self.min_improvement < 1:
-            raise ValueError(f"min_improvement={self.min_improvement} must be in [0, 1)")
 
 
 @dataclass
