@@ -6,14 +6,15 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import typer
 from rich.console import Console
 from rich.live import Live
 from rich.text import Text
 
-from dlotk.cli.common import one_line_errors
-from dlotk.constants import EPS_HANDOVER
+from dlotk.cli.common import config_command
+from dlotk.hw.config import RigRunConfig
 from dlotk.progress import Progress as ProgressReport
 
 HELP = """Run a controller on the rig (two UR arms, overhead camera) or on its simulated twin, logging every frame to MCAP.
@@ -36,49 +37,11 @@ Examples:
 """
 
 
-@one_line_errors
-def run_command(
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder (new or empty; created)."),
-    rig: str = typer.Option("sim-twin", "--rig", help="sim-twin, or a rig TOML file."),
-    controller: str = typer.Option("two-stage", "--controller", "-c", help="two-stage, servo, rl or mpc."),
-    policy: Path | None = typer.Option(
-        None, "--policy", help="Policy (or MPC model) file; default: the shipped one."
-    ),
-    target: str = typer.Option(..., "--target", "-t", help="Target file, suite folder, straight or diverse."),
-    cases: int | None = typer.Option(None, "--cases", help="Only the first N targets."),
-    max_steps: int = typer.Option(250, "--max-steps", help="Decisions (0.2 s each) per target."),
-    stop_on_success: bool = typer.Option(
-        True, "--stop-on-success/--no-stop-on-success", help="End a target at the first decision below 10 mm."
-    ),
-    dry_run: bool = typer.Option(False, "--dry-run", help="Print the commands instead of sending them."),
-    eps: float = typer.Option(EPS_HANDOVER, "--eps", help="Two-stage switching threshold (m)."),
-    stall_steps: int = typer.Option(
-        20, "--stall-steps", help="Two-stage stall handover (0: the paper's rule)."
-    ),
-    image_every: int = typer.Option(
-        1, "--image-every", help="Log every N-th camera frame as JPEG (0: none)."
-    ),
-    drop: float = typer.Option(0.0, "--drop", help="Twin: probability that a camera frame is dropped."),
-    occlude: list[int] = typer.Option([], "--occlude", help="Twin: hide this marker (repeatable)."),
-    occlude_from: int = typer.Option(0, "--occlude-from", help="Twin: first frame of the occlusion."),
-    occlude_until: int | None = typer.Option(None, "--occlude-until", help="Twin: first frame after it."),
-    noise: float = typer.Option(0.0, "--noise", help="Twin: Gaussian image noise (grey levels)."),
-    refuse: list[int] = typer.Option(
-        [], "--refuse", help="Twin: the left arm refuses command N (repeatable)."
-    ),
-    plots: bool = typer.Option(True, "--plots/--no-plots", help="Error-curve PNGs."),
-    replay: bool = typer.Option(True, "--replay/--no-replay", help="The rerun recording OUT/replay.rrd."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No live status line."),
-) -> None:
+def _run(out: Path, target: str, quiet: bool, **settings: Any) -> None:
     """Run a controller on the rig or its twin (see HELP)."""
-    from dlotk.hw.session import RigRunConfig, TwinFaults, run_rig
+    from dlotk.hw.session import run_rig
 
-    cfg = RigRunConfig(
-        out=out, rig=rig, controller=controller, policy=policy, target=target, cases=cases, max_steps=max_steps,
-        stop_on_success=stop_on_success, dry_run=dry_run, eps=eps, stall_steps=stall_steps,
-        image_every=image_every, plots=plots, replay=replay, command=" ".join(["dlotk", *sys.argv[1:]]),
-        faults=TwinFaults(drop, tuple(occlude), occlude_from, occlude_until, noise, tuple(refuse)),
-    )  # fmt: skip
+    cfg = RigRunConfig(out=out, target=target, command=" ".join(["dlotk", *sys.argv[1:]]), **settings)
     console = Console(stderr=True)
     t0 = time.perf_counter()
     line = Text("")
@@ -104,3 +67,19 @@ def run_command(
         f"per-frame work p99 {lat.get('work_p99_ms', '-')} ms of a {lat['frame_period_ms']} ms frame{extra}"
     )
     typer.echo(f"wrote {out}/episodes/, results.md, run.json in {time.perf_counter() - t0:.0f} s")
+
+
+run_command = config_command(
+    RigRunConfig,
+    "run",
+    _run,
+    [
+        ("out", typer.Option(..., "--out", "-o", help="Output folder (new or empty; created)."), Path),
+        (
+            "target",
+            typer.Option(..., "--target", "-t", help="Target file, suite folder, straight or diverse."),
+            str,
+        ),
+    ],
+    "Run a controller on the rig or its twin (see HELP).",
+)

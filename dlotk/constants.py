@@ -40,3 +40,7 @@ GAMMA = 0.99
 """The discount: SAC's, and the unsafe-end cost's (what the critic values staying at)."""
 PAPER_CANDIDATES = 5000
 """The self-curriculum's M, candidate goals per epoch (Section IV-C; K = 5 beside it)."""
+
+CONTROLLERS = ("two-stage", "rl", "servo", "mpc")
+"""The controllers ``dlotk eval`` and ``dlotk run`` build: the two-stage controller (SAC, then the
+servo), SAC alone, the Jacobian servo alone, the ensemble's MPC."""

@@ -16,6 +16,16 @@ def invoke(*args: str, catch_exceptions: bool = True) -> Any:
     return runner.invoke(app, list(args), catch_exceptions=catch_exceptions)
 
 
+def command_options(*path: str) -> set[str]:
+    """Every option string (``--flag``, ``--no-flag``, ``-f``) of the command ``dlotk PATH...``."""
+    import typer
+
+    cmd: Any = typer.main.get_command(app)
+    for name in path:
+        cmd = cmd.commands[name]
+    return {o for p in cmd.params for o in (*p.opts, *p.secondary_opts)}
+
+
 def one_line_error(result: Any, needle: str, alone: bool = False) -> None:
     """Exit code 2, exactly one ``error: `` line, containing ``needle``, and no traceback.
 

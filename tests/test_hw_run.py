@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from helpers import invoke, one_line_error
+from helpers import command_options, invoke, one_line_error
 from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
@@ -573,7 +573,25 @@ def test_fault_options_need_the_twin(tmp_path: Path) -> None:
         )
         one_line_error(result, "only with --rig sim-twin", alone=True)
     with pytest.raises(ValueError, match="sim-twin"):
-        RigRunConfig(out=tmp_path, rig=str(EXAMPLE), faults=TwinFaults(drop_prob=0.1))
+        RigRunConfig(out=tmp_path, rig=str(EXAMPLE), drop_prob=0.1)
+
+
+def test_run_options_are_its_config_and_share_evals_declarations(tmp_path: Path) -> None:
+    """``dlotk run`` is built from RigRunConfig; the settings it shares with ``dlotk eval`` are one declaration."""
+    from dlotk.eval.evaluate import EvalConfig
+    from dlotk.settings import flags_of
+
+    run_flags, eval_flags = flags_of(RigRunConfig), flags_of(EvalConfig)
+    for name in ("max_steps", "eps", "stall_steps", "plots", "replay"):
+        assert run_flags[name] == eval_flags[name], name
+    assert {flag.name for flag in run_flags.values()} <= command_options("run")
+    cfg = RigRunConfig(out=tmp_path, occlude=(3,), occlude_from=5, noise_std=2.0)
+    assert cfg.faults == TwinFaults(occlude=(3,), occlude_from=5, noise_std=2.0)
+    assert cfg.record()["faults"]["occlude"] == [3] and "occlude" not in cfg.record()
+    out = str(tmp_path / "o")
+    one_line_error(invoke("run", "--target", "straight", "--out", out, "--occlude", "13"), "--occlude 13")
+    one_line_error(invoke("run", "--target", "straight", "--out", out, "--eps", "0"), "--eps 0")
+    assert not (tmp_path / "o").exists()
 
 
 def test_mpc_is_refused_on_a_hardware_rig(tmp_path: Path) -> None:

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from helpers import invoke, one_line_error
+from helpers import command_options, invoke, one_line_error
 
 from dlotk.logs.dataset import Dataset
 from dlotk.models.ensemble import Ensemble
@@ -293,8 +293,7 @@ def test_train_model_options_are_its_config_and_name_the_flags(tmp_path: Path) -
 
     cfg = FitDatasetConfig(datasets=(tmp_path,), out=tmp_path / "m")
     assert cfg.ensemble == EnsembleConfig() and cfg.train == FitConfig()
-    text = invoke("train", "model", "--help").output
-    assert all(flag.name in text for flag in flags_of(FitDatasetConfig).values())
+    assert {flag.name for flag in flags_of(FitDatasetConfig).values()} <= command_options("train", "model")
     src = str(tmp_path)
     one_line_error(invoke("train", "model", src, "--out", str(tmp_path / "m"), "--elites", "9"), "--elites 9")
     one_line_error(invoke("train", "model", src, "--out", str(tmp_path / "m"), "--precision", "fp8"), "'fp8'")

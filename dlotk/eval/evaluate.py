@@ -20,8 +20,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dlotk.constants import EPS_HANDOVER, EPS_SUCCESS
+from dlotk.constants import EPS_SUCCESS
 from dlotk.errors import DlotkError
+from dlotk.eval.episode_settings import (
+    eps_setting,
+    max_steps_setting,
+    plots_setting,
+    replay_setting,
+    stall_steps_setting,
+)
 from dlotk.eval.metrics import CaseResult
 from dlotk.eval.report import plot_case, table_rows, write_tables
 from dlotk.eval.runner import CONTROLLERS, ControllerSpec, RunConfig, run_suite, stiffer
@@ -107,16 +114,10 @@ class EvalConfig:
     model: Path | None = setting(None, "--model", "Ensemble of mpc; default: the shipped one.")
     workers: int = setting(2, "--workers", "Processes the cases run in.", short="-w", lo=1, hi=256)
     cases: int | None = setting(None, "--cases", "Only the first N cases of each suite.", lo=1, hi=10**9)
-    max_steps: int = setting(250, "--max-steps", "Step limit per case (0.2 s each).", lo=1, hi=100_000)
+    max_steps: int = max_steps_setting()
     threshold: float = EPS_SUCCESS
-    eps: float = setting(EPS_HANDOVER, "--eps", "Two-stage switching threshold (m).", lo=1e-4, hi=0.999)
-    stall_steps: int = setting(
-        20,
-        "--stall-steps",
-        "Two-stage: the servo takes over after N steps without progress (0: the paper's rule alone).",
-        lo=0,
-        hi=100_000,
-    )
+    eps: float = eps_setting()
+    stall_steps: int = stall_steps_setting()
     shield: bool = setting(
         True,
         "--shield",
@@ -130,8 +131,8 @@ class EvalConfig:
         "repeat to run both in one table (instead of --shield/--stall-steps).",
         choices=tuple(PROTOCOLS),
     )
-    plots: bool = setting(True, "--plots", "Per-case error-curve PNGs.", off="--no-plots")
-    replay: bool = setting(True, "--replay", "The rerun recording OUT/replay.rrd.", off="--no-replay")
+    plots: bool = plots_setting()
+    replay: bool = replay_setting()
     seed: int = 0
     backend: str = setting(
         "local",

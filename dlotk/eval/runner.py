@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dlotk.constants import EPS_HANDOVER, EPS_SUCCESS
+from dlotk.constants import CONTROLLERS, EPS_HANDOVER, EPS_SUCCESS
 from dlotk.control.base import BatchController, Controller
 from dlotk.errors import DlotkError
 from dlotk.eval.metrics import CaseResult
@@ -46,7 +46,6 @@ if TYPE_CHECKING:
     from dlotk.logs.writer import EpisodeWriter
     from dlotk.sim.env import DLOShapeEnv
 
-CONTROLLERS = ("two-stage", "rl", "servo", "mpc")
 BATCHED = ("mpc",)
 """Controllers whose cases run side by side in one process (one batched decision per step)."""
 POLICIES_DIR = "policies"

@@ -33,10 +33,18 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from dlotk.constants import EPS_SUCCESS, N_KEYPOINTS
+from dlotk.constants import CONTROLLERS, EPS_SUCCESS, N_KEYPOINTS
 from dlotk.errors import DlotkError
+from dlotk.eval.episode_settings import (
+    eps_setting,
+    max_steps_setting,
+    plots_setting,
+    replay_setting,
+    stall_steps_setting,
+)
 from dlotk.hw.base import HardwareError
 from dlotk.hw.limits import ArmLimits
+from dlotk.settings import check_settings, setting
 from dlotk.sim.config import EnvConfig, WorkspaceBox
 
 if TYPE_CHECKING:
@@ -604,3 +612,132 @@ def load_rig_config(path: Path | str) -> RigConfig:
         )
     except (ValueError, TypeError) as exc:
         raise RigConfigError(f"{name}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class TwinFaults:
+    """Faults injected into the twin (``--rig sim-twin`` only).
+
+    Attributes:
+        drop_prob: Probability that a camera frame is dropped.
+        occlude: Markers hidden under an opaque blob.
+        occlude_from: First frame of the occlusion.
+        occlude_until: First frame after it (``None``: to the end).
+        noise_std: Gaussian image noise (grey levels).
+        refuse_at: Command numbers the left arm refuses (a protective stop).
+    """
+
+    drop_prob: float = 0.0
+    occlude: tuple[int, ...] = ()
+    occlude_from: int = 0
+    occlude_until: int | None = None
+    noise_std: float = 0.0
+    refuse_at: tuple[int, ...] = ()
+
+    @property
+    def any(self) -> bool:
+        """Whether any fault is set."""
+        return bool(self.drop_prob or self.occlude or self.noise_std or self.refuse_at)
+
+
+@dataclass(frozen=True)
+class RigRunConfig:
+    """Configuration of ``dlotk run``; validated on creation.
+
+    The settings are flat, one per option of the command (declared with
+    :func:`~dlotk.settings.setting`, so the command line is built from them); the twin's
+    faults are gathered in :attr:`faults`.
+
+    Attributes:
+        out: Output folder (new or empty; see :func:`dlotk.outputs.claim_folder`).
+        target: A target file, a suite folder, ``"straight"`` or ``"diverse"``. On hardware each
+            target starts from wherever the DLO is; in the twin from the case's initial state.
+        rig: ``"sim-twin"`` or a rig TOML file.
+        controller: One of :data:`~dlotk.constants.CONTROLLERS`.
+        policy: Policy (or MPC model) file; default: the shipped one for the targets' initial condition.
+        cases: Only the first this many targets.
+        max_steps: Decisions per target.
+        stop_on_success: End a target at the first decision below 10 mm.
+        dry_run: Print commands instead of sending them.
+        eps: Two-stage switching threshold (m).
+        stall_steps: Two-stage stall handover (0: off).
+        image_every: Log every n-th camera frame (0: none).
+        drop_prob: Twin: probability that a camera frame is dropped.
+        occlude: Twin: markers hidden under an opaque blob.
+        occlude_from: Twin: first frame of the occlusion.
+        occlude_until: Twin: first frame after it (``None``: to the end).
+        noise_std: Twin: Gaussian image noise (grey levels).
+        refuse_at: Twin: command numbers the left arm refuses (a protective stop).
+        plots: Write the error-curve PNGs.
+        replay: Write the rerun recording.
+        command: The command line, recorded with every episode.
+    """
+
+    out: Path
+    target: str = "straight"
+    rig: str = setting(SIM_TWIN, "--rig", "sim-twin, or a rig TOML file.")
+    controller: str = setting(
+        "two-stage", "--controller", "two-stage, servo, rl or mpc.", short="-c", choices=CONTROLLERS
+    )
+    policy: Path | None = setting(None, "--policy", "Policy (or MPC model) file; default: the shipped one.")
+    cases: int | None = setting(None, "--cases", "Only the first N targets.", lo=1, hi=10**9)
+    max_steps: int = max_steps_setting()
+    stop_on_success: bool = setting(
+        True,
+        "--stop-on-success",
+        "End a target at the first decision below 10 mm.",
+        off="--no-stop-on-success",
+    )
+    dry_run: bool = setting(False, "--dry-run", "Print the commands instead of sending them.")
+    eps: float = eps_setting()
+    stall_steps: int = stall_steps_setting()
+    image_every: int = setting(
+        1, "--image-every", "Log every N-th camera frame as JPEG (0: none).", lo=0, hi=10**6
+    )
+    drop_prob: float = setting(
+        0.0, "--drop", "Twin: probability that a camera frame is dropped.", lo=0.0, hi=1.0
+    )
+    occlude: tuple[int, ...] = setting(
+        (), "--occlude", "Twin: hide this marker (repeatable).", lo=0, hi=N_KEYPOINTS - 1
+    )
+    occlude_from: int = setting(0, "--occlude-from", "Twin: first frame of the occlusion.", lo=0, hi=10**9)
+    occlude_until: int | None = setting(
+        None, "--occlude-until", "Twin: first frame after it.", lo=0, hi=10**9
+    )
+    noise_std: float = setting(0.0, "--noise", "Twin: Gaussian image noise (grey levels).", lo=0.0, hi=255.0)
+    refuse_at: tuple[int, ...] = setting(
+        (), "--refuse", "Twin: the left arm refuses command N (repeatable).", lo=0, hi=10**9
+    )
+    plots: bool = plots_setting()
+    replay: bool = replay_setting()
+    command: str = "dlotk run"
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+        if self.controller == "mpc" and self.rig != SIM_TWIN:
+            # About 0.75 s a decision (benchmarks/bench_control.py) against a 0.2 s decision
+            # period: the camera's frames would pile up unread and the watchdog would stop the arms.
+            raise ValueError(
+                f"controller=mpc is too slow for a hardware rig (about 0.75 s a decision); use rig={SIM_TWIN}"
+            )
+        if self.rig != SIM_TWIN:
+            for name in ("drop_prob", "occlude", "noise_std", "refuse_at"):
+                if value := getattr(self, name):
+                    shown = " ".join(map(str, value)) if isinstance(value, tuple) else value
+                    raise ValueError(f"{name}={shown} is a twin fault: it works only with rig={SIM_TWIN}")
+
+    @property
+    def is_twin(self) -> bool:
+        """Whether the run is on the simulated twin."""
+        return self.rig == SIM_TWIN
+
+    @property
+    def faults(self) -> TwinFaults:
+        """The faults these settings inject into the twin."""
+        return TwinFaults(**{f.name: getattr(self, f.name) for f in dataclasses.fields(TwinFaults)})
+
+    def record(self) -> dict[str, Any]:
+        """The configuration as ``run.json`` records it: JSON-ready, the twin's faults under ``faults``."""
+        faults = {f.name for f in dataclasses.fields(TwinFaults)}
+        out = {k: v for k, v in plain(self).items() if k not in faults}
+        return {**out, "faults": plain(self.faults)}

@@ -14,16 +14,14 @@ Everything goes into one output folder, laid out like ``dlotk eval``'s:
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from dlotk.constants import EPS_HANDOVER
 from dlotk.errors import DlotkError
 from dlotk.eval.metrics import CaseResult
 from dlotk.eval.suites import EvalSuite, resolve_suite
@@ -33,9 +31,10 @@ from dlotk.hw.config import (
     CameraConfig,
     LoopConfig,
     RigConfig,
+    RigRunConfig,
     TrackerConfig,
+    TwinFaults,
     load_rig_config,
-    plain,
 )
 from dlotk.hw.rig import Rig
 from dlotk.hw.run import RigEpisode, calibration_bytes, run_episode, twin_result
@@ -45,107 +44,10 @@ from dlotk.progress import ProgressFn
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import make_observation
 
-CONTROLLERS = ("two-stage", "servo", "rl", "mpc")
-
 TWIN_MAX_SPEED = 0.075
 """The twin's arms' planar speed limit (m/s): a step of the simulator may move a gripper 10 mm
 in x and in y at once, 14 mm in 0.2 s, which this admits, so the twin does not slow the
 controllers down against plain simulation."""
-
-
-@dataclass(frozen=True)
-class TwinFaults:
-    """Faults injected into the twin (``--rig sim-twin`` only).
-
-    Attributes:
-        drop_prob: Probability that a camera frame is dropped.
-        occlude: Markers hidden under an opaque blob.
-        occlude_from: First frame of the occlusion.
-        occlude_until: First frame after it (``None``: to the end).
-        noise_std: Gaussian image noise (grey levels).
-        refuse_at: Command numbers the left arm refuses (a protective stop).
-    """
-
-    drop_prob: float = 0.0
-    occlude: tuple[int, ...] = ()
-    occlude_from: int = 0
-    occlude_until: int | None = None
-    noise_std: float = 0.0
-    refuse_at: tuple[int, ...] = ()
-
-    @property
-    def any(self) -> bool:
-        """Whether any fault is set."""
-        return bool(self.drop_prob or self.occlude or self.noise_std or self.refuse_at)
-
-
-@dataclass(frozen=True)
-class RigRunConfig:
-    """Configuration of ``dlotk run``; validated on creation.
-
-    Attributes:
-        out: Output folder (new or empty; see :func:`dlotk.outputs.claim_folder`).
-        rig: ``"sim-twin"`` or a rig TOML file.
-        controller: One of :data:`CONTROLLERS`.
-        policy: Policy (or MPC model) file; default: the shipped one for the targets' initial condition.
-        target: A target file, a suite folder, ``"straight"`` or ``"diverse"``. On hardware each
-            target starts from wherever the DLO is; in the twin from the case's initial state.
-        cases: Only the first this many targets.
-        max_steps: Decisions per target.
-        stop_on_success: End a target at the first decision below 10 mm.
-        dry_run: Print commands instead of sending them.
-        eps: Two-stage switching threshold (m).
-        stall_steps: Two-stage stall handover (0: off).
-        image_every: Log every n-th camera frame (0: none).
-        faults: Twin faults.
-        plots: Write the error-curve PNGs.
-        replay: Write the rerun recording.
-        command: The command line, recorded with every episode.
-    """
-
-    out: Path
-    rig: str = SIM_TWIN
-    controller: str = "two-stage"
-    policy: Path | None = None
-    target: str = "straight"
-    cases: int | None = None
-    max_steps: int = 250
-    stop_on_success: bool = True
-    dry_run: bool = False
-    eps: float = EPS_HANDOVER
-    stall_steps: int = 20
-    image_every: int = 1
-    faults: TwinFaults = field(default_factory=TwinFaults)
-    plots: bool = True
-    replay: bool = True
-    command: str = "dlotk run"
-
-    def __post_init__(self) -> None:
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"--controller {self.controller!r} is not one of {', '.join(CONTROLLERS)}")
-        if self.cases is not None and self.cases < 1:
-            raise ValueError(f"--cases {self.cases} must be >= 1")
-        if not 1 <= self.max_steps <= 100_000:
-            raise ValueError(f"--max-steps {self.max_steps} is out of range [1, 100000]")
-        if not (math.isfinite(self.eps) and 0.001 <= self.eps <= 0.5):
-            raise ValueError(f"--eps {self.eps} is out of range [0.001, 0.5] m")
-        if not 0 <= self.stall_steps <= 10_000:
-            raise ValueError(f"--stall-steps {self.stall_steps} is out of range [0, 10000]")
-        if self.controller == "mpc" and self.rig != SIM_TWIN:
-            # About 0.75 s a decision (benchmarks/bench_control.py) against a 0.2 s decision
-            # period: the camera's frames would pile up unread and the watchdog would stop the arms.
-            raise ValueError(
-                "--controller mpc is too slow for a hardware rig (about 0.75 s a decision); use --rig sim-twin"
-            )
-        if self.faults.any and self.rig != SIM_TWIN:
-            raise ValueError(
-                "fault injection (--drop, --occlude, --noise, --refuse) works only with --rig sim-twin"
-            )
-
-    @property
-    def is_twin(self) -> bool:
-        """Whether the run is on the simulated twin."""
-        return self.rig == SIM_TWIN
 
 
 def sim_twin_config(faults: TwinFaults | None = None, base: EnvConfig | None = None) -> RigConfig:
@@ -313,7 +215,7 @@ def _run_connected(
     )
     meta = {"command": config.command, **provenance()}
     record: dict[str, Any] = {
-        "config": plain(config),
+        "config": config.record(),
         "rig": rig_cfg.to_json(),
         "suite": {"name": suite.name, "init": suite.init, "cases": len(suite), "source": suite.source},
         "policy": str(spec.policy) if spec.policy else None,
