@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
-from dlotk.cli.common import one_line_errors
+from dlotk.cli.common import config_command, one_line_errors
 from dlotk.errors import DataError
+from dlotk.eval.suites import SuiteConfig
 from dlotk.logs import SKIP_BAD_HELP
 from dlotk.logs.dataset import EPISODES, MARKER, Dataset
 from dlotk.logs.reader import check_episode, episode_info
@@ -241,22 +242,14 @@ Examples:
 """
 
 
-@app.command("suite", help=SUITE_HELP)
-@one_line_errors
-def suite(
-    out: Path = typer.Option(..., "--out", "-o", help="Suite folder to create."),
-    kind: str = typer.Option("straight", "--kind", help="straight | diverse."),
-    cases: int = typer.Option(50, "--cases", "-n", help="Number of cases."),
-    seed: int = typer.Option(0, "--seed", help="Seed; case j uses (seed, j, attempt)."),
-    min_error: float = typer.Option(0.04, "--min-error", help="Least initial error of a case (m)."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
-) -> None:
+def _suite(out: Path, quiet: bool, **settings: Any) -> None:
     """Generate an evaluation suite (see SUITE_HELP)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from dlotk.eval.suites import SuiteConfig, generate_suite
+    from dlotk.eval.suites import generate_suite
 
-    cfg = SuiteConfig(out=out, kind=kind, cases=cases, seed=seed, min_error=min_error)  # type: ignore[arg-type]
+    cfg = SuiteConfig(out=out, **settings)
+    kind, cases = cfg.kind, cfg.cases
     t0 = time.perf_counter()
     with Progress(
         TextColumn("[bold]suite"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[live]}"),
@@ -272,6 +265,16 @@ def suite(
         f"wrote {len(s)} {kind} cases ({n_opp} opposite-curvature; initial error median {errs[len(errs) // 2]:.0f} mm, "
         f"{errs[0]:.0f}-{errs[-1]:.0f} mm) to {out} in {time.perf_counter() - t0:.1f} s"
     )
+
+
+suite = config_command(
+    SuiteConfig,
+    "suite",
+    _suite,
+    [("out", typer.Option(..., "--out", "-o", help="Suite folder to create."), Path)],
+    "Generate an evaluation suite (see SUITE_HELP).",
+)
+app.command("suite", help=SUITE_HELP)(suite)
 
 
 EXPORT_HELP = """Export a dataset in another format; --format lerobot writes a LeRobot v3.0 dataset.

@@ -26,7 +26,6 @@ never used by training (the training-time evaluation uses ``PERIODIC_EVAL_SEED``
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -38,6 +37,7 @@ from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DlotkError, GoalError
 from dlotk.logs.types import REWARD_TERMS
 from dlotk.progress import Progress, ProgressFn
+from dlotk.settings import check_settings, setting
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import DLOShapeEnv, straight_pose
 from dlotk.sim.explore import Explorer
@@ -300,24 +300,17 @@ class SuiteConfig:
     """
 
     out: Path
-    kind: SuiteKind = "straight"
-    cases: int = 50
-    seed: int = 0
-    min_error: float = 0.04
+    kind: SuiteKind = setting("straight", "--kind", "straight | diverse.", choices=("straight", "diverse"))
+    cases: int = setting(50, "--cases", "Number of cases.", short="-n", lo=1, hi=100_000)
+    seed: int = setting(0, "--seed", "Seed; case j uses (seed, j, attempt).", lo=0, hi=2**63 - 1)
+    min_error: float = setting(0.04, "--min-error", "Least initial error of a case (m).", lo=0.0, hi=0.3)
     opposite_every: int = 4
     min_steps: int = 15
     max_steps: int = 60
     max_attempts: int = 200
 
     def __post_init__(self) -> None:
-        if self.kind not in ("straight", "diverse"):
-            raise ValueError(f"--kind {self.kind!r} is not one of straight, diverse")
-        if not 1 <= self.cases <= 100_000:
-            raise ValueError(f"--cases {self.cases} is out of range [1, 100000]")
-        if not 0 <= self.seed < 2**63:
-            raise ValueError(f"--seed {self.seed} must be a non-negative integer")
-        if not (math.isfinite(self.min_error) and 0 <= self.min_error <= 0.3):
-            raise ValueError(f"--min-error {self.min_error} is out of range [0, 0.3] m")
+        check_settings(self)
         if not 1 <= self.min_steps <= self.max_steps <= 10_000:
             raise ValueError(
                 f"need 1 <= min_steps ({self.min_steps}) <= max_steps ({self.max_steps}) <= 10000"

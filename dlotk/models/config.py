@@ -199,6 +199,10 @@ class FitDatasetConfig:
     skip_bad: bool = setting(False, "--skip-bad", SKIP_BAD_HELP)
 
     def __post_init__(self) -> None:
+        # The settings first (the ensemble and the round build from them and check them): a
+        # bad option is named before anything on disk is looked at.
+        check_settings(self)
+        self.ensemble, self.train  # noqa: B018
         if not self.datasets:
             raise ValueError("give at least one dataset folder")
         for d in self.datasets:
@@ -212,8 +216,6 @@ class FitDatasetConfig:
                 )
             if not p.exists():
                 raise DlotkError(f"dataset {d} does not exist; collect one with `dlotk collect --out {d}`")
-        check_settings(self)
-        self.ensemble, self.train  # noqa: B018  # built once here so that bad values fail on creation
 
     @property
     def ensemble(self) -> EnsembleConfig:
