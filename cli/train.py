@@ -21,7 +21,7 @@ from rich.progress import (
 from dlotk.cli.common import config_command, one_line_errors, reflow
 from dlotk.models.config import FitDatasetConfig
 from dlotk.progress import Progress as ProgressReport
-from dlotk.rl.run_config import PROFILES, SAC_OVERRIDES, Algo, TrainRunConfig
+from dlotk.rl.run_config import Algo, TrainRunConfig, profile_fields
 
 app = typer.Typer(
     help="Train the dynamics ensemble (model), MBPO policies (mbpo), model-free SAC (sac); export a policy (export).",
@@ -205,7 +205,7 @@ def train_command(algo: Algo) -> Callable[..., None]:
     The options are built from the config's field declarations (flag, help, switch form), so a
     setting is declared once; a setting a profile sets defaults to the profile's value.
     """
-    profile_set = {k for overlay in (*PROFILES.values(), SAC_OVERRIDES) for k in overlay}
+    profile_set = profile_fields()
     return config_command(
         TrainRunConfig,
         algo,

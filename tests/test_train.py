@@ -113,6 +113,11 @@ def test_run_config_validation_and_profiles(tmp_path: Path) -> None:
     # MBPO's goals come from the self-curriculum by default; model-free SAC's from the buffer.
     assert cpu.goal_generator == paper.goal_generator == "full" and sac.goal_generator == "uniform"
     assert TrainRunConfig.from_profile("sac", "cpu", tmp_path, updates_per_step=3).updates_per_step == 3
+    # A profile is a whole configuration; the cpu one is the dataclass defaults themselves.
+    from dlotk.rl.run_config import PROFILES
+
+    assert all(isinstance(p, TrainRunConfig) for p in PROFILES.values())
+    assert cpu == TrainRunConfig(algo="mbpo", run_dir=tmp_path)
     for bad, needle in (
         ({"epochs": 0}, "epochs"),
         ({"synthetic_fraction": 1.5}, "synthetic_fraction"),
@@ -124,7 +129,7 @@ def test_run_config_validation_and_profiles(tmp_path: Path) -> None:
     ):
         with pytest.raises(ValueError, match=needle):
             TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, **bad)
-    with pytest.raises(ValueError, match="profile='gpu' is not one of paper, cpu"):
+    with pytest.raises(ValueError, match="profile='gpu' is not one of cpu, paper"):
         TrainRunConfig.from_profile("mbpo", "gpu", tmp_path)  # type: ignore[arg-type]
     # eps_RL is the env's success threshold and the curriculum band's lower end.
     fine = TrainRunConfig.from_profile("mbpo", "cpu", tmp_path, eps_rl=0.003)

@@ -7,7 +7,7 @@ and checked anywhere.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -21,6 +21,9 @@ from dlotk.sim.config import UNSAFE_COSTS, EnvConfig, InitMode, RewardConfig
 
 Algo = Literal["mbpo", "sac"]
 Profile = Literal["cpu", "paper"]
+PROFILE_NAMES: tuple[Profile, ...] = ("cpu", "paper")
+"""The profiles (:data:`PROFILES`): ``cpu``, sized for two CPU cores and the dataclass's own
+defaults, and ``paper``, the paper's and MBPO's settings."""
 
 CANDIDATES_PER_TASK = 250
 """Candidate goals per Ray task (1,250 trajectories at K = 5): 20 tasks for the paper's
@@ -50,34 +53,6 @@ def _candidates_from_flag(value: str) -> int | str:
         raise DlotkError(f"--curriculum-candidates {value!r} is not a number or 'auto'") from None
 
 
-PROFILES: dict[str, dict[str, Any]] = {
-    # A profile is an overlay of TrainRunConfig fields (checked at import, below); the cpu
-    # profile is the dataclass's own defaults, so a default is written once.
-    # The paper's settings where it states them (B=7, B'=5, hidden 256, 99 % synthetic, 3000
-    # steps per epoch), MBPO's defaults (Janner et al. 2019) where it does not: 5000 random
-    # steps, 20 updates per env step, 400 rollouts per env step in rounds of 250 steps,
-    # rollout length 1, one epoch of rollouts retained, the model trained to convergence.
-    "paper": {
-        "epochs": 100,
-        "epoch_steps": 3000,
-        "random_steps": 5000,
-        "updates_per_step": 20,
-        "rollout_every": 250,
-        "rollout_batch": 100_000,
-        "rollout_length": 1,
-        "retain_epochs": 1,
-        "model_max_epochs": 200,
-        "model_time_limit_s": None,
-        "eval_every": 1,
-        "goal_generator": "full",  # the paper's self-curriculum (MBPO; model-free SAC: uniform)
-        "curriculum_candidates": 5000,  # the paper's M = 5000, K = 5
-    },
-    # Two CPU cores: the dataclass defaults themselves (see the comments at the fields).
-    "cpu": {},
-}
-# Model-free SAC keeps the usual one update per environment step in both profiles, and uniform
-# goals (the self-curriculum needs the dynamics model).
-SAC_OVERRIDES: dict[str, Any] = {"updates_per_step": 1, "goal_generator": "uniform"}
 RESUMABLE_CHANGES = (
     "epochs",
     "device",
@@ -183,7 +158,7 @@ class TrainRunConfig:
     # (benchmarks/bench_curriculum.py).
     algo: Algo
     run_dir: Path
-    profile: Profile = setting("cpu", "--profile", "cpu (two cores) | paper.", choices=tuple(PROFILES))
+    profile: Profile = setting("cpu", "--profile", "cpu (two cores) | paper.", choices=PROFILE_NAMES)
     init: InitMode = setting(
         "straight",
         "--init",
@@ -403,14 +378,11 @@ class TrainRunConfig:
 
     @classmethod
     def from_profile(cls, algo: Algo, profile: Profile, run_dir: Path, **overrides: Any) -> TrainRunConfig:
-        """A configuration from a profile, with ``overrides`` (``None`` values are ignored)."""
-        if profile not in PROFILES:
-            raise ValueError(f"profile={profile!r} is not one of {', '.join(PROFILES)}")
-        settings = dict(PROFILES[profile])
-        if algo == "sac":
-            settings |= SAC_OVERRIDES
-        settings |= {k: v for k, v in overrides.items() if v is not None}
-        return cls(algo=algo, run_dir=Path(run_dir), profile=profile, **settings)
+        """A profile's configuration (:data:`PROFILES`) with ``overrides`` (``None`` values are ignored)."""
+        if (algo, profile) not in PROFILES:
+            raise ValueError(f"profile={profile!r} is not one of {', '.join(PROFILE_NAMES)}")
+        changes = {k: v for k, v in overrides.items() if v is not None}
+        return replace(PROFILES[(algo, profile)], run_dir=Path(run_dir), **changes)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict."""
@@ -438,8 +410,53 @@ class TrainRunConfig:
 FLAGS = flags_of(TrainRunConfig)
 """Field -> its :class:`~dlotk.settings.Flag`, for every setting a ``dlotk train`` flag sets."""
 
-_unknown = {k for overlay in (*PROFILES.values(), SAC_OVERRIDES) for k in overlay} - set(
-    TrainRunConfig.__dataclass_fields__
+_NOWHERE = Path("run")
+"""The run directory of a profile (a profile is a configuration, not a run)."""
+_CPU = TrainRunConfig(algo="mbpo", run_dir=_NOWHERE)
+"""The cpu profile: the dataclass defaults themselves (see the comments at the fields)."""
+_PAPER = replace(
+    _CPU,
+    profile="paper",
+    # The paper's settings where it states them (B=7, B'=5, hidden 256, 99 % synthetic, 3000
+    # steps per epoch), MBPO's defaults (Janner et al. 2019) where it does not: 5000 random
+    # steps, 20 updates per env step, 400 rollouts per env step in rounds of 250 steps,
+    # rollout length 1, one epoch of rollouts retained, the model trained to convergence.
+    epochs=100,
+    epoch_steps=3000,
+    random_steps=5000,
+    updates_per_step=20,
+    rollout_every=250,
+    rollout_batch=100_000,
+    rollout_length=1,
+    retain_epochs=1,
+    model_max_epochs=200,
+    model_time_limit_s=None,
+    eval_every=1,
+    goal_generator="full",  # the paper's self-curriculum (MBPO; model-free SAC: uniform)
+    curriculum_candidates=5000,  # the paper's M = 5000, K = 5
 )
-if _unknown:  # a typo in a profile would otherwise be a TypeError at the first run
-    raise TypeError(f"profiles name settings TrainRunConfig does not have: {sorted(_unknown)}")
+
+
+def _model_free(profile: TrainRunConfig) -> TrainRunConfig:
+    # Model-free SAC keeps the usual one update per environment step in both profiles, and
+    # uniform goals (the self-curriculum needs the dynamics model).
+    return replace(profile, algo="sac", updates_per_step=1, goal_generator="uniform")
+
+
+PROFILES: dict[tuple[Algo, Profile], TrainRunConfig] = {
+    ("mbpo", "cpu"): _CPU,
+    ("mbpo", "paper"): _PAPER,
+    ("sac", "cpu"): _model_free(_CPU),
+    ("sac", "paper"): _model_free(_PAPER),
+}
+"""Every (algorithm, profile) as a whole, checked configuration; a run is one with its run
+directory and the user's overrides (:meth:`TrainRunConfig.from_profile`)."""
+
+
+def profile_fields() -> set[str]:
+    """The settings some profile sets to other than the cpu MBPO default (their options default to the profile's)."""
+    base = _CPU.to_dict()
+    return {k for p in PROFILES.values() for k, v in p.to_dict().items() if v != base[k]} - {
+        "algo",
+        "profile",
+    }
