@@ -65,19 +65,35 @@ def main() -> None:
     for k in ("capture", "track", "control", "send", "work"):
         if f"{k}_p50_ms" in lat:
             print(f"{k:>8}: p50 {lat[k + '_p50_ms']:8.3f} ms   p99 {lat[k + '_p99_ms']:8.3f} ms")
-    print(f"frames {lat['frames']}, targets reached {report.summary['successes']}/{report.summary['targets']}, "
-          f"tracking RMS {report.summary.get('tracking_rms_mm')} mm")  # fmt: skip
-    print(json.dumps({
-        "bench": "rig", "suite": args.suite, "cases": args.cases, "frames": lat["frames"],
-        "frame_period_ms": lat["frame_period_ms"],
-        "capture_p50_ms": lat.get("capture_p50_ms"), "capture_p99_ms": lat.get("capture_p99_ms"),
-        "track_p50_ms": lat.get("track_p50_ms"), "track_p99_ms": lat.get("track_p99_ms"),
-        "control_p50_ms": lat.get("control_p50_ms"), "control_p99_ms": lat.get("control_p99_ms"),
-        "send_p99_ms": lat.get("send_p99_ms"), "work_p50_ms": lat.get("work_p50_ms"),
-        "work_p99_ms": lat.get("work_p99_ms"), "work_p99_fraction_of_period": lat.get("work_p99_fraction_of_period"),
-        "tracking_rms_mm": report.summary.get("tracking_rms_mm"), "successes": report.summary["successes"],
-        "threads": 1, **machine(),
-    }))  # fmt: skip
+    print(
+        f"frames {lat['frames']}, targets reached {report.summary['successes']}/{report.summary['targets']}, "
+        f"tracking RMS {report.summary.get('tracking_rms_mm')} mm"
+    )
+    print(
+        json.dumps(
+            {
+                "bench": "rig",
+                "suite": args.suite,
+                "cases": args.cases,
+                "frames": lat["frames"],
+                "frame_period_ms": lat["frame_period_ms"],
+                "capture_p50_ms": lat.get("capture_p50_ms"),
+                "capture_p99_ms": lat.get("capture_p99_ms"),
+                "track_p50_ms": lat.get("track_p50_ms"),
+                "track_p99_ms": lat.get("track_p99_ms"),
+                "control_p50_ms": lat.get("control_p50_ms"),
+                "control_p99_ms": lat.get("control_p99_ms"),
+                "send_p99_ms": lat.get("send_p99_ms"),
+                "work_p50_ms": lat.get("work_p50_ms"),
+                "work_p99_ms": lat.get("work_p99_ms"),
+                "work_p99_fraction_of_period": lat.get("work_p99_fraction_of_period"),
+                "tracking_rms_mm": report.summary.get("tracking_rms_mm"),
+                "successes": report.summary["successes"],
+                "threads": 1,
+                **machine(),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -143,8 +143,13 @@ def main() -> None:
     import ray
 
     t0 = time.perf_counter()
-    ray.init(address="local", num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1",
-             log_to_driver=False)  # fmt: skip
+    ray.init(
+        address="local",
+        num_cpus=2,
+        include_dashboard=False,
+        _node_ip_address="127.0.0.1",
+        log_to_driver=False,
+    )
     ray_start = time.perf_counter() - t0
     noop = ray.remote(num_cpus=1)(_noop)
     ray.get([noop.remote() for _ in range(20)])  # warm the workers
@@ -158,16 +163,30 @@ def main() -> None:
         def col(workers: int, backend: str) -> float:
             nonlocal k
             k += 1
-            cfg = CollectConfig(out=root / f"c{k}", episodes=args.episodes, steps=args.steps,
-                                workers=workers, backend=backend, visuals=False)  # fmt: skip
+            cfg = CollectConfig(
+                out=root / f"c{k}",
+                episodes=args.episodes,
+                steps=args.steps,
+                workers=workers,
+                backend=backend,
+                visuals=False,
+            )
             return _time(lambda: collect(cfg))
 
         def ev(workers: int, backend: str) -> float:
             nonlocal k
             k += 1
-            cfg = EvalConfig(out=root / f"e{k}", controllers=("servo",), suites=("straight",), cases=args.cases,
-                             max_steps=args.eval_steps, workers=workers, backend=backend, plots=False,
-                             replay=False)  # fmt: skip
+            cfg = EvalConfig(
+                out=root / f"e{k}",
+                controllers=("servo",),
+                suites=("straight",),
+                cases=args.cases,
+                max_steps=args.eval_steps,
+                workers=workers,
+                backend=backend,
+                plots=False,
+                replay=False,
+            )
             return _time(lambda: evaluate(cfg))
 
         col(1, "ray")  # warm: the workers import dlotk and build their envs once
@@ -175,8 +194,11 @@ def main() -> None:
         for name, run, n in (("collect", col, args.episodes), ("eval", ev, args.cases)):
             t1, t2, tr = run(1, "local"), run(2, "local"), run(2, "ray")
             unit = "eps" if name == "collect" else "cases"
-            out[f"{name}_{unit}_per_s"] = {"local1": round(n / t1, 3), "local2": round(n / t2, 3),
-                                           "ray2": round(n / tr, 3)}  # fmt: skip
+            out[f"{name}_{unit}_per_s"] = {
+                "local1": round(n / t1, 3),
+                "local2": round(n / t2, 3),
+                "ray2": round(n / tr, 3),
+            }
             out[f"{name}_local2_speedup"] = round(t1 / t2, 3)
             out[f"{name}_ray2_speedup"] = round(t1 / tr, 3)
             out[f"{name}_local2_efficiency"] = round(t1 / t2 / 2, 3)

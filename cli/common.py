@@ -186,9 +186,11 @@ def config_command(
         for name, option, annotation in targets
     ]
     quiet = inspect.Parameter(
-        "quiet", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
+        "quiet",
+        inspect.Parameter.KEYWORD_ONLY,
+        annotation=bool,
         default=typer.Option(False, "--quiet", "-q", help="No progress bar."),
-    )  # fmt: skip
+    )
 
     def body(**values: Any) -> None:
         head = [values.pop(p.name) for p in heads]

@@ -252,9 +252,14 @@ def _suite(out: Path, quiet: bool, **settings: Any) -> None:
     kind, cases = cfg.kind, cfg.cases
     t0 = time.perf_counter()
     with Progress(
-        TextColumn("[bold]suite"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[live]}"),
-        TimeElapsedColumn(), console=Console(stderr=True), disable=quiet,
-    ) as bar:  # fmt: skip
+        TextColumn("[bold]suite"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[live]}"),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        disable=quiet,
+    ) as bar:
         task = bar.add_task("suite", total=cases, live="")
         s = generate_suite(
             cfg, lambda p: bar.update(task, completed=p.done, live=f"{p.live['attempts']} draws")
@@ -313,9 +318,13 @@ def export(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(
-        TextColumn("[bold]export"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-        console=Console(stderr=True), disable=quiet or n <= 3,  # a bar only for more than a few episodes
-    ) as bar:  # fmt: skip
+        TextColumn("[bold]export"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        disable=quiet or n <= 3,  # a bar only for more than a few episodes
+    ) as bar:
         task = bar.add_task("export", total=n)
         rep = export_lerobot(
             path,
@@ -359,9 +368,13 @@ def import_(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(
-        TextColumn("[bold]import"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-        console=Console(stderr=True), disable=quiet or n <= 3,  # a bar only for more than a few episodes
-    ) as bar:  # fmt: skip
+        TextColumn("[bold]import"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        disable=quiet or n <= 3,  # a bar only for more than a few episodes
+    ) as bar:
         task = bar.add_task("import", total=n)
         ds = import_lerobot(path, out, progress=lambda p: bar.update(task, completed=p.done))
     i = ds.info()

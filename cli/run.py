@@ -51,9 +51,12 @@ def _run(out: Path, target: str, quiet: bool, **settings: Any) -> None:
             e = p.live["error"]
             err = f"{float(e) * 1e3:6.1f} mm" if isinstance(e, float) and math.isfinite(e) else "   -   "
             lost = "  [red]tracking lost[/red]" if p.live["lost"] else ""
-            live.update(Text.from_markup(
-                f"step {p.done:>4}  stage {p.phase or '-':<6}  error {err}  frame {p.live['frame']}{lost}"
-            ), refresh=True)  # fmt: skip
+            live.update(
+                Text.from_markup(
+                    f"step {p.done:>4}  stage {p.phase or '-':<6}  error {err}  frame {p.live['frame']}{lost}"
+                ),
+                refresh=True,
+            )
 
         report = run_rig(cfg, None if quiet else status, echo=lambda m: console.print(m, highlight=False))
         live.update(Text(""), refresh=True)

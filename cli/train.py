@@ -70,9 +70,14 @@ def _model(datasets: list[Path], out: Path, quiet: bool, **settings: Any) -> Non
     data = load_fit_data(cfg)  # datasets and output folder checked before the bar opens
     console = Console(stderr=True)
     with Progress(
-        TextColumn("[bold]model"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[live]}"),
-        TimeElapsedColumn(), console=console, disable=quiet,
-    ) as bar:  # fmt: skip
+        TextColumn("[bold]model"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[live]}"),
+        TimeElapsedColumn(),
+        console=console,
+        disable=quiet,
+    ) as bar:
         task = bar.add_task("fit", total=cfg.max_epochs, live="")
 
         def on_epoch(epoch: int, _model: Any) -> None:
@@ -137,10 +142,15 @@ def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
     )
     t0 = time.perf_counter()
     with Progress(
-        TextColumn("[bold]{task.fields[phase]}"), BarColumn(), MofNCompleteColumn(),
-        TextColumn("{task.fields[live]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-        console=console, disable=quiet,
-    ) as bar:  # fmt: skip
+        TextColumn("[bold]{task.fields[phase]}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[live]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        disable=quiet,
+    ) as bar:
         task = bar.add_task("train", total=total, phase=f"{algo} starting", live="")
 
         def progress(p: ProgressReport) -> None:
@@ -259,8 +269,12 @@ def export(
     typer.echo(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB) and {side}")
 
 
-HELP = {"model": MODEL_HELP, "mbpo": RUN_HELP.format(how="with MBPO: model rollouts from the Bi-LSTM ensemble", algo="mbpo") + MBPO_EXTRA,
-        "sac": RUN_HELP.format(how="model-free, on real transitions only (the baseline)", algo="sac")}  # fmt: skip
+HELP = {
+    "model": MODEL_HELP,
+    "mbpo": RUN_HELP.format(how="with MBPO: model rollouts from the Bi-LSTM ensemble", algo="mbpo")
+    + MBPO_EXTRA,
+    "sac": RUN_HELP.format(how="model-free, on real transitions only (the baseline)", algo="sac"),
+}
 app.command("model", help=reflow(HELP["model"]))(model)
 app.command("mbpo", help=reflow(HELP["mbpo"]))(mbpo)
 app.command("sac", help=reflow(HELP["sac"]))(sac)

@@ -72,8 +72,14 @@ def _connect(ray: Any, address: str | None, num_cpus: int) -> bool:
         # A private local cluster with 127.0.0.1 as its node IP. Ray 2.61's GCS and raylet still
         # listen on every interface of the host (docs/scale-out.md): the tests and
         # bench_scale.py run it in a loopback-only network namespace.
-        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False,
-                 _node_ip_address="127.0.0.1", log_to_driver=False, configure_logging=False)  # fmt: skip
+        ray.init(
+            address="local",
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            _node_ip_address="127.0.0.1",
+            log_to_driver=False,
+            configure_logging=False,
+        )
     else:
         _reachable(address)
         try:
@@ -177,8 +183,11 @@ def run_ray(
             i, attempt = refs.pop(ref)
             try:
                 results[i] = ray.get(ref)
-            except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
-                    ray.exceptions.LocalRayletDiedError) as exc:  # fmt: skip
+            except (
+                ray.exceptions.WorkerCrashedError,
+                ray.exceptions.NodeDiedError,
+                ray.exceptions.LocalRayletDiedError,
+            ) as exc:
                 reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
                 if attempt + 1 >= MAX_ATTEMPTS:
                     raise DlotkError(

@@ -119,8 +119,14 @@ def _same_episodes(a: Path, b: Path) -> None:
 
 
 def test_eval_on_ray_equals_local(tmp_path: Path, die_flag: Path) -> None:
-    kw = dict(controllers=("two-stage", "servo"), suites=("diverse",), cases=2, max_steps=6,
-              plots=False, replay=False)  # fmt: skip
+    kw = dict(
+        controllers=("two-stage", "servo"),
+        suites=("diverse",),
+        cases=2,
+        max_steps=6,
+        plots=False,
+        replay=False,
+    )
     local = evaluate(EvalConfig(out=tmp_path / "local", workers=1, **kw))  # type: ignore[arg-type]
     remote = evaluate(EvalConfig(out=tmp_path / "ray", workers=2, backend="ray", **kw))  # type: ignore[arg-type]
     assert remote.retried == []
@@ -151,8 +157,24 @@ def test_a_worker_killed_mid_episode_loses_only_that_episode(tmp_path: Path, die
     local = collect(CollectConfig(out=tmp_path / "local", workers=1, **kw))  # type: ignore[arg-type]
     die_flag.touch()  # the first worker past half an episode removes it and exits at once
     out = tmp_path / "ray"
-    result = CliRunner().invoke(app, ["collect", "--out", str(out), "-n", "4", "--steps", "8", "--seed", "2",
-                                      "--no-visuals", "--backend", "ray", "-q"])  # fmt: skip
+    result = CliRunner().invoke(
+        app,
+        [
+            "collect",
+            "--out",
+            str(out),
+            "-n",
+            "4",
+            "--steps",
+            "8",
+            "--seed",
+            "2",
+            "--no-visuals",
+            "--backend",
+            "ray",
+            "-q",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert not die_flag.exists(), "no worker died"
     assert "retried 1 episodes whose Ray worker died: ep-00000" in result.output
@@ -164,9 +186,11 @@ def test_a_worker_killed_mid_episode_loses_only_that_episode(tmp_path: Path, die
 
 def test_backend_ray_without_ray_names_the_extra(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
-    for args in (["collect", "-n", "1", "--out", str(tmp_path / "c")],
-                 ["eval", "-c", "servo", "--cases", "1", "--out", str(tmp_path / "e")],
-                 ["train", "mbpo", "--run-dir", str(tmp_path / "t")]):  # fmt: skip
+    for args in (
+        ["collect", "-n", "1", "--out", str(tmp_path / "c")],
+        ["eval", "-c", "servo", "--cases", "1", "--out", str(tmp_path / "e")],
+        ["train", "mbpo", "--run-dir", str(tmp_path / "t")],
+    ):
         result = CliRunner().invoke(app, [*args, "--backend", "ray", "-q"])
         assert result.exit_code == 2
         assert result.output.strip() == "error: --backend ray needs Ray: pip install 'dlotk[ray]'"
@@ -221,10 +245,35 @@ def test_train_mbpo_curriculum_on_ray_chooses_the_local_goals(tmp_path: Path, di
 
     from dlotk.logs.curriculum_record import epoch_path, read_curriculum_epoch
 
-    tiny = ["--epochs", "2", "--epoch-steps", "30", "--random-steps", "40", "--max-episode-steps", "20",
-            "--eval-every", "0", "--device", "cpu", "--quiet", "--rollout-batch", "64", "--rollout-every", "15",
-            "--model-max-epochs", "2", "--updates-per-step", "2", "--curriculum-candidates", "40",
-            "--curriculum-rollouts", "2", "--curriculum-horizon", "5"]  # fmt: skip
+    tiny = [
+        "--epochs",
+        "2",
+        "--epoch-steps",
+        "30",
+        "--random-steps",
+        "40",
+        "--max-episode-steps",
+        "20",
+        "--eval-every",
+        "0",
+        "--device",
+        "cpu",
+        "--quiet",
+        "--rollout-batch",
+        "64",
+        "--rollout-every",
+        "15",
+        "--model-max-epochs",
+        "2",
+        "--updates-per-step",
+        "2",
+        "--curriculum-candidates",
+        "40",
+        "--curriculum-rollouts",
+        "2",
+        "--curriculum-horizon",
+        "5",
+    ]
     runs = {}
     for name, extra in (("local", []), ("ray", ["--backend", "ray", "--task-candidates", "15"])):
         runs[name] = tmp_path / name

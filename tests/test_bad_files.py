@@ -121,8 +121,17 @@ def test_a_truncated_episode_gets_one_reason_from_every_reader(tmp_path: Path) -
         one_line_error(res, f"ep-000001.mcap: {reason}")
         assert "--skip-bad" in res.output, args
     # Where the command has no --skip-bad, the error does not offer it.
-    res = invoke("dataset", "split", str(ds.root), "--ratios", "1,1", "--out", str(tmp_path / "s1"), "--out",
-                 str(tmp_path / "s2"))  # fmt: skip
+    res = invoke(
+        "dataset",
+        "split",
+        str(ds.root),
+        "--ratios",
+        "1,1",
+        "--out",
+        str(tmp_path / "s1"),
+        "--out",
+        str(tmp_path / "s2"),
+    )
     one_line_error(res, reason)
     assert "--skip-bad" not in res.output
     assert (
@@ -166,8 +175,20 @@ def test_eval_on_a_dataset_suite_refuses_or_skips_a_truncated_episode(tmp_path: 
     ds = _goal_dataset(tmp_path / "goals")
     eid = ds.episode_ids()[1]
     _truncate(ds.episode_path(eid))
-    base = ["eval", "-c", "servo", "--suite", str(ds.root), "--max-steps", "2", "--workers", "1", "--no-plots",
-            "--no-replay", "-q"]  # fmt: skip
+    base = [
+        "eval",
+        "-c",
+        "servo",
+        "--suite",
+        str(ds.root),
+        "--max-steps",
+        "2",
+        "--workers",
+        "1",
+        "--no-plots",
+        "--no-replay",
+        "-q",
+    ]
     res = invoke(*base, "--out", str(tmp_path / "e1"))
     one_line_error(res, f"{eid}.mcap: truncated")
     assert "--skip-bad" in res.output
@@ -176,8 +197,18 @@ def test_eval_on_a_dataset_suite_refuses_or_skips_a_truncated_episode(tmp_path: 
     assert f"warning: skipped {ds.episode_path(eid)}" in res.output
     assert len(Dataset.find(tmp_path / "e2")) == 2
     # collect --goals has no --skip-bad: it refuses, without offering it.
-    res = invoke("collect", "--goals", str(ds.root), "--episodes", "1", "--steps", "2", "-q", "--out",
-                 str(tmp_path / "c"))  # fmt: skip
+    res = invoke(
+        "collect",
+        "--goals",
+        str(ds.root),
+        "--episodes",
+        "1",
+        "--steps",
+        "2",
+        "-q",
+        "--out",
+        str(tmp_path / "c"),
+    )
     one_line_error(res, f"{eid}.mcap: truncated")
     assert "--skip-bad" not in res.output
 

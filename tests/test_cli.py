@@ -72,9 +72,11 @@ def test_help_texts_keep_their_square_brackets() -> None:
 
 def test_an_unreachable_ray_address_fails_fast_and_writes_nothing(tmp_path: Path) -> None:
     pytest.importorskip("ray", reason="the [ray] extra; .ci/run installs it")
-    for args in (["collect", "-n", "1", "--steps", "3", "--out", str(tmp_path / "c")],
-                 ["eval", "-c", "servo", "--cases", "1", "--out", str(tmp_path / "e")],
-                 ["train", "mbpo", "--run-dir", str(tmp_path / "t")]):  # fmt: skip
+    for args in (
+        ["collect", "-n", "1", "--steps", "3", "--out", str(tmp_path / "c")],
+        ["eval", "-c", "servo", "--cases", "1", "--out", str(tmp_path / "e")],
+        ["train", "mbpo", "--run-dir", str(tmp_path / "t")],
+    ):
         # Port 1 of the loopback refuses at once; nothing listens and nothing is started.
         one_line_error(
             invoke(*args, "--backend", "ray", "--address", "127.0.0.1:1", "-q"),

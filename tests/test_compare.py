@@ -25,10 +25,18 @@ def _run(
     cfg = {"run": {"algo": algo, "goal_generator": gen, "seed": seed, "init": init}}
     (d / "config.json").write_text(json.dumps(cfg))
     rows = [
-        {"epoch": i, "env_steps": 1000 + 2000 * i, "wall_s": 60.0 * (i + 1), "updates": 0,
-         "success_rate": s, "mean_min_error_mm": 100 - 100 * s, "mean_final_error_mm": 0, "eval_s": 1}
+        {
+            "epoch": i,
+            "env_steps": 1000 + 2000 * i,
+            "wall_s": 60.0 * (i + 1),
+            "updates": 0,
+            "success_rate": s,
+            "mean_min_error_mm": 100 - 100 * s,
+            "mean_final_error_mm": 0,
+            "eval_s": 1,
+        }
         for i, s in enumerate(success)
-    ]  # fmt: skip
+    ]
     write_curve_table(rows, d / "curves")
     return d
 

@@ -285,8 +285,16 @@ def test_safety_layer_keeps_every_command_inside_the_boxes_and_the_stretch_limit
     while checked < 2000:
         # Poses anywhere inside the boxes' one-step margins with the DLO not overstretched,
         # requests up to 3x the step bound in any direction.
-        r = np.array([[rng.uniform(b.x[0] + 0.01, b.x[1] - 0.01), rng.uniform(b.y[0] + 0.01, b.y[1] - 0.01),
-                       rng.uniform(b.yaw[0] + 0.05, b.yaw[1] - 0.05)] for b in CFG.boxes])  # fmt: skip
+        r = np.array(
+            [
+                [
+                    rng.uniform(b.x[0] + 0.01, b.x[1] - 0.01),
+                    rng.uniform(b.y[0] + 0.01, b.y[1] - 0.01),
+                    rng.uniform(b.yaw[0] + 0.05, b.yaw[1] - 0.05),
+                ]
+                for b in CFG.boxes
+            ]
+        )
         span = np.linalg.norm(r[1, :2] - r[0, :2])
         if span > 0.95 * L:
             continue

@@ -210,18 +210,34 @@ def test_batched_evaluation_equals_one_candidate_at_a_time() -> None:
     for m in range(6):
         rows = slice(2 * m, 2 * m + 2)
         e, s = imagined_evaluation(
-            TranslatingElites(), noisy_toward_goal, EnvConfig(), goals[m : m + 1], init_X[rows],
-            init_r[rows], 2, 8, noise_seed=9, candidate_ids=np.array([m]),
-        )  # fmt: skip
+            TranslatingElites(),
+            noisy_toward_goal,
+            EnvConfig(),
+            goals[m : m + 1],
+            init_X[rows],
+            init_r[rows],
+            2,
+            8,
+            noise_seed=9,
+            candidate_ids=np.array([m]),
+        )
         assert e[0] == pytest.approx(e_all[m], abs=1e-12) and s[0] == pytest.approx(s_all[m], rel=1e-9)
     # The noise matters: another seed, or candidate 0's stream for every goal, changes e_min.
     e_other, _ = imagined_evaluation(
         TranslatingElites(), noisy_toward_goal, EnvConfig(), goals, init_X, init_r, 2, 8, noise_seed=10
     )
     e_same, _ = imagined_evaluation(
-        TranslatingElites(), noisy_toward_goal, EnvConfig(), goals, init_X, init_r, 2, 8, noise_seed=9,
+        TranslatingElites(),
+        noisy_toward_goal,
+        EnvConfig(),
+        goals,
+        init_X,
+        init_r,
+        2,
+        8,
+        noise_seed=9,
         candidate_ids=np.zeros(6, dtype=np.int64),
-    )  # fmt: skip
+    )
     assert np.abs(e_other - e_all).max() > 1e-5 and np.abs(e_same[1:] - e_all[1:]).max() > 1e-5
 
 
@@ -235,9 +251,16 @@ def test_candidate_noise_streams_are_per_candidate() -> None:
 def test_imagined_evaluation_rejects_bad_goals() -> None:
     with pytest.raises(DlotkError, match="shape"):
         imagined_evaluation(
-            TranslatingElites(), toward_goal, EnvConfig(), np.zeros((3, 12, 2)), START, POSE, 1, 2,
+            TranslatingElites(),
+            toward_goal,
+            EnvConfig(),
+            np.zeros((3, 12, 2)),
+            START,
+            POSE,
+            1,
+            2,
             noise_seed=0,
-        )  # fmt: skip
+        )
     bad = np.stack([START, START])
     bad[1, 3, 0] = np.nan
     with pytest.raises(DlotkError, match="NaN"):
@@ -267,9 +290,14 @@ def _context(epoch: int, model: object, seed: int = 0) -> object:
     scenario = Scenario(cfg)
     agent = SAC(SACConfig(hidden=(8, 8), seed=seed))
     return GoalContext(
-        epoch, real, agent, model, cfg, np.random.default_rng(seed),  # type: ignore[arg-type]
+        epoch,
+        real,
+        agent,
+        model,
+        cfg,
+        np.random.default_rng(seed),  # type: ignore[arg-type]
         lambda k, g: scenario.initial_states("straight", k, g),
-    )  # fmt: skip
+    )
 
 
 def test_generator_chooses_reached_shapes_and_resumes_with_them() -> None:
@@ -336,12 +364,42 @@ def test_each_variant_trains_end_to_end_through_the_cli(tmp_path: object, varian
 
     run = Path(str(tmp_path)) / variant
     args = [
-        "train", "mbpo", "--run-dir", str(run), "--epochs", "2", "--epoch-steps", "30",
-        "--random-steps", "40", "--max-episode-steps", "20", "--eval-every", "0", "--device", "cpu",
-        "--quiet", "--rollout-batch", "64", "--rollout-every", "15", "--model-max-epochs", "2",
-        "--updates-per-step", "1", "--curriculum", variant, "--curriculum-candidates", "30",
-        "--curriculum-rollouts", "2", "--curriculum-horizon", "3", "--curriculum-upper", "0.06",
-    ]  # fmt: skip
+        "train",
+        "mbpo",
+        "--run-dir",
+        str(run),
+        "--epochs",
+        "2",
+        "--epoch-steps",
+        "30",
+        "--random-steps",
+        "40",
+        "--max-episode-steps",
+        "20",
+        "--eval-every",
+        "0",
+        "--device",
+        "cpu",
+        "--quiet",
+        "--rollout-batch",
+        "64",
+        "--rollout-every",
+        "15",
+        "--model-max-epochs",
+        "2",
+        "--updates-per-step",
+        "1",
+        "--curriculum",
+        variant,
+        "--curriculum-candidates",
+        "30",
+        "--curriculum-rollouts",
+        "2",
+        "--curriculum-horizon",
+        "3",
+        "--curriculum-upper",
+        "0.06",
+    ]
     result = CliRunner().invoke(app, args, catch_exceptions=False)
     assert result.exit_code == 0, result.output
     lines = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
@@ -413,12 +471,36 @@ def test_auto_candidates_are_measured_recorded_and_kept_on_resume(tmp_path: obje
 
     run = Path(str(tmp_path)) / "auto"
     args = [
-        "train", "mbpo", "--run-dir", str(run), "--epoch-steps", "30", "--random-steps", "40",
-        "--max-episode-steps", "20", "--eval-every", "0", "--device", "cpu", "--quiet",
-        "--rollout-batch", "64", "--rollout-every", "15", "--model-max-epochs", "2",
-        "--updates-per-step", "1", "--curriculum-rollouts", "2", "--curriculum-horizon", "3",
-        "--curriculum-budget", "5",
-    ]  # fmt: skip
+        "train",
+        "mbpo",
+        "--run-dir",
+        str(run),
+        "--epoch-steps",
+        "30",
+        "--random-steps",
+        "40",
+        "--max-episode-steps",
+        "20",
+        "--eval-every",
+        "0",
+        "--device",
+        "cpu",
+        "--quiet",
+        "--rollout-batch",
+        "64",
+        "--rollout-every",
+        "15",
+        "--model-max-epochs",
+        "2",
+        "--updates-per-step",
+        "1",
+        "--curriculum-rollouts",
+        "2",
+        "--curriculum-horizon",
+        "3",
+        "--curriculum-budget",
+        "5",
+    ]
     result = CliRunner().invoke(app, [*args, "--epochs", "1"], catch_exceptions=False)
     assert result.exit_code == 0, result.output
     cfg = json.loads((run / "config.json").read_text())
@@ -448,10 +530,20 @@ def _record(M: int = 40, seed: int = 0) -> object:
     rng = np.random.default_rng(seed)
     cands = START[None] + rng.normal(0, 0.03, (M, 13, 2))
     return CurriculumRecord(
-        epoch=3, variant="full", n_rollouts=5, horizon=20, eps_rl=0.02, eps_upper=0.03, alpha=0.8,
-        candidates=cands, e_min=rng.uniform(0, 0.06, M), sigma2=rng.random(M) * 1e-6,
-        pool=np.arange(0, M, 2), chosen=np.array([4, 0, 10]), init_X=np.repeat(START[None], M, 0),
-    )  # fmt: skip
+        epoch=3,
+        variant="full",
+        n_rollouts=5,
+        horizon=20,
+        eps_rl=0.02,
+        eps_upper=0.03,
+        alpha=0.8,
+        candidates=cands,
+        e_min=rng.uniform(0, 0.06, M),
+        sigma2=rng.random(M) * 1e-6,
+        pool=np.arange(0, M, 2),
+        chosen=np.array([4, 0, 10]),
+        init_X=np.repeat(START[None], M, 0),
+    )
 
 
 def test_curriculum_record_round_trips_bit_exactly_and_rerun_reads_it(tmp_path: object) -> None:
@@ -475,9 +567,12 @@ def test_curriculum_record_round_trips_bit_exactly_and_rerun_reads_it(tmp_path: 
     if rerun is None:
         pytest.skip("rerun executable not installed")
     chk = subprocess.run(
-        [rerun, "mcap", "check", str(path)], capture_output=True, text=True, check=False,
+        [rerun, "mcap", "check", str(path)],
+        capture_output=True,
+        text=True,
+        check=False,
         env=dict(os.environ, RERUN_ANALYTICS="off"),
-    )  # fmt: skip
+    )
     assert chk.returncode == 0, chk.stderr
     rows = {
         ln.split()[-2]: ln.split()[0]
@@ -572,7 +667,10 @@ def test_replay_of_a_curriculum_folder_is_a_valid_rerun_recording(tmp_path: obje
     rrd = run / "curriculum.rrd"
     assert "3 curriculum epochs" in result.output and rrd.stat().st_size > 1000
     chk = subprocess.run(
-        [sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)], capture_output=True, text=True, check=False,
+        [sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)],
+        capture_output=True,
+        text=True,
+        check=False,
         env=dict(os.environ, RERUN_ANALYTICS="off"),
-    )  # fmt: skip
+    )
     assert chk.returncode == 0, chk.stdout + chk.stderr

@@ -47,8 +47,19 @@ def _episode(
     goal = rng.normal(size=(13, 2))
     w.reset(0.0, rng.normal(size=(13, 2)), rng.normal(size=(2, 3)), goal, 0.05)
     for k in range(4):
-        w.step(0.05 * (k + 1), rng.normal(size=(13, 2)), rng.normal(size=(2, 3)), goal, err,
-               rng.normal(size=(2, 3)), -0.05, dict.fromkeys(REWARD_TERMS, 0.0), False, k == 3, "rl")  # fmt: skip
+        w.step(
+            0.05 * (k + 1),
+            rng.normal(size=(13, 2)),
+            rng.normal(size=(2, 3)),
+            goal,
+            err,
+            rng.normal(size=(2, 3)),
+            -0.05,
+            dict.fromkeys(REWARD_TERMS, 0.0),
+            False,
+            k == 3,
+            "rl",
+        )
     w.close(end)
 
 
@@ -91,10 +102,19 @@ def src(tmp_path: Path) -> Path:
 
 def test_front_matter_round_trip() -> None:
     data = {
-        "name": "x: y", "n": 3, "f": 5e-06, "big": 1e20, "neg": -0.5, "t": True, "none": None,
-        "inf": math.inf, "list": [1, "a, b", 2.5, [0.1, 0.2]], "empty": {}, "quote": 'say "hi"\nnext',
+        "name": "x: y",
+        "n": 3,
+        "f": 5e-06,
+        "big": 1e20,
+        "neg": -0.5,
+        "t": True,
+        "none": None,
+        "inf": math.inf,
+        "list": [1, "a, b", 2.5, [0.1, 0.2]],
+        "empty": {},
+        "quote": 'say "hi"\nnext',
         "nested": {"a": {"b": 1.0, "weird key": "v"}, "c": []},
-    }  # fmt: skip
+    }
     text = f"---\n{dump_front_matter(data)}\n---\n\nbody\n"
     assert parse_front_matter(text) == data
     assert "5.0e-06" in text  # a float YAML 1.1 readers read as a float

@@ -66,8 +66,12 @@ def test_case_plot_legend_names_thresholds_and_handover() -> None:
     labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     plt.close(fig)
     assert labels == [
-        "two-stage (success)", "servo takes over", "servo (success)", "success (10 mm)", "switch to servo (30 mm)"
-    ]  # fmt: skip
+        "two-stage (success)",
+        "servo takes over",
+        "servo (success)",
+        "success (10 mm)",
+        "switch to servo (30 mm)",
+    ]
 
 
 def test_suite_generation_is_reproducible_and_reachable(tmp_path: Path) -> None:
@@ -145,9 +149,21 @@ def test_eval_end_to_end_through_the_cli(tmp_path: Path) -> None:
     out = tmp_path / "ev"
     targets = _targets_file(tmp_path)
     result = invoke(
-        "eval", "-c", "two-stage", "-c", "servo", "--suite", str(targets), "--max-steps", "15",
-        "--workers", "1", "--out", str(out), "--quiet",
-    )  # fmt: skip
+        "eval",
+        "-c",
+        "two-stage",
+        "-c",
+        "servo",
+        "--suite",
+        str(targets),
+        "--max-steps",
+        "15",
+        "--workers",
+        "1",
+        "--out",
+        str(out),
+        "--quiet",
+    )
     assert result.exit_code == 0, result.output
     assert (
         "| targets | two-stage | 1x | toolkit | 2 |" in result.output
@@ -175,9 +191,27 @@ def test_eval_end_to_end_through_the_cli(tmp_path: Path) -> None:
 def test_eval_runs_cases_in_two_processes(tmp_path: Path) -> None:
     out = tmp_path / "ev2"
     result = invoke(
-        "eval", "-c", "servo", "--suite", "diverse", "--cases", "2", "--max-steps", "10", "--workers", "2",
-        "--stiffness-scale", "1", "--stiffness-scale", "10", "--no-replay", "--no-plots", "--out", str(out), "-q",
-    )  # fmt: skip
+        "eval",
+        "-c",
+        "servo",
+        "--suite",
+        "diverse",
+        "--cases",
+        "2",
+        "--max-steps",
+        "10",
+        "--workers",
+        "2",
+        "--stiffness-scale",
+        "1",
+        "--stiffness-scale",
+        "10",
+        "--no-replay",
+        "--no-plots",
+        "--out",
+        str(out),
+        "-q",
+    )
     assert result.exit_code == 0, result.output
     assert "| diverse | servo | 10x | toolkit | 2 |" in result.output
     ds = Dataset.open(out / "episodes")
@@ -189,9 +223,25 @@ def test_eval_runs_cases_in_two_processes(tmp_path: Path) -> None:
 def _two_cases(out: Path, *flags: str) -> list[dict[str, Any]]:
     """Two-stage and servo on two straight cases, 12 steps each; the results.jsonl lines."""
     result = invoke(
-        "eval", "-c", "two-stage", "-c", "servo", "--suite", "straight", "--cases", "2", "--max-steps", "12",
-        "--workers", "1", "--no-replay", *flags, "--out", str(out), "-q",
-    )  # fmt: skip
+        "eval",
+        "-c",
+        "two-stage",
+        "-c",
+        "servo",
+        "--suite",
+        "straight",
+        "--cases",
+        "2",
+        "--max-steps",
+        "12",
+        "--workers",
+        "1",
+        "--no-replay",
+        *flags,
+        "--out",
+        str(out),
+        "-q",
+    )
     assert result.exit_code == 0, result.output
     return [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
 
@@ -238,10 +288,28 @@ def test_a_terminated_eval_stops_its_workers(tmp_path: Path) -> None:
     import time
 
     out = tmp_path / "term"
-    cmd = [sys.executable, "-m", "dlotk.cli.main", "eval", "-c", "servo", "--suite", "straight", "--cases", "8",
-           "--workers", "2", "--no-plots", "--no-replay", "-q", "--out", str(out)]  # fmt: skip
-    proc = subprocess.Popen(cmd, env={**os.environ, "MUJOCO_GL": "egl"}, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "dlotk.cli.main",
+        "eval",
+        "-c",
+        "servo",
+        "--suite",
+        "straight",
+        "--cases",
+        "8",
+        "--workers",
+        "2",
+        "--no-plots",
+        "--no-replay",
+        "-q",
+        "--out",
+        str(out),
+    ]
+    proc = subprocess.Popen(
+        cmd, env={**os.environ, "MUJOCO_GL": "egl"}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     episodes = out / "episodes" / "episodes"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not (episodes.is_dir() and any(episodes.iterdir())):

@@ -107,9 +107,17 @@ def test_rig_dry_run_without_libusb_says_which_library_is_missing(
 ) -> None:
     _fail_import(monkeypatch, ["pyrealsense2"], ImportError(NO_LIBUSB))
     result = invoke(
-        "run", "--rig", str(EXAMPLE_RIG), "--target", "straight", "--cases", "1", "--dry-run",
-        "--out", str(tmp_path / "dry"),
-    )  # fmt: skip
+        "run",
+        "--rig",
+        str(EXAMPLE_RIG),
+        "--target",
+        "straight",
+        "--cases",
+        "1",
+        "--dry-run",
+        "--out",
+        str(tmp_path / "dry"),
+    )
     one_line_error(result, "cannot load libusb-1.0.so.0; install it with: apt-get install libusb-1.0-0")
 
 

@@ -121,9 +121,15 @@ def test_an_sb3_sac_trains_a_few_hundred_steps_on_the_registered_id() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         model = SAC(
-            "MlpPolicy", env, learning_starts=100, batch_size=64, buffer_size=1000,
-            policy_kwargs={"net_arch": [64, 64]}, seed=0, device="cpu",
-        )  # fmt: skip
+            "MlpPolicy",
+            env,
+            learning_starts=100,
+            batch_size=64,
+            buffer_size=1000,
+            policy_kwargs={"net_arch": [64, 64]},
+            seed=0,
+            device="cpu",
+        )
         before = [p.detach().clone() for p in model.policy.parameters()]
         model.learn(total_timesteps=300)
     assert model.num_timesteps == 300

@@ -185,8 +185,20 @@ def _topic_counts(path: Path) -> tuple[dict[str, int], dict[str, bytes]]:
 def test_run_sim_twin_end_to_end(tmp_path: Path) -> None:
     assert RERUN is not None, "the rerun CLI belongs in the venv (rerun-sdk)"
     out = tmp_path / "run"
-    result = invoke("run", "--rig", "sim-twin", "--target", "straight", "--cases", "2", "--out", str(out),
-                     "--image-every", "2", "-q")  # fmt: skip
+    result = invoke(
+        "run",
+        "--rig",
+        "sim-twin",
+        "--target",
+        "straight",
+        "--cases",
+        "2",
+        "--out",
+        str(out),
+        "--image-every",
+        "2",
+        "-q",
+    )
     assert result.exit_code == 0, result.output
     lines = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert len(lines) == 2 and all(x["success"] and x["end_reason"] == "success" for x in lines), lines
@@ -519,21 +531,50 @@ def _rig_file(tmp_path: Path, edit: Callable[[str], str], name: str = "rig.toml"
 
 BAD_FILES: dict[str, tuple[Callable[[str], str], str]] = {
     "unknown top-level key": (lambda s: "colour = 'red'\n" + s, "unknown key 'colour'"),
-    "unknown arm key": (lambda s: s.replace("gain = 300.0            #", "gian = 300.0 #"), "arms.left: unknown key 'gian'"),
-    "unknown camera key": (lambda s: s.replace("stall_timeout", "stall_time"), "camera: unknown key 'stall_time'"),
-    "max_speed out of range": (lambda s: s.replace("max_speed = 0.05\n", "max_speed = 2.0\n"), "arms.right: max_speed=2.0"),
-    "no calibration key": (lambda s: s.replace('calibration = "example_calibration.json"', ""), "calibration: expected"),
-    "calibration file missing": (lambda s: s.replace("example_calibration.json", "nowhere.json"), "calibration: no such file"),
+    "unknown arm key": (
+        lambda s: s.replace("gain = 300.0            #", "gian = 300.0 #"),
+        "arms.left: unknown key 'gian'",
+    ),
+    "unknown camera key": (
+        lambda s: s.replace("stall_timeout", "stall_time"),
+        "camera: unknown key 'stall_time'",
+    ),
+    "max_speed out of range": (
+        lambda s: s.replace("max_speed = 0.05\n", "max_speed = 2.0\n"),
+        "arms.right: max_speed=2.0",
+    ),
+    "no calibration key": (
+        lambda s: s.replace('calibration = "example_calibration.json"', ""),
+        "calibration: expected",
+    ),
+    "calibration file missing": (
+        lambda s: s.replace("example_calibration.json", "nowhere.json"),
+        "calibration: no such file",
+    ),
     "wrong type": (lambda s: s.replace("width = 640", 'width = "640"'), "camera.width: expected an integer"),
-    "wrong type in an arm": (lambda s: s.replace("max_yaw_rate = 0.25     #", 'max_yaw_rate = "fast" #'), "arms.left.max_yaw_rate: expected a number"),
+    "wrong type in an arm": (
+        lambda s: s.replace("max_yaw_rate = 0.25     #", 'max_yaw_rate = "fast" #'),
+        "arms.left.max_yaw_rate: expected a number",
+    ),
     "missing [arms.right]": (lambda s: s.split("[arms.right]")[0], "[arms.right]"),
     "bad TOML": (lambda s: s.replace('name = "ur5-ur5e-d415"', "name = ur5"), "not a valid TOML file"),
     "bad box": (lambda s: s.replace("x = [-0.40, -0.05]", "x = [-0.05, -0.40]"), "arms.left.box"),
-    "loop value": (lambda s: s.replace("max_lost_frames = 5", "max_lost_frames = -1"), "loop: max_lost_frames=-1"),
-    "frame period against the camera": (lambda s: s.replace("fps = 30 ", "fps = 60 ").replace("# frame_period:", "frame_period = 0.0333333 #"), "loop.frame_period"),
-    "tracker value": (lambda s: s.replace("lost_after = 5", "lost_after = 0"), "tracker: tracker lost_after=0"),
+    "loop value": (
+        lambda s: s.replace("max_lost_frames = 5", "max_lost_frames = -1"),
+        "loop: max_lost_frames=-1",
+    ),
+    "frame period against the camera": (
+        lambda s: s.replace("fps = 30 ", "fps = 60 ").replace(
+            "# frame_period:", "frame_period = 0.0333333 #"
+        ),
+        "loop.frame_period",
+    ),
+    "tracker value": (
+        lambda s: s.replace("lost_after = 5", "lost_after = 0"),
+        "tracker: tracker lost_after=0",
+    ),
     "no driver": (lambda s: s.replace('[arms.left]\ndriver = "ur"', "[arms.left]"), "arms.left.driver"),
-}  # fmt: skip
+}
 
 
 @pytest.mark.parametrize("what", list(BAD_FILES))

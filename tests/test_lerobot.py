@@ -36,8 +36,20 @@ def sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def twin(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("twin") / "run"
-    _ok(main_app, "run", "--rig", "sim-twin", "--target", "straight", "--cases", "1", "--max-steps", "3",
-        "--out", str(out))  # fmt: skip
+    _ok(
+        main_app,
+        "run",
+        "--rig",
+        "sim-twin",
+        "--target",
+        "straight",
+        "--cases",
+        "1",
+        "--max-steps",
+        "3",
+        "--out",
+        str(out),
+    )
     return out / "episodes"
 
 
@@ -58,13 +70,30 @@ def test_layout_and_info_follow_lerobot_v3(sim: Path, tmp_path: Path) -> None:
     src = Dataset.open(sim)
     n_frames = src.info().steps + len(src)
     assert (rep.episodes, rep.frames, rep.videos) == (4, n_frames, 0)
-    for rel in ("meta/info.json", "meta/stats.json", "meta/tasks.parquet",
-                "meta/episodes/chunk-000/file-000.parquet", "data/chunk-000/file-000.parquet"):  # fmt: skip
+    for rel in (
+        "meta/info.json",
+        "meta/stats.json",
+        "meta/tasks.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "data/chunk-000/file-000.parquet",
+    ):
         assert (out / rel).is_file(), rel
     info = json.loads((out / "meta/info.json").read_text())
-    for key in ("codebase_version", "robot_type", "total_episodes", "total_frames", "total_tasks", "chunks_size",
-                "data_files_size_in_mb", "video_files_size_in_mb", "fps", "splits", "data_path", "video_path",
-                "features"):  # fmt: skip
+    for key in (
+        "codebase_version",
+        "robot_type",
+        "total_episodes",
+        "total_frames",
+        "total_tasks",
+        "chunks_size",
+        "data_files_size_in_mb",
+        "video_files_size_in_mb",
+        "fps",
+        "splits",
+        "data_path",
+        "video_path",
+        "features",
+    ):
         assert key in info, key
     assert info["codebase_version"] == "v3.0" and info["fps"] == 5
     assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (4, n_frames, 1)
@@ -72,8 +101,14 @@ def test_layout_and_info_follow_lerobot_v3(sim: Path, tmp_path: Path) -> None:
     feats = info["features"]
     assert feats["observation.state"]["shape"] == [32]
     assert feats["observation.state"]["names"][:3] == ["kp0_x", "kp0_y", "kp1_x"]
-    assert feats["observation.state"]["names"][26:] == ["left_x", "left_y", "left_yaw", "right_x", "right_y",
-                                                       "right_yaw"]  # fmt: skip
+    assert feats["observation.state"]["names"][26:] == [
+        "left_x",
+        "left_y",
+        "left_yaw",
+        "right_x",
+        "right_y",
+        "right_yaw",
+    ]
     assert feats["action"]["names"] == [
         "left_dx",
         "left_dy",
@@ -125,9 +160,7 @@ def test_rerun_lerobot_reader_loads_every_frame(sim: Path, tmp_path: Path) -> No
         e["length"] for e in pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     ]
     for ep, n in zip(reader.episodes(), lengths, strict=True):
-        rows = {
-            c.entity_path: c.num_rows for c in reader.stream(ep) if not c.is_static and c.num_rows
-        }  # fmt: skip
+        rows = {c.entity_path: c.num_rows for c in reader.stream(ep) if not c.is_static and c.num_rows}
         for entity in ("/observation.state", "/observation.goal", "/action", "/next.reward", "/task"):
             assert rows[entity] == n, (ep, entity)
 
@@ -154,9 +187,10 @@ def test_twin_camera_frames_become_video(twin: Path, tmp_path: Path) -> None:
     assert len(lerobot._read_video(mp4)) == n
     reader = rre.LeRobotReader(out)
     samples = sum(
-        c.num_rows for c in reader.stream(0) if c.entity_path == f"/{VIDEO_KEY}" and not c.is_static
-        and "VideoStream:sample" in str(c.format())
-    )  # fmt: skip
+        c.num_rows
+        for c in reader.stream(0)
+        if c.entity_path == f"/{VIDEO_KEY}" and not c.is_static and "VideoStream:sample" in str(c.format())
+    )
     assert samples == n
     back = import_lerobot(out, tmp_path / "back")
     assert back.check().ok

@@ -26,8 +26,15 @@ TINY_RUN = ["--epochs", "1", "--epoch-steps", "10", "--random-steps", "10", "--d
 
 def _fake_run(root: Path, algo: str) -> Path:
     """A folder that reads as a finished ``dlotk train ALGO`` run to everything before training."""
-    run = {"algo": algo, "init": "straight", "epochs": 1, "seed": 0, "threads": 1, "device": "cpu",
-           "run_dir": str(root)}  # fmt: skip
+    run = {
+        "algo": algo,
+        "init": "straight",
+        "epochs": 1,
+        "seed": 0,
+        "threads": 1,
+        "device": "cpu",
+        "run_dir": str(root),
+    }
     (root / "checkpoints").mkdir(parents=True)
     (root / "config.json").write_text(json.dumps({"command": f"dlotk train {algo}", "run": run}))
     (root / "checkpoints" / "agent.pt").write_bytes(b"not read before the output is checked")

@@ -29,8 +29,16 @@ def test_collection_suites_and_evaluation_report_the_same_shape(tmp_path: Path) 
     assert all(p.phase == "suite" and p.live["attempts"] >= p.done for p in seen)
 
     seen.clear()
-    cfg = EvalConfig(out=tmp_path / "e", controllers=("servo",), suites=(str(tmp_path / "s"),), workers=1,
-                     max_steps=3, plots=False, replay=False, visuals=False)  # fmt: skip
+    cfg = EvalConfig(
+        out=tmp_path / "e",
+        controllers=("servo",),
+        suites=(str(tmp_path / "s"),),
+        workers=1,
+        max_steps=3,
+        plots=False,
+        replay=False,
+        visuals=False,
+    )
     evaluate(cfg, record)  # type: ignore[arg-type]
     assert [p.done for p in seen] == [1, 2] and {p.total for p in seen} == {2}
     assert all(isinstance(p.item, CaseResult) and "servo" in p.phase for p in seen)

@@ -23,7 +23,13 @@ def test_ray_backend_in_a_loopback_only_network_namespace() -> None:
     assert unshare is not None, "the Ray tests need util-linux's unshare (a loopback-only network namespace)"
     flags = ["-n"] if os.geteuid() == 0 else ["-r", "-n"]
     script = f"ip link set lo up 2>/dev/null || true; exec {sys.executable} -m pytest -q -p no:cacheprovider ray_cases.py"
-    proc = subprocess.run([unshare, *flags, "sh", "-c", script], cwd=HERE, capture_output=True, text=True,
-                          timeout=600, env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})  # fmt: skip
+    proc = subprocess.run(
+        [unshare, *flags, "sh", "-c", script],
+        cwd=HERE,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")},
+    )
     assert proc.returncode == 0, proc.stdout[-6000:] + proc.stderr[-3000:]
     assert " passed" in proc.stdout and "skipped" not in proc.stdout, proc.stdout[-2000:]

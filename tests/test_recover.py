@@ -122,10 +122,27 @@ def test_a_real_collect_killed_with_sigkill_is_recovered(tmp_path: Path) -> None
     out = tmp_path / "c"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "dlotk.cli.main", "collect", "--episodes", "1", "--steps", "100000", "--workers", "1",
-         "--seed", "1", "-q", "--out", str(out)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "dlotk.cli.main",
+            "collect",
+            "--episodes",
+            "1",
+            "--steps",
+            "100000",
+            "--workers",
+            "1",
+            "--seed",
+            "1",
+            "-q",
+            "--out",
+            str(out),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        env=env,
+    )
     partial = out / "episodes" / "ep-000000.mcap.partial"
     try:
         deadline = time.monotonic() + 120
@@ -159,8 +176,19 @@ def _write_steps(path: Path, n: int, **kw: object) -> EpisodeWriter:
     w = EpisodeWriter(path, "ep-000000", ep.config, **kw)  # type: ignore[arg-type]
     w.reset(0.0, ep.X[0], ep.r[0], ep.goal[0], 0.0)
     for k in range(n):
-        w.step(ep.t[k + 1], ep.X[k + 1], ep.r[k + 1], ep.goal[k + 1], 0.0, ep.dr[k], 0.0,
-               {t: 0.0 for t in ep.terms}, False, False, "rl")  # fmt: skip
+        w.step(
+            ep.t[k + 1],
+            ep.X[k + 1],
+            ep.r[k + 1],
+            ep.goal[k + 1],
+            0.0,
+            ep.dr[k],
+            0.0,
+            {t: 0.0 for t in ep.terms},
+            False,
+            False,
+            "rl",
+        )
     return w
 
 

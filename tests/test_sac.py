@@ -468,9 +468,12 @@ def test_q_bounds_clamp_the_target_and_grad_norm_is_clipped() -> None:
     n = 64
     g = torch.Generator().manual_seed(0)
     batch = TransitionBatch(
-        torch.randn(n, 58, generator=g), torch.zeros(n, 6), torch.full((n,), 1e6), torch.randn(n, 58, generator=g),
+        torch.randn(n, 58, generator=g),
+        torch.zeros(n, 6),
+        torch.full((n,), 1e6),
+        torch.randn(n, 58, generator=g),
         torch.zeros(n),
-    )  # fmt: skip
+    )
     agent = SAC(SACConfig(q_bounds=(-100.0, 50.0), max_grad_norm=1e-3, obs_norm="none", init_alpha=0.01))
     # The upper bound leaves room for the entropy bonus: alpha 6 log 2 per future step.
     allowance = 0.01 * 6 * math.log(2.0) * 0.99 / 0.01
@@ -500,9 +503,13 @@ def test_bf16_autocast_keeps_the_losses_and_q_of_float32() -> None:
     n = 512
     buf = ReplayBuffer(n)
     buf.add(
-        rng.normal(size=(n, OBS_DIM)), rng.uniform(-0.01, 0.01, (n, 6)), rng.normal(size=n),
-        rng.normal(size=(n, OBS_DIM)), np.zeros(n, bool), np.zeros(n, bool),
-    )  # fmt: skip
+        rng.normal(size=(n, OBS_DIM)),
+        rng.uniform(-0.01, 0.01, (n, 6)),
+        rng.normal(size=n),
+        rng.normal(size=(n, OBS_DIM)),
+        np.zeros(n, bool),
+        np.zeros(n, bool),
+    )
     first = []
     for bf16 in (False, True):
         agent = SAC(SACConfig(hidden=(64, 64), bf16=bf16, seed=0))

@@ -32,9 +32,20 @@ from dlotk.sim.shapes import shape_error, straight_shape
 
 # Small enough for two cores: 40 random steps, epochs of 30 steps, episodes of at most 20.
 TINY = [
-    "--epochs", "2", "--epoch-steps", "30", "--random-steps", "40", "--max-episode-steps", "20",
-    "--eval-every", "1", "--device", "cpu", "--quiet",
-]  # fmt: skip
+    "--epochs",
+    "2",
+    "--epoch-steps",
+    "30",
+    "--random-steps",
+    "40",
+    "--max-episode-steps",
+    "20",
+    "--eval-every",
+    "1",
+    "--device",
+    "cpu",
+    "--quiet",
+]
 TINY_MBPO = [
     "--rollout-batch",
     "64",
@@ -278,9 +289,23 @@ def test_train_model_reports_members_and_elites(tmp_path: Path) -> None:
     assert invoke("collect", "--episodes", "4", "--steps", "15", "--out", str(src), "--quiet").exit_code == 0
     out = tmp_path / "model"
     result = invoke(
-        "train", "model", str(src), "--out", str(out), "--members", "3", "--elites", "2", "--hidden", "16",
-        "--max-epochs", "2", "--device", "cpu", "--quiet",
-    )  # fmt: skip
+        "train",
+        "model",
+        str(src),
+        "--out",
+        str(out),
+        "--members",
+        "3",
+        "--elites",
+        "2",
+        "--hidden",
+        "16",
+        "--max-epochs",
+        "2",
+        "--device",
+        "cpu",
+        "--quiet",
+    )
     assert result.exit_code == 0, result.output
     assert result.output.count("| yes (#") == 2 and result.output.count("| no |") == 1
     report = json.loads((out / "report.json").read_text())
@@ -350,10 +375,24 @@ def _sac_args(
     run: Path, epochs: int, epoch_steps: int, random_steps: int, max_episode_steps: int
 ) -> list[str]:
     return [
-        "train", "sac", "--run-dir", str(run), "--epochs", str(epochs), "--epoch-steps", str(epoch_steps),
-        "--random-steps", str(random_steps), "--max-episode-steps", str(max_episode_steps), "--device", "cpu",
-        "--eval-every", "0", "--quiet",
-    ]  # fmt: skip
+        "train",
+        "sac",
+        "--run-dir",
+        str(run),
+        "--epochs",
+        str(epochs),
+        "--epoch-steps",
+        str(epoch_steps),
+        "--random-steps",
+        str(random_steps),
+        "--max-episode-steps",
+        str(max_episode_steps),
+        "--device",
+        "cpu",
+        "--eval-every",
+        "0",
+        "--quiet",
+    ]
 
 
 def _in_background(args: list[str]) -> subprocess.Popen[str]:
@@ -479,14 +518,30 @@ def test_unsafe_cost_hold_is_logged_on_every_unsafe_end(tmp_path: Path) -> None:
             assert not unsafe.any()
         np.testing.assert_allclose(ep.reward, sum(ep.terms.values()))
     assert seen > 0
-    one_line_error(invoke("train", "sac", "--run-dir", str(tmp_path / "x"), *TINY, "--unsafe-cost", "always"),
-                   "--unsafe-cost")  # fmt: skip
+    one_line_error(
+        invoke("train", "sac", "--run-dir", str(tmp_path / "x"), *TINY, "--unsafe-cost", "always"),
+        "--unsafe-cost",
+    )
     # --unsafe-scale multiplies the cost; it means nothing without it, and a scale below 1
     # would make quitting pay again.
-    one_line_error(invoke("train", "sac", "--run-dir", str(tmp_path / "y"), *TINY, "--unsafe-scale", "2"),
-                   "add --unsafe-cost hold")  # fmt: skip
-    one_line_error(invoke("train", "sac", "--run-dir", str(tmp_path / "z"), *TINY, "--unsafe-cost", "hold",
-                          "--unsafe-scale", "0.5"), "--unsafe-scale 0.5 is out of range")  # fmt: skip
+    one_line_error(
+        invoke("train", "sac", "--run-dir", str(tmp_path / "y"), *TINY, "--unsafe-scale", "2"),
+        "add --unsafe-cost hold",
+    )
+    one_line_error(
+        invoke(
+            "train",
+            "sac",
+            "--run-dir",
+            str(tmp_path / "z"),
+            *TINY,
+            "--unsafe-cost",
+            "hold",
+            "--unsafe-scale",
+            "0.5",
+        ),
+        "--unsafe-scale 0.5 is out of range",
+    )
     assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()
     # "forever" (holding the error for ever) takes a scale too, and reaches the env's reward.
     cfg = TrainRunConfig.from_profile("sac", "cpu", tmp_path / "f", unsafe_cost="forever", unsafe_scale=2.0)
@@ -554,13 +609,27 @@ def test_the_exported_command_trains_the_same_run(tmp_path: Path, monkeypatch: p
     monkeypatch.setattr(trainer_mod, "Trainer", Spy)
     cases = [
         TrainRunConfig.from_profile(
-            "mbpo", "cpu", tmp_path / "a", init="diverse", seed=3, curriculum_candidates=1000,
-            curriculum_upper=0.06, unsafe_cost="hold", unsafe_scale=2.0, train_shield=True,
-            updates_per_step=10, eps_rl=0.003, visuals=False, rollout_length=3, epochs=7,
+            "mbpo",
+            "cpu",
+            tmp_path / "a",
+            init="diverse",
+            seed=3,
+            curriculum_candidates=1000,
+            curriculum_upper=0.06,
+            unsafe_cost="hold",
+            unsafe_scale=2.0,
+            train_shield=True,
+            updates_per_step=10,
+            eps_rl=0.003,
+            visuals=False,
+            rollout_length=3,
+            epochs=7,
         ),
-        TrainRunConfig.from_profile("mbpo", "paper", tmp_path / "b", goal_generator="uniform", curriculum_budget_s=90.0),
+        TrainRunConfig.from_profile(
+            "mbpo", "paper", tmp_path / "b", goal_generator="uniform", curriculum_budget_s=90.0
+        ),
         TrainRunConfig.from_profile("sac", "cpu", tmp_path / "c", epoch_steps=300, max_episode_steps=120),
-    ]  # fmt: skip
+    ]
     for cfg in cases:
         run = cfg.to_dict()
         cmd = reproduce_command(run)

@@ -22,8 +22,22 @@ VIEWER_TOPICS = (
     schema.TOPIC_TF,
     schema.TOPIC_SCENE,
 )
-EVAL = ["eval", "-c", "servo", "--suite", "straight", "--cases", "1", "--max-steps", "3", "--workers", "1",
-        "--no-plots", "--no-replay", "-q"]  # fmt: skip
+EVAL = [
+    "eval",
+    "-c",
+    "servo",
+    "--suite",
+    "straight",
+    "--cases",
+    "1",
+    "--max-steps",
+    "3",
+    "--workers",
+    "1",
+    "--no-plots",
+    "--no-replay",
+    "-q",
+]
 
 
 def _topics(out: Path) -> dict[str, int]:
@@ -51,8 +65,25 @@ def test_no_visuals_logs_only_the_training_record(tmp_path: Path) -> None:
 def test_training_episodes_carry_the_foxglove_topics_and_a_resume_may_drop_them(tmp_path: Path) -> None:
     # Training and its periodic evaluation logged only the training record (visuals=False).
     run = tmp_path / "sac"
-    tiny = ["train", "sac", "--run-dir", str(run), "--epochs", "1", "--epoch-steps", "10", "--random-steps", "10",
-            "--max-episode-steps", "10", "--eval-every", "1", "--device", "cpu", "-q"]  # fmt: skip
+    tiny = [
+        "train",
+        "sac",
+        "--run-dir",
+        str(run),
+        "--epochs",
+        "1",
+        "--epoch-steps",
+        "10",
+        "--random-steps",
+        "10",
+        "--max-episode-steps",
+        "10",
+        "--eval-every",
+        "1",
+        "--device",
+        "cpu",
+        "-q",
+    ]
     res = invoke(*tiny)
     assert res.exit_code == 0, res.output
     for folder in (run / "episodes", run / "eval"):

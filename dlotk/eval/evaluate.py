@@ -357,8 +357,16 @@ def _evaluate(plan: EvalPlan, progress: ProgressFn | None) -> EvalReport:
                     for c in config.controllers:
                         label = f"{c} on {suite.name} at {scale:g}x{named[name]}"
                         where = {"suite": suite.name, "stiffness_scale": scale, "protocol": name}
-                        run_cfg = RunConfig(env, config.max_steps, config.threshold, ds.root, config.seed,
-                                            {**meta, **where}, shield, config.visuals)  # fmt: skip
+                        run_cfg = RunConfig(
+                            env,
+                            config.max_steps,
+                            config.threshold,
+                            ds.root,
+                            config.seed,
+                            {**meta, **where},
+                            shield,
+                            config.visuals,
+                        )
 
                         def report(event: Progress, label: str = label) -> None:
                             finished[0] += 1
@@ -367,8 +375,16 @@ def _evaluate(plan: EvalPlan, progress: ProgressFn | None) -> EvalReport:
 
                         t0 = time.perf_counter()
                         again: list[str] = []
-                        res = run_suite(specs[(c, suite.name, name)], suite, run_cfg, config.workers, report,
-                                        config.backend, config.address, again)  # fmt: skip
+                        res = run_suite(
+                            specs[(c, suite.name, name)],
+                            suite,
+                            run_cfg,
+                            config.workers,
+                            report,
+                            config.backend,
+                            config.address,
+                            again,
+                        )
                         retried.extend(f"{suite.name}/{c}/{name}/{case}" for case in again)
                         wall = time.perf_counter() - t0
                         for r in res:

@@ -46,10 +46,22 @@ def table_rows(groups: Sequence[tuple[str, str, float, str, list[CaseResult], fl
         decide = np.concatenate([r.decide_s for r in results]) if results else np.zeros(0)
         p99 = float(np.percentile(decide, 99)) * 1e3 if len(decide) else float("nan")
         unsafe = ", ".join(f"{v} {k}" for k, v in sorted(s.failures.items())) or "0"
-        rows.append([
-            suite, controller, f"{stiffness:g}x", protocol, str(s.n), f"{s.successes}/{s.n}", _fmt(s.mean_min_error * 1e3, ERROR_DIGITS),
-            _fmt(s.mean_min_error_success * 1e3, ERROR_DIGITS), _fmt(s.mean_time_success), unsafe, _fmt(p99, 2), _fmt(wall, 0),
-        ])  # fmt: skip
+        rows.append(
+            [
+                suite,
+                controller,
+                f"{stiffness:g}x",
+                protocol,
+                str(s.n),
+                f"{s.successes}/{s.n}",
+                _fmt(s.mean_min_error * 1e3, ERROR_DIGITS),
+                _fmt(s.mean_min_error_success * 1e3, ERROR_DIGITS),
+                _fmt(s.mean_time_success),
+                unsafe,
+                _fmt(p99, 2),
+                _fmt(wall, 0),
+            ]
+        )
     return rows
 
 

@@ -218,8 +218,19 @@ def run_lockstep(
             errors[i].append(info["error"])
             stages[i].append(stage)
             if writer is not None:
-                writer.step(env.time, env.X, env.r, env.goal, info["error"], info["dr"], reward,
-                            info["reward_terms"], term, trunc, stage)  # fmt: skip
+                writer.step(
+                    env.time,
+                    env.X,
+                    env.r,
+                    env.goal,
+                    info["error"],
+                    info["dr"],
+                    reward,
+                    info["reward_terms"],
+                    term,
+                    trunc,
+                    stage,
+                )
             if term or trunc:
                 ends[i] = info["end_reason"] or "time_limit"
             else:
@@ -232,10 +243,20 @@ def run_lockstep(
         w = writers[i]
         if w is not None:
             w.close(ends[i])
-        out.append(CaseResult(
-            case.case_id, spec_name, np.asarray(errors[i]), stages[i], ends[i], cfg.env.control_period,
-            cfg.threshold, case.tags, np.asarray(decide[i]), w.episode_id if w is not None else "",
-        ))  # fmt: skip
+        out.append(
+            CaseResult(
+                case.case_id,
+                spec_name,
+                np.asarray(errors[i]),
+                stages[i],
+                ends[i],
+                cfg.env.control_period,
+                cfg.threshold,
+                case.tags,
+                np.asarray(decide[i]),
+                w.episode_id if w is not None else "",
+            )
+        )
     return out
 
 
@@ -269,13 +290,27 @@ def _worker(
         for case, eid in group:
             writer = None
             if ds is not None and eid is not None:
-                meta = {**cfg.meta, "controller": spec.name, "policy": str(spec.policy) if spec.policy else None,
-                        "case_id": case.case_id, "tags": list(case.tags), "env": env_cfg.to_dict()}  # fmt: skip
+                meta = {
+                    **cfg.meta,
+                    "controller": spec.name,
+                    "policy": str(spec.policy) if spec.policy else None,
+                    "case_id": case.case_id,
+                    "tags": list(case.tags),
+                    "env": env_cfg.to_dict(),
+                }
                 writer = ds.writer(eid, meta, visuals=cfg.visuals)
             writers.append(writer)
         try:
-            out.extend(run_lockstep(controller, spec.name, [c for c, _ in group], replace(cfg, env=env_cfg),
-                                    envs[: len(group)], writers))  # fmt: skip
+            out.extend(
+                run_lockstep(
+                    controller,
+                    spec.name,
+                    [c for c, _ in group],
+                    replace(cfg, env=env_cfg),
+                    envs[: len(group)],
+                    writers,
+                )
+            )
         except BaseException:
             for writer in writers:  # finished groups are already published; this one's are dropped whole
                 if writer is not None:
@@ -385,8 +420,9 @@ def _run_ray(
         for r in res:
             report(r)
 
-    results, _ = run_ray(_worker, args, address=address, num_cpus=workers, on_result=on_result,
-                         before_retry=before_retry)  # fmt: skip
+    results, _ = run_ray(
+        _worker, args, address=address, num_cpus=workers, on_result=on_result, before_retry=before_retry
+    )
     by_case = {r.case_id: replace(r, episode_id=ids[r.case_id] or "") for res in results for r in res}
     return [by_case[c.case_id] for c in suite.cases]
 

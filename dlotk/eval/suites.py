@@ -460,8 +460,19 @@ def generate_suite(cfg: SuiteConfig, progress: ProgressFn | None = None) -> Eval
         for k, (X, r, dr) in enumerate(trace):
             e = float(shape_error(X, goal))
             last = k == len(trace) - 1
-            w.step((k + 1) * dt, X, r, goal, e, dr, 0.0, dict.fromkeys(REWARD_TERMS, 0.0),
-                   False, last, "explore" if k >= init_step or cfg.kind == "straight" else "to_initial")  # fmt: skip
+            w.step(
+                (k + 1) * dt,
+                X,
+                r,
+                goal,
+                e,
+                dr,
+                0.0,
+                dict.fromkeys(REWARD_TERMS, 0.0),
+                False,
+                last,
+                "explore" if k >= init_step or cfg.kind == "straight" else "to_initial",
+            )
         w.close("time_limit")
         if init_step:
             init_X, init_r = trace[init_step - 1][0], trace[init_step - 1][1]

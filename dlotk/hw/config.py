@@ -106,8 +106,12 @@ class LoopConfig:
     jpeg_quality: int = 80
 
     def __post_init__(self) -> None:
-        for name, lo, hi in (("decision_period", 1e-3, 10.0), ("frame_period", 1e-3, 1.0),
-                             ("threshold", 1e-5, 1.0), ("frame_timeout", 1e-3, 60.0)):  # fmt: skip
+        for name, lo, hi in (
+            ("decision_period", 1e-3, 10.0),
+            ("frame_period", 1e-3, 1.0),
+            ("threshold", 1e-5, 1.0),
+            ("frame_timeout", 1e-3, 60.0),
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and lo <= v <= hi):
                 raise ValueError(f"{name}={v!r} is out of range [{lo:g}, {hi:g}]")
@@ -503,9 +507,10 @@ def from_table(cls: type, table: dict[str, Any], where: str) -> Any:
         raise RigConfigError(f"{where}: unknown key {unknown[0]!r}; valid keys: {', '.join(sorted(fields))}")
     kwargs = {k: _convert(hints[k], v, f"{where}.{k}" if where else k) for k, v in table.items()}
     missing = [
-        n for n, f in fields.items()
+        n
+        for n, f in fields.items()
         if n not in kwargs and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-    ]  # fmt: skip
+    ]
     if missing:
         raise RigConfigError(f"{where}: missing required key {missing[0]!r}")
     try:

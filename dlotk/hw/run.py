@@ -140,19 +140,39 @@ class _Recorder:
         zero = np.zeros((2, 3))
         self.frame(0, obs, zero, zero, 0.0, 0.0, "")
 
-    def frame(self, step: int, obs: RigObservation, requested: np.ndarray, sent: np.ndarray,
-              control_s: float, send_s: float, stage: str) -> None:  # fmt: skip
+    def frame(
+        self,
+        step: int,
+        obs: RigObservation,
+        requested: np.ndarray,
+        sent: np.ndarray,
+        control_s: float,
+        send_s: float,
+        stage: str,
+    ) -> None:
         """One camera frame: its tracking, the command shares requested and sent, the timings."""
         tr = obs.tracking
         t = self.clock(obs)
         self.times.append((obs.capture_s, obs.track_s, control_s, send_s))
         fields: dict[str, Any] = {
-            "step": step, "wall_time": obs.frame.wall_time, "frame_index": obs.frame.index, "X": tr.X,
-            "visible": tr.visible, "pixels": tr.pixels, "lost": bool(tr.lost), "lost_reason": tr.reason,
-            "r": obs.r, "requested": requested, "sent": sent, "capture_s": obs.capture_s,
-            "track_s": obs.track_s, "control_s": control_s, "send_s": send_s, "stage": stage,
+            "step": step,
+            "wall_time": obs.frame.wall_time,
+            "frame_index": obs.frame.index,
+            "X": tr.X,
+            "visible": tr.visible,
+            "pixels": tr.pixels,
+            "lost": bool(tr.lost),
+            "lost_reason": tr.reason,
+            "r": obs.r,
+            "requested": requested,
+            "sent": sent,
+            "capture_s": obs.capture_s,
+            "track_s": obs.track_s,
+            "control_s": control_s,
+            "send_s": send_s,
+            "stage": stage,
             "dry_run": self.rig.dry_run,
-        }  # fmt: skip
+        }
         if self.world is not None:
             fields["true_X"] = self.world.X
             self.rms.append(float(np.sqrt(np.mean(np.sum((tr.X - self.world.X) ** 2, axis=1)))))
@@ -165,29 +185,57 @@ class _Recorder:
                     self.writer.image(t, jpg.tobytes())
         self.n_frames += 1
         if self.status is not None:
-            live = {"error": self.errors[-1] if self.errors else math.nan, "lost": bool(tr.lost),
-                    "frame": obs.frame.index}  # fmt: skip
+            live = {
+                "error": self.errors[-1] if self.errors else math.nan,
+                "lost": bool(tr.lost),
+                "frame": obs.frame.index,
+            }
             self.status(Progress(step, self.cfg.max_steps, stage, live))
 
-    def step(self, obs: RigObservation, e: float, total: np.ndarray, reward: float,
-             terms: dict[str, float], term: bool, trunc: bool, stage: str) -> None:  # fmt: skip
+    def step(
+        self,
+        obs: RigObservation,
+        e: float,
+        total: np.ndarray,
+        reward: float,
+        terms: dict[str, float],
+        term: bool,
+        trunc: bool,
+        stage: str,
+    ) -> None:
         """One decision's outcome: the tracked error after it and the episode's step record."""
         self._errors(e)
         self.stages.append(stage)
         if self.writer is not None:
-            self.writer.step(self.clock(obs), obs.tracking.X, obs.r, self.goal, e, total, reward, terms,
-                             term, trunc, stage)  # fmt: skip
+            self.writer.step(
+                self.clock(obs), obs.tracking.X, obs.r, self.goal, e, total, reward, terms, term, trunc, stage
+            )
 
     def finish(self, case: EvalCase, name: str, end: str, message: str) -> RigEpisode:
         """Close the episode file with ``end`` and sum the episode up."""
         cfg, writer = self.cfg, self.writer
         path = writer.close(end) if writer is not None else None
         result = CaseResult(
-            case.case_id, name, np.asarray(self.errors), self.stages, end, cfg.decision_period, cfg.threshold,
-            case.tags, np.asarray(self.decide), writer.episode_id if writer is not None else "",
-        )  # fmt: skip
-        return RigEpisode(result, np.asarray(self.true_errors), end, message,
-                          np.asarray(self.times).reshape(-1, 4), np.asarray(self.rms), path)  # fmt: skip
+            case.case_id,
+            name,
+            np.asarray(self.errors),
+            self.stages,
+            end,
+            cfg.decision_period,
+            cfg.threshold,
+            case.tags,
+            np.asarray(self.decide),
+            writer.episode_id if writer is not None else "",
+        )
+        return RigEpisode(
+            result,
+            np.asarray(self.true_errors),
+            end,
+            message,
+            np.asarray(self.times).reshape(-1, 4),
+            np.asarray(self.rms),
+            path,
+        )
 
 
 def run_episode(

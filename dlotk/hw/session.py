@@ -179,8 +179,12 @@ def run_rig(
     )
     check_controller_file(spec, "--policy")
     claim_folder(config.out, "dlotk run", own="refuse")
-    loop = replace(rig_cfg.loop, max_steps=config.max_steps, stop_on_success=config.stop_on_success,
-                   image_every=config.image_every)  # fmt: skip
+    loop = replace(
+        rig_cfg.loop,
+        max_steps=config.max_steps,
+        stop_on_success=config.stop_on_success,
+        image_every=config.image_every,
+    )
     controller = spec.build(env)
     # One decision before the arms are connected: torch's first call through a network takes
     # tens of milliseconds more than the rest, which would otherwise land on the first frame.
@@ -192,17 +196,27 @@ def run_rig(
     # command with nothing left behind, so the same --out works once the hardware is there.
     rig.connect()
     try:
-        return _run_connected(config, rig_cfg, env, suite, spec, controller, rig, world, calibration, loop,
-                              status, echo)  # fmt: skip
+        return _run_connected(
+            config, rig_cfg, env, suite, spec, controller, rig, world, calibration, loop, status, echo
+        )
     finally:
         rig.disconnect()
 
 
 def _run_connected(
-    config: RigRunConfig, rig_cfg: RigConfig, env: EnvConfig, suite: EvalSuite, spec: Any, controller: Any,
-    rig: Rig, world: TwinWorld | None, calibration: Any, loop: LoopConfig, status: ProgressFn | None,
+    config: RigRunConfig,
+    rig_cfg: RigConfig,
+    env: EnvConfig,
+    suite: EvalSuite,
+    spec: Any,
+    controller: Any,
+    rig: Rig,
+    world: TwinWorld | None,
+    calibration: Any,
+    loop: LoopConfig,
+    status: ProgressFn | None,
     echo: Callable[[str], Any],
-) -> RunReport:  # fmt: skip
+) -> RunReport:
     """The part of :func:`run_rig` that runs on a connected rig."""
     from dlotk.eval.evaluate import protocol_label
     from dlotk.eval.report import plot_case, table_rows, write_tables
@@ -227,9 +241,17 @@ def _run_connected(
     calib_json = calibration_bytes(calibration)
     rig_json = json.dumps(rig_cfg.to_json(), indent=1, default=str).encode()
     for case, eid in zip(suite.cases, ds.allocate_ids(len(suite)), strict=True):
-        ep_meta = {**meta, "controller": spec.name, "policy": str(spec.policy) if spec.policy else None,
-                   "case_id": case.case_id, "tags": list(case.tags), "rig": rig_cfg.name,
-                   "twin": world is not None, "dry_run": config.dry_run, "env": env.to_dict()}  # fmt: skip
+        ep_meta = {
+            **meta,
+            "controller": spec.name,
+            "policy": str(spec.policy) if spec.policy else None,
+            "case_id": case.case_id,
+            "tags": list(case.tags),
+            "rig": rig_cfg.name,
+            "twin": world is not None,
+            "dry_run": config.dry_run,
+            "env": env.to_dict(),
+        }
         writer = ds.writer(eid, ep_meta, visuals=True)
         writer.attach(schema.CALIBRATION_ATTACHMENT, "application/json", calib_json)
         writer.attach("rig.json", "application/json", rig_json)
@@ -290,6 +312,9 @@ def _run_connected(
         from dlotk.viz.replay import episodes_to_recording
 
         logged = Dataset.open(ds.root)
-        episodes_to_recording([logged.read(i) for i in logged.episode_ids()], out=config.out / "replay.rrd",
-                              recording_name=config.command)  # fmt: skip
+        episodes_to_recording(
+            [logged.read(i) for i in logged.episode_ids()],
+            out=config.out / "replay.rrd",
+            recording_name=config.command,
+        )
     return RunReport(config.out, episodes, md.read_text(), summary)

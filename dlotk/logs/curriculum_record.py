@@ -199,8 +199,10 @@ def write_curriculum_epoch(path: Path | str, rec: CurriculumRecord) -> Path:
             TOPIC_INITIAL: w.register_channel(TOPIC_INITIAL, schema.PROTOBUF, pc),
             TOPIC_CHOSEN: w.register_channel(TOPIC_CHOSEN, schema.PROTOBUF, sc),
         }
-        w.add_metadata("dlotk.curriculum", {"epoch": str(rec.epoch), "variant": rec.variant,
-                                            "schema_version": str(CURRICULUM_VERSION)})  # fmt: skip
+        w.add_metadata(
+            "dlotk.curriculum",
+            {"epoch": str(rec.epoch), "variant": rec.variant, "schema_version": str(CURRICULUM_VERSION)},
+        )
         data = {
             TOPIC_CURRICULUM: msg.SerializeToString(),
             TOPIC_CANDIDATES: point_cloud(ns, cand.reshape(-1, 2), np.repeat(colour, N_KEYPOINTS, axis=0)),

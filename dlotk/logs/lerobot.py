@@ -237,8 +237,13 @@ def _image_stats(frames: list[np.ndarray]) -> dict[str, list[Any]]:
     def c11(x: list[float]) -> list[Any]:
         return [[[v]] for v in x]
 
-    return {"min": c11(s["min"]), "max": c11(s["max"]), "mean": c11(s["mean"]), "std": c11(s["std"]),
-            "count": [len(frames)]}  # fmt: skip
+    return {
+        "min": c11(s["min"]),
+        "max": c11(s["max"]),
+        "mean": c11(s["mean"]),
+        "std": c11(s["std"]),
+        "count": [len(frames)],
+    }
 
 
 def read_images(path: Path) -> list[tuple[float, bytes]]:
@@ -296,14 +301,24 @@ def _tasks_table(tasks: list[str]) -> pa.Table:
         "index_columns": ["task"],
         "column_indexes": [],
         "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-             "numpy_type": "int64", "metadata": None},
-            {"name": "task", "field_name": "task", "pandas_type": "unicode",
-             "numpy_type": "object", "metadata": None},
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {
+                "name": "task",
+                "field_name": "task",
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": None,
+            },
         ],
         "creator": {"library": "pyarrow", "version": pa.__version__},
         "pandas_version": "2.2.0",
-    }  # fmt: skip
+    }
     t = pa.table(
         {"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())}
     )
@@ -585,8 +600,11 @@ def import_lerobot(
     features = info.get("features", {})
     if info.get("dlotk", {}).get("format") != EXPORT_FORMAT:
         raise _fail(root, "no dlotk record in meta/info.json")
-    for key, names in (("observation.state", STATE_NAMES), ("observation.goal", GOAL_NAMES),
-                       ("action", ACTION_NAMES)):  # fmt: skip
+    for key, names in (
+        ("observation.state", STATE_NAMES),
+        ("observation.goal", GOAL_NAMES),
+        ("action", ACTION_NAMES),
+    ):
         if features.get(key, {}).get("names") != names:
             raise _fail(root, f"feature {key} is not dlotk's")
     ep_files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))

@@ -160,9 +160,13 @@ def _rewrite(records: list[Any], dst: Path) -> tuple[str, int, float, float]:
         for r in kept:
             w.add_message(cid[r.channel_id], r.log_time, r.data, r.publish_time, r.sequence)
         end = end_cls(
-            schema_version=version, episode_id=episode_id, n_steps=n_obs - 1, end_reason=CRASHED,
-            final_error=error, t=t_end,
-        )  # fmt: skip
+            schema_version=version,
+            episode_id=episode_id,
+            n_steps=n_obs - 1,
+            end_reason=CRASHED,
+            final_error=error,
+            t=t_end,
+        )
         w.add_message(cid[end_ch.id], last_ns, end.SerializeToString(), last_ns)
         w.finish()
         g.flush()

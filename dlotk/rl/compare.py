@@ -65,8 +65,17 @@ RUN_COLUMNS = (
     "wall_min",
     "machine",
 )
-CURVE_COLUMNS = ("init", "method", "env_steps", "seeds", "success_mean", "success_min", "success_max",
-                 "min_error_mm_mean", "wall_min_mean")  # fmt: skip
+CURVE_COLUMNS = (
+    "init",
+    "method",
+    "env_steps",
+    "seeds",
+    "success_mean",
+    "success_min",
+    "success_max",
+    "min_error_mm_mean",
+    "wall_min_mean",
+)
 
 
 SLACK = 0.01
@@ -143,9 +152,13 @@ def load_run_curve(run_dir: Path) -> RunCurve:
     if not rows:
         raise DlotkError(f"{run_dir} has no evaluations in curves.csv yet; wait for its first")
     return RunCurve(
-        Path(run_dir), str(run.get("init", "straight")), method_of(run), int(run["seed"]), tuple(rows),
+        Path(run_dir),
+        str(run.get("init", "straight")),
+        method_of(run),
+        int(run["seed"]),
+        tuple(rows),
         describe_machine(cfg.get("provenance", {})),
-    )  # fmt: skip
+    )
 
 
 @dataclass
@@ -262,34 +275,58 @@ def compare_runs(runs: Sequence[RunCurve], budget: float | None = None) -> Compa
         else:
             steps_txt = f"{mean_steps:.0f}"
         speed = f"{base_steps / mean_steps:.2f}" if base_steps and mean_steps else "-"
-        summary.append({
-            "init": g.init, "method": g.method, "seeds": " ".join(str(r.seed) for r in g.runs),
-            "budget": int(b), "success": float(np.mean(succ)),
-            "success_per_seed": "/".join(f"{s:.0%}" for s in succ),
-            "best_success": float(np.mean([max(x["success_rate"] for x in run.until(b)) for run in g.runs])),
-            "min_error_mm": float(np.mean([x["mean_min_error_mm"] for x in last])),
-            "eval_unsafe": _mean_of(last, "eval_unsafe_rate"),
-            "train_unsafe": _mean_of(last, "train_unsafe_rate"),
-            "wall_min": float(np.mean([x["wall_s"] for x in last]) / 60),
-            "steps_to_baseline": steps_txt, "speedup": speed,
-            "_target": target,
-        })  # fmt: skip
+        summary.append(
+            {
+                "init": g.init,
+                "method": g.method,
+                "seeds": " ".join(str(r.seed) for r in g.runs),
+                "budget": int(b),
+                "success": float(np.mean(succ)),
+                "success_per_seed": "/".join(f"{s:.0%}" for s in succ),
+                "best_success": float(
+                    np.mean([max(x["success_rate"] for x in run.until(b)) for run in g.runs])
+                ),
+                "min_error_mm": float(np.mean([x["mean_min_error_mm"] for x in last])),
+                "eval_unsafe": _mean_of(last, "eval_unsafe_rate"),
+                "train_unsafe": _mean_of(last, "train_unsafe_rate"),
+                "wall_min": float(np.mean([x["wall_s"] for x in last]) / 60),
+                "steps_to_baseline": steps_txt,
+                "speedup": speed,
+                "_target": target,
+            }
+        )
         for run, x in zip(g.runs, last, strict=True):
-            per_run.append({
-                "init": g.init, "method": g.method, "seed": run.seed, "run": str(run.path), "budget": int(b),
-                "success": x["success_rate"], "best_success": max(y["success_rate"] for y in run.until(b)),
-                "min_error_mm": x["mean_min_error_mm"], "eval_unsafe": _mean_of([x], "eval_unsafe_rate"),
-                "train_unsafe": _mean_of([x], "train_unsafe_rate"), "wall_min": x["wall_s"] / 60,
-                "machine": run.machine,
-            })  # fmt: skip
+            per_run.append(
+                {
+                    "init": g.init,
+                    "method": g.method,
+                    "seed": run.seed,
+                    "run": str(run.path),
+                    "budget": int(b),
+                    "success": x["success_rate"],
+                    "best_success": max(y["success_rate"] for y in run.until(b)),
+                    "min_error_mm": x["mean_min_error_mm"],
+                    "eval_unsafe": _mean_of([x], "eval_unsafe_rate"),
+                    "train_unsafe": _mean_of([x], "train_unsafe_rate"),
+                    "wall_min": x["wall_s"] / 60,
+                    "machine": run.machine,
+                }
+            )
         c = g.mean = _mean_curve(g, b)
         for j, s in enumerate(c["steps"]):
-            curve_rows.append({
-                "init": g.init, "method": g.method, "env_steps": int(s), "seeds": len(g.runs),
-                "success_mean": float(c["succ"][:, j].mean()), "success_min": float(c["succ"][:, j].min()),
-                "success_max": float(c["succ"][:, j].max()), "min_error_mm_mean": float(c["err"][:, j].mean()),
-                "wall_min_mean": float(c["wall"][:, j].mean() / 60),
-            })  # fmt: skip
+            curve_rows.append(
+                {
+                    "init": g.init,
+                    "method": g.method,
+                    "env_steps": int(s),
+                    "seeds": len(g.runs),
+                    "success_mean": float(c["succ"][:, j].mean()),
+                    "success_min": float(c["succ"][:, j].min()),
+                    "success_max": float(c["succ"][:, j].max()),
+                    "min_error_mm_mean": float(c["err"][:, j].mean()),
+                    "wall_min_mean": float(c["wall"][:, j].mean() / 60),
+                }
+            )
     return Comparison(b, list(groups.values()), summary, per_run, curve_rows)
 
 
@@ -324,8 +361,10 @@ def _write_csv(path: Path, rows: Sequence[Mapping[str, Any]], cols: Sequence[str
 def comparison_paths(stem: Path) -> list[Path]:
     """The files :func:`write_comparison` writes for ``stem``, the PNG first."""
     stem = Path(stem)
-    return [*(stem.with_suffix(s) for s in (".png", ".md", ".csv")),
-            *(stem.with_name(stem.name + s) for s in ("-runs.csv", "-curves.csv"))]  # fmt: skip
+    return [
+        *(stem.with_suffix(s) for s in (".png", ".md", ".csv")),
+        *(stem.with_name(stem.name + s) for s in ("-runs.csv", "-curves.csv")),
+    ]
 
 
 def write_comparison(comp: Comparison, stem: Path, title: str = "") -> list[Path]:

@@ -452,9 +452,17 @@ def _imagine_task(
         _WORKER_MODELS[token] = (model, policy_from_state(shared["policy"]), shared["env_config"])
     model, agent, env_config = _WORKER_MODELS[token]
     return imagined_evaluation(
-        model, sac_policy(agent), env_config, goals, init_X, init_r, n_rollouts, horizon,
-        noise_seed=noise_seed, candidate_ids=ids,
-    )  # fmt: skip
+        model,
+        sac_policy(agent),
+        env_config,
+        goals,
+        init_X,
+        init_r,
+        n_rollouts,
+        horizon,
+        noise_seed=noise_seed,
+        candidate_ids=ids,
+    )
 
 
 def evaluate_candidates(
@@ -505,9 +513,16 @@ def evaluate_candidates(
     """
     if backend == "local":
         e_min, sigma2 = imagined_evaluation(
-            model, sac_policy(agent), env_config, goals, init_X, init_r, n_rollouts, horizon,
+            model,
+            sac_policy(agent),
+            env_config,
+            goals,
+            init_X,
+            init_r,
+            n_rollouts,
+            horizon,
             noise_seed=noise_seed,
-        )  # fmt: skip
+        )
         return e_min, sigma2, []
     import uuid
 
@@ -529,10 +544,17 @@ def evaluate_candidates(
     }
     step = max(1, int(candidates_per_task))
     tasks = [
-        (g[i : i + step], np.ascontiguousarray(X0[i * K : (i + step) * K]),
-         np.ascontiguousarray(r0[i * K : (i + step) * K]), np.arange(i, min(i + step, M)), K, horizon, noise_seed)
+        (
+            g[i : i + step],
+            np.ascontiguousarray(X0[i * K : (i + step) * K]),
+            np.ascontiguousarray(r0[i * K : (i + step) * K]),
+            np.arange(i, min(i + step, M)),
+            K,
+            horizon,
+            noise_seed,
+        )
         for i in range(0, M, step)
-    ]  # fmt: skip
+    ]
     results, retries = run_ray(_imagine_task, tasks, address=address, num_cpus=num_cpus, shared=shared)
     e_min = np.concatenate([r[0] for r in results]) if results else np.zeros(0)
     sigma2 = np.concatenate([r[1] for r in results]) if results else np.zeros(0)

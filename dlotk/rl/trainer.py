@@ -487,9 +487,12 @@ class Trainer:
         obs, info = self.venv.reset_one(0, seed=seed, goal="initial" if goal is None else goal)
         ep_id = self.episodes.allocate_ids(1)[0]
         meta = {
-            **self._episode_meta(), "episode_index": j, "seed": seed, "stage": self._ep_stage,
+            **self._episode_meta(),
+            "episode_index": j,
+            "seed": seed,
+            "stage": self._ep_stage,
             "shield": self.config.train_shield,
-        }  # fmt: skip
+        }
         w = self.episodes.writer(ep_id, meta, visuals=self.config.visuals)
         w.reset(
             self.venv.sim.time(0),
@@ -513,9 +516,18 @@ class Trainer:
         info = infos[0]
         v = self.venv
         self._writer.step(
-            v.sim.time(0), v.X[0], v.sim.pose[0], v.episodes[0].goal, info["error"], info["dr"],
-            float(rew[0]), info["reward_terms"], bool(term[0]), bool(trunc[0]), stage,
-        )  # fmt: skip
+            v.sim.time(0),
+            v.X[0],
+            v.sim.pose[0],
+            v.episodes[0].goal,
+            info["error"],
+            info["dr"],
+            float(rew[0]),
+            info["reward_terms"],
+            bool(term[0]),
+            bool(trunc[0]),
+            stage,
+        )
         self.real.add(self._obs, info["dr"], rew[0], o[0], term[0], trunc[0])
         self.state.env_steps += 1
         self._ep_return += float(rew[0])

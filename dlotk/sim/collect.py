@@ -398,9 +398,19 @@ def run_episode(config: CollectConfig, j: int, episode_id: str, base_meta: dict[
             a, ainfo = explorer.act(obs)
             out, rew, term, trunc, infos = venv.step(a[None], active)
             obs, info, steps = out[0], infos[0], steps + 1
-            w.step(venv.sim.time(0), venv.X[0], venv.sim.pose[0], venv.episodes[0].goal, info["error"],
-                   info["dr"], float(rew[0]), info["reward_terms"], bool(term[0]), bool(trunc[0]),
-                   ainfo["stage"])  # fmt: skip
+            w.step(
+                venv.sim.time(0),
+                venv.X[0],
+                venv.sim.pose[0],
+                venv.episodes[0].goal,
+                info["error"],
+                info["dr"],
+                float(rew[0]),
+                info["reward_terms"],
+                bool(term[0]),
+                bool(trunc[0]),
+                ainfo["stage"],
+            )
             if term[0] or trunc[0]:
                 w.close(info["end_reason"])
                 return steps, str(info["end_reason"])
@@ -433,8 +443,14 @@ def _collect_ray(
         remove_partials(ds, [ids[i]])
 
     tasks: list[tuple[Any, ...]] = [(config, j, ids[j], base_meta) for j in range(config.episodes)]
-    run_ray(run_episode, tasks, address=config.address, num_cpus=config.workers, on_result=on_result,
-            before_retry=before_retry)  # fmt: skip
+    run_ray(
+        run_episode,
+        tasks,
+        address=config.address,
+        num_cpus=config.workers,
+        on_result=on_result,
+        before_retry=before_retry,
+    )
     return CollectSummary(config.out, ids, count["steps"], reasons, retried=retried)
 
 

@@ -242,10 +242,17 @@ class BatchSim:
         ctrl[0, :, 6:14] = yaw_quat(traj[:, :, 2]).reshape(nsub, 8)
         state = np.zeros((1, nsub, self.nstate))
         roll.rollout(
-            [model], [data], init[None], ctrl, control_spec=_CONTROL, skip_checks=True, nstep=nsub,
-            initial_warmstart=np.zeros((1, model.nv)), state=state,
+            [model],
+            [data],
+            init[None],
+            ctrl,
+            control_spec=_CONTROL,
+            skip_checks=True,
+            nstep=nsub,
+            initial_warmstart=np.zeros((1, model.nv)),
+            state=state,
             sensordata=np.zeros((1, nsub, model.nsensordata)),
-        )  # fmt: skip
+        )
         final = state[0, -1]
         ok = final[0] > init[0] + (nsub - 0.5) * model.opt.timestep and np.isfinite(final).all()
         if ok:

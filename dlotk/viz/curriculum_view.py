@@ -55,9 +55,13 @@ def log_curriculum(rec: rr.RecordingStream, records: Sequence[CurriculumRecord])
         ch = np.asarray(r.chosen, dtype=np.int64)
         rec.log(
             "curriculum/scene/chosen",
-            rr.LineStrips2D(list(to_view(r.candidates[ch])), colors=_CHOSEN, radii=0.002,
-                            labels=[f"e_min {1e3 * v:.0f} mm" for v in e[ch]]),
-        )  # fmt: skip
+            rr.LineStrips2D(
+                list(to_view(r.candidates[ch])),
+                colors=_CHOSEN,
+                radii=0.002,
+                labels=[f"e_min {1e3 * v:.0f} mm" for v in e[ch]],
+            ),
+        )
         starts = np.unique(r.init_X[ch] if len(ch) else r.init_X[:1], axis=0)[:20]
         rec.log(
             "curriculum/scene/initial", rr.LineStrips2D(list(to_view(starts)), colors=_INITIAL, radii=0.004)
