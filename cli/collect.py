@@ -19,7 +19,8 @@ from rich.progress import (
 
 from dlotk.cli.common import config_command
 from dlotk.progress import Progress as ProgressReport
-from dlotk.sim.collect import CollectConfig
+from dlotk.sim.collect import CollectConfig, prepare
+from dlotk.sim.collect import collect as run_collect
 
 HELP = """Collect random or scripted exploration episodes into a dataset (one MCAP file per episode).
 
@@ -43,9 +44,6 @@ An existing --out is appended to only if it is a dataset of dlotk collect with t
 
 def _collect(out: Path, quiet: bool, **settings: Any) -> None:
     """Collect exploration episodes (see HELP)."""
-    from dlotk.sim.collect import collect as run_collect
-    from dlotk.sim.collect import prepare
-
     cfg = CollectConfig(out=out, **settings)
     plan = prepare(cfg)  # every input and the output folder are checked before the bar opens
     console = Console(stderr=True)

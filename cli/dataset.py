@@ -12,10 +12,12 @@ from rich.table import Table
 
 from dlotk.cli.common import config_command, one_line_errors
 from dlotk.errors import DataError
-from dlotk.eval.suites import SuiteConfig
+from dlotk.eval.suites import SuiteConfig, generate_suite
 from dlotk.logs import SKIP_BAD_HELP
 from dlotk.logs.dataset import EPISODES, MARKER, Dataset
+from dlotk.logs.lerobot import export_lerobot, import_lerobot, read_info
 from dlotk.logs.reader import check_episode, episode_info
+from dlotk.logs.recover import partial_files, recover_partial
 from dlotk.outputs import claim_folder
 
 app = typer.Typer(
@@ -197,8 +199,6 @@ def recover(
     ],
 ) -> None:
     """Recover .partial episode files (see RECOVER_HELP)."""
-    from dlotk.logs.recover import partial_files, recover_partial
-
     if path.is_file() or path.name.endswith(".partial"):
         r = recover_partial(path)  # the one file asked for: a failure is the command's error
         files, results = [path], [r]
@@ -245,8 +245,6 @@ Examples:
 def _suite(out: Path, quiet: bool, **settings: Any) -> None:
     """Generate an evaluation suite (see SUITE_HELP)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from dlotk.eval.suites import generate_suite
 
     cfg = SuiteConfig(out=out, **settings)
     kind, cases = cfg.kind, cfg.cases
@@ -305,8 +303,6 @@ def export(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Export a dataset (see EXPORT_HELP)."""
-    from dlotk.logs.lerobot import export_lerobot
-
     _require(path)
     if fmt != "lerobot":
         raise DataError(f"unknown format {fmt!r}; the formats are: lerobot")
@@ -360,8 +356,6 @@ def import_(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Import a LeRobot dataset (see IMPORT_HELP)."""
-    from dlotk.logs.lerobot import import_lerobot, read_info
-
     _require(path)
     claim_folder(out, "dlotk dataset import")  # before the bar opens
     n = int(read_info(path).get("total_episodes", 0))

@@ -13,7 +13,11 @@ from rich.table import Table
 
 from dlotk.cli.common import one_line_errors
 from dlotk.logs import SKIP_BAD_HELP
-from dlotk.logs.ops import WHERE_KEYS, OpResult
+from dlotk.logs.card import read_card
+from dlotk.logs.dataset import Dataset
+from dlotk.logs.ops import WHERE_KEYS, OpResult, filter_dataset
+from dlotk.logs.ops import merge as do_merge
+from dlotk.logs.ops import split as do_split
 
 CARD_HELP = """Regenerate a dataset's card, <PATH>/README.md: YAML front matter (name, license, dlotk and schema versions, setup, material, counts, initial conditions, how it was produced) and a short description.
 
@@ -92,9 +96,6 @@ def register(app: typer.Typer) -> None:
     @app.command("card", help=CARD_HELP)
     @one_line_errors
     def card(path: Path = typer.Argument(..., help="A dataset folder.", show_default=False)) -> None:
-        from dlotk.logs.card import read_card
-        from dlotk.logs.dataset import Dataset
-
         ds = Dataset.find(path)  # a dataset, or the one an eval/demo/run output folder holds
         written = ds.write_card()
         fm = read_card(ds.root)
@@ -110,8 +111,6 @@ def register(app: typer.Typer) -> None:
         allow_mixed: bool = typer.Option(False, "--allow-mixed", help="Merge even if the env setups differ."),
         skip_bad: bool = typer.Option(False, "--skip-bad", help=SKIP_BAD_HELP),
     ) -> None:
-        from dlotk.logs.ops import merge as do_merge
-
         _summary("merged", [do_merge(sources, out, allow_mixed=allow_mixed, skip_bad=skip_bad)])
 
     @app.command("split", help=SPLIT_HELP)
@@ -122,8 +121,6 @@ def register(app: typer.Typer) -> None:
         out: list[Path] = typer.Option(..., "--out", "-o", help="One new folder per ratio (repeat)."),
         seed: int = typer.Option(0, "--seed", help="Shuffle seed."),
     ) -> None:
-        from dlotk.logs.ops import split as do_split
-
         _summary("split", do_split(path, _parse_ratios(ratios), out, seed=seed))
 
     @app.command("filter", help=_where_help())
@@ -133,6 +130,4 @@ def register(app: typer.Typer) -> None:
         where: list[str] = typer.Option(..., "--where", "-w", help="KEY=VALUE or KEY!=VALUE (repeat: AND)."),
         out: Path = typer.Option(..., "--out", "-o", help="New dataset folder (must not exist)."),
     ) -> None:
-        from dlotk.logs.ops import filter_dataset
-
         _summary("filtered", [filter_dataset(path, where, out)])

@@ -11,13 +11,14 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from dlotk.cli.common import config_command, one_line_errors
-from dlotk.eval.evaluate import EvalConfig
+from dlotk.errors import DlotkError
+from dlotk.eval.evaluate import EvalConfig, evaluate, prepare
+from dlotk.eval.suites import EvalSuite, resolve_suite
 from dlotk.progress import Progress as ProgressReport
 
 if TYPE_CHECKING:
     from dlotk.eval.evaluate import EvalReport
     from dlotk.eval.metrics import CaseResult
-    from dlotk.eval.suites import EvalSuite
 
 HELP = """Evaluate controllers on the fixed evaluation suites (the paper's Table I and Fig. 7).
 
@@ -54,8 +55,6 @@ def _progress_bar(console: Console, quiet: bool) -> Progress:
 
 
 def _run(cfg: EvalConfig, quiet: bool, suites: list[EvalSuite] | None = None) -> EvalReport:
-    from dlotk.eval.evaluate import evaluate, prepare
-
     plan = prepare(cfg, suites)  # every input is checked before the bar opens
     console = Console(stderr=True)
     counts = {"ok": 0}
@@ -123,10 +122,6 @@ def demo(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the demo (see DEMO_HELP)."""
-    from dlotk.errors import DlotkError
-    from dlotk.eval.evaluate import EvalConfig
-    from dlotk.eval.suites import EvalSuite, resolve_suite
-
     if not 1 <= cases <= 50:
         raise DlotkError(f"--cases {cases} is out of range [1, 50]")
     straight = resolve_suite("straight").subset(cases)

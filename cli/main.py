@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import typer
 
+from dlotk.cli import collect, dataset, evaluate, plot, replay, run, train
+
 app = typer.Typer(
     name="dlotk",
     help="Shape control of deformable linear objects: collect, log, replay and inspect episodes; train policies; evaluate controllers (start with `dlotk demo`).",
@@ -14,10 +16,6 @@ app = typer.Typer(
 
 
 def _register() -> None:
-    # Imported here so that `dlotk --help` stays fast and one broken optional module
-    # cannot take the whole command down at import time.
-    from dlotk.cli import collect, dataset, evaluate, plot, replay, run, train
-
     app.command("demo", help=evaluate.DEMO_HELP)(evaluate.demo)
     app.command("collect", help=collect.HELP)(collect.collect)
     app.command("replay", help=replay.HELP)(replay.replay)

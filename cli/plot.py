@@ -54,6 +54,7 @@ def curriculum(
     title: str = typer.Option("", "--title", help="Figure title."),
 ) -> None:
     """Plot a run's curriculum (see CURRICULUM_HELP)."""
+    # Imported here: the records pull in MCAP and protobuf, which `dlotk --help` need not load.
     from dlotk.logs.curriculum_record import curriculum_rows, read_curriculum_epoch
     from dlotk.rl.curves import plot_curriculum, write_curriculum_table
 
@@ -84,6 +85,7 @@ def curves(
     title: str = typer.Option("", "--title", help="Figure title."),
 ) -> None:
     """Compare learning curves (see CURVES_HELP)."""
+    # Imported here: the run logs pull in MCAP and protobuf, which `dlotk --help` need not load.
     from dlotk.rl.compare import compare_runs, comparison_paths, load_run_curve, write_comparison
 
     claim_stem(out, "dlotk plot curves", comparison_paths(out))

@@ -13,6 +13,7 @@ from dlotk.cli.common import one_line_errors
 from dlotk.errors import DataError
 from dlotk.logs import SKIP_BAD_HELP
 from dlotk.logs.types import EpisodeData
+from dlotk.outputs import claim_file, is_recording
 
 # Typer (rich help) keeps the line breaks of this text and wraps long lines itself, so each
 # paragraph is one line and the examples keep their layout.
@@ -129,6 +130,7 @@ def _is_curriculum(path: Path) -> bool:
 
 
 def _replay_curriculum(path: Path, out: Path | None, spawn: bool) -> None:
+    # rerun, MCAP and protobuf: loaded only when a recording is made.
     from dlotk.logs.curriculum_record import read_curriculum_epoch
     from dlotk.viz.curriculum_view import curriculum_to_recording
 
@@ -169,8 +171,6 @@ def replay(
     skip_bad: Annotated[bool, typer.Option("--skip-bad", help=SKIP_BAD_HELP)] = False,
 ) -> None:
     """Replay episodes in the rerun viewer (see HELP)."""
-    from dlotk.outputs import claim_file, is_recording
-
     if out is None and not spawn:
         out = default_output(path)
     if out is not None:
@@ -179,7 +179,7 @@ def replay(
     if _is_curriculum(path):
         _replay_curriculum(path, out, spawn)
         return
-    from dlotk.viz.replay import episodes_to_recording
+    from dlotk.viz.replay import episodes_to_recording  # rerun: loaded only when a recording is made
 
     episodes = load_episodes(path, episode, skip_bad)
     written = episodes_to_recording(episodes, out=out, spawn=spawn, recording_name=_stem(path))

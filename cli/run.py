@@ -39,7 +39,7 @@ Examples:
 
 def _run(out: Path, target: str, quiet: bool, **settings: Any) -> None:
     """Run a controller on the rig or its twin (see HELP)."""
-    from dlotk.hw.session import run_rig
+    from dlotk.hw.session import run_rig  # OpenCV, gymnasium, MCAP: only when the rig runs
 
     cfg = RigRunConfig(out=out, target=target, command=" ".join(["dlotk", *sys.argv[1:]]), **settings)
     console = Console(stderr=True)

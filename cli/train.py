@@ -21,6 +21,7 @@ from rich.progress import (
 from dlotk.cli.common import config_command, one_line_errors, reflow
 from dlotk.models.config import FitDatasetConfig
 from dlotk.progress import Progress as ProgressReport
+from dlotk.rl.export import export_run
 from dlotk.rl.run_config import Algo, TrainRunConfig, profile_fields
 
 app = typer.Typer(
@@ -64,7 +65,7 @@ Examples:
 
 def _model(datasets: list[Path], out: Path, quiet: bool, **settings: Any) -> None:
     """Fit the dynamics ensemble (see MODEL_HELP)."""
-    from dlotk.models.fit_dataset import fit_dataset, load_fit_data, member_rows
+    from dlotk.models.fit_dataset import fit_dataset, load_fit_data, member_rows  # torch: only to train
 
     cfg = FitDatasetConfig(datasets=tuple(datasets), out=out, **settings)
     data = load_fit_data(cfg)  # datasets and output folder checked before the bar opens
@@ -121,7 +122,7 @@ model = config_command(
 
 
 def _run(algo: str, run_dir: Path, quiet: bool, **options: Any) -> None:
-    from dlotk.rl.trainer import Trainer
+    from dlotk.rl.trainer import Trainer  # torch: only to train
 
     profile = options.pop("profile")
     cfg = TrainRunConfig.from_profile(algo, profile, run_dir, **options)  # type: ignore[arg-type]
@@ -263,8 +264,6 @@ def export(
     ),
 ) -> None:
     """Export a policy or model (see EXPORT_HELP)."""
-    from dlotk.rl.export import export_run
-
     path, side = export_run(run, out, model)
     typer.echo(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB) and {side}")
 

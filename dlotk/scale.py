@@ -211,6 +211,7 @@ def run_ray(
 
 def remove_partials(dataset: Any, ids: Sequence[str | None]) -> None:
     """Remove the ``.partial`` files a dead worker left for ``ids`` (published episodes stay)."""
+    # MCAP and protobuf, which the run configs that import this module do not need.
     from dlotk.logs.writer import PARTIAL_SUFFIX
 
     for eid in ids:

@@ -36,6 +36,7 @@ from dlotk.eval.suites import EvalSuite, resolve_suite
 from dlotk.logs import SKIP_BAD_HELP, VISUALS_HELP
 from dlotk.outputs import claim_folder
 from dlotk.progress import Progress, ProgressFn
+from dlotk.provenance import provenance
 from dlotk.scale import BACKENDS, check_backend, ray_session, require_ray
 from dlotk.settings import check_settings, setting
 from dlotk.sim.config import EnvConfig
@@ -275,6 +276,7 @@ def check_controller_file(spec: ControllerSpec, flag: str | None = None) -> None
         return
     spec.check()
     flag = flag or ("--model" if spec.name == "mpc" else "--policy")
+    # torch: loaded only when a controller file is checked.
     if spec.name != "mpc":
         from dlotk.rl.sac import load_policy
 
@@ -316,8 +318,7 @@ def evaluate(
 
 def _evaluate(plan: EvalPlan, progress: ProgressFn | None) -> EvalReport:
     config, suites, specs = plan.config, plan.suites, plan.specs
-    from dlotk.logs.dataset import Dataset
-    from dlotk.provenance import provenance
+    from dlotk.logs.dataset import Dataset  # pyarrow (and rerun below): loaded only when an evaluation runs
 
     base_env = EnvConfig()
     if plan.replaces:

@@ -39,12 +39,14 @@ from dlotk.errors import DlotkError
 from dlotk.eval.metrics import CaseResult
 from dlotk.eval.suites import EvalCase, EvalSuite
 from dlotk.progress import Progress, ProgressFn
+from dlotk.scale import remove_partials, run_ray
+from dlotk.sim.bank import datasets_dir
 from dlotk.sim.config import EnvConfig
+from dlotk.sim.env import DLOShapeEnv
 from dlotk.sim.safety import safe_increment
 
 if TYPE_CHECKING:
     from dlotk.logs.writer import EpisodeWriter
-    from dlotk.sim.env import DLOShapeEnv
 
 BATCHED = ("mpc",)
 """Controllers whose cases run side by side in one process (one batched decision per step)."""
@@ -62,8 +64,6 @@ DEFAULT_FILES = {
 
 def shipped_file(controller: str, init: str) -> Path:
     """The shipped policy (or model) a controller uses on suites of ``init`` (custom suites: straight's)."""
-    from dlotk.sim.bank import datasets_dir
-
     key = (controller, init if init in ("straight", "diverse") else "straight")
     return datasets_dir() / POLICIES_DIR / DEFAULT_FILES[key]
 
@@ -270,8 +270,7 @@ def _worker(
     """Run ``cases`` (each with its episode id) in this process: side by side for a batched controller, else in order."""
     import torch
 
-    from dlotk.logs.dataset import Dataset
-    from dlotk.sim.env import DLOShapeEnv
+    from dlotk.logs.dataset import Dataset  # pyarrow: only where episodes are logged
 
     torch.set_num_threads(threads)
     env_cfg = replace(cfg.env, max_steps=cfg.max_steps, terminate_on_success=False)
@@ -399,8 +398,7 @@ def _run_ray(
     ids, its ``.partial`` files removed first) and recomputes the published ones' results
     without logging them again (the same seeds give the same episodes).
     """
-    from dlotk.logs.dataset import Dataset
-    from dlotk.scale import remove_partials, run_ray
+    from dlotk.logs.dataset import Dataset  # pyarrow: only where episodes are logged
 
     ds = Dataset.open(cfg.dataset) if cfg.dataset is not None else None
     ids = {c.case_id: eid for task in tasks for c, eid in task}

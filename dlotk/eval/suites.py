@@ -36,8 +36,11 @@ import numpy as np
 from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DlotkError, GoalError
 from dlotk.logs.types import REWARD_TERMS
+from dlotk.outputs import claim_folder
 from dlotk.progress import Progress, ProgressFn
+from dlotk.provenance import provenance
 from dlotk.settings import check_settings, setting
+from dlotk.sim.bank import datasets_dir
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import DLOShapeEnv, straight_pose
 from dlotk.sim.explore import Explorer
@@ -179,8 +182,6 @@ class EvalSuite:
 
 def suites_dir() -> Path:
     """Folder of the shipped datasets (see :func:`dlotk.sim.bank.datasets_dir`)."""
-    from dlotk.sim.bank import datasets_dir
-
     return datasets_dir()
 
 
@@ -411,13 +412,10 @@ def generate_suite(cfg: SuiteConfig, progress: ProgressFn | None = None) -> Eval
     Raises:
         DlotkError: ``cfg.out`` already holds a suite, or a case found no valid draw.
     """
-    from dlotk.logs.dataset import Dataset
-    from dlotk.provenance import provenance
+    from dlotk.logs.dataset import Dataset  # pyarrow: loaded only when a suite is generated
 
     if (cfg.out / MANIFEST).exists():
         raise DlotkError(f"{cfg.out} already holds a suite; remove it or choose another --out")
-    from dlotk.outputs import claim_folder
-
     claim_folder(cfg.out, "dlotk dataset suite")  # a file, or any other folder's contents: refused
     env_cfg = EnvConfig(terminate_on_success=False, max_steps=10 * cfg.max_steps + 10)
     env = DLOShapeEnv(env_cfg)

@@ -23,8 +23,13 @@ from typing import Any
 import numpy as np
 
 from dlotk.errors import DlotkError
+from dlotk.eval.evaluate import check_controller_file, protocol_label
 from dlotk.eval.metrics import CaseResult
+from dlotk.eval.report import plot_case, table_rows, write_tables
+from dlotk.eval.runner import ControllerSpec
 from dlotk.eval.suites import EvalSuite, resolve_suite
+from dlotk.hw.calibration import Calibration
+from dlotk.hw.cameras import make_camera
 from dlotk.hw.config import (
     SIM_TWIN,
     ArmSpec,
@@ -38,9 +43,14 @@ from dlotk.hw.config import (
 )
 from dlotk.hw.rig import Rig
 from dlotk.hw.run import RigEpisode, calibration_bytes, run_episode, twin_result
-from dlotk.hw.twin import ArmFaults, TwinWorld
+from dlotk.hw.sim_camera import SimCamera, SimCameraConfig
+from dlotk.hw.tracker import MarkerTracker
+from dlotk.hw.twin import ArmFaults, SimArm, TwinWorld
+from dlotk.hw.ur import URArm
 from dlotk.logs import schema
+from dlotk.outputs import claim_folder
 from dlotk.progress import ProgressFn
+from dlotk.provenance import provenance
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import make_observation
 
@@ -52,8 +62,6 @@ controllers down against plain simulation."""
 
 def sim_twin_config(faults: TwinFaults | None = None, base: EnvConfig | None = None) -> RigConfig:
     """The twin's rig configuration: the simulator's boxes, a 640x480 camera at 30 Hz."""
-    from dlotk.hw.sim_camera import SimCameraConfig
-
     faults = faults or TwinFaults()
     env = base or EnvConfig()
     arms = tuple(ArmSpec("sim", box, max_speed=TWIN_MAX_SPEED) for box in env.boxes)
@@ -88,15 +96,10 @@ def open_rig(
     Raises:
         DlotkError: A missing calibration, a missing vendor SDK (the ``hardware`` extra).
     """
-    from dlotk.hw.tracker import MarkerTracker
-
     env = rig_cfg.env()
     period = rig_cfg.loop.frame_period
     faults = faults or TwinFaults()
     if rig_cfg.is_twin:
-        from dlotk.hw.sim_camera import SimCamera, SimCameraConfig
-        from dlotk.hw.twin import SimArm
-
         world = TwinWorld(env, period)
         assert isinstance(rig_cfg.camera, SimCameraConfig)  # the twin's rig is built with one
         camera = SimCamera(world.model, world.render_data, rig_cfg.camera, name="twin_overhead")
@@ -107,9 +110,6 @@ def open_rig(
         )
         tracker = MarkerTracker(rig_cfg.tracker, calibration, rig_cfg.dlo_length)
         return Rig(arms, camera, tracker, env, dry_run, echo), world, calibration
-    from dlotk.hw.calibration import Calibration
-    from dlotk.hw.cameras import make_camera
-    from dlotk.hw.ur import URArm
 
     assert rig_cfg.calibration is not None
     calibration = Calibration.load(rig_cfg.calibration)
@@ -167,10 +167,6 @@ def run_rig(
         DlotkError: Bad input (rig file, targets, policy, output folder), checked before any
             device is touched.
     """
-    from dlotk.eval.evaluate import check_controller_file
-    from dlotk.eval.runner import ControllerSpec
-    from dlotk.outputs import claim_folder
-
     rig_cfg = sim_twin_config(config.faults) if config.is_twin else load_rig_config(config.rig)
     env = rig_cfg.env()
     suite: EvalSuite = resolve_suite(config.target, env).subset(config.cases)
@@ -218,10 +214,7 @@ def _run_connected(
     echo: Callable[[str], Any],
 ) -> RunReport:
     """The part of :func:`run_rig` that runs on a connected rig."""
-    from dlotk.eval.evaluate import protocol_label
-    from dlotk.eval.report import plot_case, table_rows, write_tables
-    from dlotk.logs.dataset import Dataset
-    from dlotk.provenance import provenance
+    from dlotk.logs.dataset import Dataset  # pyarrow (and rerun below): loaded only when a run starts
 
     config.out.mkdir(parents=True, exist_ok=True)
     ds = Dataset.create(

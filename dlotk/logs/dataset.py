@@ -376,7 +376,7 @@ class Dataset:
             return self._write_card_locked()
 
     def _write_card_locked(self) -> Path:
-        from dlotk.logs.card import build_card, render_card
+        from dlotk.logs.card import build_card, render_card  # at call time: tests patch build_card
 
         entries, _ = self._read_index()  # the file, not self._index: other processes append too
         first = None

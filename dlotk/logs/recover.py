@@ -25,6 +25,7 @@ from typing import Any
 
 from dlotk.errors import DataError
 from dlotk.logs import schema, types
+from dlotk.logs.reader import episode_info, read_episode
 from dlotk.logs.writer import PARTIAL_SUFFIX
 
 CRASHED = "crashed"
@@ -176,7 +177,7 @@ def _rewrite(records: list[Any], dst: Path) -> tuple[str, int, float, float]:
 
 def _dataset_of(final: Path) -> Any:
     """The dataset an episode file belongs to (``ROOT/episodes/<id>.mcap``), else ``None``."""
-    from dlotk.logs.dataset import EPISODES, MARKER, Dataset
+    from dlotk.logs.dataset import EPISODES, MARKER, Dataset  # pyarrow: loaded only to recover a file
 
     root = final.parent.parent
     if final.parent.name == EPISODES and (root / MARKER).is_file():
@@ -197,8 +198,6 @@ def recover_partial(path: Path | str) -> Recovered:
         DataError: Not a partial file, its writer still alive, the final name taken, nothing
             readable in it; the partial file is then left untouched.
     """
-    from dlotk.logs.reader import episode_info, read_episode
-
     p = Path(path)
     if not p.name.endswith(".mcap" + PARTIAL_SUFFIX):
         raise DataError(

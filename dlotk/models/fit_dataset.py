@@ -12,6 +12,7 @@ from dlotk.errors import DlotkError
 from dlotk.models.config import FitDatasetConfig
 from dlotk.models.ensemble import Ensemble
 from dlotk.models.fitting import FitReport, fit
+from dlotk.outputs import claim_folder
 
 __all__ = ["CREATED_BY", "FitDatasetConfig", "fit_dataset", "load_fit_data", "member_rows"]
 
@@ -44,8 +45,7 @@ def load_fit_data(config: FitDatasetConfig) -> tuple[Any, Any, Any]:
     """
     import numpy as np
 
-    from dlotk.logs.dataset import Dataset
-    from dlotk.outputs import claim_folder
+    from dlotk.logs.dataset import Dataset  # pyarrow: loaded only to read the datasets
 
     claim_folder(config.out, CREATED_BY, own="reuse")  # an earlier model is replaced
     parts = [Dataset.find(d).transitions(config.skip_bad, offer_skip=True) for d in config.datasets]

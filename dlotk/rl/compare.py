@@ -144,7 +144,7 @@ def load_run_curve(run_dir: Path) -> RunCurve:
     Raises:
         DlotkError: Not a run directory, or no evaluation written yet.
     """
-    from dlotk.rl.trainer import load_run_config, read_curve  # the trainer imports this package
+    from dlotk.rl.trainer import load_run_config, read_curve  # the trainer's torch: only to read a run
 
     cfg = load_run_config(run_dir)
     run = cfg["run"]

@@ -40,10 +40,14 @@ from torch import Tensor
 from dlotk.constants import ACTION_DIM, EPS_HANDOVER, EPS_RL, N_KEYPOINTS, PAPER_CANDIDATES
 from dlotk.errors import DlotkError
 from dlotk.logs.curriculum_record import CurriculumRecord
+from dlotk.models.ensemble import Ensemble
 from dlotk.models.model_env import ElitePredictor, ModelEnv
 from dlotk.rl.goals import GENERATORS, VARIANTS, GoalGenerator, UniformBufferGoals, reached_shapes
 from dlotk.rl.run_config import CANDIDATES_PER_TASK, TrainRunConfig
+from dlotk.rl.sac import policy_from_state, policy_state
+from dlotk.scale import run_ray
 from dlotk.sim.config import EnvConfig
+from dlotk.sim.shapes import straight_shape
 
 Policy = Callable[[Tensor, Tensor], "Tensor | np.ndarray"]
 """Actions ``(B, 6)`` in env units for observations ``(B, 58)`` and standard normal noise
@@ -400,8 +404,6 @@ def affordable_candidates(
         raise DlotkError(f"need 1 <= floor ({floor}) <= cap ({cap})")
     import time
 
-    from dlotk.sim.shapes import straight_shape
-
     # Straight shapes, perturbed, and small actions: what the cost is does not depend on them.
     rng = np.random.default_rng(0)
     X = straight_shape(0.5)[None] + 0.02 * rng.standard_normal((probe_states, N_KEYPOINTS, 2))
@@ -442,9 +444,6 @@ def _imagine_task(
     noise_seed: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One Ray task of :func:`evaluate_candidates`: :func:`imagined_evaluation` of ``ids``."""
-    from dlotk.models.ensemble import Ensemble
-    from dlotk.rl.sac import policy_from_state
-
     token = shared["token"]
     if token not in _WORKER_MODELS:
         _WORKER_MODELS.clear()  # only the current epoch's weights are ever asked for again
@@ -525,9 +524,6 @@ def evaluate_candidates(
         )
         return e_min, sigma2, []
     import uuid
-
-    from dlotk.rl.sac import policy_state
-    from dlotk.scale import run_ray
 
     g = np.asarray(goals, dtype=np.float64)
     M, K = len(g), n_rollouts

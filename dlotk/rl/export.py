@@ -16,6 +16,7 @@ from typing import Any
 
 from dlotk.constants import EPS_RL
 from dlotk.errors import DlotkError
+from dlotk.outputs import claim_file
 from dlotk.provenance import describe_machine
 from dlotk.rl.run_config import FLAGS, TrainRunConfig
 from dlotk.settings import Flag
@@ -116,8 +117,6 @@ def export_run(run_dir: Path, out: Path, model: bool = False) -> tuple[Path, Pat
         DlotkError: Not a finished run; ``out`` (or ``out.json``) is a folder, inside a file,
             or a file that is not an export of ``dlotk train export``.
     """
-    from dlotk.outputs import claim_file
-
     record = run_record(run_dir)
     ckpt = run_dir / "checkpoints" / ("model.pt" if model else "agent.pt")
     if not ckpt.is_file():
@@ -126,6 +125,7 @@ def export_run(run_dir: Path, out: Path, model: bool = False) -> tuple[Path, Pat
     claim_file(out, CREATED_BY, own=lambda p: _is_export(side))
     claim_file(side, CREATED_BY, own=_is_export)
     record["created_by"] = CREATED_BY
+    # torch: loaded only here, so that the command line imports this module without it.
     if model:
         from dlotk.models import Ensemble
 

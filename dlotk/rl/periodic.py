@@ -29,7 +29,7 @@ from dlotk.errors import DlotkError
 from dlotk.sim.bank import ShapeBank
 from dlotk.sim.config import EnvConfig, InitMode
 from dlotk.sim.env import VecDLOEnv
-from dlotk.sim.shapes import shape_error
+from dlotk.sim.shapes import shape_error, straight_shape
 
 if TYPE_CHECKING:
     from dlotk.logs.dataset import Dataset
@@ -268,8 +268,6 @@ def evaluate_policy(
 
 def initial_errors(targets: PeriodicTargets, length: float) -> np.ndarray:
     """Error of each target's initial shape to its goal (m): how hard the set is."""
-    from dlotk.sim.shapes import straight_shape
-
     start = (
         targets.init_X
         if targets.init_X is not None

@@ -50,10 +50,18 @@ import torch
 from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DlotkError
 from dlotk.logs.curriculum_record import epoch_path, write_curriculum_epoch
+from dlotk.logs.dataset import Dataset
 from dlotk.logs.ops import first_difference, setup_of
+from dlotk.logs.writer import PARTIAL_SUFFIX
+from dlotk.models.ensemble import Ensemble, EnsembleConfig
+from dlotk.models.fitting import FitConfig, fit
+from dlotk.models.model_env import ModelEnv
+from dlotk.outputs import claim_folder
 from dlotk.progress import Progress, ProgressFn
+from dlotk.provenance import cpu, provenance
 from dlotk.rl.buffers import ReplayBuffer, sample_mixed
-from dlotk.rl.curriculum import curriculum_config, make_goal_generator
+from dlotk.rl.curriculum import affordable_candidates, curriculum_config, make_goal_generator
+from dlotk.rl.curves import plot_curves, write_curve_table
 from dlotk.rl.goals import VARIANTS, GoalContext
 from dlotk.rl.periodic import (
     PeriodicResult,
@@ -65,6 +73,8 @@ from dlotk.rl.periodic import (
 from dlotk.rl.run_config import PROFILES, RESUMABLE_CHANGES, TrainRunConfig
 from dlotk.rl.sac import SAC, SACConfig
 from dlotk.scale import ray_session
+from dlotk.sim.bank import load_shape_bank
+from dlotk.sim.collect import StopOnCtrlC, episode_seed
 from dlotk.sim.env import VecDLOEnv
 from dlotk.sim.explore import Explorer
 from dlotk.sim.rules import FAILURES
@@ -221,8 +231,6 @@ class Trainer:
         """
         if self._resumed is not None:
             return self._resumed
-        from dlotk.logs.dataset import Dataset
-        from dlotk.outputs import claim_folder
 
         cfg = self.config
         command = f"dlotk train {cfg.algo}"
@@ -275,9 +283,6 @@ class Trainer:
 
     def _prepare(self) -> bool:
         """Create or reopen the run directory; returns whether a run was resumed."""
-        from dlotk.logs.dataset import Dataset
-        from dlotk.provenance import provenance
-
         resumed = self.check()
         cfg = self.config
         torch.set_num_threads(cfg.threads)
@@ -300,8 +305,6 @@ class Trainer:
         if targets_path.exists():
             self.targets = PeriodicTargets.load(targets_path)
         else:
-            from dlotk.sim.bank import load_shape_bank
-
             bank = load_shape_bank(None, self.env_config)
             self.targets = periodic_targets(cfg.init, bank, cfg.eval_targets)
         e0 = initial_errors(self.targets, self.env_config.material.length) * 1e3
@@ -332,8 +335,6 @@ class Trainer:
         self.model: Any = None
         self.synthetic: ReplayBuffer | None = None
         if cfg.algo == "mbpo":
-            from dlotk.models.ensemble import Ensemble
-
             self.model = Ensemble(self._ensemble_config())
             rounds = math.ceil(cfg.epoch_steps / cfg.rollout_every)
             self.synthetic = ReplayBuffer.for_model_rollouts(
@@ -384,8 +385,6 @@ class Trainer:
         previous = self._previous.get("curriculum_auto") if resumed else None
         if isinstance(previous, dict) and isinstance(previous.get("candidates"), int):
             return previous
-        from dlotk.provenance import cpu
-        from dlotk.rl.curriculum import affordable_candidates
 
         _, record = affordable_candidates(
             self.model, cfg.curriculum_rollouts, cfg.curriculum_horizon, cfg.curriculum_budget_s
@@ -393,8 +392,6 @@ class Trainer:
         return record | {"threads": cfg.threads, "cpu": cpu()}
 
     def _ensemble_config(self) -> Any:
-        from dlotk.models.ensemble import EnsembleConfig
-
         cfg = self.config
         return EnsembleConfig(
             n_members=cfg.model_members,
@@ -406,8 +403,6 @@ class Trainer:
 
     def _move_partials(self) -> list[str]:
         """Unfinished episodes of a killed process go to ``RUN/lost/`` (kept as evidence)."""
-        from dlotk.logs.writer import PARTIAL_SUFFIX
-
         folder = self.root / "episodes" / "episodes"
         lost = sorted(folder.glob(f"*{PARTIAL_SUFFIX}")) if folder.exists() else []
         if lost:
@@ -479,8 +474,6 @@ class Trainer:
         }
 
     def _start_episode(self) -> None:
-        from dlotk.sim.collect import episode_seed
-
         j = self.state.episodes
         seed = episode_seed(self.config.seed, j)
         goal = self.goals.sample(self.real, self.rng)
@@ -600,8 +593,6 @@ class Trainer:
         self._epoch_log["sac_updates"] = self._epoch_log.get("sac_updates", 0) + n
 
     def _train_model(self) -> None:
-        from dlotk.models.fitting import FitConfig, fit
-
         cfg = self.config
         self._report("model")
         n = len(self.real)
@@ -631,8 +622,6 @@ class Trainer:
 
     def _rollout(self) -> None:
         """Branch ``rollout_batch`` model rollouts from real states with the current policy."""
-        from dlotk.models.model_env import ModelEnv
-
         cfg = self.config
         assert self.synthetic is not None
         if len(self.real) == 0 or self.state.model_epoch < 0:
@@ -716,8 +705,6 @@ class Trainer:
         return result
 
     def _write_curves(self) -> None:
-        from dlotk.rl.curves import plot_curves, write_curve_table
-
         label = f"{self.config.algo} seed {self.config.seed}"
         write_curve_table(self.state.curve, self.root / "curves")
         plot_curves(
@@ -764,8 +751,6 @@ class Trainer:
             return self._run()
 
     def _run(self) -> TrainSummary:
-        from dlotk.sim.collect import StopOnCtrlC
-
         resumed = self._prepare()
         cfg = self.config
         self.venv = VecDLOEnv(1, self.env_config, nthread=1)

@@ -49,7 +49,7 @@ def load_shape_bank(path: str | Path | None = None, config: EnvConfig | None = N
     Raises:
         DlotkError: When the dataset is missing or holds no safe state.
     """
-    from dlotk.logs.dataset import Dataset
+    from dlotk.logs.dataset import Dataset  # pyarrow, MCAP: loaded only when a bank is read
 
     root = Path(path) if path is not None else datasets_dir() / SHIPPED_BANK
     if not root.exists():

@@ -19,10 +19,14 @@ from typing import Any
 import numpy as np
 
 from dlotk.constants import OBS_DIM
+from dlotk.errors import DataError
 from dlotk.logs import VISUALS_HELP
+from dlotk.outputs import claim_folder
 from dlotk.progress import Progress, ProgressFn
-from dlotk.scale import BACKENDS, check_backend, ray_session
+from dlotk.provenance import provenance
+from dlotk.scale import BACKENDS, check_backend, ray_session, remove_partials, run_ray
 from dlotk.settings import check_settings, flags_of, setting
+from dlotk.sim.bank import load_shape_bank
 from dlotk.sim.config import EnvConfig, InitMode
 from dlotk.sim.env import VecDLOEnv
 from dlotk.sim.explore import ExploreMode, Explorer
@@ -193,14 +197,10 @@ def prepare(config: CollectConfig) -> CollectPlan:
             but ``dlotk collect``'s datasets; a dataset to append to whose episodes have
             another setup or initial condition (and not ``allow_mixed``).
     """
-    from dlotk.outputs import claim_folder
-
     env_cfg = config.env_config()
     goals = load_goals(config.goals, env_cfg.material.length) if config.goals is not None else None
     bank = None
     if config.init == "diverse":
-        from dlotk.sim.bank import load_shape_bank
-
         bank = load_shape_bank(config.shape_bank, env_cfg)
     appends = claim_folder(config.out, "dlotk collect", own="reuse")
     if appends and not config.allow_mixed:
@@ -212,7 +212,7 @@ def _check_appendable(config: CollectConfig, env_cfg: EnvConfig) -> None:
     """Refuse episodes unlike the dataset's: the check of ``dlotk dataset merge``, and the init."""
     import json
 
-    from dlotk.errors import DataError
+    # pyarrow (with the dataset): loaded only when episodes are logged, here and below.
     from dlotk.logs.dataset import Dataset
     from dlotk.logs.ops import dataset_setups, first_difference, setup_of
 
@@ -255,7 +255,6 @@ def collect(config: CollectConfig | CollectPlan, progress: ProgressFn | None = N
 
 def _collect(plan: CollectPlan, progress: ProgressFn | None) -> CollectSummary:
     from dlotk.logs.dataset import Dataset
-    from dlotk.provenance import provenance
 
     config, goals = plan.config, plan.goals
     env_cfg = config.env_config()
@@ -423,8 +422,6 @@ def _collect_ray(
     config: CollectConfig, ds: Any, ids: list[str], base_meta: dict[str, Any], progress: ProgressFn | None
 ) -> CollectSummary:
     """:func:`collect` with one Ray task per episode; a dead worker's episode is rerun under its id."""
-    from dlotk.scale import remove_partials, run_ray
-
     reasons: Counter[str] = Counter()
     count = {"done": 0, "steps": 0}
     retried: list[str] = []

@@ -18,6 +18,7 @@ import numpy as np
 
 from dlotk.constants import ACTION_DIM, N_KEYPOINTS
 from dlotk.errors import DlotkError
+from dlotk.gl import open_renderer
 from dlotk.sim.bank import ShapeBank, load_shape_bank
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.physics import BatchSim
@@ -222,8 +223,6 @@ class DLOShapeEnv(gym.Env[np.ndarray, np.ndarray]):
         if self.render_mode != "rgb_array":
             return None
         import mujoco
-
-        from dlotk.gl import open_renderer
 
         if self._renderer is None:
             self._renderer = open_renderer(self.sim.model, 480, 640, "DLOShapeEnv.render")

@@ -94,7 +94,7 @@ def load_goals(path: str | Path, length: float, skip_bad: bool | None = None) ->
     """
     p = Path(path)
     if p.is_dir():
-        from dlotk.logs.dataset import Dataset
+        from dlotk.logs.dataset import Dataset  # pyarrow, MCAP: only for goals from a dataset
 
         ds = Dataset.find(p)
         ids = ds.readable_ids(bool(skip_bad), offer_skip=skip_bad is not None)

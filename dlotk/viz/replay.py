@@ -36,6 +36,7 @@ import rerun.blueprint as rrb
 
 from dlotk.errors import DataError
 from dlotk.logs.types import REWARD_TERMS, EpisodeData
+from dlotk.outputs import claim_file, is_recording
 from dlotk.viz.blueprint import (
     SIM_TIME,
     STEP,
@@ -568,8 +569,6 @@ def write_recording(
     """
     rec = rr.RecordingStream(application_id=APPLICATION_ID, recording_id=recording_id)
     if out is not None:
-        from dlotk.outputs import claim_file, is_recording
-
         claim_file(out, "dlotk replay", own=is_recording)  # an earlier recording is replaced, nothing else
         out.parent.mkdir(parents=True, exist_ok=True)
         # Sinks must be attached before logging; default_blueprint makes the file open laid out.
