@@ -10,10 +10,9 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from dlotk.cli.common import config_command, one_line_errors
-from dlotk.errors import DlotkError
-from dlotk.eval.evaluate import EvalConfig, evaluate, prepare
-from dlotk.eval.suites import EvalSuite, resolve_suite
+from dlotk.cli.common import config_command
+from dlotk.eval.evaluate import DemoConfig, EvalConfig, evaluate, prepare
+from dlotk.eval.suites import EvalSuite
 from dlotk.progress import Progress as ProgressReport
 
 if TYPE_CHECKING:
@@ -109,36 +108,34 @@ Examples:
 """
 
 
-@one_line_errors
-def demo(
-    out: Path = typer.Option(
-        Path("runs/demo"),
-        "--out",
-        "-o",
-        help="Output folder (created; replaced if it holds an earlier demo).",
-    ),
-    cases: int = typer.Option(3, "--cases", help="Cases of each kind (straight, opposite-curvature)."),
-    workers: int = typer.Option(2, "--workers", "-w", help="Processes the cases run in."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
-) -> None:
+def _demo(out: Path, quiet: bool, **settings: Any) -> None:
     """Run the demo (see DEMO_HELP)."""
-    if not 1 <= cases <= 50:
-        raise DlotkError(f"--cases {cases} is out of range [1, 50]")
-    straight = resolve_suite("straight").subset(cases)
-    diverse = resolve_suite("diverse")
-    opposite = [c for c in diverse.cases if "opposite_curvature" in c.tags][:cases]
-    suites = [straight, EvalSuite("diverse-opposite", "diverse", opposite, diverse.meta, diverse.source)]
-    cfg = EvalConfig(
-        out=out,
-        controllers=("two-stage", "servo"),
-        suites=("straight", "diverse"),
-        workers=workers,
-        command="dlotk demo",
-    )
+    demo_cfg = DemoConfig(out=out, **settings)
+    cfg = demo_cfg.eval_config()
     t0 = time.perf_counter()
-    report = _run(cfg, quiet, suites)
+    report = _run(cfg, quiet, demo_cfg.suites())
     typer.echo(report.markdown)
     typer.echo(
         f"demo: wrote {out}/results.md, episodes/ (MCAP), curves/ (PNG) and replay.rrd in {time.perf_counter() - t0:.0f} s; "
         f"open the replay with: rerun {out}/replay.rrd"
     )
+
+
+demo = config_command(
+    DemoConfig,
+    "demo",
+    _demo,
+    [
+        (
+            "out",
+            typer.Option(
+                DemoConfig.out,
+                "--out",
+                "-o",
+                help="Output folder (created; replaced if it holds an earlier demo).",
+            ),
+            Path,
+        )
+    ],
+    "Run the demo (see DEMO_HELP).",
+)

@@ -41,3 +41,8 @@ def plots_setting() -> Any:
 def replay_setting() -> Any:
     """``--replay/--no-replay``: the rerun recording ``OUT/replay.rrd``."""
     return setting(True, "--replay", "The rerun recording OUT/replay.rrd.", off="--no-replay")
+
+
+def workers_setting() -> Any:
+    """``--workers``/``-w``: the processes an evaluation's cases run in."""
+    return setting(2, "--workers", "Processes the cases run in.", short="-w", lo=1, hi=256)

@@ -28,6 +28,7 @@ from dlotk.eval.episode_settings import (
     plots_setting,
     replay_setting,
     stall_steps_setting,
+    workers_setting,
 )
 from dlotk.eval.metrics import CaseResult
 from dlotk.eval.report import plot_case, table_rows, write_tables
@@ -113,7 +114,7 @@ class EvalConfig:
     policy: Path | None = setting(None, "--policy", "Policy of two-stage (and rl); default: shipped.")
     rl_policy: Path | None = setting(None, "--rl-policy", "Policy of rl; default: the shipped RL-only one.")
     model: Path | None = setting(None, "--model", "Ensemble of mpc; default: the shipped one.")
-    workers: int = setting(2, "--workers", "Processes the cases run in.", short="-w", lo=1, hi=256)
+    workers: int = workers_setting()
     cases: int | None = setting(None, "--cases", "Only the first N cases of each suite.", lo=1, hi=10**9)
     max_steps: int = max_steps_setting()
     threshold: float = EPS_SUCCESS
@@ -185,6 +186,45 @@ class EvalConfig:
         )
         stall = self.stall_steps if stall_steps is None else stall_steps
         return ControllerSpec(controller, policy, self.eps, stall).resolved(init)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Configuration of ``dlotk demo``; validated on creation.
+
+    The demo is an evaluation of the two-stage controller against the servo alone on the
+    first ``cases`` straight-start cases and the first ``cases`` opposite-curvature cases of
+    the shipped suites, with the shipped policies and the toolkit's defaults.
+
+    Attributes:
+        out: Output folder (created; replaced if it holds an earlier demo).
+        cases: Cases of each kind.
+        workers: Processes the cases run in.
+    """
+
+    out: Path = Path("runs/demo")
+    cases: int = setting(3, "--cases", "Cases of each kind (straight, opposite-curvature).", lo=1, hi=50)
+    workers: int = workers_setting()
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+
+    def eval_config(self) -> EvalConfig:
+        """The evaluation the demo runs."""
+        return EvalConfig(
+            out=self.out,
+            controllers=("two-stage", "servo"),
+            suites=("straight", "diverse"),
+            workers=self.workers,
+            command="dlotk demo",
+        )
+
+    def suites(self) -> list[EvalSuite]:
+        """Its cases: straight-start targets, then opposite-curvature cases of the diverse suite."""
+        straight = resolve_suite("straight").subset(self.cases)
+        diverse = resolve_suite("diverse")
+        opposite = [c for c in diverse.cases if "opposite_curvature" in c.tags][: self.cases]
+        return [straight, EvalSuite("diverse-opposite", "diverse", opposite, diverse.meta, diverse.source)]
 
 
 @dataclass
