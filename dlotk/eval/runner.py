@@ -16,7 +16,8 @@ batched optimisation per step, which costs little more than one episode's.
 Controllers are named by :class:`ControllerSpec` (a picklable recipe, built in each worker):
 
 * ``two-stage``: the shipped (or given) policy of the suite's initial condition plus the servo;
-* ``rl``: a policy alone (the shipped RL-only policy trained at eps_RL = 3 mm, or ``--rl-policy``);
+* ``rl``: a policy alone (the shipped RL-only policy of the suite's initial condition, or ``--rl-policy``;
+  ``datasets/README.md`` says which policy each is and why);
 * ``servo``: the visual servo alone, probing for its Jacobian first;
 * ``mpc``: gradient MPC through one member of the shipped (or given) ensemble.
 """
