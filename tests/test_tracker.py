@@ -277,23 +277,47 @@ def test_all_frames_dropped_raise_stale_frame_error() -> None:
         t.camera.read()
 
 
-def test_realtime_camera_paces_frames() -> None:
+class _VirtualClock:
+    """``time.monotonic``/``sleep``/``time`` on a clock that moves only when slept on (or told to)."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def time(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += max(seconds, 0.0)
+
+
+def test_realtime_camera_paces_frames(monkeypatch: pytest.MonkeyPatch) -> None:
+    # On a virtual clock, so the pacing is checked exactly and no scheduler can make it flaky.
+    import dlotk.hw.sim_camera as sim_camera
+
+    clock = _VirtualClock()
+    monkeypatch.setattr(sim_camera, "time", clock)
     t = Twin(SimCameraConfig(fps=50.0, realtime=True))
     with t.camera:
-        stamps = np.array([t.camera.read().stamp for _ in range(11)])
-    # 20 ms apart on average; single gaps vary with the scheduler, a late frame's successor
-    # catching up.
-    assert 0.018 < (stamps[-1] - stamps[0]) / 10 < 0.03
-    assert np.diff(stamps).min() > 0.005
+        stamps = [t.camera.read().stamp for _ in range(6)]
+        clock.now += 0.1  # the caller is late by five periods
+        late = [t.camera.read().stamp for _ in range(4)]
+    assert np.allclose(np.diff(stamps), 0.02)
+    # The late read gets a frame at once, and so does the next (the slots fall at most half a
+    # period behind the clock, so one has passed too); then the pace of 20 ms again.
+    assert np.allclose(np.array(late) - stamps[-1], [0.1, 0.1, 0.11, 0.13])
 
 
-def test_tracker_latency_is_a_few_ms(twin: Twin) -> None:
+def test_tracker_reports_its_compute_time(twin: Twin) -> None:
+    # How long tracking takes is the benchmark's to measure (bench_rig.py, about 1.5 ms);
+    # here only that every result carries its own, positive, finite compute time.
     twin.env.reset(seed=6, options={"init": "diverse"})
     tracker = twin.tracker()
     frame = twin.camera.read()
-    times = [tracker.track(frame, twin.ends()).compute_s for _ in range(30)]
-    # Generous for a shared CI machine; the benchmark measures it properly (about 1.5 ms).
-    assert float(np.median(times)) < 0.02
+    times = np.array([tracker.track(frame, twin.ends()).compute_s for _ in range(5)])
+    assert np.all(np.isfinite(times)) and np.all(times > 0)
 
 
 @pytest.mark.parametrize(
