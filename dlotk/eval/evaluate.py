@@ -151,9 +151,9 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         if not self.controllers:
-            raise ValueError("give at least one --controller")
+            raise ValueError("no controllers given; give at least one")
         if not self.suites:
-            raise ValueError("give at least one --suite")
+            raise ValueError("no suites given; give at least one")
         check_backend(self.backend, self.address)
         check_settings(self)  # ranges, and the controllers' and protocols' names
         if len(set(self.controllers)) != len(self.controllers):

@@ -88,7 +88,7 @@ class ControllerSpec:
 
     def __post_init__(self) -> None:
         if self.name not in CONTROLLERS:
-            raise ValueError(f"--controller {self.name!r} is not one of {', '.join(CONTROLLERS)}")
+            raise ValueError(f"controller {self.name!r} is not one of {', '.join(CONTROLLERS)}")
 
     @property
     def batched(self) -> bool:
@@ -429,5 +429,5 @@ def _run_ray(
 def stiffer(env: EnvConfig, scale: float) -> EnvConfig:
     """``env`` with the bending stiffness multiplied by ``scale``."""
     if not (math.isfinite(scale) and 1e-3 <= scale <= 1e3):
-        raise ValueError(f"--stiffness-scale {scale} is out of range [0.001, 1000]")
+        raise ValueError(f"stiffness scale {scale} is out of range [0.001, 1000]")
     return replace(env, material=replace(env.material, stiffness_scale=scale))

@@ -118,7 +118,7 @@ def open_rig(
     ur_arms = []
     for i, (name, spec) in enumerate(zip(("left", "right"), rig_cfg.arms, strict=True)):
         if spec.driver != "ur" or spec.ur is None:
-            raise DlotkError(f"{rig_cfg.source}: arms.{name}.driver = 'sim' needs --rig sim-twin")
+            raise DlotkError(f"{rig_cfg.source}: arms.{name}.driver = 'sim' needs rig=sim-twin")
         # The calibration, not the rig file, says where each base is: it is what was measured.
         x, y, yaw = (float(v) for v in calibration.arm_bases[i])
         ur_cfg = replace(spec.ur, base_pose=(x, y, yaw))

@@ -234,7 +234,7 @@ def compare_runs(runs: Sequence[RunCurve], budget: float | None = None) -> Compa
     reached = min(r.rows[-1]["env_steps"] for r in uniq)
     b = float(reached if budget is None else budget)
     if b <= 0:
-        raise DlotkError(f"--budget {budget} must be a positive number of environment steps")
+        raise DlotkError(f"budget={budget} must be a positive number of environment steps")
     for r in uniq:
         if r.rows[-1]["env_steps"] * (1 + SLACK) < b:
             raise DlotkError(
