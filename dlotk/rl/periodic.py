@@ -227,19 +227,7 @@ def evaluate_policy(
                 info = infos[k]
                 min_err[j] = min(min_err[j], info["error"])
                 if writers[s] is not None:
-                    writers[s].step(
-                        venv.sim.time(s),
-                        venv.X[s],
-                        venv.sim.pose[s],
-                        venv.episodes[s].goal,
-                        info["error"],
-                        info["dr"],
-                        float(rew[k]),
-                        info["reward_terms"],
-                        bool(term[k]),
-                        bool(trunc[k]),
-                        "rl",
-                    )
+                    venv.log_step(writers[s], s, info, rew[k], term[k], trunc[k], "rl")
                 if term[k] or trunc[k]:
                     final_err[j] = info["error"]
                     success[j] = bool(min_err[j] < threshold)

@@ -507,20 +507,7 @@ class Trainer:
             action = np.ravel(safe_increment(self.env_config, v.sim.pose[0], action, v.X[0]))
         o, rew, term, trunc, infos = self.venv.step(action.reshape(1, -1), np.array([0]))
         info = infos[0]
-        v = self.venv
-        self._writer.step(
-            v.sim.time(0),
-            v.X[0],
-            v.sim.pose[0],
-            v.episodes[0].goal,
-            info["error"],
-            info["dr"],
-            float(rew[0]),
-            info["reward_terms"],
-            bool(term[0]),
-            bool(trunc[0]),
-            stage,
-        )
+        self.venv.log_step(self._writer, 0, info, rew[0], term[0], trunc[0], stage)
         self.real.add(self._obs, info["dr"], rew[0], o[0], term[0], trunc[0])
         self.state.env_steps += 1
         self._ep_return += float(rew[0])

@@ -316,19 +316,7 @@ def _collect(plan: CollectPlan, progress: ProgressFn | None) -> CollectSummary:
             for k, s in enumerate(active):
                 obs[s] = o[k]
                 info = infos[k]
-                writers[s].step(
-                    venv.sim.time(s),
-                    venv.X[s],
-                    venv.sim.pose[s],
-                    venv.episodes[s].goal,
-                    info["error"],
-                    info["dr"],
-                    float(rew[k]),
-                    info["reward_terms"],
-                    bool(term[k]),
-                    bool(trunc[k]),
-                    stages[k],
-                )
+                venv.log_step(writers[s], s, info, rew[k], term[k], trunc[k], stages[k])
                 steps_done += 1
                 if term[k] or trunc[k]:
                     writers[s].close(info["end_reason"])
@@ -397,19 +385,7 @@ def run_episode(config: CollectConfig, j: int, episode_id: str, base_meta: dict[
             a, ainfo = explorer.act(obs)
             out, rew, term, trunc, infos = venv.step(a[None], active)
             obs, info, steps = out[0], infos[0], steps + 1
-            w.step(
-                venv.sim.time(0),
-                venv.X[0],
-                venv.sim.pose[0],
-                venv.episodes[0].goal,
-                info["error"],
-                info["dr"],
-                float(rew[0]),
-                info["reward_terms"],
-                bool(term[0]),
-                bool(trunc[0]),
-                ainfo["stage"],
-            )
+            venv.log_step(w, 0, info, rew[0], term[0], trunc[0], ainfo["stage"])
             if term[0] or trunc[0]:
                 w.close(info["end_reason"])
                 return steps, str(info["end_reason"])

@@ -11,7 +11,7 @@ Observation: ``concat(X.flatten(), r.flatten(), X_goal.flatten())`` = 26 + 6 + 2
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -24,6 +24,9 @@ from dlotk.sim.config import EnvConfig
 from dlotk.sim.physics import BatchSim
 from dlotk.sim.rules import EpisodeRules
 from dlotk.sim.shapes import chain_angles_from_keypoints, shape_error, straight_shape, validate_goal
+
+if TYPE_CHECKING:
+    from dlotk.logs.writer import EpisodeWriter
 
 
 def straight_pose(length: float) -> np.ndarray:
@@ -366,3 +369,28 @@ class VecDLOEnv:
             info["dr"] = dr[j]
         obs = make_observation(X, self.sim.pose[ids], goals)
         return obs, rewards, term, trunc, infos
+
+    def log_step(
+        self,
+        writer: EpisodeWriter,
+        i: int,
+        info: dict[str, Any],
+        reward: float,
+        terminated: bool,
+        truncated: bool,
+        stage: str,
+    ) -> None:
+        """Log env ``i``'s last step to ``writer``: its state now and the step's ``info`` and outcome."""
+        writer.step(
+            self.sim.time(i),
+            self.X[i],
+            self.sim.pose[i],
+            self.episodes[i].goal,
+            info["error"],
+            info["dr"],
+            float(reward),
+            info["reward_terms"],
+            bool(terminated),
+            bool(truncated),
+            stage,
+        )
