@@ -33,7 +33,7 @@ FIELD_FLAGS: dict[str, str] = {
 }
 """Config fields whose command-line flag is not the field's own name with dashes."""
 
-_FIELD_RE = re.compile(r"\b([a-z][a-z0-9_]*)=")
+_FIELD_RE = re.compile(r"\b([a-z][a-z0-9_]*)=(True\b|False\b)?")
 
 
 def flag_names(message: str, flags: Mapping[str, str]) -> str:
@@ -41,26 +41,52 @@ def flag_names(message: str, flags: Mapping[str, str]) -> str:
 
     Config classes name their fields (they are library API too); a command-line user knows
     only the flags, so ``n_members=0 must be in [1, 1024]`` reads ``--members 0 must be ...``.
+    A switch reads as the switch: ``skip_bad=True`` is ``--skip-bad`` and ``video=False`` is
+    ``--no-video`` when the flag is declared ``--video/--no-video``.
 
     Args:
         message: An error message.
-        flags: Config field name -> the command's flag.
+        flags: Config field name -> the command's flag (``"--on/--off"`` for a switch).
     """
-    return _FIELD_RE.sub(lambda m: f"{flags[m.group(1)]} " if m.group(1) in flags else m.group(0), message)
+
+    def one(m: re.Match[str]) -> str:
+        field, switch = m.group(1), m.group(2)
+        if field not in flags:
+            return m.group(0)
+        on, _, off = flags[field].partition("/")
+        if switch == "True":
+            return on
+        if switch == "False":
+            return off or f"{on} False"
+        return f"{on} "
+
+    return _FIELD_RE.sub(one, message)
 
 
 def command_flags(func: Callable[..., Any]) -> dict[str, str]:
     """Field -> flag for a typer command: its own parameters, then :data:`FIELD_FLAGS`.
 
-    Read from the signature (each option's declarations), so it needs no running command.
+    Read from the signature (each option's declarations, ``"--on/--off"`` for a switch), so it
+    needs no running command.
     """
     own = {}
-    for name, param in inspect.signature(func).parameters.items():
-        decls = getattr(param.default, "param_decls", None) or ()
-        longs = [d.split("/")[0] for d in decls if d.startswith("--")]
+    try:
+        sig = inspect.signature(func, eval_str=True)
+    except NameError:  # an annotation names what only the function's body imports
+        sig = inspect.signature(func)
+    for name, param in sig.parameters.items():
+        # An option is the default (``x: int = typer.Option(...)``) or the annotation's metadata
+        # (``x: Annotated[int, typer.Option(...)] = 0``).
+        # In the second form typer takes the option's first declaration as its ``default``.
+        decls = tuple(getattr(param.default, "param_decls", None) or ())
+        for info in getattr(param.annotation, "__metadata__", ()):
+            first = getattr(info, "default", None)
+            decls += (first,) if isinstance(first, str) else ()
+            decls += tuple(getattr(info, "param_decls", None) or ())
+        longs = [d for d in decls if d.startswith("--")]
         if longs:
             own[name] = longs[0]
-    known = set(own.values())
+    known = {f.split("/")[0] for f in own.values()}
     return {**{f: flag for f, flag in FIELD_FLAGS.items() if flag in known}, **own}
 
 

@@ -35,9 +35,9 @@ MAX_ATTEMPTS = 3
 def check_backend(backend: str, address: str | None) -> None:
     """Validate ``--backend`` / ``--address`` (ValueError: a one-line message)."""
     if backend not in BACKENDS:
-        raise ValueError(f"--backend {backend!r} is not one of {', '.join(BACKENDS)}")
+        raise ValueError(f"backend={backend!r} is not one of {', '.join(BACKENDS)}")
     if address is not None and backend != "ray":
-        raise ValueError("--address is only used with --backend ray")
+        raise ValueError("an address is only used with backend=ray")
 
 
 def require_ray() -> Any:
@@ -45,7 +45,7 @@ def require_ray() -> Any:
     try:
         import ray
     except ImportError:
-        raise DlotkError("--backend ray needs Ray: pip install 'dlotk[ray]'") from None
+        raise DlotkError("backend=ray needs Ray: pip install 'dlotk[ray]'") from None
     return ray
 
 
@@ -87,7 +87,7 @@ def _connect(ray: Any, address: str | None, num_cpus: int) -> bool:
         except (ConnectionError, RuntimeError, TimeoutError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise DlotkError(
-                f"cannot join the Ray cluster at {address!r} ({first}); check --address"
+                f"cannot join the Ray cluster at {address!r} ({first}); check the address"
             ) from None
     return True
 
@@ -114,7 +114,7 @@ def _reachable(address: str) -> None:
     except OSError as exc:
         raise DlotkError(
             f"no Ray cluster answers at {address} ({exc.strerror or exc}); start one with "
-            "`ray start --head` there, or check --address"
+            "`ray start --head` there, or check the address"
         ) from None
 
 

@@ -198,10 +198,21 @@ def test_backend_ray_without_ray_names_the_extra(tmp_path: Path, monkeypatch: py
 
 
 def test_backend_options_are_checked(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="--backend 'dask' is not one of local, ray"):
+    # The library names the settings; the command line writes them as its flags.
+    with pytest.raises(ValueError, match="backend='dask' is not one of local, ray"):
         CollectConfig(out=tmp_path, backend="dask")
-    with pytest.raises(ValueError, match="--address is only used with --backend ray"):
+    with pytest.raises(ValueError, match="an address is only used with backend=ray"):
         EvalConfig(out=tmp_path, address="127.0.0.1:6379")
+    for args, line in (
+        (["collect", "--backend", "dask"], "error: --backend 'dask' is not one of local, ray"),
+        (
+            ["eval", "-c", "servo", "--address", "127.0.0.1:6379"],
+            "error: an address is only used with --backend ray",
+        ),
+    ):
+        result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "o"), "-q"])
+        assert (result.exit_code, result.output.strip()) == (2, line)
+    assert not (tmp_path / "o").exists()
 
 
 def _small_model_and_agent() -> tuple[Any, Any]:

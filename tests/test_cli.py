@@ -6,10 +6,11 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import pytest
+import typer
 from helpers import invoke, one_line_error
 from typer.testing import CliRunner
 
@@ -363,3 +364,26 @@ def test_ctrl_c_during_collect_closes_the_episodes_in_flight(tmp_path: Path) -> 
     ds = Dataset.open(out)
     ends = [ds.read(e).end_reason for e in ds.episode_ids()]
     assert "stopped" in ends and ends.count("time_limit") >= 3
+
+
+def test_field_names_in_library_errors_read_as_the_commands_flags() -> None:
+    from dlotk.cli.common import command_flags, flag_names
+
+    def cmd(
+        members: int = typer.Option(5, "--members"),
+        video: bool = typer.Option(True, "--video/--no-video"),
+        skip_bad: Annotated[bool, typer.Option("--skip-bad")] = False,
+    ) -> None: ...
+
+    flags = command_flags(cmd)
+    own = {"members": "--members", "video": "--video/--no-video", "skip_bad": "--skip-bad"}
+    assert flags == {**own, "n_members": "--members"}  # the field of EnsembleConfig behind --members
+    cases = {
+        "members=0 must be in [1, 1024]": "--members 0 must be in [1, 1024]",
+        "or set skip_bad=True to go on": "or set --skip-bad to go on",
+        "export with video=False": "export with --no-video",
+        "video=True": "--video",
+        "members=Trueish": "--members Trueish",  # not a switch value: only whole words are
+        "e.g. init=diverse": "e.g. init=diverse",  # not this command's setting: left alone
+    }
+    assert {m: flag_names(m, flags) for m in cases} == cases

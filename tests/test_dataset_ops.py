@@ -324,7 +324,7 @@ def test_cli_card_merge_split_filter(tmp_path: Path, src: Path) -> None:
         (["merge", "{a}", "{a}", "--out", "{tmp}/m"], "given twice"),
         (["merge", "{a}", "{b7}", "--out", "{a}"], "not the output of dlotk dataset merge"),
         (["split", "{a}", "--ratios", "0.8,x", "--out", "{tmp}/p", "--out", "{tmp}/q"], "expected numbers"),
-        (["split", "{a}", "--ratios", "0.8,0.2", "--out", "{tmp}/p"], "one --out per ratio"),
+        (["split", "{a}", "--ratios", "0.8,0.2", "--out", "{tmp}/p"], "one output folder per ratio"),
         (["split", "{a}", "--ratios", "1", "--out", "{tmp}/p"], "at least two ratios"),
         (["filter", "{a}", "--where", "colour=red", "--out", "{tmp}/f"], "valid keys"),
         (["filter", "{a}", "--where", "init", "--out", "{tmp}/f"], "KEY=VALUE"),

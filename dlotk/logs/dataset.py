@@ -690,7 +690,7 @@ def unreadable_message(root: Path, bad: Mapping[str, str], *, offer_skip: bool =
     """The one line every command gives for a dataset with unreadable episode files."""
     name, why = min(bad.items())
     more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
-    skip = ", or pass --skip-bad to go on without them" if offer_skip else ""
+    skip = ", or set skip_bad=True to go on without them" if offer_skip else ""
     return (
         f"{root}: {len(bad)} unreadable episode file{'s' if len(bad) != 1 else ''}: {name}: {why}{more}; "
         f"`dlotk dataset check {root}` lists them{skip}"

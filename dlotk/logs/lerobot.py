@@ -284,7 +284,7 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"vp09"), fps, (w, h))
     if not vw.isOpened():
-        raise DataError(f"{path}: OpenCV cannot write VP9 video here; export with --no-video")
+        raise DataError(f"{path}: OpenCV cannot write VP9 video here; export with video=False")
     try:
         for f in frames:
             if f.shape[:2] != (h, w):

@@ -226,7 +226,7 @@ def merge(
                 if not diff:
                     diff = f"they hold {len(ref)} and {len(s)} distinct setups"
                 raise DataError(
-                    f"cannot merge {ref_ds.root} and {ds.root}: {diff}; pass --allow-mixed to merge anyway"
+                    f"cannot merge {ref_ds.root} and {ds.root}: {diff}; set allow_mixed=True to merge anyway"
                 )
     dst = _new_dataset(
         out, {"created_by": "dlotk dataset merge", "sources": ", ".join(str(ds.root) for ds in srcs)}
@@ -271,7 +271,7 @@ def split(
     if any(not np.isfinite(r) or r <= 0 for r in ratios):
         raise ValueError(f"ratios must be positive numbers, got {list(ratios)}")
     if len(outs) != len(ratios):
-        raise ValueError(f"{len(ratios)} ratios but {len(outs)} outputs; give one --out per ratio")
+        raise ValueError(f"{len(ratios)} ratios but {len(outs)} outputs; give one output folder per ratio")
     if len({Path(o).resolve() for o in outs}) < len(outs):
         raise ValueError("split outputs must be different folders")
     (src,) = _open_sources([path])
@@ -367,13 +367,13 @@ def parse_where(conditions: Sequence[str]) -> list[tuple[str, bool, str]]:
     out = []
     for c in conditions:
         if "=" not in c:
-            raise ValueError(f"--where {c!r}: expected KEY=VALUE or KEY!=VALUE, e.g. init=diverse")
+            raise ValueError(f"where={c!r}: expected KEY=VALUE or KEY!=VALUE, e.g. init=diverse")
         key, value = c.split("=", 1)
         neg = key.endswith("!")
         key = key.removesuffix("!").strip()
         if key not in WHERE_KEYS and not (key.startswith("config.") and len(key) > 7):
             raise ValueError(
-                f"--where {c!r}: unknown key {key!r}; valid keys: {', '.join(WHERE_KEYS)}, config.<key>"
+                f"where={c!r}: unknown key {key!r}; valid keys: {', '.join(WHERE_KEYS)}, config.<key>"
             )
         out.append((key, neg, value.strip()))
     return out
@@ -402,7 +402,7 @@ def filter_dataset(path: Path | str, where: Sequence[str], out: Path | str) -> O
         DataError / ValueError: Bad condition, no episode matches, ``out`` exists.
     """
     if not where:
-        raise ValueError("filter needs at least one --where KEY=VALUE")
+        raise ValueError("filter needs at least one condition (where=KEY=VALUE)")
     parse_where(where)
     (src,) = _open_sources([path])
     _claim(out, "filter")

@@ -55,7 +55,7 @@ def load_shape_bank(path: str | Path | None = None, config: EnvConfig | None = N
     if not root.exists():
         raise DlotkError(
             f"shape bank {root} does not exist; regenerate it with the command in datasets/README.md "
-            "or pass --init straight"
+            "or set init=straight"
         )
     tr = Dataset.open(root).transitions()
     rules = EpisodeRules(config or EnvConfig())

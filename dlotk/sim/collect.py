@@ -229,8 +229,8 @@ def _check_appendable(config: CollectConfig, env_cfg: EnvConfig) -> None:
         diff = f"init is {json.dumps(inits[0])} vs {json.dumps(config.init)}"
     if diff:
         raise DataError(
-            f"cannot append to {config.out}: {diff}; collect into a new --out (and `dlotk dataset merge "
-            "--allow-mixed` if you want them together), or pass --allow-mixed to append anyway"
+            f"cannot append to {config.out}: {diff}; collect into a new output folder (and `dlotk dataset merge "
+            "--allow-mixed` if you want them together), or set allow_mixed=True to append anyway"
         )
 
 
