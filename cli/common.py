@@ -30,6 +30,7 @@ FIELD_FLAGS: dict[str, str] = {
     "drop_prob": "--drop",
     "noise_std": "--noise",
     "refuse_at": "--refuse",
+    "out": "--out",  # split calls its repeatable --out "outs"; the claim names the setting "out"
 }
 """Config fields whose command-line flag is not the field's own name with dashes."""
 
@@ -191,6 +192,7 @@ def config_command(
     targets: Sequence[tuple[str, Any, Any]],
     doc: str,
     profile_set: Collection[str] = (),
+    quiet: bool = True,
 ) -> Callable[..., None]:
     """A typer command whose options are ``config_cls``'s declared settings (:func:`config_parameters`).
 
@@ -206,12 +208,14 @@ def config_command(
         targets: ``(parameter name, its typer argument or option, its annotation)`` each.
         doc: The command's one-line docstring.
         profile_set: Fields a profile sets (their options default to the profile's value).
+        quiet: Whether the command has ``--quiet`` (one with no progress bar has not; ``run``
+            then takes no ``quiet``).
     """
     heads = [
         inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=annotation)
         for name, option, annotation in targets
     ]
-    quiet = inspect.Parameter(
+    quiet_param = inspect.Parameter(
         "quiet",
         inspect.Parameter.KEYWORD_ONLY,
         annotation=bool,
@@ -220,10 +224,11 @@ def config_command(
 
     def body(**values: Any) -> None:
         head = [values.pop(p.name) for p in heads]
-        q = values.pop("quiet")
-        run(*head, q, **parse_settings(config_cls, values))
+        if quiet:
+            head.append(values.pop("quiet"))
+        run(*head, **parse_settings(config_cls, values))
 
-    params = [*heads, *config_parameters(config_cls, command, profile_set), quiet]
+    params = [*heads, *config_parameters(config_cls, command, profile_set), *([quiet_param] if quiet else [])]
     body.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
     body.__name__ = body.__qualname__ = command.replace("-", "_")
     body.__doc__ = doc

@@ -13,9 +13,8 @@ from rich.table import Table
 from dlotk.cli.common import config_command, one_line_errors
 from dlotk.errors import DataError
 from dlotk.eval.suites import SuiteConfig, generate_suite
-from dlotk.logs import SKIP_BAD_HELP
 from dlotk.logs.dataset import EPISODES, MARKER, Dataset
-from dlotk.logs.lerobot import export_lerobot, import_lerobot, read_info
+from dlotk.logs.lerobot import ExportConfig, export_lerobot, import_lerobot, read_info
 from dlotk.logs.reader import check_episode, episode_info
 from dlotk.logs.recover import partial_files, recover_partial
 from dlotk.outputs import claim_folder
@@ -292,23 +291,13 @@ Examples:
 """
 
 
-@app.command("export", help=EXPORT_HELP)
-@one_line_errors
-def export(
-    path: Annotated[Path, typer.Argument(help=f"A dataset folder (holding {MARKER}).", show_default=False)],
-    out: Path = typer.Option(..., "--out", "-o", help="Folder to create (must not exist or be empty)."),
-    fmt: str = typer.Option("lerobot", "--format", "-f", help="Output format: lerobot (LeRobot v3.0)."),
-    no_video: bool = typer.Option(False, "--no-video", help="Leave camera frames out."),
-    skip_bad: bool = typer.Option(False, "--skip-bad", help=SKIP_BAD_HELP),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
-) -> None:
+def _export(path: Path, out: Path, quiet: bool, **settings: Any) -> None:
     """Export a dataset (see EXPORT_HELP)."""
+    cfg = ExportConfig(path, out, **settings)
     _require(path)
-    if fmt != "lerobot":
-        raise DataError(f"unknown format {fmt!r}; the formats are: lerobot")
     claim_folder(out, "dlotk dataset export")  # before the bar opens
     ds = Dataset.find(path)
-    if not skip_bad:
+    if not cfg.skip_bad:
         ds.readable_ids()  # refuse unreadable files before the bar opens; with --skip-bad export names them
     n = len(ds)
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -325,15 +314,36 @@ def export(
         rep = export_lerobot(
             path,
             out,
-            video=not no_video,
+            video=cfg.video,
             progress=lambda p: bar.update(task, completed=p.done),
-            skip_bad=skip_bad,
+            skip_bad=cfg.skip_bad,
         )
     video = f"{rep.videos} videos" if rep.videos else f"no video ({rep.video_note})"
     typer.echo(
         f"wrote LeRobot v3.0 dataset {rep.out}: {rep.episodes} episodes, {rep.frames} frames, {video}, "
         f"{_size(rep.bytes)}"
     )
+
+
+export = config_command(
+    ExportConfig,
+    "export",
+    _export,
+    [
+        (
+            "path",
+            typer.Argument(help=f"A dataset folder (holding {MARKER}).", show_default=False),
+            Path,
+        ),
+        (
+            "out",
+            typer.Option(..., "--out", "-o", help="Folder to create (must not exist or be empty)."),
+            Path,
+        ),
+    ],
+    "Export a dataset (see EXPORT_HELP).",
+)
+app.command("export", help=EXPORT_HELP)(export)
 
 
 IMPORT_HELP = """Import a LeRobot v3.0 dataset written by `dlotk dataset export` into a new dlotk dataset.

@@ -6,16 +6,24 @@ Registered on the ``dlotk dataset`` app by :func:`register` (called at the end o
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
-from dlotk.cli.common import one_line_errors
-from dlotk.logs import SKIP_BAD_HELP
+from dlotk.cli.common import config_command, one_line_errors
 from dlotk.logs.card import read_card
 from dlotk.logs.dataset import Dataset
-from dlotk.logs.ops import WHERE_KEYS, OpResult, filter_dataset
+from dlotk.logs.ops import (
+    WHERE_KEYS,
+    FilterConfig,
+    MergeConfig,
+    OpResult,
+    SplitConfig,
+    filter_dataset,
+    parse_ratios,
+)
 from dlotk.logs.ops import merge as do_merge
 from dlotk.logs.ops import split as do_split
 
@@ -83,11 +91,10 @@ def _summary(title: str, results: list[OpResult]) -> None:
             typer.echo(f"  {new} <- {src}/{old}")
 
 
-def _parse_ratios(text: str) -> list[float]:
-    try:
-        return [float(x) for x in text.replace(":", ",").split(",") if x.strip()]
-    except ValueError:
-        raise ValueError(f"--ratios {text!r}: expected numbers separated by commas, e.g. 0.8,0.2") from None
+_DATASET = ("path", typer.Argument(..., help="A dataset folder.", show_default=False), Path)
+"""The source dataset argument of split and filter (a ``config_command`` target)."""
+_NEW_OUT = ("out", typer.Option(..., "--out", "-o", help="New dataset folder (must not exist)."), Path)
+"""The new dataset of merge and filter."""
 
 
 def register(app: typer.Typer) -> None:
@@ -103,31 +110,69 @@ def register(app: typer.Typer) -> None:
             f"wrote {written}: {fm['episodes']} episodes, {fm['steps']} steps, schema v{fm['schema_version']}"
         )
 
-    @app.command("merge", help=MERGE_HELP)
-    @one_line_errors
-    def merge(
-        sources: list[Path] = typer.Argument(..., help="Two or more dataset folders.", show_default=False),
-        out: Path = typer.Option(..., "--out", "-o", help="New dataset folder (must not exist)."),
-        allow_mixed: bool = typer.Option(False, "--allow-mixed", help="Merge even if the env setups differ."),
-        skip_bad: bool = typer.Option(False, "--skip-bad", help=SKIP_BAD_HELP),
-    ) -> None:
-        _summary("merged", [do_merge(sources, out, allow_mixed=allow_mixed, skip_bad=skip_bad)])
+    def _merge(sources: list[Path], out: Path, **settings: Any) -> None:
+        cfg = MergeConfig(tuple(sources), out, **settings)
+        _summary(
+            "merged", [do_merge(cfg.sources, cfg.out, allow_mixed=cfg.allow_mixed, skip_bad=cfg.skip_bad)]
+        )
 
-    @app.command("split", help=SPLIT_HELP)
-    @one_line_errors
-    def split(
-        path: Path = typer.Argument(..., help="A dataset folder.", show_default=False),
-        ratios: str = typer.Option(..., "--ratios", "-r", help="Comma-separated weights, e.g. 0.8,0.2."),
-        out: list[Path] = typer.Option(..., "--out", "-o", help="One new folder per ratio (repeat)."),
-        seed: int = typer.Option(0, "--seed", help="Shuffle seed."),
-    ) -> None:
-        _summary("split", do_split(path, _parse_ratios(ratios), out, seed=seed))
+    merge = config_command(
+        MergeConfig,
+        "merge",
+        _merge,
+        [
+            (
+                "sources",
+                typer.Argument(..., help="Two or more dataset folders.", show_default=False),
+                list[Path],
+            ),
+            _NEW_OUT,
+        ],
+        "Merge datasets (see MERGE_HELP).",
+        quiet=False,
+    )
+    app.command("merge", help=MERGE_HELP)(merge)
 
-    @app.command("filter", help=_where_help())
-    @one_line_errors
-    def filter_(
-        path: Path = typer.Argument(..., help="A dataset folder.", show_default=False),
-        where: list[str] = typer.Option(..., "--where", "-w", help="KEY=VALUE or KEY!=VALUE (repeat: AND)."),
-        out: Path = typer.Option(..., "--out", "-o", help="New dataset folder (must not exist)."),
-    ) -> None:
-        _summary("filtered", [filter_dataset(path, where, out)])
+    def _split(path: Path, ratios: str, outs: list[Path], **settings: Any) -> None:
+        cfg = SplitConfig(path, tuple(outs), parse_ratios(ratios), **settings)
+        _summary("split", do_split(cfg.path, cfg.ratios, cfg.outs, seed=cfg.seed))
+
+    split = config_command(
+        SplitConfig,
+        "split",
+        _split,
+        [
+            _DATASET,
+            (
+                "ratios",
+                typer.Option(..., "--ratios", "-r", help="Comma-separated weights, e.g. 0.8,0.2."),
+                str,
+            ),
+            ("outs", typer.Option(..., "--out", "-o", help="One new folder per ratio (repeat)."), list[Path]),
+        ],
+        "Split a dataset (see SPLIT_HELP).",
+        quiet=False,
+    )
+    app.command("split", help=SPLIT_HELP)(split)
+
+    def _filter(path: Path, where: list[str], out: Path) -> None:
+        cfg = FilterConfig(path, tuple(where), out)
+        _summary("filtered", [filter_dataset(cfg.path, cfg.where, cfg.out)])
+
+    filter_ = config_command(
+        FilterConfig,
+        "filter",
+        _filter,
+        [
+            _DATASET,
+            (
+                "where",
+                typer.Option(..., "--where", "-w", help="KEY=VALUE or KEY!=VALUE (repeat: AND)."),
+                list[str],
+            ),
+            _NEW_OUT,
+        ],
+        "Filter a dataset (see the filter help).",
+        quiet=False,
+    )
+    app.command("filter", help=_where_help())(filter_)

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
-from dlotk.cli.common import one_line_errors, reflow
+from dlotk.cli.common import config_command, reflow
 from dlotk.errors import DlotkError
 from dlotk.outputs import claim_stem
+from dlotk.viz.config import CurriculumPlotConfig, CurvesPlotConfig
 
 app = typer.Typer(
     help="Plots of training runs: curriculum (Fig. 6), learning curves (Fig. 5).", no_args_is_help=True
@@ -46,21 +48,14 @@ Examples:
 """
 
 
-@one_line_errors
-def curriculum(
-    run: Path = typer.Argument(..., help="Run directory of a curriculum run."),
-    out: Path | None = typer.Option(None, "--out", "-o", help="Output stem (default RUN/curriculum)."),
-    panels: int = typer.Option(4, "--panels", help="Epochs drawn as goal panels (1-12)."),
-    title: str = typer.Option("", "--title", help="Figure title."),
-) -> None:
+def _curriculum(run: Path, out: Path | None, **settings: Any) -> None:
     """Plot a run's curriculum (see CURRICULUM_HELP)."""
+    cfg = CurriculumPlotConfig(run, out, **settings)
     # Imported here: the records pull in MCAP and protobuf, which `dlotk --help` need not load.
     from dlotk.logs.curriculum_record import curriculum_rows, read_curriculum_epoch
     from dlotk.rl.curves import plot_curriculum, write_curriculum_table
 
-    if not 1 <= panels <= 12:
-        raise DlotkError(f"--panels {panels} is out of range [1, 12]")
-    stem = out if out is not None else run / "curriculum"
+    stem = cfg.stem
     claim_stem(stem, "dlotk plot curriculum", [stem.with_suffix(s) for s in (".png", ".csv", ".md")])
     files = sorted((run / "curriculum").glob("epoch-*.mcap"))
     if not files:
@@ -69,30 +64,57 @@ def curriculum(
             "`dlotk train mbpo --curriculum full` (or another curriculum variant) first"
         )
     records = [read_curriculum_epoch(f) for f in files]
-    png = plot_curriculum(records, stem.with_suffix(".png"), panels=panels, title=title)
+    png = plot_curriculum(records, stem.with_suffix(".png"), panels=cfg.panels, title=cfg.title)
     csv_path, md_path = write_curriculum_table(curriculum_rows(records), stem)
     print(md_path.read_text(), end="")
     print(f"wrote {png}, {md_path}, {csv_path}")
 
 
-@one_line_errors
-def curves(
-    runs: list[Path] = typer.Argument(..., help="Run directories; the first names the baseline method."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output stem: OUT.png, OUT.md, OUT.csv, OUT-*.csv."),
-    budget: int | None = typer.Option(
-        None, "--budget", help="Environment steps to compare at (default: the most every run has reached)."
-    ),
-    title: str = typer.Option("", "--title", help="Figure title."),
-) -> None:
+curriculum = config_command(
+    CurriculumPlotConfig,
+    "curriculum",
+    _curriculum,
+    [
+        ("run", typer.Argument(..., help="Run directory of a curriculum run."), Path),
+        ("out", typer.Option(None, "--out", "-o", help="Output stem (default RUN/curriculum)."), Path | None),
+    ],
+    "Plot a run's curriculum (see CURRICULUM_HELP).",
+    quiet=False,
+)
+
+
+def _curves(runs: list[Path], out: Path, **settings: Any) -> None:
     """Compare learning curves (see CURVES_HELP)."""
+    cfg = CurvesPlotConfig(tuple(runs), out, **settings)
     # Imported here: the run logs pull in MCAP and protobuf, which `dlotk --help` need not load.
     from dlotk.rl.compare import compare_runs, comparison_paths, load_run_curve, write_comparison
 
     claim_stem(out, "dlotk plot curves", comparison_paths(out))
-    comp = compare_runs([load_run_curve(r) for r in runs], budget)
-    paths = write_comparison(comp, out, title)
+    comp = compare_runs([load_run_curve(r) for r in cfg.runs], cfg.budget)
+    paths = write_comparison(comp, out, cfg.title)
     typer.echo(paths[1].read_text(), nl=False)
     typer.echo("wrote " + ", ".join(str(p) for p in paths))
+
+
+curves = config_command(
+    CurvesPlotConfig,
+    "curves",
+    _curves,
+    [
+        (
+            "runs",
+            typer.Argument(..., help="Run directories; the first names the baseline method."),
+            list[Path],
+        ),
+        (
+            "out",
+            typer.Option(..., "--out", "-o", help="Output stem: OUT.png, OUT.md, OUT.csv, OUT-*.csv."),
+            Path,
+        ),
+    ],
+    "Compare learning curves (see CURVES_HELP).",
+    quiet=False,
+)
 
 
 app.command("curriculum", help=reflow(CURRICULUM_HELP))(curriculum)

@@ -5,15 +5,15 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Any
 
 import typer
 
-from dlotk.cli.common import one_line_errors
+from dlotk.cli.common import config_command
 from dlotk.errors import DataError
-from dlotk.logs import SKIP_BAD_HELP
 from dlotk.logs.types import EpisodeData
 from dlotk.outputs import claim_file, is_recording
+from dlotk.viz.config import ReplayConfig
 
 # Typer (rich help) keeps the line breaks of this text and wraps long lines itself, so each
 # paragraph is one line and the examples keep their layout.
@@ -145,47 +145,67 @@ def _replay_curriculum(path: Path, out: Path | None, spawn: bool) -> None:
         typer.echo(f"sent {summary} to a new rerun viewer")
 
 
-@one_line_errors
-def replay(
-    path: Annotated[
-        Path,
-        typer.Argument(help="Dataset folder, or one .mcap episode file.", metavar="PATH", show_default=False),
-    ],
-    episode: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--episode",
-            "-e",
-            metavar="ID",
-            help="Episode id to replay (repeat for several). Default: every episode in the dataset.",
-            show_default=False,
-        ),
-    ] = None,
-    out: Annotated[
-        Path | None,
-        typer.Option(
-            "--out", "-o", metavar="FILE", help="Write the recording to this .rrd file.", show_default=False
-        ),
-    ] = None,
-    spawn: Annotated[bool, typer.Option("--spawn", help="Open a rerun viewer on the recording.")] = False,
-    skip_bad: Annotated[bool, typer.Option("--skip-bad", help=SKIP_BAD_HELP)] = False,
-) -> None:
+def _replay(path: Path, episode: list[str] | None, out: Path | None, **settings: Any) -> None:
     """Replay episodes in the rerun viewer (see HELP)."""
-    if out is None and not spawn:
+    cfg = ReplayConfig(path, tuple(episode or ()), out, **settings)
+    out = cfg.out
+    if out is None and not cfg.spawn:
         out = default_output(path)
     if out is not None:
         # Before any episode is read: a refused --out costs nothing on a large dataset.
         claim_file(out, "dlotk replay", own=is_recording)
     if _is_curriculum(path):
-        _replay_curriculum(path, out, spawn)
+        _replay_curriculum(path, out, cfg.spawn)
         return
     from dlotk.viz.replay import episodes_to_recording  # rerun: loaded only when a recording is made
 
-    episodes = load_episodes(path, episode, skip_bad)
-    written = episodes_to_recording(episodes, out=out, spawn=spawn, recording_name=_stem(path))
+    episodes = load_episodes(path, list(cfg.episodes) or None, cfg.skip_bad)
+    written = episodes_to_recording(episodes, out=out, spawn=cfg.spawn, recording_name=_stem(path))
     n = len(episodes)
     summary = f"{n} episode{'s' if n != 1 else ''}"
     if written is not None:
         typer.echo(f"wrote {written} ({summary}); open it with: rerun {written}")
     else:
         typer.echo(f"sent {summary} to a new rerun viewer")
+
+
+replay = config_command(
+    ReplayConfig,
+    "replay",
+    _replay,
+    [
+        (
+            "path",
+            typer.Argument(
+                ..., help="Dataset folder, or one .mcap episode file.", metavar="PATH", show_default=False
+            ),
+            Path,
+        ),
+        (
+            "episode",
+            typer.Option(
+                None,
+                "--episode",
+                "-e",
+                metavar="ID",
+                help="Episode id to replay (repeat for several). Default: every episode in the dataset.",
+                show_default=False,
+            ),
+            list[str] | None,
+        ),
+        (
+            "out",
+            typer.Option(
+                None,
+                "--out",
+                "-o",
+                metavar="FILE",
+                help="Write the recording to this .rrd file.",
+                show_default=False,
+            ),
+            Path | None,
+        ),
+    ],
+    "Replay episodes in the rerun viewer (see HELP).",
+    quiet=False,
+)

@@ -18,10 +18,10 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from dlotk.cli.common import config_command, one_line_errors, reflow
+from dlotk.cli.common import config_command, reflow
 from dlotk.models.config import FitDatasetConfig
 from dlotk.progress import Progress as ProgressReport
-from dlotk.rl.export import export_run
+from dlotk.rl.export import RunExportConfig, export_run
 from dlotk.rl.run_config import Algo, TrainRunConfig, profile_fields
 
 app = typer.Typer(
@@ -255,17 +255,28 @@ Examples:
 """
 
 
-@one_line_errors
-def export(
-    run: Path = typer.Argument(..., help="Run directory of `dlotk train`."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output file (.pt); FILE.json is written beside it."),
-    model: bool = typer.Option(
-        False, "--model", help="Export the best ensemble member (for mpc) instead of the policy."
-    ),
-) -> None:
+def _export(run: Path, out: Path, **settings: Any) -> None:
     """Export a policy or model (see EXPORT_HELP)."""
-    path, side = export_run(run, out, model)
+    cfg = RunExportConfig(run, out, **settings)
+    path, side = export_run(cfg.run, cfg.out, cfg.model)
     typer.echo(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB) and {side}")
+
+
+export = config_command(
+    RunExportConfig,
+    "export",
+    _export,
+    [
+        ("run", typer.Argument(..., help="Run directory of `dlotk train`."), Path),
+        (
+            "out",
+            typer.Option(..., "--out", "-o", help="Output file (.pt); FILE.json is written beside it."),
+            Path,
+        ),
+    ],
+    "Export a policy or model (see EXPORT_HELP).",
+    quiet=False,
+)
 
 
 HELP = {

@@ -87,24 +87,24 @@ def describe(folder: Path) -> str:
     return f"{len(names)} {'entry' if len(names) == 1 else 'entries'} not made by dlotk ({shown})"
 
 
-def check_parents(path: Path, flag: str = "--out") -> None:
+def check_parents(path: Path, field: str = "out") -> None:
     """Refuse an output inside a file (``--out notes.txt/x``), which ``mkdir`` would trip on."""
     for parent in path.parents:
         if parent.exists():
             if not parent.is_dir():
-                raise DlotkError(f"{flag} {path}: {parent} is a file, not a folder; give another {flag}")
+                raise DlotkError(f"{field}={path}: {parent} is a file, not a folder; give another path")
             return
 
 
 def claim_folder(
-    path: Path | str, command: str | Sequence[str], *, flag: str = "--out", own: Own = "refuse"
+    path: Path | str, command: str | Sequence[str], *, field: str = "out", own: Own = "refuse"
 ) -> bool:
     """Check that ``command`` may write its output folder ``path``; nothing is written.
 
     Args:
         path: The output folder.
         command: The command (``"dlotk eval"``), or the commands whose output counts as its own.
-        flag: The option that named ``path``, for the message.
+        field: The setting that named ``path``, for the message (the CLI writes its flag).
         own: ``"reuse"``: a folder holding the command's own output is returned as such (to
             resume, append to or replace, the caller's rule); ``"refuse"``: it is refused too.
 
@@ -118,9 +118,11 @@ def claim_folder(
     """
     path = Path(path)
     cmds = (command,) if isinstance(command, str) else tuple(command)
-    check_parents(path, flag)
+    check_parents(path, field)
     if path.exists() and not path.is_dir():
-        raise DlotkError(f"{flag} {path} is a file; give a folder (new or empty) for the output of {cmds[0]}")
+        raise DlotkError(
+            f"{field}={path} is a file; give a folder (new or empty) for the output of {cmds[0]}"
+        )
     if not path.exists() or not any(path.iterdir()):
         return False
     found = made_by(path)
@@ -128,21 +130,21 @@ def claim_folder(
     if found is not None and found[1] in cmds:
         if own == "reuse":
             return True
-        raise DlotkError(f"{flag} {path} already holds {held}; choose another {flag} or delete it")
+        raise DlotkError(f"{field}={path} already holds {held}; choose another folder or delete it")
     raise DlotkError(
-        f"{flag} {path} holds {held}, not the output of {cmds[0]}; choose a new or empty folder as {flag}"
+        f"{field}={path} holds {held}, not the output of {cmds[0]}; choose a new or empty folder"
     )
 
 
 def claim_file(
-    path: Path | str, command: str, *, flag: str = "--out", own: Callable[[Path], bool] | None = None
+    path: Path | str, command: str, *, field: str = "out", own: Callable[[Path], bool] | None = None
 ) -> bool:
     """Check that ``command`` may write the file ``path``; nothing is written.
 
     Args:
         path: The output file.
         command: The command, for the message.
-        flag: The option that named ``path``.
+        field: The setting that named ``path``.
         own: Whether an existing file at ``path`` is the command's own earlier output, to be
             replaced (``None``: every existing file is refused).
 
@@ -154,15 +156,15 @@ def claim_file(
             the command's own.
     """
     path = Path(path)
-    check_parents(path, flag)
+    check_parents(path, field)
     if path.is_dir():
-        raise DlotkError(f"{flag} {path} is a folder; give a file name for the output of {command}")
+        raise DlotkError(f"{field}={path} is a folder; give a file name for the output of {command}")
     if not path.exists():
         return False
     if own is not None and own(path):
         return True
     raise DlotkError(
-        f"{flag} {path} exists and was not written by {command}; choose another {flag} or delete it"
+        f"{field}={path} exists and was not written by {command}; choose another file or delete it"
     )
 
 
@@ -175,7 +177,7 @@ def is_recording(path: Path) -> bool:
         return False
 
 
-def claim_stem(stem: Path | str, command: str, outputs: Sequence[Path], *, flag: str = "--out") -> None:
+def claim_stem(stem: Path | str, command: str, outputs: Sequence[Path], *, field: str = "out") -> None:
     """Check the files a plot command writes from an output stem (``OUT.png``, ``OUT.md``, ...).
 
     A plot's files are derived from its inputs and a plot made again replaces them. Refused:
@@ -187,18 +189,18 @@ def claim_stem(stem: Path | str, command: str, outputs: Sequence[Path], *, flag:
         stem: The ``--out`` stem.
         command: The command, for the message.
         outputs: The paths the command writes.
-        flag: The option that named ``stem``.
+        field: The setting that named ``stem``.
 
     Raises:
         DlotkError: As above.
     """
     stem = Path(stem)
-    check_parents(stem, flag)
+    check_parents(stem, field)
     names = ", ".join(p.name for p in outputs)
     if stem.is_file() and stem not in outputs:
         raise DlotkError(
-            f"{flag} {stem} is a file; {command} takes a stem (it writes {names}); give another {flag}"
+            f"{field}={stem} is a file; {command} takes a stem (it writes {names}); give another stem"
         )
     for p in outputs:
         if p.is_dir():
-            raise DlotkError(f"{flag} {stem}: {p} is a folder; {command} writes {names}; give another {flag}")
+            raise DlotkError(f"{field}={stem}: {p} is a folder; {command} writes {names}; give another stem")

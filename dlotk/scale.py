@@ -37,7 +37,7 @@ def check_backend(backend: str, address: str | None) -> None:
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r} is not one of {', '.join(BACKENDS)}")
     if address is not None and backend != "ray":
-        raise ValueError("an address is only used with backend=ray")
+        raise ValueError(f"address={address!r} is only used with backend=ray")
 
 
 def require_ray() -> Any:

@@ -41,3 +41,38 @@ def one_line_error(result: Any, needle: str, alone: bool = False) -> None:
     assert "Traceback" not in result.output, result.output
     if alone:
         assert len(lines) == 1, result.output
+
+
+TINY_TRAIN: dict[str, Any] = {
+    "epochs": 2,
+    "epoch_steps": 30,
+    "random_steps": 40,
+    "max_episode_steps": 20,
+    "eval_every": 0,
+    "device": "cpu",
+}
+"""A training run small enough for two cores: 40 random steps, epochs of 30, episodes of at most 20."""
+
+TINY_MBPO: dict[str, Any] = {
+    "rollout_batch": 64,
+    "rollout_every": 15,
+    "model_max_epochs": 2,
+    "updates_per_step": 1,
+}
+"""What MBPO adds to :data:`TINY_TRAIN`: small model rollouts and a model fitted for two epochs."""
+
+
+def train_flags(**settings: Any) -> list[str]:
+    """The ``dlotk train`` flags that set ``settings`` (``TrainRunConfig`` fields).
+
+    The flags come from the fields' own declarations, so a test names settings as the library
+    does and the command line it runs is the one a user would type.
+    """
+    from dlotk.rl.run_config import FLAGS
+
+    return [a for name, value in settings.items() for a in FLAGS[name].argument(value).split(" ", 1)]
+
+
+def train_args(algo: str, run_dir: Any, **settings: Any) -> list[str]:
+    """``train ALGO --run-dir RUN_DIR`` with ``settings`` (:func:`train_flags`), quiet."""
+    return ["train", algo, "--run-dir", str(run_dir), *train_flags(**settings), "--quiet"]

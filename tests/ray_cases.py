@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 import ray
+from helpers import TINY_MBPO, TINY_TRAIN, train_args
 from typer.testing import CliRunner
 
 from dlotk.cli.main import app
@@ -201,13 +202,13 @@ def test_backend_options_are_checked(tmp_path: Path) -> None:
     # The library names the settings; the command line writes them as its flags.
     with pytest.raises(ValueError, match="backend='dask' is not one of local, ray"):
         CollectConfig(out=tmp_path, backend="dask")
-    with pytest.raises(ValueError, match="an address is only used with backend=ray"):
+    with pytest.raises(ValueError, match=r"address='127\.0\.0\.1:6379' is only used with backend=ray"):
         EvalConfig(out=tmp_path, address="127.0.0.1:6379")
     for args, line in (
         (["collect", "--backend", "dask"], "error: --backend 'dask' is not one of local, ray"),
         (
             ["eval", "-c", "servo", "--address", "127.0.0.1:6379"],
-            "error: an address is only used with --backend ray",
+            "error: --address '127.0.0.1:6379' is only used with --backend ray",
         ),
     ):
         result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "o"), "-q"])
@@ -256,39 +257,18 @@ def test_train_mbpo_curriculum_on_ray_chooses_the_local_goals(tmp_path: Path, di
 
     from dlotk.logs.curriculum_record import epoch_path, read_curriculum_epoch
 
-    tiny = [
-        "--epochs",
-        "2",
-        "--epoch-steps",
-        "30",
-        "--random-steps",
-        "40",
-        "--max-episode-steps",
-        "20",
-        "--eval-every",
-        "0",
-        "--device",
-        "cpu",
-        "--quiet",
-        "--rollout-batch",
-        "64",
-        "--rollout-every",
-        "15",
-        "--model-max-epochs",
-        "2",
-        "--updates-per-step",
-        "2",
-        "--curriculum-candidates",
-        "40",
-        "--curriculum-rollouts",
-        "2",
-        "--curriculum-horizon",
-        "5",
-    ]
+    tiny = {
+        **TINY_TRAIN,
+        **TINY_MBPO,
+        "updates_per_step": 2,
+        "curriculum_candidates": 40,
+        "curriculum_rollouts": 2,
+        "curriculum_horizon": 5,
+    }
     runs = {}
     for name, extra in (("local", []), ("ray", ["--backend", "ray", "--task-candidates", "15"])):
         runs[name] = tmp_path / name
-        result = CliRunner().invoke(app, ["train", "mbpo", "--run-dir", str(runs[name]), *tiny, *extra])
+        result = CliRunner().invoke(app, [*train_args("mbpo", runs[name], **tiny), *extra])
         assert result.exit_code == 0, result.output
     loc, rem = ([read_curriculum_epoch(epoch_path(runs[n], e)) for e in (0, 1)] for n in ("local", "ray"))
     for a, b in zip(loc, rem, strict=True):

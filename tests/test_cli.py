@@ -11,7 +11,7 @@ from typing import Annotated, Any
 import numpy as np
 import pytest
 import typer
-from helpers import invoke, one_line_error
+from helpers import command_options, invoke, one_line_error
 from typer.testing import CliRunner
 
 from dlotk.cli.main import app
@@ -387,3 +387,47 @@ def test_field_names_in_library_errors_read_as_the_commands_flags() -> None:
         "e.g. init=diverse": "e.g. init=diverse",  # not this command's setting: left alone
     }
     assert {m: flag_names(m, flags) for m in cases} == cases
+
+
+def _command_configs() -> list[tuple[tuple[str, ...], type]]:
+    from dlotk.eval.evaluate import DemoConfig, EvalConfig
+    from dlotk.eval.suites import SuiteConfig
+    from dlotk.logs.lerobot import ExportConfig
+    from dlotk.logs.ops import MergeConfig, SplitConfig
+    from dlotk.models.config import FitDatasetConfig
+    from dlotk.rl.export import RunExportConfig
+    from dlotk.sim.collect import CollectConfig
+    from dlotk.viz.config import CurriculumPlotConfig, CurvesPlotConfig, ReplayConfig
+
+    return [
+        (("collect",), CollectConfig),
+        (("eval",), EvalConfig),
+        (("demo",), DemoConfig),
+        (("train", "model"), FitDatasetConfig),
+        (("train", "export"), RunExportConfig),
+        (("dataset", "suite"), SuiteConfig),
+        (("dataset", "export"), ExportConfig),
+        (("dataset", "merge"), MergeConfig),
+        (("dataset", "split"), SplitConfig),
+        (("replay",), ReplayConfig),
+        (("plot", "curriculum"), CurriculumPlotConfig),
+        (("plot", "curves"), CurvesPlotConfig),
+    ]
+
+
+def test_every_declared_setting_is_an_option_of_its_command() -> None:
+    from dlotk.settings import flags_of
+
+    for path, config in _command_configs():
+        opts = command_options(*path)
+        flags = flags_of(config)
+        assert flags, config
+        for name, flag in flags.items():
+            if flag.commands and path[-1] not in flag.commands:
+                continue
+            missing = {
+                flag.name,
+                *([flag.off] if flag.off else []),
+                *([flag.short] if flag.short else []),
+            } - opts
+            assert not missing, (path, name, missing)

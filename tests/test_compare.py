@@ -161,6 +161,7 @@ def test_plot_curves_cli_writes_png_and_tables(tmp_path: Path) -> None:
     # Bad input: one line each, exit 2.
     for args, needle in (
         (["--budget", "9000"], "reached only 5000 env steps"),
+        (["--budget", "0"], "--budget 0 is out of range [1, 1000000000000]"),
         ([str(tmp_path / "nothing")], "is not a training run"),
     ):
         bad = CliRunner().invoke(app, ["plot", "curves", str(r1), *args, "--out", str(out)])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from helpers import TINY_MBPO, TINY_TRAIN, train_args
 from torch import Tensor
 
 from dlotk.errors import DlotkError
@@ -363,43 +364,17 @@ def test_each_variant_trains_end_to_end_through_the_cli(tmp_path: object, varian
     from cli.main import app
 
     run = Path(str(tmp_path)) / variant
-    args = [
-        "train",
+    args = train_args(
         "mbpo",
-        "--run-dir",
-        str(run),
-        "--epochs",
-        "2",
-        "--epoch-steps",
-        "30",
-        "--random-steps",
-        "40",
-        "--max-episode-steps",
-        "20",
-        "--eval-every",
-        "0",
-        "--device",
-        "cpu",
-        "--quiet",
-        "--rollout-batch",
-        "64",
-        "--rollout-every",
-        "15",
-        "--model-max-epochs",
-        "2",
-        "--updates-per-step",
-        "1",
-        "--curriculum",
-        variant,
-        "--curriculum-candidates",
-        "30",
-        "--curriculum-rollouts",
-        "2",
-        "--curriculum-horizon",
-        "3",
-        "--curriculum-upper",
-        "0.06",
-    ]
+        run,
+        **TINY_TRAIN,
+        **TINY_MBPO,
+        goal_generator=variant,
+        curriculum_candidates=30,
+        curriculum_rollouts=2,
+        curriculum_horizon=3,
+        curriculum_upper=0.06,
+    )
     result = CliRunner().invoke(app, args, catch_exceptions=False)
     assert result.exit_code == 0, result.output
     lines = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
@@ -470,37 +445,16 @@ def test_auto_candidates_are_measured_recorded_and_kept_on_resume(tmp_path: obje
     from cli.main import app
 
     run = Path(str(tmp_path)) / "auto"
-    args = [
-        "train",
+    untimed = {k: v for k, v in TINY_TRAIN.items() if k != "epochs"}  # each call below gives its own
+    args = train_args(
         "mbpo",
-        "--run-dir",
-        str(run),
-        "--epoch-steps",
-        "30",
-        "--random-steps",
-        "40",
-        "--max-episode-steps",
-        "20",
-        "--eval-every",
-        "0",
-        "--device",
-        "cpu",
-        "--quiet",
-        "--rollout-batch",
-        "64",
-        "--rollout-every",
-        "15",
-        "--model-max-epochs",
-        "2",
-        "--updates-per-step",
-        "1",
-        "--curriculum-rollouts",
-        "2",
-        "--curriculum-horizon",
-        "3",
-        "--curriculum-budget",
-        "5",
-    ]
+        run,
+        **untimed,
+        **TINY_MBPO,
+        curriculum_rollouts=2,
+        curriculum_horizon=3,
+        curriculum_budget_s=5,
+    )
     result = CliRunner().invoke(app, [*args, "--epochs", "1"], catch_exceptions=False)
     assert result.exit_code == 0, result.output
     cfg = json.loads((run / "config.json").read_text())

@@ -219,7 +219,7 @@ def _error(*args: str) -> str:
 def test_bad_inputs_are_one_line_errors(sim: Path, tmp_path: Path) -> None:
     nope = tmp_path / "nope"
     assert "no such file or folder" in _error("export", str(nope), "--out", str(tmp_path / "x"))
-    assert "unknown format 'hdf5'" in _error(
+    assert "--format 'hdf5' is not one of lerobot" in _error(
         "export", str(sim), "--format", "hdf5", "--out", str(tmp_path / "x")
     )
     busy = tmp_path / "busy"

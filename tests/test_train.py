@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from helpers import command_options, invoke, one_line_error
+from helpers import TINY_MBPO as TINY_MBPO_SETTINGS
+from helpers import TINY_TRAIN, command_options, invoke, one_line_error, train_flags
 
 from dlotk.logs.dataset import Dataset
 from dlotk.models.ensemble import Ensemble
@@ -30,32 +31,9 @@ from dlotk.sim.bank import load_shape_bank
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.shapes import shape_error, straight_shape
 
-# Small enough for two cores: 40 random steps, epochs of 30 steps, episodes of at most 20.
-TINY = [
-    "--epochs",
-    "2",
-    "--epoch-steps",
-    "30",
-    "--random-steps",
-    "40",
-    "--max-episode-steps",
-    "20",
-    "--eval-every",
-    "1",
-    "--device",
-    "cpu",
-    "--quiet",
-]
-TINY_MBPO = [
-    "--rollout-batch",
-    "64",
-    "--rollout-every",
-    "15",
-    "--model-max-epochs",
-    "2",
-    "--updates-per-step",
-    "2",
-]
+# The shared tiny run (tests/helpers.py), evaluated every epoch, with two updates per step.
+TINY = [*train_flags(**{**TINY_TRAIN, "eval_every": 1}), "--quiet"]
+TINY_MBPO = train_flags(**{**TINY_MBPO_SETTINGS, "updates_per_step": 2})
 
 
 def _buffer_with_shapes(shapes: np.ndarray) -> ReplayBuffer:

@@ -64,12 +64,13 @@ import pyarrow.parquet as pq
 import dlotk
 from dlotk.constants import N_GRIPPERS, N_KEYPOINTS, POSE_DIM
 from dlotk.errors import DataError
-from dlotk.logs import schema
+from dlotk.logs import SKIP_BAD_HELP, schema
 from dlotk.logs.dataset import Dataset
 from dlotk.logs.types import REWARD_TERMS, EpisodeData
 from dlotk.logs.writer import config_to_json, write_episode
 from dlotk.outputs import claim_folder
 from dlotk.progress import Progress, ProgressFn
+from dlotk.settings import check_settings, setting
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -92,6 +93,34 @@ STATE_NAMES = [f"kp{i}_{c}" for i in range(N_KEYPOINTS) for c in "xy"] + [
 ]
 GOAL_NAMES = [f"goal_kp{i}_{c}" for i in range(N_KEYPOINTS) for c in "xy"]
 ACTION_NAMES = [f"{s}_d{c}" for s in _SIDES for c in _POSE]
+
+
+EXPORT_FORMATS = ("lerobot",)
+"""The formats ``dlotk dataset export`` writes."""
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """Configuration of ``dlotk dataset export``; validated on creation.
+
+    Attributes:
+        path: The dlotk dataset folder to export.
+        out: The folder to create (it must not exist, or be empty).
+        format: The output format (:data:`EXPORT_FORMATS`).
+        video: Write camera frames as video when every episode has them.
+        skip_bad: Leave unreadable episode files out, with a warning each, instead of refusing.
+    """
+
+    path: Path
+    out: Path
+    format: str = setting(
+        "lerobot", "--format", "Output format: lerobot (LeRobot v3.0).", short="-f", choices=EXPORT_FORMATS
+    )
+    video: bool = setting(True, "--video", "Write camera frames as video.", off="--no-video")
+    skip_bad: bool = setting(False, "--skip-bad", SKIP_BAD_HELP)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
 
 
 @dataclass(frozen=True)

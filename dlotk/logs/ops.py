@@ -27,11 +27,12 @@ import numpy as np
 
 from dlotk.constants import EPS_RL
 from dlotk.errors import DataError
-from dlotk.logs import schema
+from dlotk.logs import SKIP_BAD_HELP, schema
 from dlotk.logs.dataset import INDEX, Dataset, _entry
 from dlotk.logs.reader import episode_info
 from dlotk.logs.writer import PARTIAL_SUFFIX
 from dlotk.outputs import claim_folder
+from dlotk.settings import check_settings, setting
 from dlotk.sim.model import material_as_logged
 
 ORIGIN = "origin.json"
@@ -188,6 +189,29 @@ def first_difference(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "
     return ""
 
 
+@dataclass(frozen=True)
+class MergeConfig:
+    """Configuration of ``dlotk dataset merge`` (:func:`merge`); validated on creation.
+
+    Attributes:
+        sources: Two or more different dataset folders, copied in this order.
+        out: New dataset folder.
+        allow_mixed: Merge even when the env setups differ.
+        skip_bad: Leave unreadable episode files out, with a warning each, instead of refusing.
+    """
+
+    sources: tuple[Path, ...]
+    out: Path
+    allow_mixed: bool = setting(False, "--allow-mixed", "Merge even if the env setups differ.")
+    skip_bad: bool = setting(False, "--skip-bad", SKIP_BAD_HELP)
+
+    def __post_init__(self) -> None:
+        if len(self.sources) < 2:
+            raise DataError("merge needs at least two datasets")
+        if len({s.resolve() for s in self.sources}) < len(self.sources):
+            raise DataError("merge: a dataset is given twice")
+
+
 def merge(
     sources: Sequence[Path | str], out: Path | str, *, allow_mixed: bool = False, skip_bad: bool = False
 ) -> OpResult:
@@ -204,10 +228,7 @@ def merge(
             differ, or the setups (:data:`SETUP_FIELDS`) differ and not ``allow_mixed``: one line
             naming both datasets and the first differing field.
     """
-    if len(sources) < 2:
-        raise DataError("merge needs at least two datasets")
-    if len({Path(s).resolve() for s in sources}) < len(sources):
-        raise DataError("merge: a dataset is given twice")
+    MergeConfig(tuple(Path(s) for s in sources), Path(out), allow_mixed=allow_mixed, skip_bad=skip_bad)
     srcs = _open_sources(sources, skip_bad, offer_skip=True)
     _claim(out, "merge")
     versions = [(ds, set(e["schema_version"] for e in ds.entries().values())) for ds in srcs]
@@ -253,6 +274,44 @@ def _reserve(ds: Dataset, eid: str) -> None:
     path.with_name(path.name + PARTIAL_SUFFIX).touch()
 
 
+def parse_ratios(text: str) -> tuple[float, ...]:
+    """``"0.8,0.2"`` (or ``"8:2"``) -> ``(0.8, 0.2)``; ValueError in one line for anything else."""
+    try:
+        return tuple(float(x) for x in text.replace(":", ",").split(",") if x.strip())
+    except ValueError:
+        raise ValueError(f"ratios={text!r}: expected numbers separated by commas, e.g. 0.8,0.2") from None
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    """Configuration of ``dlotk dataset split`` (:func:`split`); validated on creation.
+
+    Attributes:
+        path: The dataset folder to split.
+        outs: One new folder per ratio, in order.
+        ratios: Two or more positive weights (``0.8, 0.2`` and ``8, 2`` are the same).
+        seed: Shuffle seed: the same seed gives the same split.
+    """
+
+    path: Path
+    outs: tuple[Path, ...]
+    ratios: tuple[float, ...]
+    seed: int = setting(0, "--seed", "Shuffle seed.", lo=0, hi=2**63 - 1)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+        if len(self.ratios) < 2:
+            raise ValueError(f"split needs at least two ratios, got {list(self.ratios)}")
+        if any(not np.isfinite(r) or r <= 0 for r in self.ratios):
+            raise ValueError(f"ratios must be positive numbers, got {list(self.ratios)}")
+        if len(self.outs) != len(self.ratios):
+            raise ValueError(
+                f"{len(self.ratios)} ratios but {len(self.outs)} outputs; give one output folder per ratio"
+            )
+        if len({o.resolve() for o in self.outs}) < len(self.outs):
+            raise ValueError("split outputs must be different folders")
+
+
 def split(
     path: Path | str, ratios: Sequence[float], outs: Sequence[Path | str], *, seed: int = 0
 ) -> list[OpResult]:
@@ -266,14 +325,7 @@ def split(
         DataError / ValueError: Bad ratios (fewer than two, not positive, count unlike ``outs``),
             a part that would be empty, an output that exists.
     """
-    if len(ratios) < 2:
-        raise ValueError(f"split needs at least two ratios, got {list(ratios)}")
-    if any(not np.isfinite(r) or r <= 0 for r in ratios):
-        raise ValueError(f"ratios must be positive numbers, got {list(ratios)}")
-    if len(outs) != len(ratios):
-        raise ValueError(f"{len(ratios)} ratios but {len(outs)} outputs; give one output folder per ratio")
-    if len({Path(o).resolve() for o in outs}) < len(outs):
-        raise ValueError("split outputs must be different folders")
+    SplitConfig(Path(path), tuple(Path(o) for o in outs), tuple(ratios), seed=seed)
     (src,) = _open_sources([path])
     for o in outs:
         _claim(o, "split")
@@ -395,15 +447,33 @@ def select(entries: Mapping[str, Mapping[str, Any]], conditions: Sequence[str]) 
     return keep
 
 
+@dataclass(frozen=True)
+class FilterConfig:
+    """Configuration of ``dlotk dataset filter`` (:func:`filter_dataset`); validated on creation.
+
+    Attributes:
+        path: The dataset folder to filter.
+        where: Conditions ``KEY=VALUE`` or ``KEY!=VALUE``, all of which must hold.
+        out: New dataset folder.
+    """
+
+    path: Path
+    where: tuple[str, ...]
+    out: Path
+
+    def __post_init__(self) -> None:
+        if not self.where:
+            raise ValueError("filter needs at least one condition (where=KEY=VALUE)")
+        parse_where(self.where)
+
+
 def filter_dataset(path: Path | str, where: Sequence[str], out: Path | str) -> OpResult:
     """Copy the episodes of ``path`` matching every ``where`` condition into a new dataset ``out``.
 
     Raises:
         DataError / ValueError: Bad condition, no episode matches, ``out`` exists.
     """
-    if not where:
-        raise ValueError("filter needs at least one condition (where=KEY=VALUE)")
-    parse_where(where)
+    FilterConfig(Path(path), tuple(where), Path(out))
     (src,) = _open_sources([path])
     _claim(out, "filter")
     ids = select(src.entries(), where)

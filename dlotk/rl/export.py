@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,7 @@ from dlotk.errors import DlotkError
 from dlotk.outputs import claim_file
 from dlotk.provenance import describe_machine
 from dlotk.rl.run_config import FLAGS, TrainRunConfig
-from dlotk.settings import Flag
+from dlotk.settings import Flag, setting
 
 CREATED_BY = "dlotk train export"
 """What an export's ``FILE.json`` records as its maker (an existing export is replaced)."""
@@ -106,6 +107,23 @@ def run_record(run_dir: Path) -> dict[str, Any]:
             describe_machine(p) for p in cfg.get("resumed_with", []) if isinstance(p, dict)
         ],
     }
+
+
+@dataclass(frozen=True)
+class RunExportConfig:
+    """Configuration of ``dlotk train export`` (:func:`export_run`).
+
+    Attributes:
+        run: The run directory of ``dlotk train``.
+        out: The file to write (``.pt``); ``out.json`` is written beside it.
+        model: Export the best ensemble member (for MPC) instead of the policy.
+    """
+
+    run: Path
+    out: Path
+    model: bool = setting(
+        False, "--model", "Export the best ensemble member (for mpc) instead of the policy."
+    )
 
 
 def export_run(run_dir: Path, out: Path, model: bool = False) -> tuple[Path, Path]:

@@ -234,7 +234,7 @@ class Trainer:
 
         cfg = self.config
         command = f"dlotk train {cfg.algo}"
-        resumed = claim_folder(self.root, command, flag="--run-dir", own="reuse")
+        resumed = claim_folder(self.root, command, field="run_dir", own="reuse")
         cfg_path = self.root / "config.json"
         self._previous: dict[str, Any] = {}
         if resumed:
