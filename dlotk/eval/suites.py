@@ -34,7 +34,7 @@ from typing import Any, Literal
 import numpy as np
 
 from dlotk.constants import N_KEYPOINTS
-from dlotk.errors import DlotkError, GoalError
+from dlotk.errors import DlotkError
 from dlotk.logs.types import REWARD_TERMS
 from dlotk.outputs import claim_folder
 from dlotk.progress import Progress, ProgressFn
@@ -45,7 +45,7 @@ from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import DLOShapeEnv, straight_pose
 from dlotk.sim.explore import Explorer
 from dlotk.sim.safety import safe_increment
-from dlotk.sim.shapes import load_goals, shape_error, straight_shape, validate_goal
+from dlotk.sim.shapes import check_reachable, load_goals, shape_error, straight_shape
 
 MANIFEST = "suite.json"
 SUITE_FORMAT = "dlotk-eval-suite"
@@ -183,34 +183,6 @@ class EvalSuite:
 def suites_dir() -> Path:
     """Folder of the shipped datasets (see :func:`dlotk.sim.bank.datasets_dir`)."""
     return datasets_dir()
-
-
-def check_reachable(goal: np.ndarray, config: EnvConfig, name: str = "target") -> np.ndarray:
-    """Validate a target and check that the two grippers can hold it.
-
-    Beyond :func:`~dlotk.sim.shapes.validate_goal` (finite, ``(13, 2)``, no longer than the
-    DLO), the gripped ends (keypoints 0 and 12) must lie inside their grippers' workspace
-    boxes and no farther apart than the stretch limit allows.
-
-    Raises:
-        GoalError: With a one-line reason naming the target.
-    """
-    g = validate_goal(goal, config.material.length, name=name)
-    for k, (end, box, side) in enumerate(
-        ((g[0], config.boxes[0], "left"), (g[-1], config.boxes[1], "right"))
-    ):
-        if not (box.x[0] <= end[0] <= box.x[1] and box.y[0] <= end[1] <= box.y[1]):
-            raise GoalError(
-                f"{name} cannot be reached: its {side} end ({end[0]:.3f}, {end[1]:.3f}) m lies outside the {side} "
-                f"gripper's workspace box x in [{box.x[0]:g}, {box.x[1]:g}], y in [{box.y[0]:g}, {box.y[1]:g}]"
-                + (" (keypoint 0 is the left grasp point)" if k == 0 else "")
-            )
-    span = float(np.linalg.norm(g[-1] - g[0]))
-    if span > config.stretch_limit * config.material.length:
-        raise GoalError(
-            f"{name} cannot be reached: its ends are {span * 1e3:.0f} mm apart, beyond the stretch limit"
-        )
-    return g
 
 
 def suite_from_goals(path: Path, config: EnvConfig, skip_bad: bool | None = None) -> EvalSuite:

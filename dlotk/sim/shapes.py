@@ -17,6 +17,7 @@ import numpy as np
 
 from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import GoalError
+from dlotk.sim.config import EnvConfig
 
 
 def shape_error(X: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -75,6 +76,34 @@ def validate_goal(goal: object, length: float, name: str = "goal", tolerance: fl
     return arr
 
 
+def check_reachable(goal: np.ndarray, config: EnvConfig, name: str = "target") -> np.ndarray:
+    """Validate a target and check that the two grippers can hold it.
+
+    Beyond :func:`validate_goal` (finite, ``(13, 2)``, no longer than the
+    DLO), the gripped ends (keypoints 0 and 12) must lie inside their grippers' workspace
+    boxes and no farther apart than the stretch limit allows.
+
+    Raises:
+        GoalError: With a one-line reason naming the target.
+    """
+    g = validate_goal(goal, config.material.length, name=name)
+    for k, (end, box, side) in enumerate(
+        ((g[0], config.boxes[0], "left"), (g[-1], config.boxes[1], "right"))
+    ):
+        if not (box.x[0] <= end[0] <= box.x[1] and box.y[0] <= end[1] <= box.y[1]):
+            raise GoalError(
+                f"{name} cannot be reached: its {side} end ({end[0]:.3f}, {end[1]:.3f}) m lies outside the {side} "
+                f"gripper's workspace box x in [{box.x[0]:g}, {box.x[1]:g}], y in [{box.y[0]:g}, {box.y[1]:g}]"
+                + (" (keypoint 0 is the left grasp point)" if k == 0 else "")
+            )
+    span = float(np.linalg.norm(g[-1] - g[0]))
+    if span > config.stretch_limit * config.material.length:
+        raise GoalError(
+            f"{name} cannot be reached: its ends are {span * 1e3:.0f} mm apart, beyond the stretch limit"
+        )
+    return g
+
+
 def load_goals(path: str | Path, length: float, skip_bad: bool | None = None) -> np.ndarray:
     """Read and validate goals from a file (see the module docstring for the formats).
 
@@ -111,7 +140,7 @@ def load_goals(path: str | Path, length: float, skip_bad: bool | None = None) ->
         raise GoalError(f"goal file {p} does not exist")
     try:
         if p.suffix == ".npy":
-            arr = _load_npy(p)
+            arr = load_npy(p)
         elif p.suffix in (".csv", ".txt"):
             rows = []
             for line in p.read_text().splitlines():
@@ -139,7 +168,7 @@ def load_goals(path: str | Path, length: float, skip_bad: bool | None = None) ->
     return np.stack([validate_goal(g, length, name=f"goal {i} in {p.name}") for i, g in enumerate(arr)])
 
 
-def _load_npy(p: Path) -> np.ndarray:
+def load_npy(p: Path) -> np.ndarray:
     """``np.load`` of a goal file, every way it can fail as one :class:`GoalError` naming the file."""
     try:
         # np.load raises EOFError (empty file), ValueError (pickled objects, bad header, too few
