@@ -12,7 +12,7 @@ from rich.table import Table
 
 from dlotk.cli.common import config_command, one_line_errors
 from dlotk.errors import DataError
-from dlotk.eval.suites import SuiteConfig, generate_suite
+from dlotk.eval.suites import SuiteConfig, generate_suite, import_suite
 from dlotk.logs.dataset import EPISODES, MARKER, Dataset
 from dlotk.logs.lerobot import ExportConfig, export_lerobot, import_lerobot, read_info
 from dlotk.logs.reader import check_episode, episode_info
@@ -238,6 +238,10 @@ Examples:
   dlotk dataset suite --kind diverse --cases 50 --seed 20261214 --out datasets/eval_diverse
 
   dlotk dataset suite --kind diverse --cases 10 --seed 7 --out runs/my-suite
+
+With --from-shapes FILE the targets come from another tool instead (a simulator, motion capture, a tracked cable): .npy (P, D) or (N, P, D), or .csv with one shape per line or a long table with a header (shape, x, y[, z]); any number of points, 2D or 3D (the (x, y) part is used, with a note where z varies by more than 3 mm). Each shape is resampled by arc length to the 13 keypoints, optionally scaled to the DLO's length (--scale-to-length) and placed (--align ends-on-x, --center X Y); every target is reached from the straight start. Shapes the grippers cannot hold are listed with the reason and skipped (--strict refuses the file instead). The suite's card (OUT/README.md) records the file's SHA-256, the transform and what was skipped.
+
+  dlotk dataset suite --from-shapes mocap.csv --units mm --scale-to-length --align ends-on-x --out runs/mocap-suite
 """
 
 
@@ -246,6 +250,9 @@ def _suite(out: Path, quiet: bool, **settings: Any) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     cfg = SuiteConfig(out=out, **settings)
+    if cfg.from_shapes is not None:
+        _import_suite(cfg)
+        return
     kind, cases = cfg.kind, cfg.cases
     t0 = time.perf_counter()
     with Progress(
@@ -266,6 +273,22 @@ def _suite(out: Path, quiet: bool, **settings: Any) -> None:
     typer.echo(
         f"wrote {len(s)} {kind} cases ({n_opp} opposite-curvature; initial error median {errs[len(errs) // 2]:.0f} mm, "
         f"{errs[0]:.0f}-{errs[-1]:.0f} mm) to {out} in {time.perf_counter() - t0:.1f} s"
+    )
+
+
+def _import_suite(cfg: SuiteConfig) -> None:
+    """``dataset suite --from-shapes``: import, list what was skipped and why, summarise."""
+    assert cfg.from_shapes is not None
+    suite, got = import_suite(cfg)
+    for i, why in got.skipped:
+        typer.echo(f"skipped shape {i}: {why}", err=True)
+    for i, note in got.notes:
+        typer.echo(f"note: shape {i}: {note}", err=True)
+    errs = sorted(c.initial_error * 1e3 for c in suite.cases)
+    typer.echo(
+        f"wrote {len(suite)} of {got.total} shapes of {cfg.from_shapes} as targets from the straight start "
+        f"({len(got.skipped)} skipped; initial error median {errs[len(errs) // 2]:.0f} mm, "
+        f"{errs[0]:.0f}-{errs[-1]:.0f} mm) to {cfg.out}; its card: {cfg.out / 'README.md'}"
     )
 
 

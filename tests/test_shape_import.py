@@ -142,3 +142,69 @@ def test_bad_files_get_one_line_reasons(tmp_path: Path) -> None:
     np.save(tmp_path / "nan.npy", np.full((5, 2), np.nan))
     with pytest.raises(GoalError, match="NaN"):
         import_shapes(tmp_path / "nan.npy")
+
+
+def test_dataset_suite_from_shapes_imports_lists_skips_and_writes_a_card(tmp_path: Path) -> None:
+    import json
+
+    from helpers import invoke, one_line_error
+
+    from dlotk.eval.suites import EvalSuite
+
+    # A "motion capture" export: a long table in mm, 3D, 40 points a shape, off the table's frame.
+    rows = ["frame,shape,x,y,z"]
+    s = np.linspace(0, 1, 40)
+    for k, (bulge, length) in enumerate(((60.0, 480.0), (-45.0, 500.0), (30.0, 900.0))):
+        x, y = 2000 + length * s, 1000 + bulge * np.sin(np.pi * s)
+        rows += [f"7,cable{k},{a:.2f},{b:.2f},{850 + 0.5 * a / 1000:.2f}" for a, b in zip(x, y, strict=True)]
+    src = tmp_path / "mocap.csv"
+    src.write_text("\n".join(rows) + "\n")
+    out = tmp_path / "suite"
+    args = ["dataset", "suite", "--from-shapes", str(src), "--units", "mm", "--align", "ends-on-x", "-q"]
+    res = invoke(*args, "--out", str(out))
+    assert res.exit_code == 0, res.output
+    # The 900 mm cable cannot be held by the 500 mm DLO: skipped with its reason, the rest kept.
+    assert "skipped shape 2:" in res.output and "cannot be reached" in res.output
+    assert "wrote 2 of 3 shapes" in res.output
+    suite = EvalSuite.load(out)
+    assert [c.case_id for c in suite.cases] == ["mocap-00", "mocap-01"] and suite.init == "straight"
+    rec = suite.meta["import"]
+    assert rec["sha256"] == file_sha256(src) and [d["index"] for d in rec["skipped"]] == [2]
+    assert rec["transform"] == {
+        "units": "mm",
+        "dims": 2,
+        "scale_to_length": False,
+        "align": "ends-on-x",
+        "center": None,
+    }
+    card = (out / "README.md").read_text()
+    assert f'source_sha256: "{file_sha256(src)}"' in card and "| 2 |" in card
+    # The targets are the cables' shapes, placed: ends on the x axis, centred, bulging as they did.
+    g = suite.cases[0].goal
+    assert abs(g[0, 1]) < 1e-9 and abs(g[-1, 1]) < 1e-9 and np.allclose(0.5 * (g[0] + g[-1]), 0)
+    assert g[6, 1] == pytest.approx(0.06, abs=2e-3) and suite.cases[1].goal[6, 1] < -0.04
+    # An existing suite is not written over; --strict refuses the file and writes nothing.
+    one_line_error(invoke(*args, "--out", str(out)), "already holds a suite")
+    strict = tmp_path / "strict"
+    one_line_error(invoke(*args, "--strict", "--out", str(strict)), "shape 2 of mocap.csv cannot be reached")
+    assert not strict.exists()
+    # The suite runs as any other.
+    ev = invoke(
+        "eval",
+        "-c",
+        "servo",
+        "--suite",
+        str(out),
+        "--cases",
+        "1",
+        "--workers",
+        "1",
+        "--no-plots",
+        "--no-replay",
+        "-q",
+        "--out",
+        str(tmp_path / "ev"),
+    )
+    assert ev.exit_code == 0, ev.output
+    (row,) = [json.loads(ln) for ln in (tmp_path / "ev" / "results.jsonl").read_text().splitlines()]
+    assert row["case_id"] == "mocap-00" and row["initial_error_mm"] > 20

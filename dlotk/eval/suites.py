@@ -35,6 +35,7 @@ import numpy as np
 
 from dlotk.constants import N_KEYPOINTS
 from dlotk.errors import DlotkError
+from dlotk.eval.shape_import import ALIGNS, UNITS, ImportedShapes, ShapeTransform, import_shapes
 from dlotk.logs.types import REWARD_TERMS
 from dlotk.outputs import claim_folder
 from dlotk.progress import Progress, ProgressFn
@@ -270,6 +271,16 @@ class SuiteConfig:
         min_steps: Fewest exploration steps per phase.
         max_steps: Most exploration steps per phase.
         max_attempts: Draws per case before giving up.
+        from_shapes: A file of target shapes from another tool: the suite is imported from it
+            (:mod:`dlotk.eval.shape_import`) instead of generated, and ``kind``, ``cases``,
+            ``seed`` and ``min_error`` play no part.
+        units: The shape file's unit (``m``, ``cm``, ``mm``).
+        dims: Coordinates per point of a header-less shape file (2 or 3).
+        scale_to_length: Scale each imported shape to the DLO's length.
+        align: ``"none"`` or ``"ends-on-x"``: how imported shapes are turned.
+        center: Where an imported shape's ends' midpoint goes (m).
+        init: The initial condition every imported target is reached from (``"straight"``).
+        strict: Refuse the whole file at its first target the grippers cannot hold.
     """
 
     out: Path
@@ -281,15 +292,47 @@ class SuiteConfig:
     min_steps: int = 15
     max_steps: int = 60
     max_attempts: int = 200
+    from_shapes: Path | None = setting(
+        None,
+        "--from-shapes",
+        "Import the targets from a shape file of another tool (.npy or .csv; any point count, 2D or 3D) "
+        "instead of generating them.",
+    )
+    units: str = setting(
+        "m", "--units", "Unit of the shape file's coordinates: m | cm | mm.", choices=tuple(UNITS)
+    )
+    dims: int = setting(
+        2, "--dims", "Coordinates per point of a header-less shape file (2 or 3).", lo=2, hi=3
+    )
+    scale_to_length: bool = setting(
+        False, "--scale-to-length", "Scale each imported shape to the DLO's length."
+    )
+    align: str = setting(
+        "none", "--align", "Turn imported shapes: none | ends-on-x (ends on a line along x).", choices=ALIGNS
+    )
+    center: tuple[float, float] | None = setting(
+        None, "--center", "Move each imported shape's ends' midpoint to X Y (m)."
+    )
+    init: str = setting(
+        "straight", "--init", "Initial condition of imported targets: straight.", choices=("straight",)
+    )
+    strict: bool = setting(False, "--strict", "Refuse the whole shape file if any target cannot be held.")
 
     def __post_init__(self) -> None:
         check_settings(self)
+        self.transform  # noqa: B018 - validates units, align, dims and center
         if not 1 <= self.min_steps <= self.max_steps <= 10_000:
             raise ValueError(
                 f"need 1 <= min_steps ({self.min_steps}) <= max_steps ({self.max_steps}) <= 10000"
             )
         if self.opposite_every < 0 or self.max_attempts < 1:
             raise ValueError("opposite_every must be >= 0 and max_attempts >= 1")
+
+    @property
+    def transform(self) -> ShapeTransform:
+        """How imported shapes become targets."""
+        center = None if self.center is None else (float(self.center[0]), float(self.center[1]))
+        return ShapeTransform(self.units, self.dims, self.scale_to_length, self.align, center)
 
 
 _MIN_BEND = 0.015
@@ -458,7 +501,11 @@ def generate_suite(cfg: SuiteConfig, progress: ProgressFn | None = None) -> Eval
         cases,
         {
             "command": f"dlotk dataset suite --kind {cfg.kind} --cases {cfg.cases} --seed {cfg.seed} --out {cfg.out.name}",
-            "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
+            "config": {
+                k: (str(v) if isinstance(v, Path) else v)
+                for k, v in asdict(cfg).items()
+                if k not in IMPORT_FIELDS  # they play no part in a generated suite
+            },
             "attempts": attempts,
             **provenance(),
         },
@@ -466,3 +513,106 @@ def generate_suite(cfg: SuiteConfig, progress: ProgressFn | None = None) -> Eval
     )
     suite.save_manifest(cfg.out)
     return suite
+
+
+IMPORT_FIELDS = ("from_shapes", "units", "dims", "scale_to_length", "align", "center", "init", "strict")
+"""The :class:`SuiteConfig` fields of an imported suite (``--from-shapes``)."""
+
+
+def import_suite(cfg: SuiteConfig, config: EnvConfig | None = None) -> tuple[EvalSuite, ImportedShapes]:
+    """A suite from a shape file of another tool (``cfg.from_shapes``), written to ``cfg.out``.
+
+    Every shape the grippers can hold becomes a case from the straight start, named by its
+    index in the file (``STEM-007``), so a skipped one leaves a gap that says which it was.
+    ``cfg.out`` gets the manifest (``suite.json``: the import's source, SHA-256, transform and
+    skipped shapes with their reasons in its ``meta``) and a card (``README.md``). Unlike a
+    generated suite, the targets were not reached by a logged episode: they are only known to
+    be holdable (length, workspace boxes, stretch).
+
+    Raises:
+        GoalError: An unreadable file, no holdable target, or (``cfg.strict``) any unholdable one.
+        DlotkError: ``cfg.out`` already holds a suite or another command's output.
+    """
+    if cfg.from_shapes is None:
+        raise ValueError("import_suite needs from_shapes")
+    if (cfg.out / MANIFEST).exists():
+        raise DlotkError(f"{cfg.out} already holds a suite; remove it or choose another --out")
+    env_cfg = config or EnvConfig()
+    got = import_shapes(
+        cfg.from_shapes, env_cfg, cfg.transform, strict=cfg.strict
+    )  # before anything is written
+    claim_folder(cfg.out, "dlotk dataset suite")
+    length = env_cfg.material.length
+    X0, r0 = straight_shape(length), straight_pose(length)
+    stem = cfg.from_shapes.stem
+    width = max(2, len(str(got.total - 1)))
+    cases = [
+        EvalCase(f"{stem}-{i:0{width}d}", X0, r0, X, ("imported",))
+        for i, X in zip(got.indices, got.targets, strict=True)
+    ]
+    options = " ".join(
+        f
+        for f in (
+            f"--units {cfg.units}" if cfg.units != "m" else "",
+            f"--dims {cfg.dims}" if cfg.dims != 2 else "",
+            "--scale-to-length" if cfg.scale_to_length else "",
+            f"--align {cfg.align}" if cfg.align != "none" else "",
+            f"--center {cfg.center[0]:g} {cfg.center[1]:g}" if cfg.center is not None else "",
+            "--strict" if cfg.strict else "",
+        )
+        if f
+    )
+    command = f"dlotk dataset suite --from-shapes {cfg.from_shapes.name} {options} --out {cfg.out.name}"
+    meta = {
+        "command": " ".join(command.split()),
+        "import": got.record(),
+        "notes": [{"index": i, "note": n} for i, n in got.notes],
+        "env": env_cfg.to_dict(),
+        **provenance(),
+    }
+    suite = EvalSuite(stem, cfg.init, cases, meta, str(cfg.out))
+    suite.save_manifest(cfg.out)
+    _write_import_card(cfg.out, suite, got)
+    return suite, got
+
+
+def _write_import_card(out: Path, suite: EvalSuite, got: ImportedShapes) -> Path:
+    """``out/README.md``: where an imported suite came from, how it was transformed, what was skipped."""
+    rec = got.record()
+    tr = rec["transform"]
+    front = {
+        "name": suite.name,
+        "kind": "imported evaluation suite",
+        "source": Path(rec["source"]).name,
+        "source_sha256": rec["sha256"],
+        "transform": tr,
+        "shapes": rec["shapes"],
+        "cases": len(suite),
+        "skipped": len(rec["skipped"]),
+        "init": suite.init,
+        "command": suite.meta["command"],
+    }
+    lines = ["---", *(f"{k}: {json.dumps(v)}" for k, v in front.items()), "---", ""]
+    lines += [
+        f"# {suite.name}: {len(suite)} targets imported from {Path(rec['source']).name}",
+        "",
+        f"{rec['shapes']} shapes read (SHA-256 `{rec['sha256'][:16]}...`), resampled by arc length to "
+        f"13 keypoints, units {tr['units']}, scaled to the DLO's length: {'yes' if tr['scale_to_length'] else 'no'}, "
+        f"aligned: {tr['align']}, centre: {tr['center'] if tr['center'] is not None else 'as in the file'}. "
+        f"Every case starts from the straight DLO. The targets were checked to be holdable by the grippers "
+        f"(length, workspace boxes, stretch), not reached by an episode.",
+        "",
+        f"Run it: `dlotk eval -c two-stage -c servo --suite {out.name} --out runs/{suite.name}-eval`.",
+        "",
+    ]
+    if got.skipped:
+        lines += ["## Skipped shapes", "", "| index | reason |", "| --- | --- |"]
+        lines += [f"| {i} | {r} |" for i, r in got.skipped]
+        lines.append("")
+    if got.notes:
+        lines += ["## Notes", "", "| index | note |", "| --- | --- |"]
+        lines += [f"| {i} | {n} |" for i, n in got.notes]
+        lines.append("")
+    path = out / "README.md"
+    path.write_text("\n".join(lines))
+    return path
