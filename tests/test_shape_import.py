@@ -208,3 +208,36 @@ def test_dataset_suite_from_shapes_imports_lists_skips_and_writes_a_card(tmp_pat
     assert ev.exit_code == 0, ev.output
     (row,) = [json.loads(ln) for ln in (tmp_path / "ev" / "results.jsonl").read_text().splitlines()]
     assert row["case_id"] == "mocap-00" and row["initial_error_mm"] > 20
+
+
+def test_eval_suite_file_resamples_foreign_shapes_and_skips_what_cannot_be_held(tmp_path: Path) -> None:
+    import json
+
+    from helpers import invoke, one_line_error
+
+    from dlotk.eval.suites import resolve_suite
+
+    # dlotk's own format (13 keypoints a line) is taken as it is: one good target, one far away.
+    good = straight_shape(L) + np.array([[0.0, 0.03 * np.sin(np.pi * k / 12)] for k in range(13)])
+    far = straight_shape(L) + np.array([0.0, 0.5])
+    own = tmp_path / "own.csv"
+    own.write_text("\n".join(",".join(f"{v:.6f}" for v in g.ravel()) for g in (far, good)) + "\n")
+    s = resolve_suite(own)
+    assert [c.case_id for c in s.cases] == ["own-01"] and np.array_equal(s.cases[0].goal, np.round(good, 6))
+    assert s.meta["import"]["skipped"][0]["index"] == 0 and not s.meta["import"]["resampled"]
+    # Another tool's 3D polyline of 25 points is resampled to the 13 keypoints.
+    x = np.linspace(-0.25, 0.25, 25)
+    np.save(tmp_path / "sim.npy", np.stack([x, 0.02 * np.sin(np.pi * (x + 0.25) / 0.5), 0 * x], 1))
+    (case,) = resolve_suite(tmp_path / "sim.npy").cases
+    assert case.goal.shape == (13, 2) and case.goal[6, 1] == pytest.approx(0.02, abs=1e-4)
+    # Through the command: the skipped target is listed with its reason; --strict refuses the file.
+    base = ["eval", "-c", "servo", "--suite", str(own), "--workers", "1", "--no-plots", "--no-replay", "-q"]
+    res = invoke(*base, "--out", str(tmp_path / "ev"))
+    assert res.exit_code == 0, res.output
+    assert "warning: skipped target 0 in own.csv: cannot be reached" in res.output
+    rows = [json.loads(ln) for ln in (tmp_path / "ev" / "results.jsonl").read_text().splitlines()]
+    assert [r["case_id"] for r in rows] == ["own-01"]
+    one_line_error(
+        invoke(*base, "--strict", "--out", str(tmp_path / "ev2")), "target 0 in own.csv cannot be reached"
+    )
+    assert not (tmp_path / "ev2").exists()

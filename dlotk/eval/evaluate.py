@@ -88,6 +88,8 @@ class EvalConfig:
         command: The command recorded in ``eval.json`` and in every episode.
         visuals: Also log the Foxglove topics, so that an episode file draws in rerun/Foxglove.
         skip_bad: A dataset given as ``--suite``: leave its unreadable episode files out.
+        strict: A target file given as ``--suite``: refuse it if any target cannot be held
+            (otherwise those are skipped, with a warning each).
     """
 
     out: Path
@@ -148,6 +150,12 @@ class EvalConfig:
     command: str = "dlotk eval"
     visuals: bool = setting(True, "--visuals", VISUALS_HELP, off="--no-visuals")
     skip_bad: bool = setting(False, "--skip-bad", SKIP_BAD_HELP)
+    strict: bool = setting(
+        False,
+        "--strict",
+        "A target file as --suite: refuse it if any target cannot be held (default: skip those, with a warning each).",
+        commands=("eval",),
+    )
 
     def __post_init__(self) -> None:
         if not self.controllers:
@@ -286,7 +294,10 @@ def prepare(config: EvalConfig, suites: list[EvalSuite] | None = None) -> EvalPl
     if config.backend == "ray":
         require_ray()
     if suites is None:
-        suites = [resolve_suite(s, EnvConfig(), config.skip_bad).subset(config.cases) for s in config.suites]
+        suites = [
+            resolve_suite(s, EnvConfig(), config.skip_bad, config.strict).subset(config.cases)
+            for s in config.suites
+        ]
     specs = {
         (c, s.name, name): config.spec(c, s.init, stall)
         for s in suites

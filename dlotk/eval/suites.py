@@ -26,6 +26,7 @@ never used by training (the training-time evaluation uses ``PERIODIC_EVAL_SEED``
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -34,8 +35,15 @@ from typing import Any, Literal
 import numpy as np
 
 from dlotk.constants import N_KEYPOINTS
-from dlotk.errors import DlotkError
-from dlotk.eval.shape_import import ALIGNS, UNITS, ImportedShapes, ShapeTransform, import_shapes
+from dlotk.errors import DlotkError, GoalError
+from dlotk.eval.shape_import import (
+    ALIGNS,
+    UNITS,
+    ImportedShapes,
+    ShapeTransform,
+    import_shapes,
+    read_polylines,
+)
 from dlotk.logs.types import REWARD_TERMS
 from dlotk.outputs import claim_folder
 from dlotk.progress import Progress, ProgressFn
@@ -186,41 +194,76 @@ def suites_dir() -> Path:
     return datasets_dir()
 
 
-def suite_from_goals(path: Path, config: EnvConfig, skip_bad: bool | None = None) -> EvalSuite:
-    """A user's target file (see :mod:`dlotk.sim.shapes`) as a suite: each target from the straight start.
+def suite_from_goals(
+    path: Path, config: EnvConfig, skip_bad: bool | None = None, strict: bool = False
+) -> EvalSuite:
+    """A user's target file (or a dataset's final shapes) as a suite: each target from the straight start.
+
+    A file in dlotk's own format (every shape 13 keypoints ``(x, y)``) is taken as it is; any
+    other shape file (another point count, 3D, a long table: :mod:`dlotk.eval.shape_import`) is
+    resampled by arc length to the 13 keypoints, in metres and in place (``dlotk dataset suite
+    --from-shapes`` also scales and places). A target the grippers cannot hold is skipped with a
+    ``warning:`` line on stderr naming it and the reason, unless ``strict``. Case ``j`` is the
+    file's shape ``j`` (``STEM-07``), so a skipped one leaves a gap.
 
     Args:
         path: A target file, or a dataset folder (the final shapes of its episodes).
         config: The env the targets must be reachable in.
         skip_bad: For a dataset, see :func:`~dlotk.sim.shapes.load_goals`.
+        strict: Refuse the whole file at its first target the grippers cannot hold.
 
     Raises:
-        GoalError: A target of the wrong shape, with NaNs, or one the grippers cannot hold.
+        GoalError: An unreadable file, one whose targets none can be held, or with ``strict`` any.
         DataError: A dataset with unreadable episode files (and not ``skip_bad``).
     """
-    goals = load_goals(path, config.material.length, skip_bad)
+    p = Path(path)
     length = config.material.length
     X0, r0 = straight_shape(length), straight_pose(length)
-    cases = [
-        EvalCase(
-            f"{Path(path).stem}-{j:02d}",
-            X0,
-            r0,
-            check_reachable(g, config, name=f"target {j} in {Path(path).name}"),
-        )
-        for j, g in enumerate(goals)
-    ]
-    return EvalSuite(Path(path).stem, "custom", cases, {"goals_file": str(path)}, str(path))
+    if p.is_dir():
+        goals = load_goals(p, length, skip_bad)
+        cases = [
+            EvalCase(f"{p.stem}-{j:02d}", X0, r0, check_reachable(g, config, name=f"target {j} in {p.name}"))
+            for j, g in enumerate(goals)
+        ]
+        return EvalSuite(p.stem, "custom", cases, {"goals_file": str(p)}, str(p))
+    shapes = read_polylines(p)
+    if all(s.shape == (N_KEYPOINTS, 2) for s in shapes):  # dlotk's own targets: no resampling
+        kept: list[tuple[int, np.ndarray]] = []
+        skipped: list[tuple[int, str]] = []
+        for j, g in enumerate(shapes):
+            name = f"target {j} in {p.name}"
+            try:
+                kept.append((j, check_reachable(g, config, name=name)))
+            except GoalError as exc:
+                if strict:
+                    raise
+                skipped.append((j, str(exc).removeprefix(f"{name} ")))
+        if not kept:
+            raise GoalError(f"no target of {p} can be held ({len(shapes)} targets); target 0 {skipped[0][1]}")
+        record = {"source": str(p), "shapes": len(shapes), "kept": len(kept), "resampled": False}
+    else:
+        got = import_shapes(p, config, ShapeTransform(), strict=strict)
+        kept, skipped = list(zip(got.indices, got.targets, strict=True)), got.skipped
+        for j, note in got.notes:
+            print(f"warning: target {j} in {p.name}: {note}", file=sys.stderr)
+        record = {**got.record(), "resampled": True}
+    for j, why in skipped:
+        print(f"warning: skipped target {j} in {p.name}: {why}", file=sys.stderr)
+    record["skipped"] = [{"index": j, "reason": why} for j, why in skipped]
+    width = max(2, len(str(len(shapes) - 1)))
+    cases = [EvalCase(f"{p.stem}-{j:0{width}d}", X0, r0, g) for j, g in kept]
+    return EvalSuite(p.stem, "custom", cases, {"goals_file": str(p), "import": record}, str(p))
 
 
 def resolve_suite(
-    spec: str | Path, config: EnvConfig | None = None, skip_bad: bool | None = None
+    spec: str | Path, config: EnvConfig | None = None, skip_bad: bool | None = None, strict: bool = False
 ) -> EvalSuite:
     """``"straight"`` / ``"diverse"`` (the shipped suites), a suite folder, or a target file.
 
     ``skip_bad`` applies to a dataset folder given as targets (see
     :func:`~dlotk.sim.shapes.load_goals`): ``True`` leaves its unreadable files out, ``False``
-    refuses them suggesting ``--skip-bad``, ``None`` refuses them.
+    refuses them suggesting ``--skip-bad``, ``None`` refuses them. ``strict``: see
+    :func:`suite_from_goals`.
     """
     config = config or EnvConfig()
     if str(spec) in SHIPPED:
@@ -235,7 +278,7 @@ def resolve_suite(
         return EvalSuite.load(p)
     if not p.exists():
         raise DlotkError(f"suite {spec!r} is neither 'straight', 'diverse', a suite folder nor a target file")
-    return suite_from_goals(p, config, skip_bad)
+    return suite_from_goals(p, config, skip_bad, strict)
 
 
 # -- generation ----------------------------------------------------------------------------------
