@@ -286,7 +286,7 @@ def _import_suite(cfg: SuiteConfig) -> None:
         typer.echo(f"note: shape {i}: {note}", err=True)
     errs = sorted(c.initial_error * 1e3 for c in suite.cases)
     typer.echo(
-        f"wrote {len(suite)} of {got.total} shapes of {cfg.from_shapes} as targets from the straight start "
+        f"wrote {len(suite)} of {got.total} shapes of {cfg.from_shapes} as targets from {cfg.init} "
         f"({len(got.skipped)} skipped; initial error median {errs[len(errs) // 2]:.0f} mm, "
         f"{errs[0]:.0f}-{errs[-1]:.0f} mm) to {cfg.out}; its card: {cfg.out / 'README.md'}"
     )

@@ -188,6 +188,23 @@ def test_dataset_suite_from_shapes_imports_lists_skips_and_writes_a_card(tmp_pat
     strict = tmp_path / "strict"
     one_line_error(invoke(*args, "--strict", "--out", str(strict)), "shape 2 of mocap.csv cannot be reached")
     assert not strict.exists()
+    # From another initial state: a case of the shipped diverse suite (and its policy's kind).
+    div = tmp_path / "from-diverse"
+    res = invoke(*args, "--init", "diverse:diverse-03", "--out", str(div))
+    assert res.exit_code == 0, res.output
+    d = EvalSuite.load(div)
+    from dlotk.eval.suites import resolve_suite
+
+    start = next(c for c in resolve_suite("diverse").cases if c.case_id == "diverse-03")
+    assert d.init == "diverse" and np.array_equal(d.cases[0].init_X, start.init_X)
+    assert 'init: "diverse:diverse-03"' in (div / "README.md").read_text()
+    one_line_error(
+        invoke(*args, "--init", "diverse:nope", "--out", str(tmp_path / "n")), "has no case 'nope'"
+    )
+    one_line_error(
+        invoke(*args, "--init", "curled", "--out", str(tmp_path / "n")), "neither straight nor SUITE:CASE"
+    )
+    assert not (tmp_path / "n").exists()
     # The suite runs as any other.
     ev = invoke(
         "eval",

@@ -322,7 +322,8 @@ class SuiteConfig:
         scale_to_length: Scale each imported shape to the DLO's length.
         align: ``"none"`` or ``"ends-on-x"``: how imported shapes are turned.
         center: Where an imported shape's ends' midpoint goes (m).
-        init: The initial condition every imported target is reached from (``"straight"``).
+        init: The initial state every imported target is reached from: ``"straight"``, or
+            ``"SUITE:CASE"``, the initial state of a case of a suite (``"diverse:diverse-03"``).
         strict: Refuse the whole file at its first target the grippers cannot hold.
     """
 
@@ -357,13 +358,20 @@ class SuiteConfig:
         None, "--center", "Move each imported shape's ends' midpoint to X Y (m)."
     )
     init: str = setting(
-        "straight", "--init", "Initial condition of imported targets: straight.", choices=("straight",)
+        "straight",
+        "--init",
+        "Initial state of every imported target: straight, or SUITE:CASE, the initial state of a case "
+        "of a suite (e.g. diverse:diverse-03).",
     )
     strict: bool = setting(False, "--strict", "Refuse the whole shape file if any target cannot be held.")
 
     def __post_init__(self) -> None:
         check_settings(self)
         self.transform  # noqa: B018 - validates units, align, dims and center
+        if self.init != "straight" and not (":" in self.init and all(self.init.split(":", 1))):
+            raise ValueError(
+                f"init={self.init!r} is neither straight nor SUITE:CASE (e.g. diverse:diverse-03)"
+            )
         if not 1 <= self.min_steps <= self.max_steps <= 10_000:
             raise ValueError(
                 f"need 1 <= min_steps ({self.min_steps}) <= max_steps ({self.max_steps}) <= 10000"
@@ -585,8 +593,7 @@ def import_suite(cfg: SuiteConfig, config: EnvConfig | None = None) -> tuple[Eva
         cfg.from_shapes, env_cfg, cfg.transform, strict=cfg.strict
     )  # before anything is written
     claim_folder(cfg.out, "dlotk dataset suite")
-    length = env_cfg.material.length
-    X0, r0 = straight_shape(length), straight_pose(length)
+    X0, r0, init_kind = _initial_state(cfg.init, env_cfg)
     stem = cfg.from_shapes.stem
     width = max(2, len(str(got.total - 1)))
     cases = [
@@ -602,6 +609,7 @@ def import_suite(cfg: SuiteConfig, config: EnvConfig | None = None) -> tuple[Eva
             f"--align {cfg.align}" if cfg.align != "none" else "",
             f"--center {cfg.center[0]:g} {cfg.center[1]:g}" if cfg.center is not None else "",
             "--strict" if cfg.strict else "",
+            f"--init {cfg.init}" if cfg.init != "straight" else "",
         )
         if f
     )
@@ -613,10 +621,24 @@ def import_suite(cfg: SuiteConfig, config: EnvConfig | None = None) -> tuple[Eva
         "env": env_cfg.to_dict(),
         **provenance(),
     }
-    suite = EvalSuite(stem, cfg.init, cases, meta, str(cfg.out))
+    suite = EvalSuite(stem, init_kind, cases, {**meta, "init_state": cfg.init}, str(cfg.out))
     suite.save_manifest(cfg.out)
     _write_import_card(cfg.out, suite, got)
     return suite, got
+
+
+def _initial_state(init: str, config: EnvConfig) -> tuple[np.ndarray, np.ndarray, str]:
+    """``(X, r, kind)`` of ``"straight"`` or ``"SUITE:CASE"``; ``kind`` picks the controllers' policy."""
+    length = config.material.length
+    if init == "straight":
+        return straight_shape(length), straight_pose(length), "straight"
+    name, case_id = init.split(":", 1)
+    suite = resolve_suite(name, config)
+    case = next((c for c in suite.cases if c.case_id == case_id), None)
+    if case is None:
+        shown = ", ".join(c.case_id for c in suite.cases[:3])
+        raise DlotkError(f"init={init!r}: suite {name!r} has no case {case_id!r} (its cases: {shown}, ...)")
+    return case.init_X, case.init_r, suite.init if suite.init in ("straight", "diverse") else "custom"
 
 
 def _write_import_card(out: Path, suite: EvalSuite, got: ImportedShapes) -> Path:
@@ -632,7 +654,7 @@ def _write_import_card(out: Path, suite: EvalSuite, got: ImportedShapes) -> Path
         "shapes": rec["shapes"],
         "cases": len(suite),
         "skipped": len(rec["skipped"]),
-        "init": suite.init,
+        "init": suite.meta["init_state"],
         "command": suite.meta["command"],
     }
     lines = ["---", *(f"{k}: {json.dumps(v)}" for k, v in front.items()), "---", ""]
@@ -642,7 +664,7 @@ def _write_import_card(out: Path, suite: EvalSuite, got: ImportedShapes) -> Path
         f"{rec['shapes']} shapes read (SHA-256 `{rec['sha256'][:16]}...`), resampled by arc length to "
         f"13 keypoints, units {tr['units']}, scaled to the DLO's length: {'yes' if tr['scale_to_length'] else 'no'}, "
         f"aligned: {tr['align']}, centre: {tr['center'] if tr['center'] is not None else 'as in the file'}. "
-        f"Every case starts from the straight DLO. The targets were checked to be holdable by the grippers "
+        f"Every case starts from {'the straight DLO' if suite.init == 'straight' else suite.meta['init_state']}. The targets were checked to be holdable by the grippers "
         f"(length, workspace boxes, stretch), not reached by an episode.",
         "",
         f"Run it: `dlotk eval -c two-stage -c servo --suite {out.name} --out runs/{suite.name}-eval`.",
