@@ -239,6 +239,10 @@ Examples:
 
   dlotk dataset suite --kind diverse --cases 10 --seed 7 --out runs/my-suite
 
+  dlotk dataset suite --kind straight --tier curled --cases 10 --seed 7 --out runs/curled
+
+--tier large draws longer walks (60-150 steps) and keeps cases whose initial error is 150-300 mm; --tier curled drives the grippers from the straight start to a curl (ends 0.2-0.45 L apart, turned 1.1-1.9 rad towards each other) and adds a few scripted steps. Neither tier is shipped yet (issue 22).
+
 With --from-shapes FILE the targets come from another tool instead (a simulator, motion capture, a tracked cable): .npy (P, D) or (N, P, D), or .csv with one shape per line or a long table with a header (shape, x, y[, z]); any number of points, 2D or 3D (the (x, y) part is used, with a note where z varies by more than 3 mm). Each shape is resampled by arc length to the 13 keypoints, optionally scaled to the DLO's length (--scale-to-length) and placed (--align ends-on-x, --center X Y); every target is reached from the straight start. Shapes the grippers cannot hold are listed with the reason and skipped (--strict refuses the file instead). The suite's card (OUT/README.md) records the file's SHA-256, the transform and what was skipped.
 
   dlotk dataset suite --from-shapes mocap.csv --units mm --scale-to-length --align ends-on-x --out runs/mocap-suite

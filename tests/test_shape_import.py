@@ -258,3 +258,26 @@ def test_eval_suite_file_resamples_foreign_shapes_and_skips_what_cannot_be_held(
         invoke(*base, "--strict", "--out", str(tmp_path / "ev2")), "target 0 in own.csv cannot be reached"
     )
     assert not (tmp_path / "ev2").exists()
+
+
+def test_harder_tiers_generate_what_they_promise(tmp_path: Path) -> None:
+    from dlotk.eval.suites import CURL_SPAN, LARGE_ERROR, SuiteConfig, generate_suite
+
+    large = generate_suite(SuiteConfig(out=tmp_path / "large", tier="large", cases=2, seed=5))
+    assert large.name == "straight-large" and [c.case_id for c in large.cases] == [
+        "straight-large-00",
+        "straight-large-01",
+    ]
+    assert all(LARGE_ERROR[0] <= c.initial_error <= LARGE_ERROR[1] for c in large.cases)
+    assert "--tier large" in large.meta["command"] and large.meta["config"]["tier"] == "large"
+    curled = generate_suite(SuiteConfig(out=tmp_path / "curled", tier="curled", cases=3, seed=5))
+    for c in curled.cases:
+        span = float(np.linalg.norm(c.goal[-1] - c.goal[0]))
+        assert span < (CURL_SPAN[1] + 0.1) * L, c.case_id  # the ends close together
+    with pytest.raises(ValueError, match="tier='curled' starts from the straight DLO"):
+        SuiteConfig(out=tmp_path / "x", tier="curled", kind="diverse")
+    with pytest.raises(ValueError, match="tier='hard'"):
+        SuiteConfig(out=tmp_path / "x", tier="hard")
+    # The standard tier's manifest is the shipped suites' (no tier key).
+    std = generate_suite(SuiteConfig(out=tmp_path / "std", cases=1, seed=5))
+    assert "tier" not in std.meta["config"] and std.cases[0].case_id == "straight-00"

@@ -299,6 +299,18 @@ def bend(X: np.ndarray) -> float:
     return float(np.mean((X - X[0]) @ normal))
 
 
+TIERS = ("standard", "large", "curled")
+"""Difficulty tiers of a generated suite (``--tier``; see :class:`SuiteConfig`)."""
+LARGE_STEPS = (60, 150)
+"""Steps of each scripted walk of the ``large`` tier (the standard tier's: 15-60)."""
+LARGE_ERROR = (0.15, 0.30)
+"""Initial error (m) of a ``large`` case."""
+CURL_SPAN = (0.2, 0.45)
+"""Gripper distance of a ``curled`` target, as a fraction of the DLO length."""
+CURL_YAW = (1.1, 1.9)
+"""How far (rad) each gripper of a ``curled`` target is turned towards the other."""
+
+
 @dataclass(frozen=True)
 class SuiteConfig:
     """Configuration of ``dlotk dataset suite``; validated on creation.
@@ -306,6 +318,10 @@ class SuiteConfig:
     Attributes:
         out: Suite folder to create (must not hold a suite already).
         kind: ``"straight"`` or ``"diverse"``.
+        tier: ``"standard"`` (the shipped suites' walks), ``"large"`` (walks of
+            :data:`LARGE_STEPS` steps, initial error in :data:`LARGE_ERROR`) or ``"curled"`` (a
+            planned drive from the straight start to a curl: ends 0.2-0.45 L apart, turned
+            1.1-1.9 rad towards each other, then a few scripted steps; ``kind`` straight only).
         cases: Number of cases.
         seed: Seed; case ``j`` uses ``(seed, j, attempt)``.
         min_error: Least distance (m) between initial shape and target (and, for ``diverse``,
@@ -329,6 +345,13 @@ class SuiteConfig:
 
     out: Path
     kind: SuiteKind = setting("straight", "--kind", "straight | diverse.", choices=("straight", "diverse"))
+    tier: str = setting(
+        "standard",
+        "--tier",
+        "standard | large (initial error 150-300 mm, longer walks) | curled (strongly curled targets, "
+        "ends close together, from the straight start).",
+        choices=TIERS,
+    )
     cases: int = setting(50, "--cases", "Number of cases.", short="-n", lo=1, hi=100_000)
     seed: int = setting(0, "--seed", "Seed; case j uses (seed, j, attempt).", lo=0, hi=2**63 - 1)
     min_error: float = setting(0.04, "--min-error", "Least initial error of a case (m).", lo=0.0, hi=0.3)
@@ -368,6 +391,8 @@ class SuiteConfig:
     def __post_init__(self) -> None:
         check_settings(self)
         self.transform  # noqa: B018 - validates units, align, dims and center
+        if self.tier == "curled" and self.kind != "straight":
+            raise ValueError("tier='curled' starts from the straight DLO; use kind='straight'")
         if self.init != "straight" and not (":" in self.init and all(self.init.split(":", 1))):
             raise ValueError(
                 f"init={self.init!r} is neither straight nor SUITE:CASE (e.g. diverse:diverse-03)"
@@ -442,8 +467,20 @@ def _generate_case(
                 return False
         return True
 
-    phase = lambda: int(rng.integers(cfg.min_steps, cfg.max_steps + 1))  # noqa: E731
-    if not run(phase()):
+    lo, hi = LARGE_STEPS if cfg.tier == "large" else (cfg.min_steps, cfg.max_steps)
+    phase = lambda: int(rng.integers(lo, hi + 1))  # noqa: E731
+    if cfg.tier == "curled":
+        span, yaw = rng.uniform(*CURL_SPAN) * length, rng.uniform(*CURL_YAW)
+        side = float(rng.choice([-1.0, 1.0]))  # which way the curl bulges
+        curl = np.array([[-span / 2, 0.0, side * yaw], [span / 2, 0.0, -side * yaw]])
+
+        def towards(r: np.ndarray) -> np.ndarray:
+            return np.clip(curl - r, -bound, bound)
+
+        steps = int(np.ceil(np.max(np.abs(curl - env.r) / bound)))
+        if not run(steps, towards) or not run(int(rng.integers(0, 11))):
+            return None
+    elif not run(phase()):
         return None
     init_step = 0
     if cfg.kind == "diverse":
@@ -467,6 +504,10 @@ def _generate_case(
             return None
     elif shape_error(env.X, straight_shape(length)) < cfg.min_error:
         return None
+    if cfg.tier == "large":
+        start = X_a if cfg.kind == "diverse" else straight_shape(length)
+        if not LARGE_ERROR[0] <= shape_error(env.X, start) <= LARGE_ERROR[1]:
+            return None
     if env.rules.safety(env.r, env.X):
         return None
     return trace, init_step
@@ -543,19 +584,23 @@ def generate_suite(cfg: SuiteConfig, progress: ProgressFn | None = None) -> Eval
         else:
             init_X, init_r = X0, r0
         tags = ("opposite_curvature",) if opposite_curvature(init_X, goal) else ()
-        cases.append(EvalCase(f"{cfg.kind}-{j:02d}", init_X, init_r, goal, tags, ids[j], init_step))
+        prefix = cfg.kind if cfg.tier == "standard" else f"{cfg.kind}-{cfg.tier}"
+        cases.append(EvalCase(f"{prefix}-{j:02d}", init_X, init_r, goal, tags, ids[j], init_step))
         if progress is not None:
             progress(Progress(j + 1, cfg.cases, "suite", {"attempts": attempts}))
     suite = EvalSuite(
-        cfg.kind,
+        cfg.kind if cfg.tier == "standard" else f"{cfg.kind}-{cfg.tier}",
         cfg.kind,
         cases,
         {
-            "command": f"dlotk dataset suite --kind {cfg.kind} --cases {cfg.cases} --seed {cfg.seed} --out {cfg.out.name}",
+            "command": f"dlotk dataset suite --kind {cfg.kind}"
+            + (f" --tier {cfg.tier}" if cfg.tier != "standard" else "")
+            + f" --cases {cfg.cases} --seed {cfg.seed} --out {cfg.out.name}",
             "config": {
                 k: (str(v) if isinstance(v, Path) else v)
                 for k, v in asdict(cfg).items()
-                if k not in IMPORT_FIELDS  # they play no part in a generated suite
+                if k not in IMPORT_FIELDS
+                and not (k == "tier" and v == "standard")  # as the shipped manifests
             },
             "attempts": attempts,
             **provenance(),
