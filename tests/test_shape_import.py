@@ -104,7 +104,7 @@ def test_unreachable_shapes_are_skipped_with_their_reason_or_refuse_the_file(tmp
     with pytest.raises(GoalError, match=r"shape 1 of mocap\.csv cannot be reached"):
         import_shapes(f, transform=ShapeTransform(units="mm"), strict=True)
     f.write_text(",".join(f"{v:.3f}" for v in too_long.ravel()))
-    with pytest.raises(GoalError, match=r"no shape of .* can be a target"):
+    with pytest.raises(GoalError, match=r"no shape of .* can be held"):
         import_shapes(f, transform=ShapeTransform(units="mm"))
 
 
@@ -176,6 +176,7 @@ def test_dataset_suite_from_shapes_imports_lists_skips_and_writes_a_card(tmp_pat
         "scale_to_length": False,
         "align": "ends-on-x",
         "center": None,
+        "keep_keypoints": False,
     }
     card = (out / "README.md").read_text()
     assert f'source_sha256: "{file_sha256(src)}"' in card and "| 2 |" in card
@@ -241,7 +242,7 @@ def test_eval_suite_file_resamples_foreign_shapes_and_skips_what_cannot_be_held(
     own.write_text("\n".join(",".join(f"{v:.6f}" for v in g.ravel()) for g in (far, good)) + "\n")
     s = resolve_suite(own)
     assert [c.case_id for c in s.cases] == ["own-01"] and np.array_equal(s.cases[0].goal, np.round(good, 6))
-    assert s.meta["import"]["skipped"][0]["index"] == 0 and not s.meta["import"]["resampled"]
+    assert s.meta["import"]["skipped"][0]["index"] == 0 and s.meta["import"]["transform"]["keep_keypoints"]
     # Another tool's 3D polyline of 25 points is resampled to the 13 keypoints.
     x = np.linspace(-0.25, 0.25, 25)
     np.save(tmp_path / "sim.npy", np.stack([x, 0.02 * np.sin(np.pi * (x + 0.25) / 0.5), 0 * x], 1))
@@ -251,11 +252,11 @@ def test_eval_suite_file_resamples_foreign_shapes_and_skips_what_cannot_be_held(
     base = ["eval", "-c", "servo", "--suite", str(own), "--workers", "1", "--no-plots", "--no-replay", "-q"]
     res = invoke(*base, "--out", str(tmp_path / "ev"))
     assert res.exit_code == 0, res.output
-    assert "warning: skipped target 0 in own.csv: cannot be reached" in res.output
+    assert "warning: skipped target 0 of own.csv: cannot be reached" in res.output
     rows = [json.loads(ln) for ln in (tmp_path / "ev" / "results.jsonl").read_text().splitlines()]
     assert [r["case_id"] for r in rows] == ["own-01"]
     one_line_error(
-        invoke(*base, "--strict", "--out", str(tmp_path / "ev2")), "target 0 in own.csv cannot be reached"
+        invoke(*base, "--strict", "--out", str(tmp_path / "ev2")), "target 0 of own.csv cannot be reached"
     )
     assert not (tmp_path / "ev2").exists()
 

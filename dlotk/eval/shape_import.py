@@ -174,6 +174,8 @@ class ShapeTransform:
         align: ``"none"`` or ``"ends-on-x"`` (:data:`ALIGNS`).
         center: Where the ends' midpoint goes (m); ``None`` keeps it where it is, except that
             ``align="ends-on-x"`` centres it at the origin (the straight start's midpoint).
+        keep_keypoints: Take a shape of exactly 13 ``(x, y)`` points, dlotk's own target
+            format, as the keypoints it already is (no resampling).
     """
 
     units: str = "m"
@@ -181,6 +183,7 @@ class ShapeTransform:
     scale_to_length: bool = False
     align: str = "none"
     center: tuple[float, float] | None = None
+    keep_keypoints: bool = False
 
     def __post_init__(self) -> None:
         if self.units not in UNITS:
@@ -200,6 +203,7 @@ class ShapeTransform:
             "scale_to_length": self.scale_to_length,
             "align": self.align,
             "center": None if self.center is None else [float(c) for c in self.center],
+            "keep_keypoints": self.keep_keypoints,
         }
 
     def apply(self, P: np.ndarray, length: float) -> tuple[np.ndarray, list[str]]:
@@ -220,7 +224,7 @@ class ShapeTransform:
                     f"z varies by {spread * 1e3:.1f} mm (> {PLANAR_TOLERANCE_M * 1e3:.0f} mm); its (x, y) projection is used"
                 )
             P = P[:, :2]
-        X = resample(P)
+        X = P.copy() if self.keep_keypoints and P.shape == (N_KEYPOINTS, 2) else resample(P)
         arc = arc_length(P)
         if self.scale_to_length:
             mid = 0.5 * (X[0] + X[-1])
@@ -285,6 +289,7 @@ def import_shapes(
     config: EnvConfig | None = None,
     transform: ShapeTransform | None = None,
     strict: bool = False,
+    label: str = "shape",
 ) -> ImportedShapes:
     """Read a file of foreign shapes and turn each into a target the grippers can hold, or skip it.
 
@@ -293,6 +298,7 @@ def import_shapes(
         config: The env the targets must be reachable in (its DLO length, boxes, stretch limit).
         transform: Units, resampling, scaling and placement.
         strict: Refuse the whole file at its first target that cannot be held.
+        label: What a shape is called in messages (``"shape 3 of FILE"``, ``"target 3 of FILE"``).
 
     Raises:
         GoalError: The file cannot be read; with ``strict``, a target the grippers cannot hold;
@@ -311,16 +317,16 @@ def import_shapes(
     for i, P in enumerate(shapes):
         try:
             X, said = transform.apply(P, length)
-            X = check_reachable(X, config, name=f"shape {i} of {p.name}")
+            X = check_reachable(X, config, name=f"{label} {i} of {p.name}")
         except GoalError as exc:
             if strict:
                 raise
-            skipped.append((i, str(exc).removeprefix(f"shape {i} of {p.name} ")))
+            skipped.append((i, str(exc).removeprefix(f"{label} {i} of {p.name} ")))
             continue
         targets.append(X)
         indices.append(i)
         notes.extend((i, n) for n in said)
     if not targets:
         first = skipped[0][1] if skipped else "it holds none"
-        raise GoalError(f"no shape of {p} can be a target ({len(shapes)} shapes); shape 0: {first}")
+        raise GoalError(f"no {label} of {p} can be held ({len(shapes)} {label}s); {label} 0: {first}")
     return ImportedShapes(p, file_sha256(p), transform, np.stack(targets), indices, skipped, notes)

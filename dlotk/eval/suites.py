@@ -35,14 +35,13 @@ from typing import Any, Literal
 import numpy as np
 
 from dlotk.constants import N_KEYPOINTS
-from dlotk.errors import DlotkError, GoalError
+from dlotk.errors import DlotkError
 from dlotk.eval.shape_import import (
     ALIGNS,
     UNITS,
     ImportedShapes,
     ShapeTransform,
     import_shapes,
-    read_polylines,
 )
 from dlotk.logs.types import REWARD_TERMS
 from dlotk.outputs import claim_folder
@@ -199,10 +198,10 @@ def suite_from_goals(
 ) -> EvalSuite:
     """A user's target file (or a dataset's final shapes) as a suite: each target from the straight start.
 
-    A file in dlotk's own format (every shape 13 keypoints ``(x, y)``) is taken as it is; any
-    other shape file (another point count, 3D, a long table: :mod:`dlotk.eval.shape_import`) is
-    resampled by arc length to the 13 keypoints, in metres and in place (``dlotk dataset suite
-    --from-shapes`` also scales and places). A target the grippers cannot hold is skipped with a
+    The file is read by :func:`~dlotk.eval.shape_import.import_shapes`: a shape of exactly 13
+    ``(x, y)`` points, dlotk's own target format, is taken as it is; any other (another point
+    count, 3D, a long table) is resampled by arc length to the 13 keypoints, in metres and in
+    place (``dlotk dataset suite --from-shapes`` also scales and places). A target the grippers cannot hold is skipped with a
     ``warning:`` line on stderr naming it and the reason, unless ``strict``. Case ``j`` is the
     file's shape ``j`` (``STEM-07``), so a skipped one leaves a gap.
 
@@ -226,32 +225,16 @@ def suite_from_goals(
             for j, g in enumerate(goals)
         ]
         return EvalSuite(p.stem, "custom", cases, {"goals_file": str(p)}, str(p))
-    shapes = read_polylines(p)
-    if all(s.shape == (N_KEYPOINTS, 2) for s in shapes):  # dlotk's own targets: no resampling
-        kept: list[tuple[int, np.ndarray]] = []
-        skipped: list[tuple[int, str]] = []
-        for j, g in enumerate(shapes):
-            name = f"target {j} in {p.name}"
-            try:
-                kept.append((j, check_reachable(g, config, name=name)))
-            except GoalError as exc:
-                if strict:
-                    raise
-                skipped.append((j, str(exc).removeprefix(f"{name} ")))
-        if not kept:
-            raise GoalError(f"no target of {p} can be held ({len(shapes)} targets); target 0 {skipped[0][1]}")
-        record = {"source": str(p), "shapes": len(shapes), "kept": len(kept), "resampled": False}
-    else:
-        got = import_shapes(p, config, ShapeTransform(), strict=strict)
-        kept, skipped = list(zip(got.indices, got.targets, strict=True)), got.skipped
-        for j, note in got.notes:
-            print(f"warning: target {j} in {p.name}: {note}", file=sys.stderr)
-        record = {**got.record(), "resampled": True}
-    for j, why in skipped:
-        print(f"warning: skipped target {j} in {p.name}: {why}", file=sys.stderr)
-    record["skipped"] = [{"index": j, "reason": why} for j, why in skipped]
-    width = max(2, len(str(len(shapes) - 1)))
-    cases = [EvalCase(f"{p.stem}-{j:0{width}d}", X0, r0, g) for j, g in kept]
+    got = import_shapes(p, config, ShapeTransform(keep_keypoints=True), strict=strict, label="target")
+    for j, note in got.notes:
+        print(f"warning: target {j} of {p.name}: {note}", file=sys.stderr)
+    for j, why in got.skipped:
+        print(f"warning: skipped target {j} of {p.name}: {why}", file=sys.stderr)
+    width = max(2, len(str(got.total - 1)))
+    cases = [
+        EvalCase(f"{p.stem}-{j:0{width}d}", X0, r0, g) for j, g in zip(got.indices, got.targets, strict=True)
+    ]
+    record = got.record()
     return EvalSuite(p.stem, "custom", cases, {"goals_file": str(p), "import": record}, str(p))
 
 
