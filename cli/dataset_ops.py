@@ -111,10 +111,7 @@ def register(app: typer.Typer) -> None:
         )
 
     def _merge(sources: list[Path], out: Path, **settings: Any) -> None:
-        cfg = MergeConfig(tuple(sources), out, **settings)
-        _summary(
-            "merged", [do_merge(cfg.sources, cfg.out, allow_mixed=cfg.allow_mixed, skip_bad=cfg.skip_bad)]
-        )
+        _summary("merged", [do_merge(sources, out, **settings)])  # it validates as MergeConfig
 
     merge = config_command(
         MergeConfig,
@@ -134,8 +131,7 @@ def register(app: typer.Typer) -> None:
     app.command("merge", help=MERGE_HELP)(merge)
 
     def _split(path: Path, ratios: str, outs: list[Path], **settings: Any) -> None:
-        cfg = SplitConfig(path, tuple(outs), parse_ratios(ratios), **settings)
-        _summary("split", do_split(cfg.path, cfg.ratios, cfg.outs, seed=cfg.seed))
+        _summary("split", do_split(path, parse_ratios(ratios), outs, **settings))  # as SplitConfig
 
     split = config_command(
         SplitConfig,
@@ -156,8 +152,7 @@ def register(app: typer.Typer) -> None:
     app.command("split", help=SPLIT_HELP)(split)
 
     def _filter(path: Path, where: list[str], out: Path) -> None:
-        cfg = FilterConfig(path, tuple(where), out)
-        _summary("filtered", [filter_dataset(cfg.path, cfg.where, cfg.out)])
+        _summary("filtered", [filter_dataset(path, where, out)])  # as FilterConfig
 
     filter_ = config_command(
         FilterConfig,
