@@ -117,6 +117,10 @@ def test_a_long_table_with_a_header_groups_points_by_shape(tmp_path: Path) -> No
     f.write_text("\n".join(rows))
     shapes = read_polylines(f)
     assert [s.shape for s in shapes] == [(10, 3), (10, 3)]
+    # A spreadsheet's export: a byte-order mark, capitals, semicolons and CRLF line ends.
+    swapped = [",".join([c[1], c[0], *c[2:]]) for c in (r.split(",") for r in rows)]  # SHAPE first
+    f.write_bytes(b"\xef\xbb\xbf" + "\r\n".join(r.upper().replace(",", ";") for r in swapped).encode())
+    assert [s.shape for s in read_polylines(f)] == [(10, 3), (10, 3)]
     got = import_shapes(f)
     np.testing.assert_allclose(got.targets[1] - got.targets[0], np.tile([0.0, 0.01], (13, 1)), atol=1e-9)
 

@@ -97,7 +97,7 @@ def read_polylines(path: Path | str, dims: int = 2) -> list[np.ndarray]:
     if p.suffix not in (".csv", ".txt"):
         raise GoalError(f"shape file {p}: unknown format {p.suffix!r}; use .npy, .csv or .txt")
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8-sig")  # a spreadsheet export may start with a BOM
     except (OSError, UnicodeDecodeError) as exc:
         raise GoalError(f"shape file {p} cannot be read: {exc}") from None
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
