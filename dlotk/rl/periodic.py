@@ -203,13 +203,7 @@ def evaluate_policy(
             w = dataset.writer(
                 ids[j], {**(meta or {}), "eval_target": j, "init": targets.init}, visuals=visuals
             )
-            w.reset(
-                venv.sim.time(slot),
-                venv.X[slot],
-                venv.sim.pose[slot],
-                venv.episodes[slot].goal,
-                info["error"],
-            )
+            venv.log_reset(w, slot, info["error"])
             writers[slot] = w
 
     try:

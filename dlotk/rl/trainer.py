@@ -487,13 +487,7 @@ class Trainer:
             "shield": self.config.train_shield,
         }
         w = self.episodes.writer(ep_id, meta, visuals=self.config.visuals)
-        w.reset(
-            self.venv.sim.time(0),
-            self.venv.X[0],
-            self.venv.sim.pose[0],
-            self.venv.episodes[0].goal,
-            info["error"],
-        )
+        self.venv.log_reset(w, 0, info["error"])
         self._writer, self._obs, self._ep_return = w, obs, 0.0
         self.state.episodes += 1
 

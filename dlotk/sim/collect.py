@@ -295,8 +295,7 @@ def _collect(plan: CollectPlan, progress: ProgressFn | None) -> CollectSummary:
         explorers[slot] = Explorer(env_cfg, config.explorer, np.random.default_rng([config.seed, j, 1]))
         meta = {**base_meta, "episode_index": j, "seed": seed, "bank_index": info["bank_index"]}
         w = ds.writer(ids[j], meta, visuals=config.visuals)
-        ep = venv.episodes[slot]
-        w.reset(venv.sim.time(slot), venv.X[slot], venv.sim.pose[slot], ep.goal, info["error"])
+        venv.log_reset(w, slot, info["error"])
         slot_ep[slot], writers[slot] = j, w
 
     stop = StopOnCtrlC()
@@ -379,7 +378,7 @@ def run_episode(config: CollectConfig, j: int, episode_id: str, base_meta: dict[
     meta = {**base_meta, "episode_index": j, "seed": seed, "bank_index": info["bank_index"]}
     w = Dataset.open(config.out).writer(episode_id, meta, visuals=config.visuals)
     try:
-        w.reset(venv.sim.time(0), venv.X[0], venv.sim.pose[0], venv.episodes[0].goal, info["error"])
+        venv.log_reset(w, 0, info["error"])
         obs, active, steps = o, np.array([0]), 0
         while True:
             a, ainfo = explorer.act(obs)

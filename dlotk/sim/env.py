@@ -370,6 +370,10 @@ class VecDLOEnv:
         obs = make_observation(X, self.sim.pose[ids], goals)
         return obs, rewards, term, trunc, infos
 
+    def log_reset(self, writer: EpisodeWriter, i: int, error: float) -> None:
+        """Log env ``i``'s initial observation to ``writer`` (after ``reset_one``; ``error`` its info's)."""
+        writer.reset(self.sim.time(i), self.X[i], self.sim.pose[i], self.episodes[i].goal, error)
+
     def log_step(
         self,
         writer: EpisodeWriter,
