@@ -172,6 +172,10 @@ def test_dataset_suite_from_shapes_imports_lists_skips_and_writes_a_card(tmp_pat
     assert "wrote 2 of 3 shapes" in res.output
     suite = EvalSuite.load(out)
     assert [c.case_id for c in suite.cases] == ["mocap-00", "mocap-01"] and suite.init == "straight"
+    assert (
+        suite.meta["command"]
+        == "dlotk dataset suite --from-shapes mocap.csv --units mm --align ends-on-x --out suite"
+    )
     rec = suite.meta["import"]
     assert rec["sha256"] == file_sha256(src) and [d["index"] for d in rec["skipped"]] == [2]
     assert rec["transform"] == {

@@ -28,7 +28,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
 
@@ -47,7 +47,7 @@ from dlotk.logs.types import REWARD_TERMS
 from dlotk.outputs import claim_folder
 from dlotk.progress import Progress, ProgressFn
 from dlotk.provenance import provenance
-from dlotk.settings import check_settings, setting
+from dlotk.settings import check_settings, flags_of, setting
 from dlotk.sim.bank import datasets_dir
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import DLOShapeEnv, straight_pose
@@ -355,13 +355,19 @@ class SuiteConfig:
         2, "--dims", "Coordinates per point of a header-less shape file (2 or 3).", lo=2, hi=3
     )
     scale_to_length: bool = setting(
-        False, "--scale-to-length", "Scale each imported shape to the DLO's length."
+        False,
+        "--scale-to-length",
+        "Scale each imported shape to the DLO's length.",
+        off="--no-scale-to-length",
     )
     align: str = setting(
         "none", "--align", "Turn imported shapes: none | ends-on-x (ends on a line along x).", choices=ALIGNS
     )
     center: tuple[float, float] | None = setting(
-        None, "--center", "Move each imported shape's ends' midpoint to X Y (m)."
+        None,
+        "--center",
+        "Move each imported shape's ends' midpoint to X Y (m).",
+        show=lambda c: f"{c[0]:g} {c[1]:g}",
     )
     init: str = setting(
         "straight",
@@ -369,7 +375,9 @@ class SuiteConfig:
         "Initial state of every imported target: straight, or SUITE:CASE, the initial state of a case "
         "of a suite (e.g. diverse:diverse-03).",
     )
-    strict: bool = setting(False, "--strict", "Refuse the whole shape file if any target cannot be held.")
+    strict: bool = setting(
+        False, "--strict", "Refuse the whole shape file if any target cannot be held.", off="--no-strict"
+    )
 
     def __post_init__(self) -> None:
         check_settings(self)
@@ -620,28 +628,22 @@ def import_suite(cfg: SuiteConfig, config: EnvConfig | None = None) -> tuple[Eva
     got = import_shapes(
         cfg.from_shapes, env_cfg, cfg.transform, strict=cfg.strict
     )  # before anything is written
+    X0, r0, init_kind = _initial_state(cfg.init, env_cfg)  # a bad --init, too, before the claim
     claim_folder(cfg.out, "dlotk dataset suite")
-    X0, r0, init_kind = _initial_state(cfg.init, env_cfg)
     stem = cfg.from_shapes.stem
     width = max(2, len(str(got.total - 1)))
     cases = [
         EvalCase(f"{stem}-{i:0{width}d}", X0, r0, X, ("imported",))
         for i, X in zip(got.indices, got.targets, strict=True)
     ]
-    options = " ".join(
-        f
-        for f in (
-            f"--units {cfg.units}" if cfg.units != "m" else "",
-            f"--dims {cfg.dims}" if cfg.dims != 2 else "",
-            "--scale-to-length" if cfg.scale_to_length else "",
-            f"--align {cfg.align}" if cfg.align != "none" else "",
-            f"--center {cfg.center[0]:g} {cfg.center[1]:g}" if cfg.center is not None else "",
-            "--strict" if cfg.strict else "",
-            f"--init {cfg.init}" if cfg.init != "straight" else "",
-        )
-        if f
+    # The import's settings that differ from their defaults, written by their own declarations.
+    flags, defaults = flags_of(SuiteConfig), {f.name: f.default for f in fields(SuiteConfig)}
+    options = [
+        flags[k].argument(getattr(cfg, k)) for k in IMPORT_FIELDS[1:] if getattr(cfg, k) != defaults[k]
+    ]
+    command = " ".join(
+        ["dlotk dataset suite --from-shapes", cfg.from_shapes.name, *options, "--out", cfg.out.name]
     )
-    command = f"dlotk dataset suite --from-shapes {cfg.from_shapes.name} {options} --out {cfg.out.name}"
     meta = {
         "command": " ".join(command.split()),
         "import": got.record(),
