@@ -188,6 +188,10 @@ def test_dataset_suite_from_shapes_imports_lists_skips_and_writes_a_card(tmp_pat
     }
     card = (out / "README.md").read_text()
     assert f'source_sha256: "{file_sha256(src)}"' in card and "| 2 |" in card
+    from dlotk.logs.card import read_card
+
+    front = read_card(out)  # the dataset cards' own reader parses it
+    assert front["skipped"] == 1 and front["transform"]["units"] == "mm" and front["cases"] == 2
     # The targets are the cables' shapes, placed: ends on the x axis, centred, bulging as they did.
     g = suite.cases[0].goal
     assert abs(g[0, 1]) < 1e-9 and abs(g[-1, 1]) < 1e-9 and np.allclose(0.5 * (g[0] + g[-1]), 0)

@@ -43,6 +43,7 @@ from dlotk.eval.shape_import import (
     ShapeTransform,
     import_shapes,
 )
+from dlotk.logs.card import CARD, dump_front_matter
 from dlotk.logs.types import REWARD_TERMS
 from dlotk.outputs import claim_folder
 from dlotk.progress import Progress, ProgressFn
@@ -687,7 +688,7 @@ def _write_import_card(out: Path, suite: EvalSuite, got: ImportedShapes) -> Path
         "init": suite.meta["init_state"],
         "command": suite.meta["command"],
     }
-    lines = ["---", *(f"{k}: {json.dumps(v)}" for k, v in front.items()), "---", ""]
+    lines = ["---", dump_front_matter(front), "---", ""]  # the dataset cards' YAML: read_card reads it
     lines += [
         f"# {suite.name}: {len(suite)} targets imported from {Path(rec['source']).name}",
         "",
@@ -708,6 +709,6 @@ def _write_import_card(out: Path, suite: EvalSuite, got: ImportedShapes) -> Path
         lines += ["## Notes", "", "| index | note |", "| --- | --- |"]
         lines += [f"| {i} | {n} |" for i, n in got.notes]
         lines.append("")
-    path = out / "README.md"
+    path = out / CARD
     path.write_text("\n".join(lines))
     return path
