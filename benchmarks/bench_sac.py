@@ -3,23 +3,28 @@
 Run: ``python benchmarks/bench_sac.py [--rounds 5] [--steps 200] [--threads 2] [--bf16]``
 (needs ``pip install -e ".[bench]"`` for stable-baselines3).
 
-Both agents get the same problem: observation 58, action 6 (the DLO env's bounds), 256x256
+All agents get the same problem: observation 58, action 6 (the DLO env's bounds), 256x256
 actor and twin critics, batch 256, automatic entropy tuning, one actor, critic, alpha and
-target update per gradient step, on the CPU with the same torch thread count. Both sample
+target update per gradient step, on the CPU with the same torch thread count. All sample
 their batches from a replay buffer pre-filled with the same random transitions (100k rows),
 and the sampling is part of what is timed:
 
 * sb3: ``model.train(gradient_steps=steps, batch_size=256)``.
-* dlotk: ``steps`` times ``agent.update(buffer.sample(256, rng))`` (float32, or bf16 autocast
-  with ``--bf16``).
+* dlotk: what the trainer runs, blocks of ``--block`` (its ``updates_per_step``, 20) updates,
+  ``agent.update_many(lambda: buffer.sample(256, rng), block)``: on two or more threads each
+  update as two concurrent halves (float32, or bf16 autocast with ``--bf16``).
+* dlotk_sequential: ``steps`` times ``agent.update(buffer.sample(256, rng))``, one update at
+  a time on all threads (the form before the halves, kept as the in-run baseline).
 
-This machine's speed drifts (shared cores), so the two are measured interleaved, round after
+This machine's speed drifts (shared cores), so the three are measured interleaved, round after
 round, and each keeps its best round (the median is printed too). The last line is a JSON
-object with ``updates_vs_sb3`` (dlotk updates/s / sb3 updates/s, target >= 1.5).
+object with ``updates_vs_sb3`` (dlotk updates/s / sb3 updates/s, target >= 1.5) and
+``sequential_vs_sb3``.
 
 Against the machine's own ceiling (:mod:`ceilings`): every matmul one dlotk update executes
-(:func:`update_shapes`) is timed alone at its shape in the same run, and ``efficiency`` is the
-time they would take over the measured time of an update, with the CPU model and features.
+(:func:`update_shapes`) is timed alone at its shape in the same run, on all threads, and
+``efficiency`` is the time they would take over the measured time of an update (and
+``sequential_efficiency`` the same for one update at a time), with the CPU model and features.
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ import torch
 
 from ceilings import MatmulShape, efficiency, machine, matmul_ceiling
 from dlotk.constants import ACTION_DIM, OBS_DIM
-from dlotk.rl import SAC, ReplayBuffer, SACConfig
+from dlotk.rl import SAC, ReplayBuffer, SACConfig, TransitionBatch
 from dlotk.rl.sac import DEFAULT_ACTION_HIGH
 
 
@@ -97,16 +102,26 @@ def _sb3_model(data: dict[str, np.ndarray], seed: int) -> Callable[[int], None]:
     return run
 
 
-def _dlotk_agent(data: dict[str, np.ndarray], seed: int, bf16: bool) -> Callable[[int], None]:
+def _dlotk_agent(
+    data: dict[str, np.ndarray], seed: int, bf16: bool, block: int | None
+) -> Callable[[int], None]:
+    """dlotk's SAC on ``data``: blocks of ``block`` updates through ``update_many``, or one at a time."""
     n = len(data["reward"])
     buf = ReplayBuffer(n)
     buf.add(data["obs"], data["action"], data["reward"], data["next_obs"], data["terminated"], False)
     agent = SAC(SACConfig(hidden=(256, 256), batch_size=256, bf16=bf16, seed=seed))
     rng = np.random.default_rng(seed)
 
+    def sample() -> TransitionBatch:
+        return buf.sample(256, rng)
+
     def run(steps: int) -> None:
-        for _ in range(steps):
-            agent.update(buf.sample(256, rng))
+        if block is None:
+            for _ in range(steps):
+                agent.update(sample())
+            return
+        for start in range(0, steps, block):
+            agent.update_many(sample, min(block, steps - start))
 
     return run
 
@@ -155,12 +170,17 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2, help="torch threads (both agents)")
     p.add_argument("--bf16", action="store_true", help="dlotk under bfloat16 autocast")
     p.add_argument("--rows", type=int, default=100_000, help="rows of the pre-filled buffers")
+    p.add_argument("--block", type=int, default=20, help="updates per update_many call (the trainer's G)")
     args = p.parse_args()
 
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore", category=UserWarning)
     data = _random_data(args.rows, seed=0)
-    agents = {"sb3": _sb3_model(data, seed=0), "dlotk": _dlotk_agent(data, seed=0, bf16=args.bf16)}
+    agents = {
+        "sb3": _sb3_model(data, seed=0),
+        "dlotk": _dlotk_agent(data, seed=0, bf16=args.bf16, block=args.block),
+        "dlotk_sequential": _dlotk_agent(data, seed=0, bf16=args.bf16, block=None),
+    }
     for run in agents.values():  # warm-up: allocator, oneDNN kernels, optimiser state
         run(20)
     rates: dict[str, list[float]] = {k: [] for k in agents}
@@ -175,14 +195,21 @@ def main() -> None:
     ceil = matmul_ceiling(update_shapes(), torch.float32, "cpu", seconds=0.2)
     result = {
         "updates_vs_sb3": round(best["dlotk"] / best["sb3"], 3),
+        "sequential_vs_sb3": round(best["dlotk_sequential"] / best["sb3"], 3),
         "efficiency": efficiency(ceil["seconds"] * best["dlotk"], 1.0),
+        "sequential_efficiency": efficiency(ceil["seconds"] * best["dlotk_sequential"], 1.0),
         "update_matmul_floor_ms": round(ceil["seconds"] * 1e3, 3),
         "update_gflop": round(ceil["flops"] / 1e9, 4),
         "dlotk_updates_per_s": round(best["dlotk"], 1),
+        "dlotk_sequential_updates_per_s": round(best["dlotk_sequential"], 1),
         "sb3_updates_per_s": round(best["sb3"], 1),
         "median_ratio": round(
             statistics.median(d / s for d, s in zip(rates["dlotk"], rates["sb3"], strict=True)), 3
         ),
+        "sequential_median_ratio": round(
+            statistics.median(d / s for d, s in zip(rates["dlotk_sequential"], rates["sb3"], strict=True)), 3
+        ),
+        "block": args.block,
         "dtype": "bfloat16-autocast" if args.bf16 else "float32",
         "threads": torch.get_num_threads(),
         "batch_size": 256,

@@ -549,3 +549,73 @@ def test_critic_pair_matches_two_passes_and_keeps_the_policy_pass_off_the_weight
     net(torch.cat([x, y], 1)).sum().backward()
     for g, p in zip(grads, net.parameters(), strict=True):
         torch.testing.assert_close(g, p.grad, rtol=1e-5, atol=1e-6)
+
+
+def _agent_state(agent: SAC) -> list[torch.Tensor]:
+    tensors = [*agent.critic.parameters(), *agent.critic_target.parameters(), *agent.actor.parameters()]
+    return [t.detach() for t in [*tensors, agent.log_alpha, agent.normalizer.mean, agent.normalizer.var]]
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {},
+        {"q_bounds": (-5.0, 0.5), "max_grad_norm": 0.5, "obs_norm": "none"},
+        {"bf16": True, "autotune_alpha": False},
+    ],
+    ids=["defaults", "q-bounds-and-clipping", "bf16-fixed-alpha"],
+)
+def test_update_many_in_concurrent_halves_is_the_sequential_update(kwargs: dict[str, Any]) -> None:
+    # The halves split one update across two threads; with the same batches, the same noise
+    # drawn in the same order and one Adam step, parameters, targets, temperature,
+    # normaliser, generator and metrics must be update()'s (float rounding at most).
+    n = 12
+    buf = random_buffer(500, OBS_DIM, 6, seed=3, high=0.01)
+    agents, metrics = [], []
+    for concurrent in (None, False, True):
+        agent = SAC(SACConfig(hidden=(64, 32), batch_size=64, seed=5, **kwargs))
+        rng = np.random.default_rng(7)
+        if concurrent is None:  # the reference: n calls of update(), averaged
+            rows = [agent.update(buf.sample(64, rng)) for _ in range(n)]
+            metrics.append({k: float(np.mean([r[k] for r in rows])) for k in rows[0]})
+        else:
+            metrics.append(agent.update_many(lambda: buf.sample(64, rng), n, concurrent=concurrent))
+        agents.append(agent)
+        assert agent.n_updates == n
+    for agent, m in zip(agents[1:], metrics[1:], strict=True):
+        for a, b in zip(_agent_state(agents[0]), _agent_state(agent), strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        assert m == pytest.approx(metrics[0], rel=1e-5, abs=1e-6)
+        assert torch.equal(agent.generator.get_state(), agents[0].generator.get_state())
+    assert agents[2].update_many(lambda: buf.sample(64, np.random.default_rng(0)), 0) == {}
+
+
+def test_update_many_passes_on_errors_from_either_half_and_the_sampler() -> None:
+    buf = random_buffer(200, OBS_DIM, 6)
+    rng = np.random.default_rng(0)
+    agent = SAC(SACConfig(hidden=(32, 32), obs_norm="fixed"))
+    with pytest.raises(DlotkError, match="set_obs_stats"):
+        agent.update_many(lambda: buf.sample(32, rng), 3, concurrent=True)
+    agent = SAC(SACConfig(hidden=(32, 32)))
+    calls = []
+
+    def failing() -> TransitionBatch:  # the second batch is drawn on the helper thread
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("sampler broke")
+        return buf.sample(32, rng)
+
+    with pytest.raises(RuntimeError, match="sampler broke"):
+        agent.update_many(failing, 3, concurrent=True)
+    assert agent.n_updates == 1
+    # A batch of the wrong width fails inside the halves, and neither waits for the other.
+    bad = buf.sample(32, rng)
+    bad = TransitionBatch(bad.obs[:, :10], bad.action, bad.reward, bad.next_obs[:, :10], bad.terminated)
+    with pytest.raises(RuntimeError):
+        agent.update_many(lambda: bad, 2, concurrent=True)
+    # The agent still updates afterwards, and the caller's thread count was never changed.
+    threads = torch.get_num_threads()
+    agent.update_many(lambda: buf.sample(32, rng), 2, concurrent=True)
+    assert torch.get_num_threads() == threads
+    with pytest.raises(ValueError, match="n must be"):
+        agent.update_many(lambda: buf.sample(32, rng), -1)

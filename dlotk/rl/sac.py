@@ -20,12 +20,16 @@ averaging, automatic entropy tuning, tanh-squashed Gaussian policy), with these 
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import math
+import os
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -363,16 +367,28 @@ class EnsembleMLP(nn.Module):
         Returns:
             ``(out, out_pi)``, each ``(members, B, out)``.
         """
+        shared = self.first_product(x)
+        return self.from_product(shared, y), self.from_product(shared, y_pi, detach=True)
+
+    def first_product(self, x: torch.Tensor) -> torch.Tensor:
+        """``x W_x``: the part of the first layer's product that :meth:`forward_pair` shares, ``(members, B, hidden)``."""
         if len(self.weights) < 2:
             raise ValueError("forward_pair needs a hidden layer")
-        dx = x.shape[-1]
+        return torch.bmm(x.expand(self.members, *x.shape), self.weights[0][:, : x.shape[-1]])
+
+    def from_product(self, shared: torch.Tensor, y: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        """``forward(cat[x, y], detach)`` given ``shared`` = :meth:`first_product` ``(x)``.
+
+        With ``detach`` the pass uses ``shared``'s detached value and detached weights, so its
+        gradient reaches ``y`` only; without, it reaches the weights (and ``x`` through ``shared``).
+        """
         w, b = self.weights[0], self.biases[0]
-        shared = torch.bmm(x.expand(self.members, *x.shape), w[:, :dx])
+        dx = w.shape[1] - y.shape[-1]
+        y = y.to(shared.dtype)
+        if detach:
+            shared, w, b = shared.detach(), w.detach(), b.detach()
         h = torch.baddbmm(shared, y.expand(self.members, *y.shape), w[:, dx:]).add_(b).relu_()
-        y_pi = y_pi.to(shared.dtype)
-        h_pi = torch.baddbmm(shared.detach(), y_pi.expand(self.members, *y_pi.shape), w[:, dx:].detach())
-        h_pi = h_pi.add_(b.detach()).relu_()
-        return self._layers(h, 1, False), self._layers(h_pi, 1, True)
+        return self._layers(h, 1, detach)
 
 
 class Actor(nn.Module):
@@ -423,6 +439,57 @@ class Actor(nn.Module):
         log_prob = (-0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         log_prob = log_prob - (2 * (math.log(2.0) - u - F.softplus(-2 * u))).sum(-1)
         return torch.tanh(u), log_prob
+
+
+_WORKERS: dict[tuple[int, int], tuple[ThreadPoolExecutor, ThreadPoolExecutor]] = {}
+
+
+def _set_worker_threads(n: int) -> None:
+    """A worker's initializer: its own intra-op thread count (OpenMP and MKL counts are per thread)."""
+    torch.set_num_threads(n)
+    torch.ones(1 << 16).add_(1.0)  # consume the thread's lazy init, which reads the global count
+
+
+def _worker_pair(threads_each: int) -> tuple[ThreadPoolExecutor, ThreadPoolExecutor]:
+    """The lead and helper threads of :meth:`SAC.update_many`, each at ``threads_each`` threads.
+
+    Two single-thread executors, not one of two threads: the lead submits to the helper, so two
+    agents updating at once queue on the lead and can never hold both. Created once per process
+    (a forked child makes its own) and per thread count.
+    """
+    key = (os.getpid(), threads_each)
+    if key not in _WORKERS:
+        caller = torch.get_num_threads()
+        _WORKERS[key] = tuple(  # type: ignore[assignment]
+            ThreadPoolExecutor(1, f"sac-{name}", initializer=_set_worker_threads, initargs=(threads_each,))
+            for name in ("lead", "helper")
+        )
+        for pool in _WORKERS[key]:
+            pool.submit(int).result()  # start the thread (and its initializer) now
+        # torch.set_num_threads also stores a process-wide count that threads read on first
+        # use; give it back the caller's (the caller's own count was never changed).
+        torch.set_num_threads(caller)
+    return _WORKERS[key]
+
+
+class _Prepared(NamedTuple):
+    """One update's inputs in :meth:`SAC.update_many`."""
+
+    batch: TransitionBatch
+    obs: torch.Tensor
+    noise_next: torch.Tensor
+    noise: torch.Tensor
+
+
+@contextlib.contextmanager
+def _handing(box: Future[Any]) -> Iterator[None]:
+    """Run the block that fills ``box``; if it raises, the exception goes into ``box`` too (the other half waits on it)."""
+    try:
+        yield
+    except BaseException as e:
+        if not box.done():
+            box.set_exception(e)
+        raise
 
 
 class SAC:
@@ -476,11 +543,32 @@ class SAC:
         return (action - self.action_bias) / self.action_scale
 
     @torch.no_grad()
-    def td_target(self, batch: TransitionBatch) -> torch.Tensor:
-        """Soft Bellman target ``r + gamma (1 - terminated) (min Q'(s', a') - alpha log pi(a'|s'))``."""
+    def td_target(self, batch: TransitionBatch, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Soft Bellman target ``r + gamma (1 - terminated) (min Q'(s', a') - alpha log pi(a'|s'))``.
+
+        Args:
+            batch: Transitions (actions in env units).
+            noise: The policy's standard normal draws for ``a'``; from the agent's generator
+                when not given.
+        """
+        return self._target_from(batch, *self._next_action(batch, noise))
+
+    @torch.no_grad()
+    def _next_action(
+        self, batch: TransitionBatch, noise: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The TD target's first part: normalised ``s'``, the policy's ``a'`` there and its log-probability."""
         with self._autocast():
             next_obs = self._norm_obs(batch.next_obs)
-            next_a, next_logp = self.actor.sample(next_obs, self.generator)
+            next_a, next_logp = self.actor.sample(next_obs, self.generator, noise)
+        return next_obs, next_a, next_logp
+
+    @torch.no_grad()
+    def _target_from(
+        self, batch: TransitionBatch, next_obs: torch.Tensor, next_a: torch.Tensor, next_logp: torch.Tensor
+    ) -> torch.Tensor:
+        """The TD target's second part, from :meth:`_next_action`'s outputs."""
+        with self._autocast():
             q_next = self.critic_target(torch.cat([next_obs, next_a.to(next_obs.dtype)], 1)).float()
         v_next = q_next.min(0).values.squeeze(-1) - self.log_alpha.exp() * next_logp
         # (1 - terminated), never (1 - done): a time-limit truncation is not terminal and bootstraps.
@@ -512,10 +600,7 @@ class SAC:
             ``q_loss``, ``policy_loss``, ``alpha``, ``alpha_loss``, ``entropy`` (of the
             ``[-1, 1]`` action, nats) and ``q_mean``.
         """
-        if self.config.obs_norm == "running":
-            self.normalizer.update(batch.obs)
-        elif self.config.obs_norm == "fixed" and not self.normalizer.frozen:
-            raise DlotkError("obs_norm='fixed' needs SAC.set_obs_stats(mean, std) before the first update")
+        self._observe(batch)
         target = self.td_target(batch)
         obs = self._norm_obs(batch.obs)
         alpha = self.log_alpha.exp().detach()
@@ -532,14 +617,164 @@ class SAC:
 
         self.optimizer.zero_grad(set_to_none=True)
         (q_loss + policy_loss + (alpha_loss if self.config.autotune_alpha else 0.0)).backward()
+        self._step()
+        stats = torch.stack([q_loss, policy_loss, alpha, alpha_loss, -logp.mean(), q.mean()]).detach()
+        return dict(zip(_METRICS, stats.tolist(), strict=True))
+
+    def update_many(
+        self, sample: Callable[[], TransitionBatch], n: int, concurrent: bool | None = None
+    ) -> dict[str, float]:
+        """``n`` updates on batches drawn from ``sample()``; the means of :meth:`update`'s metrics.
+
+        This is what a trainer's block of ``G`` updates per env step calls. On a CPU with two or
+        more torch threads each update runs as two concurrent halves on two worker threads,
+        each at half the threads: the critics' (TD target, Q of the buffer's actions, loss,
+        backward) beside the actor's and the temperature's (policy actions, Q through detached
+        critic weights, both losses, backward). Their parameters are disjoint, and so are their
+        gradients; one Adam step follows, and the policy noise is drawn first in
+        :meth:`update`'s order, so the result is :meth:`update`'s up to float rounding. At
+        batch 256 an update is mostly PyTorch's per-operation overhead, which one thread pays
+        for the whole update where two pay for half each (``benchmarks/bench_sac.py``). The
+        workers keep their own thread counts, so the caller's is never switched (switching it
+        clears oneDNN's primitive cache: it cost more than the overlap gains).
+
+        Args:
+            sample: Draws one batch (actions in env units); called ``n`` times, in order, on
+                one worker thread.
+            n: Number of updates.
+            concurrent: Force the halves on or off; by default on for a CPU agent when torch
+                has two or more threads.
+
+        Returns:
+            The mean of each metric over the ``n`` updates (empty when ``n`` is 0).
+        """
+        if n < 0:
+            raise ValueError(f"n must be >= 0, got {n}")
+        threads = torch.get_num_threads()
+        if concurrent is None:
+            concurrent = self.device.type == "cpu" and threads >= 2
+        if n == 0:
+            return {}
+        if not concurrent:
+            rows = [list(self.update(sample()).values()) for _ in range(n)]
+            return dict(zip(_METRICS, np.mean(rows, axis=0).tolist(), strict=True))
+        lead, helper = _worker_pair(max(1, threads // 2))
+        return lead.submit(self._update_block, sample, n, helper).result()
+
+    def _update_block(
+        self, sample: Callable[[], TransitionBatch], n: int, helper: ThreadPoolExecutor
+    ) -> dict[str, float]:
+        """:meth:`update_many`'s loop, on the lead worker; the actor's half goes to ``helper``.
+
+        The halves hand each other one tensor each, through a future: the critics' half computes
+        the observations' first-layer product first (the actor's half needs it for ``Q(s, pi)``),
+        the actor's half the TD target's ``a'`` first (the critics' half needs it last). That
+        puts the TD target's actor pass on the lighter half; each sets its future, or its
+        exception, before anything else, so neither can wait for ever.
+        """
+        rows = []
+        prepared: _Prepared | Exception | None = self._prepare(sample)
+        for k in range(n):
+            if isinstance(prepared, Exception):  # the helper's sample() or its checks failed
+                raise prepared
+            assert prepared is not None  # the helper prepares every update but the first
+            batch, obs, noise_next, noise = prepared
+            alpha = self.log_alpha.exp().detach()
+            self.optimizer.zero_grad(set_to_none=True)
+            shared: Future[torch.Tensor] = Future()
+            nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = Future()
+            more = sample if k + 1 < n else None
+            actor_half = helper.submit(
+                self._actor_half, batch, obs, noise_next, noise, alpha, shared, nxt, more
+            )
+            try:
+                q_loss, q_mean = self._critic_half(batch, obs, shared, nxt)
+            finally:
+                policy_loss, alpha_loss, entropy, prepared = actor_half.result()
+            self._step()
+            rows.append(torch.stack([q_loss, policy_loss, alpha, alpha_loss, entropy, q_mean]))
+        return dict(zip(_METRICS, torch.stack(rows).mean(0).tolist(), strict=True))
+
+    def _prepare(self, sample: Callable[[], TransitionBatch]) -> _Prepared:
+        """An update's inputs: the batch (its statistics observed), its normalised observations, the noise."""
+        batch = sample()
+        self._observe(batch)
+        b, d = batch.obs.shape[0], self.config.act_dim
+        # update()'s order of draws: a' for the TD target first, then a.
+        noise_next = torch.randn((b, d), generator=self.generator, device=self.device)
+        noise = torch.randn((b, d), generator=self.generator, device=self.device)
+        return _Prepared(batch, self._norm_obs(batch.obs), noise_next, noise)
+
+    def _critic_half(
+        self,
+        batch: TransitionBatch,
+        obs: torch.Tensor,
+        shared: Future[torch.Tensor],
+        nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The critics' loss and its backward; returns it and the mean Q, detached."""
+        # autocast is per thread: each half enters its own.
+        with _handing(shared), self._autocast():
+            shared.set_result(self.critic.first_product(obs))
+        with self._autocast():
+            q = self.critic.from_product(shared.result(), self._norm_act(batch.action)).float().squeeze(-1)
+        target = self._target_from(batch, *nxt.result())
+        q_loss = (q - target).square().mean(1).sum()
+        q_loss.backward()
+        return q_loss.detach(), q.detach().mean()
+
+    def _actor_half(
+        self,
+        batch: TransitionBatch,
+        obs: torch.Tensor,
+        noise_next: torch.Tensor,
+        noise: torch.Tensor,
+        alpha: torch.Tensor,
+        shared: Future[torch.Tensor],
+        nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
+        sample: Callable[[], TransitionBatch] | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, _Prepared | Exception | None]:
+        """The TD target's ``a'``, the policy's and the temperature's losses and their backward.
+
+        Then, with ``sample``, the next update's inputs (:meth:`_prepare`), while the critics'
+        half may still run: this half was the normaliser's last user in this update, the
+        critics' half draws no noise, and the order of ``sample`` calls and draws is kept.
+
+        Returns:
+            ``policy_loss``, ``alpha_loss``, the entropy (detached) and the next inputs (or
+            the exception that preparing them raised).
+        """
+        with _handing(nxt):
+            nxt.set_result(self._next_action(batch, noise_next))
+        with self._autocast():
+            a, logp = self.actor.sample(obs, self.generator, noise)
+            q_pi = self.critic.from_product(shared.result(), a, detach=True).float()
+        policy_loss = (alpha * logp - q_pi.min(0).values.squeeze(-1)).mean()
+        alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
+        (policy_loss + (alpha_loss if self.config.autotune_alpha else 0.0)).backward()
+        prepared: _Prepared | Exception | None = None
+        if sample is not None:
+            try:
+                prepared = self._prepare(sample)
+            except Exception as e:  # raised after this update's step, as update() would order it
+                prepared = e
+        return policy_loss.detach(), alpha_loss.detach(), -logp.detach().mean(), prepared
+
+    def _observe(self, batch: TransitionBatch) -> None:
+        """The observation statistics' part of an update (and the check that they exist)."""
+        if self.config.obs_norm == "running":
+            self.normalizer.update(batch.obs)
+        elif self.config.obs_norm == "fixed" and not self.normalizer.frozen:
+            raise DlotkError("obs_norm='fixed' needs SAC.set_obs_stats(mean, std) before the first update")
+
+    def _step(self) -> None:
+        """Clip the critics' gradients, one Adam step of all three groups, a Polyak step of the targets."""
         if self.config.max_grad_norm is not None:
             torch.nn.utils.clip_grad_norm_(self._online, self.config.max_grad_norm, foreach=True)
         self.optimizer.step()
         with torch.no_grad():  # target <- target + tau (online - target)
             torch._foreach_lerp_(self._target, self._online, self.config.tau)
         self.n_updates += 1
-        stats = torch.stack([q_loss, policy_loss, alpha, alpha_loss, -logp.mean(), q.mean()]).detach()
-        return dict(zip(_METRICS, stats.tolist(), strict=True))
 
     # -- acting ------------------------------------------------------------------------------------
     @torch.no_grad()

@@ -59,7 +59,7 @@ from dlotk.models.model_env import ModelEnv
 from dlotk.outputs import claim_folder
 from dlotk.progress import Progress, ProgressFn
 from dlotk.provenance import cpu, provenance
-from dlotk.rl.buffers import ReplayBuffer, sample_mixed
+from dlotk.rl.buffers import ReplayBuffer, TransitionBatch, sample_mixed
 from dlotk.rl.curriculum import affordable_candidates, curriculum_config, make_goal_generator
 from dlotk.rl.curves import plot_curves, write_curve_table
 from dlotk.rl.goals import VARIANTS, GoalContext
@@ -555,17 +555,16 @@ class Trainer:
         cfg = self.config
         if n == 0 or len(self.real) < min(cfg.batch_size, 64):
             return
-        sums: dict[str, float] = {}
-        for _ in range(n):
+
+        def draw() -> TransitionBatch:
             if self.synthetic is not None:
-                batch = sample_mixed(
+                return sample_mixed(
                     self.real, self.synthetic, cfg.batch_size, cfg.synthetic_fraction, self.rng
                 )
-            else:
-                batch = self.real.sample(cfg.batch_size, self.rng)
-            m = self.agent.update(batch)
-            for k, val in m.items():
-                sums[k] = sums.get(k, 0.0) + val
+            return self.real.sample(cfg.batch_size, self.rng)
+
+        # One block: on a multi-threaded CPU, SAC runs each update as two concurrent halves.
+        sums = {k: mean * n for k, mean in self.agent.update_many(draw, n).items()}
         self.state.updates += n
         for k, val in sums.items():
             self._live[k] = val / n
