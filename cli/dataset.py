@@ -241,7 +241,9 @@ Examples:
 
   dlotk dataset suite --kind straight --tier curled --cases 10 --seed 7 --out runs/curled
 
---tier large draws longer walks (60-150 steps) and keeps cases whose initial error is 150-300 mm; --tier curled drives the grippers from the straight start to a curl (ends 0.2-0.45 L apart, turned 1.1-1.9 rad towards each other) and adds a few scripted steps. Neither tier is shipped yet (issue 22).
+  dlotk dataset suite --kind diverse --tier opposite --cases 10 --seed 7 --out runs/opposite
+
+--tier large draws longer walks (60-150 steps) and keeps cases whose initial error is 150-300 mm; --tier curled drives the grippers from the straight start to a curl (ends 0.2-0.45 L apart, turned 1.1-1.9 rad towards each other) and adds a few scripted steps; --tier opposite (--kind diverse) drives to a strong arc (ends 0.5-0.75 L apart, turned 0.8-1.4 rad towards each other) for the initial state, then through the snap to its mirror image for the target (both bent by at least 40 mm, opposite ways). All three ship as suites: dlotk eval --suite straight-large | straight-curled | diverse-opposite.
 
 With --from-shapes FILE the targets come from another tool instead (a simulator, motion capture, a tracked cable): .npy (P, D) or (N, P, D), or .csv with one shape per line or a long table with a header (shape, x, y[, z]); any number of points, 2D or 3D (the (x, y) part is used, with a note where z varies by more than 3 mm). Each shape is resampled by arc length to the 13 keypoints, optionally scaled to the DLO's length (--scale-to-length) and placed (--align ends-on-x, --center X Y); every target is reached from the straight start. Shapes the grippers cannot hold are listed with the reason and skipped (--strict refuses the file instead). The suite's card (OUT/README.md) records the file's SHA-256, the transform and what was skipped.
 

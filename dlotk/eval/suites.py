@@ -58,9 +58,22 @@ from dlotk.sim.shapes import check_reachable, load_goals, shape_error, straight_
 
 MANIFEST = "suite.json"
 SUITE_FORMAT = "dlotk-eval-suite"
-SHIPPED = {"straight": "eval_straight", "diverse": "eval_diverse"}
-SHIPPED_SEEDS = {"straight": 20_261_213, "diverse": 20_261_214}
-"""Seeds of the shipped suites (``dlotk dataset suite --kind K --seed S``)."""
+SHIPPED = {
+    "straight": "eval_straight",
+    "diverse": "eval_diverse",
+    "straight-large": "eval_straight_large",
+    "straight-curled": "eval_straight_curled",
+    "diverse-opposite": "eval_diverse_opposite",
+}
+"""The shipped suites by name (``dlotk eval --suite NAME``): the two of Table I and the harder tiers."""
+SHIPPED_SEEDS = {
+    "straight": 20_261_213,
+    "diverse": 20_261_214,
+    "straight-large": 20_261_223,
+    "straight-curled": 20_261_224,
+    "diverse-opposite": 20_261_225,
+}
+"""Seeds of the shipped suites (``dlotk dataset suite --kind K [--tier T] --seed S``)."""
 
 SuiteKind = Literal["straight", "diverse"]
 
@@ -261,7 +274,9 @@ def resolve_suite(
     if p.is_dir() and (p / MANIFEST).is_file():
         return EvalSuite.load(p)
     if not p.exists():
-        raise DlotkError(f"suite {spec!r} is neither 'straight', 'diverse', a suite folder nor a target file")
+        raise DlotkError(
+            f"suite {spec!r} is neither a shipped suite ({', '.join(SHIPPED)}), a suite folder nor a target file"
+        )
     return suite_from_goals(p, config, skip_bad, strict)
 
 
@@ -283,7 +298,7 @@ def bend(X: np.ndarray) -> float:
     return float(np.mean((X - X[0]) @ normal))
 
 
-TIERS = ("standard", "large", "curled")
+TIERS = ("standard", "large", "curled", "opposite")
 """Difficulty tiers of a generated suite (``--tier``; see :class:`SuiteConfig`)."""
 LARGE_STEPS = (60, 150)
 """Steps of each scripted walk of the ``large`` tier (the standard tier's: 15-60)."""
@@ -293,6 +308,16 @@ CURL_SPAN = (0.2, 0.45)
 """Gripper distance of a ``curled`` target, as a fraction of the DLO length."""
 CURL_YAW = (1.1, 1.9)
 """How far (rad) each gripper of a ``curled`` target is turned towards the other."""
+ARC_SPAN = (0.5, 0.75)
+"""Gripper distance of an ``opposite`` case's initial arc, as a fraction of the DLO length."""
+ARC_YAW = (0.8, 1.4)
+"""How far (rad) each gripper of an ``opposite`` case's initial arc is turned towards the other."""
+ARC_OFFSET = 0.06
+"""Largest shift (m, in x and in y) of an ``opposite`` case's arc from the workspace centre."""
+TAUT_SPAN, TURN_SPAN = 0.99, 0.9
+"""Gripper distances (fractions of the length) of the snap-through drive of an ``opposite`` case."""
+STRONG_BEND = 0.04
+"""Least bending (m, :func:`bend`) of both shapes of an ``opposite`` case (any other: 15 mm)."""
 
 
 @dataclass(frozen=True)
@@ -305,7 +330,12 @@ class SuiteConfig:
         tier: ``"standard"`` (the shipped suites' walks), ``"large"`` (walks of
             :data:`LARGE_STEPS` steps, initial error in :data:`LARGE_ERROR`) or ``"curled"`` (a
             planned drive from the straight start to a curl: ends 0.2-0.45 L apart, turned
-            1.1-1.9 rad towards each other, then a few scripted steps; ``kind`` straight only).
+            1.1-1.9 rad towards each other, then a few scripted steps; ``kind`` straight only) or
+            ``"opposite"`` (``kind`` diverse only, every case opposite-curvature: a planned drive
+            from straight to a strong arc (ends 0.5-0.75 L apart, turned 0.8-1.4 rad towards
+            each other, shifted up to 60 mm) and a few scripted steps give the initial state; a
+            drive through the snap (nearly taut, ends turned, closed to the arc's mirror pose)
+            and a few free steps the target; both bend by at least 40 mm, in opposite directions).
         cases: Number of cases.
         seed: Seed; case ``j`` uses ``(seed, j, attempt)``.
         min_error: Least distance (m) between initial shape and target (and, for ``diverse``,
@@ -333,7 +363,8 @@ class SuiteConfig:
         "standard",
         "--tier",
         "standard | large (initial error 150-300 mm, longer walks) | curled (strongly curled targets, "
-        "ends close together, from the straight start).",
+        "ends close together, from the straight start) | opposite (--kind diverse: strong arcs to their "
+        "mirror image, the DLO snapping through).",
         choices=TIERS,
     )
     cases: int = setting(50, "--cases", "Number of cases.", short="-n", lo=1, hi=100_000)
@@ -385,6 +416,8 @@ class SuiteConfig:
         self.transform  # noqa: B018 - validates units, align, dims and center
         if self.tier == "curled" and self.kind != "straight":
             raise ValueError("tier='curled' starts from the straight DLO; use kind='straight'")
+        if self.tier == "opposite" and self.kind != "diverse":
+            raise ValueError("tier='opposite' starts from a curved DLO; use kind='diverse'")
         if self.init != "straight" and not (":" in self.init and all(self.init.split(":", 1))):
             raise ValueError(
                 f"init={self.init!r} is neither straight nor SUITE:CASE (e.g. diverse:diverse-03)"
@@ -472,6 +505,8 @@ def _generate_case(
         steps = int(np.ceil(np.max(np.abs(curl - env.r) / bound)))
         if not run(steps, towards) or not run(int(rng.integers(0, 11))):
             return None
+    elif cfg.tier == "opposite":
+        return _opposite_case(env, rng, run, trace)
     elif not run(phase()):
         return None
     init_step = 0
@@ -505,6 +540,54 @@ def _generate_case(
     return trace, init_step
 
 
+def _opposite_case(
+    env: DLOShapeEnv,
+    rng: np.random.Generator,
+    run: Callable[[int, Callable[[np.ndarray], np.ndarray] | None], bool],
+    trace: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], int] | None:
+    """An ``opposite`` case from the straight start: a strong arc, then its mirror image.
+
+    Planned drives, not walks: a walk rarely bends the DLO by 40 mm and almost never snaps it
+    through. Not every drive flips the DLO (it may stay on its branch); such draws are
+    rejected by the bend check, so every kept target was reached by its logged episode.
+    """
+    length, bound = env.config.material.length, env.config.step_bounds()
+    span, yaw = rng.uniform(*ARC_SPAN) * length, rng.uniform(*ARC_YAW)
+    side = float(rng.choice([-1.0, 1.0]))
+    cx, cy = rng.uniform(-ARC_OFFSET, ARC_OFFSET, 2)
+    arc = np.array([[cx - span / 2, cy, side * yaw], [cx + span / 2, cy, -side * yaw]])
+    mirror = arc * np.array([1.0, 1.0, -1.0])
+
+    def towards(goal: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+        return lambda r: np.clip(goal - r, -bound, bound)
+
+    def steps_to(goal: np.ndarray) -> int:
+        return int(np.ceil(np.max(np.abs(goal - env.r) / bound)))
+
+    if not run(steps_to(arc), towards(arc)) or not run(int(rng.integers(0, 11)), None):
+        return None
+    X_a, init_step = env.X.copy(), len(trace)
+    # Through the snap: pull the DLO nearly taut, turn the ends to the mirror's yaws while
+    # still long, then close to the mirror pose. Straight to the mirror pose, the DLO stays
+    # bent the first way with its ends turned back (measured: 0 of 8 draws flipped, 5 of 8 so).
+    ends = np.array([[-0.5], [0.5]]) * length
+    taut = np.column_stack([cx + TAUT_SPAN * ends[:, 0], [cy, cy], [0.0, 0.0]])
+    turned = np.column_stack([cx + TURN_SPAN * ends[:, 0], [cy, cy], mirror[:, 2]])
+    for goal in (taut, turned, mirror):
+        if not run(steps_to(goal), towards(goal)):
+            return None
+    if not run(int(rng.integers(0, 6)), None):
+        return None
+    X_b = env.X
+    a, b = bend(X_a), bend(X_b)
+    if min(abs(a), abs(b)) < STRONG_BEND or np.sign(a) == np.sign(b):
+        return None
+    if env.rules.safety(env.r, env.X):
+        return None
+    return trace, init_step
+
+
 def generate_suite(cfg: SuiteConfig, progress: ProgressFn | None = None) -> EvalSuite:
     """Simulate and log every case of a suite into ``cfg.out`` (see the module docstring).
 
@@ -524,7 +607,7 @@ def generate_suite(cfg: SuiteConfig, progress: ProgressFn | None = None) -> Eval
     cases: list[EvalCase] = []
     attempts = 0
     for j in range(cfg.cases):
-        opposite = (
+        opposite = cfg.tier == "opposite" or (
             cfg.kind == "diverse"
             and cfg.opposite_every > 0
             and j % cfg.opposite_every == cfg.opposite_every - 1
