@@ -121,6 +121,52 @@ def test_shipped_suites_are_complete() -> None:
     assert "--seed 20261214" in diverse.meta["command"]
 
 
+def test_shipped_tiers_are_complete_and_regenerate_from_their_seeds(tmp_path: Path) -> None:
+    from dlotk.eval.suites import LARGE_ERROR, SHIPPED_SEEDS, STRONG_BEND
+
+    for name, kind, tier in (
+        ("straight-large", "straight", "large"),
+        ("straight-curled", "straight", "curled"),
+        ("diverse-opposite", "diverse", "opposite"),
+    ):
+        suite = resolve_suite(name)
+        assert suite.name == name and len(suite) == 50 and suite.init == kind
+        assert f"--tier {tier} --cases 50 --seed {SHIPPED_SEEDS[name]}" in suite.meta["command"]
+        # The first case again from the recorded seed: the same draw, the same target.
+        again = generate_suite(
+            SuiteConfig(out=tmp_path / name, kind=kind, tier=tier, cases=1, seed=SHIPPED_SEEDS[name])
+        )
+        np.testing.assert_allclose(again.cases[0].goal, suite.cases[0].goal, atol=1e-6)  # manifest: 1 um
+        np.testing.assert_allclose(again.cases[0].init_X, suite.cases[0].init_X, atol=1e-6)
+        if tier == "large":
+            assert all(LARGE_ERROR[0] <= c.initial_error <= LARGE_ERROR[1] for c in suite.cases)
+        if tier == "opposite":
+            for c in suite.cases:
+                a, b = bend(c.init_X), bend(c.goal)
+                assert min(abs(a), abs(b)) >= STRONG_BEND and a * b < 0, c.case_id
+                assert "opposite_curvature" in c.tags
+
+
+def test_opposite_tier_snaps_through_in_its_logged_episode(tmp_path: Path) -> None:
+    from dlotk.eval.suites import STRONG_BEND
+
+    suite = generate_suite(
+        SuiteConfig(out=tmp_path / "opp", kind="diverse", tier="opposite", cases=2, seed=3)
+    )
+    ds = Dataset.open(tmp_path / "opp")
+    assert ds.check().ok and suite.name == "diverse-opposite"
+    for case in suite.cases:
+        ep = ds.read(case.episode_id)
+        np.testing.assert_allclose(ep.X[-1], case.goal, atol=1e-6)
+        np.testing.assert_allclose(ep.X[case.init_step], case.init_X, atol=1e-6)
+        # The episode passes from one strong bend to the other: its bend changes sign on the way.
+        bends = np.array([bend(X) for X in ep.X[case.init_step :]])
+        assert bends[0] * bends[-1] < 0 and min(abs(bends[0]), abs(bends[-1])) >= STRONG_BEND
+        assert case.tags == ("opposite_curvature",)
+    with pytest.raises(ValueError, match="tier='opposite' starts from a curved DLO"):
+        SuiteConfig(out=tmp_path / "x", tier="opposite")
+
+
 def test_policy_file_round_trip(tmp_path: Path) -> None:
     agent = SAC(SACConfig(hidden=(32, 32), seed=3))
     path = save_policy(agent, tmp_path / "p.pt", {"command": "dlotk train sac"})
