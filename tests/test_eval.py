@@ -122,11 +122,12 @@ def test_shipped_suites_are_complete() -> None:
 
 
 def test_shipped_tiers_are_complete_and_regenerate_from_their_seeds(tmp_path: Path) -> None:
-    from dlotk.eval.suites import LARGE_ERROR, SHIPPED_SEEDS, STRONG_BEND
+    from dlotk.eval.suites import LARGE_ERROR, S_LOBE, SHIPPED_SEEDS, STRONG_BEND, chord_lobes
 
     for name, kind, tier in (
         ("straight-large", "straight", "large"),
         ("straight-curled", "straight", "curled"),
+        ("straight-s-shape", "straight", "s-shape"),
         ("diverse-opposite", "diverse", "opposite"),
     ):
         suite = resolve_suite(name)
@@ -140,6 +141,8 @@ def test_shipped_tiers_are_complete_and_regenerate_from_their_seeds(tmp_path: Pa
         np.testing.assert_allclose(again.cases[0].init_X, suite.cases[0].init_X, atol=1e-6)
         if tier == "large":
             assert all(LARGE_ERROR[0] <= c.initial_error <= LARGE_ERROR[1] for c in suite.cases)
+        if tier == "s-shape":  # a lobe of at least 40 mm on each side of the chord
+            assert all(min(chord_lobes(c.goal)) >= S_LOBE for c in suite.cases)
         if tier == "opposite":
             for c in suite.cases:
                 a, b = bend(c.init_X), bend(c.goal)
@@ -148,7 +151,7 @@ def test_shipped_tiers_are_complete_and_regenerate_from_their_seeds(tmp_path: Pa
 
 
 def test_opposite_tier_snaps_through_in_its_logged_episode(tmp_path: Path) -> None:
-    from dlotk.eval.suites import STRONG_BEND
+    from dlotk.eval.suites import STRONG_BEND, chord_lobes
 
     suite = generate_suite(
         SuiteConfig(out=tmp_path / "opp", kind="diverse", tier="opposite", cases=2, seed=3)
@@ -165,6 +168,14 @@ def test_opposite_tier_snaps_through_in_its_logged_episode(tmp_path: Path) -> No
         assert case.tags == ("opposite_curvature",)
     with pytest.raises(ValueError, match="tier='opposite' starts from a curved DLO"):
         SuiteConfig(out=tmp_path / "x", tier="opposite")
+    with pytest.raises(ValueError, match="tier='s-shape' starts from the straight DLO"):
+        SuiteConfig(out=tmp_path / "x", tier="s-shape", kind="diverse")
+    # chord_lobes: an S has a lobe on each side, an arc on one only.
+    s_shape = straight_shape(0.5)
+    s_shape[:, 1] = 0.05 * np.sin(np.linspace(0, 2 * np.pi, 13))
+    left, right = chord_lobes(s_shape)
+    assert left == pytest.approx(right) and left > 0.045
+    assert chord_lobes(s_shape * [1, 0])[0] == 0.0 and min(chord_lobes(np.abs(s_shape))) == 0.0
 
 
 def test_policy_file_round_trip(tmp_path: Path) -> None:

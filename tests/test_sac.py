@@ -4,6 +4,7 @@ buffer layout and mixing, and learning a small goal-reaching task."""
 from __future__ import annotations
 
 import itertools
+from functools import partial
 import math
 from pathlib import Path
 from typing import Any
@@ -579,7 +580,7 @@ def test_update_many_in_concurrent_halves_is_the_sequential_update(kwargs: dict[
             rows = [agent.update(buf.sample(64, rng)) for _ in range(n)]
             metrics.append({k: float(np.mean([r[k] for r in rows])) for k in rows[0]})
         else:
-            metrics.append(agent.update_many(lambda: buf.sample(64, rng), n, concurrent=concurrent))
+            metrics.append(agent.update_many(partial(buf.sample, 64, rng), n, concurrent=concurrent))
         agents.append(agent)
         assert agent.n_updates == n
     for agent, m in zip(agents[1:], metrics[1:], strict=True):

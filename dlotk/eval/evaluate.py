@@ -103,8 +103,8 @@ class EvalConfig:
     suites: tuple[str, ...] = setting(
         ("straight",),
         "--suite",
-        "straight | diverse | straight-large | straight-curled | diverse-opposite | a suite folder | a target file; "
-        "repeatable.",
+        "straight | diverse | straight-large | straight-curled | straight-s-shape | diverse-opposite | a suite "
+        "folder | a target file; repeatable.",
         short="-s",
     )
     stiffness_scales: tuple[float, ...] = setting(

@@ -29,6 +29,7 @@ import json
 import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
+from functools import partial
 from pathlib import Path
 from typing import Any, Literal
 
@@ -63,6 +64,7 @@ SHIPPED = {
     "diverse": "eval_diverse",
     "straight-large": "eval_straight_large",
     "straight-curled": "eval_straight_curled",
+    "straight-s-shape": "eval_straight_s_shape",
     "diverse-opposite": "eval_diverse_opposite",
 }
 """The shipped suites by name (``dlotk eval --suite NAME``): the two of Table I and the harder tiers."""
@@ -72,6 +74,7 @@ SHIPPED_SEEDS = {
     "straight-large": 20_261_223,
     "straight-curled": 20_261_224,
     "diverse-opposite": 20_261_225,
+    "straight-s-shape": 20_261_226,
 }
 """Seeds of the shipped suites (``dlotk dataset suite --kind K [--tier T] --seed S``)."""
 
@@ -298,7 +301,7 @@ def bend(X: np.ndarray) -> float:
     return float(np.mean((X - X[0]) @ normal))
 
 
-TIERS = ("standard", "large", "curled", "opposite")
+TIERS = ("standard", "large", "curled", "s-shape", "opposite")
 """Difficulty tiers of a generated suite (``--tier``; see :class:`SuiteConfig`)."""
 LARGE_STEPS = (60, 150)
 """Steps of each scripted walk of the ``large`` tier (the standard tier's: 15-60)."""
@@ -308,6 +311,12 @@ CURL_SPAN = (0.2, 0.45)
 """Gripper distance of a ``curled`` target, as a fraction of the DLO length."""
 CURL_YAW = (1.1, 1.9)
 """How far (rad) each gripper of a ``curled`` target is turned towards the other."""
+S_SPAN = (0.55, 0.8)
+"""Gripper distance of an ``s-shape`` target, as a fraction of the DLO length."""
+S_YAW = (0.95, 1.3)
+"""How far (rad) both grippers of an ``s-shape`` target are turned, the same way."""
+S_LOBE = 0.04
+"""Least distance (m) of an ``s-shape`` target's keypoints from its chord on either side."""
 ARC_SPAN = (0.5, 0.75)
 """Gripper distance of an ``opposite`` case's initial arc, as a fraction of the DLO length."""
 ARC_YAW = (0.8, 1.4)
@@ -330,7 +339,10 @@ class SuiteConfig:
         tier: ``"standard"`` (the shipped suites' walks), ``"large"`` (walks of
             :data:`LARGE_STEPS` steps, initial error in :data:`LARGE_ERROR`) or ``"curled"`` (a
             planned drive from the straight start to a curl: ends 0.2-0.45 L apart, turned
-            1.1-1.9 rad towards each other, then a few scripted steps; ``kind`` straight only) or
+            1.1-1.9 rad towards each other, then a few scripted steps; ``kind`` straight only),
+            ``"s-shape"`` (``kind`` straight only: both ends turned 0.95-1.3 rad the same way at
+            a long span, then closed to 0.55-0.8 L, so the DLO takes an S with lobes of at least
+            40 mm on both sides of its chord) or
             ``"opposite"`` (``kind`` diverse only, every case opposite-curvature: a planned drive
             from straight to a strong arc (ends 0.5-0.75 L apart, turned 0.8-1.4 rad towards
             each other, shifted up to 60 mm) and a few scripted steps give the initial state; a
@@ -363,8 +375,9 @@ class SuiteConfig:
         "standard",
         "--tier",
         "standard | large (initial error 150-300 mm, longer walks) | curled (strongly curled targets, "
-        "ends close together, from the straight start) | opposite (--kind diverse: strong arcs to their "
-        "mirror image, the DLO snapping through).",
+        "ends close together, from the straight start) | s-shape (S-shaped targets, a lobe on each side, "
+        "from the straight start) | opposite (--kind diverse: strong arcs to their mirror image, the DLO "
+        "snapping through).",
         choices=TIERS,
     )
     cases: int = setting(50, "--cases", "Number of cases.", short="-n", lo=1, hi=100_000)
@@ -414,8 +427,8 @@ class SuiteConfig:
     def __post_init__(self) -> None:
         check_settings(self)
         self.transform  # noqa: B018 - validates units, align, dims and center
-        if self.tier == "curled" and self.kind != "straight":
-            raise ValueError("tier='curled' starts from the straight DLO; use kind='straight'")
+        if self.tier in ("curled", "s-shape") and self.kind != "straight":
+            raise ValueError(f"tier={self.tier!r} starts from the straight DLO; use kind='straight'")
         if self.tier == "opposite" and self.kind != "diverse":
             raise ValueError("tier='opposite' starts from a curved DLO; use kind='diverse'")
         if self.init != "straight" and not (":" in self.init and all(self.init.split(":", 1))):
@@ -507,6 +520,8 @@ def _generate_case(
             return None
     elif cfg.tier == "opposite":
         return _opposite_case(env, rng, run, trace)
+    elif cfg.tier == "s-shape":
+        return _s_case(env, rng, run, trace)
     elif not run(phase()):
         return None
     init_step = 0
@@ -540,6 +555,47 @@ def _generate_case(
     return trace, init_step
 
 
+def _bounded_towards(goal: np.ndarray, bound: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """One step from poses ``r`` straight towards ``goal``, each component within ``bound``."""
+    return np.clip(goal - r, -bound, bound)
+
+
+def chord_lobes(X: np.ndarray) -> tuple[float, float]:
+    """The largest distances (m) of the keypoints from the chord of the ends, left and right of it."""
+    X = np.asarray(X, dtype=np.float64)
+    chord = X[-1] - X[0]
+    normal = np.array([-chord[1], chord[0]]) / max(float(np.linalg.norm(chord)), 1e-9)
+    d = (X - X[0]) @ normal
+    return float(max(d.max(), 0.0)), float(max(-d.min(), 0.0))
+
+
+def _s_case(
+    env: DLOShapeEnv,
+    rng: np.random.Generator,
+    run: Callable[[int, Callable[[np.ndarray], np.ndarray] | None], bool],
+    trace: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], int] | None:
+    """An ``s-shape`` case from the straight start: both ends turned the same way, then closed.
+
+    Turned at once while closing, the DLO buckles into one big lobe (development probe: lobes
+    of 128 and 33 mm); turned first at a long span, it takes the S (88 and 77 mm).
+    """
+    length, bound = env.config.material.length, env.config.step_bounds()
+    span, yaw = rng.uniform(*S_SPAN) * length, rng.uniform(*S_YAW) * float(rng.choice([-1.0, 1.0]))
+    cx, cy = rng.uniform(-ARC_OFFSET, ARC_OFFSET, 2)
+    turned = np.array([[cx - TURN_SPAN * length / 2, cy, yaw], [cx + TURN_SPAN * length / 2, cy, yaw]])
+    goal = np.array([[cx - span / 2, cy, yaw], [cx + span / 2, cy, yaw]])
+    for pose in (turned, goal):
+        steps = int(np.ceil(np.max(np.abs(pose - env.r) / bound)))
+        if not run(steps, partial(_bounded_towards, pose, bound)):
+            return None
+    if not run(int(rng.integers(0, 6)), None):
+        return None
+    if min(chord_lobes(env.X)) < S_LOBE or env.rules.safety(env.r, env.X):
+        return None
+    return trace, 0
+
+
 def _opposite_case(
     env: DLOShapeEnv,
     rng: np.random.Generator,
@@ -560,7 +616,7 @@ def _opposite_case(
     mirror = arc * np.array([1.0, 1.0, -1.0])
 
     def towards(goal: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
-        return lambda r: np.clip(goal - r, -bound, bound)
+        return partial(_bounded_towards, goal, bound)
 
     def steps_to(goal: np.ndarray) -> int:
         return int(np.ceil(np.max(np.abs(goal - env.r) / bound)))
