@@ -4,8 +4,8 @@ buffer layout and mixing, and learning a small goal-reaching task."""
 from __future__ import annotations
 
 import itertools
-from functools import partial
 import math
+from functools import partial
 from pathlib import Path
 from typing import Any
 
