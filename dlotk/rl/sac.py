@@ -14,6 +14,9 @@ averaging, automatic entropy tuning, tanh-squashed Gaussian policy), with these 
 * **Observation normalisation** with running statistics (see :class:`ObsNormalizer`).
 * **Truncation.** The target uses ``(1 - terminated)``; batches carry no ``done`` or
   ``truncated`` (see :mod:`dlotk.rl.buffers`), so a time limit always bootstraps.
+* **Concurrent halves.** :meth:`SAC.update_many`, the trainer's block of updates, runs each
+  update's critic half and actor half on two worker threads (on a CPU with two or more torch
+  threads), with the same result as :meth:`SAC.update` (``benchmarks/bench_sac.py``).
 * **Own random generator.** Policy noise comes from a ``torch.Generator`` saved in the
   checkpoint, so a loaded agent acts and updates exactly as the saved one would have.
 """
