@@ -23,6 +23,8 @@ HELP = """Evaluate controllers on the fixed evaluation suites (the paper's Table
 
 Each case runs up to --max-steps steps (0.2 s each) from its initial state; success is an error below 10 mm. Every episode is logged to OUT/episodes (MCAP); the comparison table (average minimum error, successes, average minimum error and time to 10 mm over the successes) is printed and saved as OUT/results.md and OUT/results.csv; OUT/curves/ holds one error-curve PNG per case and OUT/replay.rrd the rerun recording. Several --controller options give one comparison table, and so do several --protocol options: toolkit (every command through the rig's safety layer, the two-stage stall handover after 20 steps; the defaults) and paper (the controllers' raw commands, the paper's switching rule alone; the same as --no-shield --stall-steps 0). Without --policy the shipped policies in datasets/policies/ are used (the one trained from the suite's initial condition).
 
+--live also streams every episode to a rerun viewer as it runs (the shape, the target, the grippers, the commands and the error curve), besides the MCAP files; it needs --workers 1. A viewer is spawned on 127.0.0.1:9876 (one already open there is reused), or --live-url rerun+http://HOST:PORT/proxy names one already open, on this machine unless --live-any-host is given.
+
 Suites: straight (50 targets from the straight DLO), diverse (50 initial shapes and targets, opposite-curvature cases tagged), the harder tiers straight-large (initial error 150-300 mm), straight-curled (strong curls, ends close together), straight-s-shape (S shapes, a lobe each side) and diverse-opposite (strong arcs to their mirror image), a suite folder from `dlotk dataset suite`, or your own target file (.npy (N,13,2) or .csv, 26 numbers a line, or another tool's shapes with any point count, 2D or 3D, resampled to the 13 keypoints; each target from the straight start; a target the grippers cannot hold is skipped with the reason, or with --strict refuses the file; `dlotk dataset suite --from-shapes` also scales and places them).
 
 Examples:
@@ -36,6 +38,8 @@ Examples:
   dlotk eval -c two-stage --suite diverse --stiffness-scale 10 --out runs/stiff
 
   dlotk eval -c servo --suite my_targets.csv --cases 5 --out runs/mine
+
+  dlotk eval -c two-stage -c servo --suite diverse --cases 2 --workers 1 --live --out runs/eval-live
 
   dlotk eval -c two-stage --suite straight --backend ray --address HEAD:6379 --out runs/ray
 """

@@ -25,11 +25,17 @@ The loop runs at the camera's rate: every frame is tracked (13 coloured markers)
 
 Targets: a target file (.npy (N,13,2) or .csv, 26 numbers a line), a suite folder, or straight / diverse (the shipped suites; in the twin each case starts from its initial state, on hardware from wherever the DLO is). OUT gets episodes/ (MCAP with camera frames, tracking, commands, timings, calibration), results.md/.csv/.jsonl, curves/ (PNG), replay.rrd and run.json (accuracy and latency budget).
 
+--live also streams the run to a rerun viewer while it goes: the camera frames (those --image-every logs), the tracked and target shapes, the grippers, the commands and the error curve, besides the MCAP files. A viewer is spawned on 127.0.0.1:9876 (one already open there is reused); --live-url rerun+http://HOST:PORT/proxy streams to one already open instead, on this machine unless --live-any-host is given (the stream is not encrypted; an ssh tunnel keeps it on loopback). A viewer that cannot open or be reached fails the command before anything is written; one that goes away during the run does not stop it.
+
 Examples:
 
   dlotk run --rig sim-twin --controller two-stage --target straight --cases 3 --out runs/twin
 
   dlotk run --rig sim-twin --target diverse --cases 2 --occlude 6 --occlude-from 30 --occlude-until 60 --out runs/twin-occl
+
+  dlotk run --rig sim-twin --target straight --cases 2 --live --out runs/twin-live
+
+  dlotk run --rig sim-twin --target straight --cases 2 --live-url rerun+http://127.0.0.1:9876/proxy --out runs/twin-live-url
 
   dlotk run --rig lab.toml --controller two-stage --policy datasets/policies/two_stage_straight.pt --target my_targets.csv --dry-run --out runs/dry
 

@@ -46,3 +46,30 @@ def replay_setting() -> Any:
 def workers_setting() -> Any:
     """``--workers``/``-w``: the processes an evaluation's cases run in."""
     return setting(2, "--workers", "Processes the cases run in.", short="-w", lo=1, hi=256)
+
+
+def live_setting() -> Any:
+    """``--live``: stream the run to a rerun viewer as it goes (:mod:`dlotk.viz.live`)."""
+    return setting(
+        False,
+        "--live",
+        "Stream every step to a rerun viewer while the run goes (spawned, bound to 127.0.0.1), besides the MCAP files.",
+    )
+
+
+def live_url_setting() -> Any:
+    """``--live-url``: the viewer to stream to instead of spawning one (implies ``--live``)."""
+    return setting(
+        None,
+        "--live-url",
+        "Stream to the rerun viewer already open at this URL, e.g. rerun+http://127.0.0.1:9876/proxy (implies --live; loopback only).",
+    )
+
+
+def live_any_host_setting() -> Any:
+    """``--live-any-host``: take a ``--live-url`` whose host is not this machine."""
+    return setting(
+        False,
+        "--live-any-host",
+        "Let --live-url name another machine (the stream, camera images included, is not encrypted).",
+    )

@@ -18,12 +18,15 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dlotk.constants import EPS_SUCCESS
 from dlotk.errors import DlotkError
 from dlotk.eval.episode_settings import (
     eps_setting,
+    live_any_host_setting,
+    live_setting,
+    live_url_setting,
     max_steps_setting,
     plots_setting,
     replay_setting,
@@ -41,6 +44,9 @@ from dlotk.provenance import provenance
 from dlotk.scale import BACKENDS, check_backend, ray_session, require_ray
 from dlotk.settings import check_settings, setting
 from dlotk.sim.config import EnvConfig
+
+if TYPE_CHECKING:
+    from dlotk.viz.live import LiveView
 
 PROTOCOLS = {"toolkit": (True, 20), "paper": (False, 0)}
 """Named protocols, ``--protocol NAME``: (safety layer on every command, two-stage stall
@@ -90,6 +96,10 @@ class EvalConfig:
         skip_bad: A dataset given as ``--suite``: leave its unreadable episode files out.
         strict: A target file given as ``--suite``: refuse it if any target cannot be held
             (otherwise those are skipped, with a warning each).
+        live: Stream every episode to a rerun viewer as it runs (:mod:`dlotk.viz.live`);
+            needs ``workers=1`` and the local backend. Set by ``live_url`` too.
+        live_url: The viewer to stream to (``rerun+http://HOST:PORT/proxy``); ``None``: spawn one.
+        live_any_host: Take a ``live_url`` whose host is not loopback.
     """
 
     out: Path
@@ -157,8 +167,13 @@ class EvalConfig:
         "A target file as --suite: refuse it if any target cannot be held (default: skip those, with a warning each).",
         commands=("eval",),
     )
+    live: bool = live_setting()
+    live_url: str | None = live_url_setting()
+    live_any_host: bool = live_any_host_setting()
 
     def __post_init__(self) -> None:
+        from dlotk.viz.live import check_live_settings  # no rerun import: only the URL is parsed
+
         if not self.controllers:
             raise ValueError("no controllers given; give at least one")
         if not self.suites:
@@ -174,6 +189,13 @@ class EvalConfig:
         if self.protocols and (not self.shield or self.stall_steps != PROTOCOLS["toolkit"][1]):
             raise ValueError(
                 "--protocol sets the safety layer and the stall handover itself; leave out --no-shield and --stall-steps"
+            )
+        object.__setattr__(self, "live", check_live_settings(self.live, self.live_url, self.live_any_host))
+        if self.live and (self.workers != 1 or self.backend != "local"):
+            # Episodes in other processes (or Ray tasks) cannot stream to this process's viewer.
+            raise ValueError(
+                f"live=True shows the episodes of one local process; give workers=1 (not {self.workers})"
+                + (f" and backend=local (not {self.backend})" if self.backend != "local" else "")
             )
 
     def conditions(self) -> list[tuple[str, bool, int]]:
@@ -362,13 +384,35 @@ def evaluate(
 
     With ``backend="ray"`` the cluster is joined (or a local one started) after the inputs
     are checked and before anything is written.
+
+    With ``live`` set, the live view opens (a viewer spawned or connected to) after the inputs
+    are checked and before anything is written, and is closed at the end; the viewer stays.
+
+    Raises:
+        DlotkError: Bad input (see :func:`prepare`), or a live view that cannot open.
     """
     plan = config if isinstance(config, EvalPlan) else prepare(config, suites)
-    with ray_session(plan.config.backend, plan.config.address, plan.config.workers):
-        return _evaluate(plan, progress)
+    cfg = plan.config
+    from dlotk.viz.live import open_live
+
+    live = open_live(
+        cfg.live, cfg.live_url, cfg.live_any_host, camera=False, recording_name=cfg.command, echo=_echo
+    )
+    try:
+        with ray_session(cfg.backend, cfg.address, cfg.workers):
+            return _evaluate(plan, progress, live)
+    finally:
+        if live is not None:
+            live.close()
 
 
-def _evaluate(plan: EvalPlan, progress: ProgressFn | None) -> EvalReport:
+def _echo(message: str) -> None:
+    import sys
+
+    print(message, file=sys.stderr)
+
+
+def _evaluate(plan: EvalPlan, progress: ProgressFn | None, live: LiveView | None = None) -> EvalReport:
     config, suites, specs = plan.config, plan.suites, plan.specs
     from dlotk.logs.dataset import Dataset  # pyarrow (and rerun below): loaded only when an evaluation runs
 
@@ -437,6 +481,7 @@ def _evaluate(plan: EvalPlan, progress: ProgressFn | None) -> EvalReport:
                             config.backend,
                             config.address,
                             again,
+                            live,
                         )
                         retried.extend(f"{suite.name}/{c}/{name}/{case}" for case in again)
                         wall = time.perf_counter() - t0

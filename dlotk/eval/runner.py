@@ -48,6 +48,7 @@ from dlotk.sim.safety import safe_increment
 
 if TYPE_CHECKING:
     from dlotk.logs.writer import EpisodeWriter
+    from dlotk.viz.live import LiveEpisode, LiveView
 
 BATCHED = ("mpc",)
 """Controllers whose cases run side by side in one process (one batched decision per step)."""
@@ -167,8 +168,12 @@ def run_lockstep(
     cfg: RunConfig,
     envs: list[DLOShapeEnv],
     writers: list[EpisodeWriter | None],
+    live: LiveView | None = None,
 ) -> list[CaseResult]:
     """Episodes of ``cases`` side by side, one env (and writer or ``None``) each.
+
+    With ``live`` every episode is also streamed to that live view (:mod:`dlotk.viz.live`),
+    under its writer's episode id (or ``controller-case`` without one).
 
     A controller with ``act_batch`` (gradient MPC) decides for every running episode in one
     call; any other acts on them one after another, which is the same as running them apart.
@@ -188,6 +193,7 @@ def run_lockstep(
     stages: list[list[str]] = [[] for _ in range(n)]
     decide: list[list[float]] = [[] for _ in range(n)]
     ends = ["time_limit"] * n
+    shown: list[LiveEpisode | None] = [None] * n
     for i, (case, env, writer) in enumerate(zip(cases, envs, writers, strict=True)):
         obs[i], info = env.reset(
             seed=cfg.seed, options={"state": (case.init_X, case.init_r), "goal": case.goal}
@@ -195,6 +201,12 @@ def run_lockstep(
         errors[i].append(info["error"])
         if writer is not None:
             writer.reset(env.time, env.X, env.r, env.goal, info["error"])
+        if live is not None:
+            eid = writer.episode_id if writer is not None else f"{spec_name}-{case.case_id}"
+            corners = [[(b.x[0], b.y[0]), (b.x[1], b.y[1])] for b in env.config.boxes]
+            started = live.episode(eid, [env.goal, env.X, np.asarray(corners)])
+            started.reset(env.time, env.X, env.r, env.goal, info["error"])
+            shown[i] = started
     if not batched:
         controller.reset(cases[0].goal)
     running = list(range(n))
@@ -232,6 +244,8 @@ def run_lockstep(
                     trunc,
                     stage,
                 )
+            if (view := shown[i]) is not None:
+                view.step(env.time, env.X, env.r, info["error"], info["dr"], stage)
             if term or trunc:
                 ends[i] = info["end_reason"] or "time_limit"
             else:
@@ -244,6 +258,8 @@ def run_lockstep(
         w = writers[i]
         if w is not None:
             w.close(ends[i])
+        if (ended := shown[i]) is not None:
+            ended.end(ends[i], errors[i][-1])
         out.append(
             CaseResult(
                 case.case_id,
@@ -266,9 +282,16 @@ _BUILT: dict[tuple[ControllerSpec, EnvConfig], tuple[list[Any], Any]] = {}
 
 
 def _worker(
-    spec: ControllerSpec, cases: list[tuple[EvalCase, str | None]], cfg: RunConfig, threads: int = 1
+    spec: ControllerSpec,
+    cases: list[tuple[EvalCase, str | None]],
+    cfg: RunConfig,
+    threads: int = 1,
+    live: LiveView | None = None,
 ) -> list[CaseResult]:
-    """Run ``cases`` (each with its episode id) in this process: side by side for a batched controller, else in order."""
+    """Run ``cases`` (each with its episode id) in this process: side by side for a batched controller, else in order.
+
+    ``live`` (only in the evaluation's own process) streams every episode to a live view.
+    """
     import torch
 
     from dlotk.logs.dataset import Dataset  # pyarrow: only where episodes are logged
@@ -309,6 +332,7 @@ def _worker(
                     replace(cfg, env=env_cfg),
                     envs[: len(group)],
                     writers,
+                    live,
                 )
             )
         except BaseException:
@@ -339,13 +363,22 @@ def run_suite(
     backend: str = "local",
     address: str | None = None,
     retried: list[str] | None = None,
+    live: LiveView | None = None,
 ) -> list[CaseResult]:
     """Every case of ``suite`` with one controller, over ``workers`` processes; results in case order.
 
     With ``backend="ray"`` the same tasks run as Ray tasks (see :mod:`dlotk.scale`), at
     ``address`` or on a local cluster of ``workers`` CPUs; the case ids of tasks rerun after
-    their worker died are appended to ``retried``.
+    their worker died are appended to ``retried``. ``live`` streams every episode to a live
+    view (:mod:`dlotk.viz.live`); it needs one local worker, which runs in this process.
+
+    Raises:
+        ValueError: ``live`` with more than one worker or another backend.
     """
+    if live is not None and (workers != 1 or backend != "local"):
+        raise ValueError(
+            f"a live view needs workers=1 and backend=local, got workers={workers} backend={backend}"
+        )
     from dlotk.logs.dataset import Dataset
 
     ids: list[str | None] = [None] * len(suite)
@@ -368,7 +401,7 @@ def run_suite(
     if workers == 1:
         results = []
         for task in tasks:  # in this process, so the progress bar moves with every task
-            for r in _worker(spec, task, cfg, threads=1):
+            for r in _worker(spec, task, cfg, threads=1, live=live):
                 results.append(r)
                 report(r)
         return results

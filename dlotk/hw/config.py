@@ -37,6 +37,9 @@ from dlotk.constants import CONTROLLERS, EPS_SUCCESS, N_KEYPOINTS
 from dlotk.errors import DlotkError
 from dlotk.eval.episode_settings import (
     eps_setting,
+    live_any_host_setting,
+    live_setting,
+    live_url_setting,
     max_steps_setting,
     plots_setting,
     replay_setting,
@@ -675,6 +678,10 @@ class RigRunConfig:
         refuse_at: Twin: command numbers the left arm refuses (a protective stop).
         plots: Write the error-curve PNGs.
         replay: Write the rerun recording.
+        live: Stream every frame and decision to a rerun viewer as the run goes
+            (:mod:`dlotk.viz.live`), besides the MCAP files. Set by ``live_url`` too.
+        live_url: The viewer to stream to (``rerun+http://HOST:PORT/proxy``); ``None``: spawn one.
+        live_any_host: Take a ``live_url`` whose host is not loopback.
         command: The command line, recorded with every episode.
     """
 
@@ -715,10 +722,16 @@ class RigRunConfig:
     )
     plots: bool = plots_setting()
     replay: bool = replay_setting()
+    live: bool = live_setting()
+    live_url: str | None = live_url_setting()
+    live_any_host: bool = live_any_host_setting()
     command: str = "dlotk run"
 
     def __post_init__(self) -> None:
+        from dlotk.viz.live import check_live_settings  # no rerun import: only the URL is parsed
+
         check_settings(self)
+        object.__setattr__(self, "live", check_live_settings(self.live, self.live_url, self.live_any_host))
         if self.controller == "mpc" and self.rig != SIM_TWIN:
             # About 0.75 s a decision (benchmarks/bench_control.py) against a 0.2 s decision
             # period: the camera's frames would pile up unread and the watchdog would stop the arms.

@@ -32,7 +32,7 @@ import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -52,6 +52,9 @@ from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import make_observation
 from dlotk.sim.rules import EpisodeRules
 from dlotk.sim.shapes import shape_error
+
+if TYPE_CHECKING:
+    from dlotk.viz.live import LiveEpisode
 
 
 @dataclass
@@ -91,6 +94,8 @@ class _Recorder:
         world: The twin's world (true shapes, the simulated clock), or ``None``.
         status: Called every frame: the decisions done of ``max_steps``, the stage as the phase,
             and ``error`` (m), ``lost`` and the frame's index as live figures.
+        shown: The episode in a live view (:mod:`dlotk.viz.live`), or ``None``: it gets the
+            reset, every frame's tracking, the JPEGs the file gets and every decision.
     """
 
     def __init__(
@@ -101,6 +106,7 @@ class _Recorder:
         writer: EpisodeWriter | None,
         world: TwinWorld | None,
         status: ProgressFn | None,
+        shown: LiveEpisode | None = None,
     ) -> None:
         self.rig, self.cfg, self.goal, self.writer, self.world, self.status = (
             rig,
@@ -110,6 +116,7 @@ class _Recorder:
             world,
             status,
         )
+        self.shown = shown
         self.errors: list[float] = []
         self.true_errors: list[float] = []
         self.stages: list[str] = []
@@ -137,6 +144,8 @@ class _Recorder:
         self._errors(float(shape_error(X, self.goal)))
         if self.writer is not None:
             self.writer.reset(self.clock(obs), X, r, self.goal, self.errors[-1])
+        if self.shown is not None:
+            self.shown.reset(self.clock(obs), X, r, self.goal, self.errors[-1])
         zero = np.zeros((2, 3))
         self.frame(0, obs, zero, zero, 0.0, 0.0, "")
 
@@ -178,11 +187,18 @@ class _Recorder:
             self.rms.append(float(np.sqrt(np.mean(np.sum((tr.X - self.world.X) ** 2, axis=1)))))
         if self.writer is not None:
             self.writer.rig_frame(t, fields)
-            if self.cfg.image_every and self.n_frames % self.cfg.image_every == 0:
-                quality = [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality]
-                ok, jpg = cv2.imencode(".jpg", obs.frame.image, quality)
-                if ok:
+        if self.shown is not None:
+            self.shown.frame(t, obs.frame.index, tr.X, obs.r, tr.visible)
+        if (self.writer is not None or self.shown is not None) and (
+            self.cfg.image_every and self.n_frames % self.cfg.image_every == 0
+        ):
+            quality = [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality]
+            ok, jpg = cv2.imencode(".jpg", obs.frame.image, quality)
+            if ok:
+                if self.writer is not None:
                     self.writer.image(t, jpg.tobytes())
+                if self.shown is not None:
+                    self.shown.image(t, obs.frame.index, jpg.tobytes())
         self.n_frames += 1
         if self.status is not None:
             live = {
@@ -210,11 +226,15 @@ class _Recorder:
             self.writer.step(
                 self.clock(obs), obs.tracking.X, obs.r, self.goal, e, total, reward, terms, term, trunc, stage
             )
+        if self.shown is not None:
+            self.shown.step(self.clock(obs), obs.tracking.X, obs.r, e, total, stage)
 
     def finish(self, case: EvalCase, name: str, end: str, message: str) -> RigEpisode:
         """Close the episode file with ``end`` and sum the episode up."""
         cfg, writer = self.cfg, self.writer
         path = writer.close(end) if writer is not None else None
+        if self.shown is not None:
+            self.shown.end(end, self.errors[-1] if self.errors else None)
         result = CaseResult(
             case.case_id,
             name,
@@ -248,11 +268,13 @@ def run_episode(
     world: TwinWorld | None = None,
     status: ProgressFn | None = None,
     name: str = "rig",
+    shown: LiveEpisode | None = None,
 ) -> RigEpisode:
     """One episode of ``controller`` towards ``case.goal`` on a connected rig.
 
     On the twin (``world`` given) the DLO is first put in the case's initial state; on the
-    rig it starts wherever it is.
+    rig it starts wherever it is. ``shown`` (a live view's episode, :mod:`dlotk.viz.live`)
+    gets every frame and decision too; the episode file is written the same either way.
 
     Raises:
         DlotkError: Ctrl-C (after both arms stopped and the episode was saved).
@@ -273,7 +295,7 @@ def run_episode(
     # state; on the rig a person may have moved it), and act on stale markers meanwhile.
     rig.tracker.reset()
     executed = getattr(controller, "executed", None)
-    rec = _Recorder(rig, cfg, goal, writer, world, status)
+    rec = _Recorder(rig, cfg, goal, writer, world, status, shown)
     end, message = "time_limit", ""
     try:
         obs = rig.observe(cfg.frame_timeout)

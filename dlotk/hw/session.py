@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -53,6 +53,9 @@ from dlotk.progress import ProgressFn
 from dlotk.provenance import provenance
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import make_observation
+
+if TYPE_CHECKING:
+    from dlotk.viz.live import LiveView
 
 TWIN_MAX_SPEED = 0.075
 """The twin's arms' planar speed limit (m/s): a step of the simulator may move a gripper 10 mm
@@ -163,9 +166,13 @@ def run_rig(
 ) -> RunReport:
     """Run ``config`` (see :class:`RigRunConfig`); every target is one logged episode.
 
+    With ``config.live`` the live view (:mod:`dlotk.viz.live`) opens once the inputs are
+    checked, before any device is touched or anything written, and gets every frame and
+    decision besides the episode files; it is closed at the end (the viewer stays open).
+
     Raises:
         DlotkError: Bad input (rig file, targets, policy, output folder), checked before any
-            device is touched.
+            device is touched; a live view that cannot open.
     """
     rig_cfg = sim_twin_config(config.faults) if config.is_twin else load_rig_config(config.rig)
     env = rig_cfg.env()
@@ -188,15 +195,43 @@ def run_rig(
     controller.reset(first.goal)
     controller.act(make_observation(first.init_X, first.init_r, first.goal))
     rig, world, calibration = open_rig(rig_cfg, config.faults, config.dry_run, echo)
-    # Connected before anything is written: a camera or arm that cannot be reached fails the
-    # command with nothing left behind, so the same --out works once the hardware is there.
-    rig.connect()
+    from dlotk.viz.live import open_live  # rerun: loaded only once the view opens
+
+    # Opened before anything is written, like the rig: a viewer that cannot be reached fails
+    # the command with nothing left behind.
+    live = open_live(
+        config.live,
+        config.live_url,
+        config.live_any_host,
+        camera=True,
+        recording_name=config.command,
+        echo=echo,
+    )
     try:
-        return _run_connected(
-            config, rig_cfg, env, suite, spec, controller, rig, world, calibration, loop, status, echo
-        )
+        # Connected before anything is written: a camera or arm that cannot be reached fails the
+        # command with nothing left behind, so the same --out works once the hardware is there.
+        rig.connect()
+        try:
+            return _run_connected(
+                config,
+                rig_cfg,
+                env,
+                suite,
+                spec,
+                controller,
+                rig,
+                world,
+                calibration,
+                loop,
+                status,
+                echo,
+                live,
+            )
+        finally:
+            rig.disconnect()
     finally:
-        rig.disconnect()
+        if live is not None:
+            live.close()
 
 
 def _run_connected(
@@ -212,6 +247,7 @@ def _run_connected(
     loop: LoopConfig,
     status: ProgressFn | None,
     echo: Callable[[str], Any],
+    live: LiveView | None = None,
 ) -> RunReport:
     """The part of :func:`run_rig` that runs on a connected rig."""
     from dlotk.logs.dataset import Dataset  # pyarrow (and rerun below): loaded only when a run starts
@@ -248,7 +284,14 @@ def _run_connected(
         writer = ds.writer(eid, ep_meta, visuals=True)
         writer.attach(schema.CALIBRATION_ATTACHMENT, "application/json", calib_json)
         writer.attach("rig.json", "application/json", rig_json)
-        episodes.append(run_episode(rig, controller, case, env, loop, writer, world, status, spec.name))
+        shown = None
+        if live is not None:
+            corners = [[(a.box.x[0], a.box.y[0]), (a.box.x[1], a.box.y[1])] for a in rig_cfg.arms]
+            bounds = [case.goal, np.asarray(corners)] + ([case.init_X] if world is not None else [])
+            shown = live.episode(eid, bounds)
+        episodes.append(
+            run_episode(rig, controller, case, env, loop, writer, world, status, spec.name, shown)
+        )
         stop = episodes[-1].end_reason in ("safety_stop", "hardware_error")
         if stop and world is None:
             # On hardware a safety stop ends the run: the next target would set the arms

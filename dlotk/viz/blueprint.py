@@ -56,6 +56,9 @@ class EpisodePaths:
         stage: Controller or stage that acted at each step (TextLog).
         outcome: One TextLog entry at the last step saying why the episode ended.
         config: The episode configuration as a markdown TextDocument (static).
+        camera: The camera's frames (JPEG), in a live view of a rig run (:mod:`dlotk.viz.live`).
+        command: The increment commanded at each step, one series per gripper and axis
+            (live view).
 
     """
 
@@ -73,6 +76,8 @@ class EpisodePaths:
     stage: str
     outcome: str
     config: str
+    camera: str
+    command: str
 
     @classmethod
     def of(cls, episode_id: str) -> EpisodePaths:
@@ -94,6 +99,8 @@ class EpisodePaths:
             stage=f"{root}/stage",
             outcome=f"{root}/outcome",
             config=f"{root}/config",
+            camera=f"{root}/camera",
+            command=f"{root}/command",
         )
 
     def reward_series(self, name: str) -> str:
@@ -184,5 +191,56 @@ def replay_blueprint(
         rrb.Horizontal(tabs, rrb.Vertical(error, stage, row_shares=[3, 2]), column_shares=[3, 2]),
         rrb.TimePanel(timeline=SIM_TIME),
         # Without this the viewer adds its own views for every entity on top of ours.
+        auto_views=False,
+    )
+
+
+def live_blueprint(
+    episode_id: str, episode_ids: Sequence[str], camera: bool, bounds: Bounds2D | None = None
+) -> rrb.Blueprint:
+    """Layout of a live view (:mod:`dlotk.viz.live`) while episode ``episode_id`` runs.
+
+    Args:
+        episode_id: The episode running now: its camera, scene, commands and stage are shown.
+        episode_ids: Every episode so far (this one included): their error curves overlay.
+        camera: Whether the run has a camera (``dlotk run``) to show beside the scene.
+        bounds: Region the scene view shows; ``None`` lets the viewer fit the data.
+
+    Returns:
+        A blueprint with the camera (if any) above the scene on the left and, on the right,
+        the shape error of every episode so far above the current episode's commands and
+        stage. The time panel follows the :data:`SIM_TIME` timeline as data comes in.
+    """
+    paths = EpisodePaths.of(episode_id)
+    scene = rrb.Spatial2DView(
+        origin=paths.scene,
+        name=f"{episode_id}: scene (table frame, x right, y up)",
+        visual_bounds=(
+            rrb.VisualBounds2D(x_range=list(bounds.x_range), y_range=list(bounds.y_range))
+            if bounds is not None
+            else None
+        ),
+    )
+    left: rrb.Container | rrb.View = scene
+    if camera:
+        image = rrb.Spatial2DView(origin=paths.camera, name=f"{episode_id}: camera")
+        left = rrb.Vertical(image, scene, row_shares=[1, 1])
+    error = rrb.TimeSeriesView(
+        origin="/",
+        contents=[f"+ /{EpisodePaths.of(i).error_mm}" for i in episode_ids],
+        name="shape error e [mm]",
+        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop),
+    )
+    command = rrb.TimeSeriesView(
+        origin=paths.command,
+        name=f"{episode_id}: commands [mm, deg per step]",
+        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftBottom),
+    )
+    stage = rrb.TextLogView(
+        origin="/", contents=[f"+ /{paths.stage}", f"+ /{paths.outcome}"], name=f"{episode_id}: stage"
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(left, rrb.Vertical(error, command, stage, row_shares=[3, 2, 1]), column_shares=[3, 2]),
+        rrb.TimePanel(timeline=SIM_TIME, play_state="following"),
         auto_views=False,
     )
