@@ -511,12 +511,7 @@ def _generate_case(
         span, yaw = rng.uniform(*CURL_SPAN) * length, rng.uniform(*CURL_YAW)
         side = float(rng.choice([-1.0, 1.0]))  # which way the curl bulges
         curl = np.array([[-span / 2, 0.0, side * yaw], [span / 2, 0.0, -side * yaw]])
-
-        def towards(r: np.ndarray) -> np.ndarray:
-            return np.clip(curl - r, -bound, bound)
-
-        steps = int(np.ceil(np.max(np.abs(curl - env.r) / bound)))
-        if not run(steps, towards) or not run(int(rng.integers(0, 11))):
+        if not _drive(env, run, curl) or not run(int(rng.integers(0, 11))):
             return None
     elif cfg.tier == "opposite":
         return _opposite_case(env, rng, run, trace)
@@ -560,6 +555,15 @@ def _bounded_towards(goal: np.ndarray, bound: np.ndarray, r: np.ndarray) -> np.n
     return np.clip(goal - r, -bound, bound)
 
 
+def _drive(
+    env: DLOShapeEnv, run: Callable[[int, Callable[[np.ndarray], np.ndarray] | None], bool], pose: np.ndarray
+) -> bool:
+    """A planned drive of the grippers straight to ``pose``, in as many bounded steps as its largest move needs."""
+    bound = env.config.step_bounds()
+    steps = int(np.ceil(np.max(np.abs(pose - env.r) / bound)))
+    return run(steps, partial(_bounded_towards, pose, bound))
+
+
 def chord_lobes(X: np.ndarray) -> tuple[float, float]:
     """The largest distances (m) of the keypoints from the chord of the ends, left and right of it."""
     X = np.asarray(X, dtype=np.float64)
@@ -580,15 +584,13 @@ def _s_case(
     Turned at once while closing, the DLO buckles into one big lobe (development probe: lobes
     of 128 and 33 mm); turned first at a long span, it takes the S (88 and 77 mm).
     """
-    length, bound = env.config.material.length, env.config.step_bounds()
+    length = env.config.material.length
     span, yaw = rng.uniform(*S_SPAN) * length, rng.uniform(*S_YAW) * float(rng.choice([-1.0, 1.0]))
     cx, cy = rng.uniform(-ARC_OFFSET, ARC_OFFSET, 2)
     turned = np.array([[cx - TURN_SPAN * length / 2, cy, yaw], [cx + TURN_SPAN * length / 2, cy, yaw]])
     goal = np.array([[cx - span / 2, cy, yaw], [cx + span / 2, cy, yaw]])
-    for pose in (turned, goal):
-        steps = int(np.ceil(np.max(np.abs(pose - env.r) / bound)))
-        if not run(steps, partial(_bounded_towards, pose, bound)):
-            return None
+    if not all(_drive(env, run, pose) for pose in (turned, goal)):
+        return None
     if not run(int(rng.integers(0, 6)), None):
         return None
     if min(chord_lobes(env.X)) < S_LOBE or env.rules.safety(env.r, env.X):
@@ -608,20 +610,14 @@ def _opposite_case(
     through. Not every drive flips the DLO (it may stay on its branch); such draws are
     rejected by the bend check, so every kept target was reached by its logged episode.
     """
-    length, bound = env.config.material.length, env.config.step_bounds()
+    length = env.config.material.length
     span, yaw = rng.uniform(*ARC_SPAN) * length, rng.uniform(*ARC_YAW)
     side = float(rng.choice([-1.0, 1.0]))
     cx, cy = rng.uniform(-ARC_OFFSET, ARC_OFFSET, 2)
     arc = np.array([[cx - span / 2, cy, side * yaw], [cx + span / 2, cy, -side * yaw]])
     mirror = arc * np.array([1.0, 1.0, -1.0])
 
-    def towards(goal: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
-        return partial(_bounded_towards, goal, bound)
-
-    def steps_to(goal: np.ndarray) -> int:
-        return int(np.ceil(np.max(np.abs(goal - env.r) / bound)))
-
-    if not run(steps_to(arc), towards(arc)) or not run(int(rng.integers(0, 11)), None):
+    if not _drive(env, run, arc) or not run(int(rng.integers(0, 11)), None):
         return None
     X_a, init_step = env.X.copy(), len(trace)
     # Through the snap: pull the DLO nearly taut, turn the ends to the mirror's yaws while
@@ -630,9 +626,8 @@ def _opposite_case(
     ends = np.array([[-0.5], [0.5]]) * length
     taut = np.column_stack([cx + TAUT_SPAN * ends[:, 0], [cy, cy], [0.0, 0.0]])
     turned = np.column_stack([cx + TURN_SPAN * ends[:, 0], [cy, cy], mirror[:, 2]])
-    for goal in (taut, turned, mirror):
-        if not run(steps_to(goal), towards(goal)):
-            return None
+    if not all(_drive(env, run, pose) for pose in (taut, turned, mirror)):
+        return None
     if not run(int(rng.integers(0, 6)), None):
         return None
     X_b = env.X

@@ -122,10 +122,10 @@ class Bounds2D:
     y_range: tuple[float, float]
 
 
-def _scene_tab(episode_id: str, bounds: Bounds2D | None) -> rrb.Container:
-    paths = EpisodePaths.of(episode_id)
-    scene = rrb.Spatial2DView(
-        origin=paths.scene,
+def _scene_view(episode_id: str, bounds: Bounds2D | None) -> rrb.Spatial2DView:
+    """The 2D scene of one episode, in the table frame, within ``bounds`` (``None``: fitted)."""
+    return rrb.Spatial2DView(
+        origin=EpisodePaths.of(episode_id).scene,
         name=f"{episode_id}: scene (table frame, x right, y up)",
         # Fixed bounds: the camera would otherwise auto-fit to the first frame and cut off a
         # cable that later swings outside it. All episodes share them, so tabs compare 1:1.
@@ -135,6 +135,11 @@ def _scene_tab(episode_id: str, bounds: Bounds2D | None) -> rrb.Container:
             else None
         ),
     )
+
+
+def _scene_tab(episode_id: str, bounds: Bounds2D | None) -> rrb.Container:
+    paths = EpisodePaths.of(episode_id)
+    scene = _scene_view(episode_id, bounds)
     rewards = rrb.TimeSeriesView(
         origin=paths.reward,
         name=f"{episode_id}: reward terms",
@@ -212,15 +217,7 @@ def live_blueprint(
         stage. The time panel follows the :data:`SIM_TIME` timeline as data comes in.
     """
     paths = EpisodePaths.of(episode_id)
-    scene = rrb.Spatial2DView(
-        origin=paths.scene,
-        name=f"{episode_id}: scene (table frame, x right, y up)",
-        visual_bounds=(
-            rrb.VisualBounds2D(x_range=list(bounds.x_range), y_range=list(bounds.y_range))
-            if bounds is not None
-            else None
-        ),
-    )
+    scene = _scene_view(episode_id, bounds)
     left: rrb.Container | rrb.View = scene
     if camera:
         image = rrb.Spatial2DView(origin=paths.camera, name=f"{episode_id}: camera")
