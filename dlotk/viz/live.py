@@ -495,22 +495,13 @@ class LiveView:
             bounds_of: Point sets ``(..., 2)`` in the table frame the scene view should hold
                 (the target, the initial shape, the workspace boxes' corners); empty: fit.
         """
-        from dlotk.viz.blueprint import Bounds2D, live_blueprint
-        from dlotk.viz.replay import HEADING_LENGTH, to_view
+        from dlotk.viz.blueprint import live_blueprint
+        from dlotk.viz.replay import points_bounds
 
         if episode_id not in self.episode_ids:
             self.episode_ids.append(episode_id)
         ep = LiveEpisode(self, episode_id)
-        bounds = None
-        pts = [to_view(np.asarray(p, dtype=np.float64)).reshape(-1, 2) for p in bounds_of]
-        if pts:
-            allp = np.concatenate(pts)
-            allp = allp[np.all(np.isfinite(allp), axis=1)]
-            if len(allp):
-                pad = 0.05 + HEADING_LENGTH
-                lo, hi = allp.min(axis=0) - pad, allp.max(axis=0) + pad
-                bounds = Bounds2D((float(lo[0]), float(hi[0])), (float(lo[1]), float(hi[1])))
-        blueprint = live_blueprint(episode_id, self.episode_ids, self.camera, bounds)
+        blueprint = live_blueprint(episode_id, self.episode_ids, self.camera, points_bounds(bounds_of))
         self.guard(lambda: self.rec.send_blueprint(blueprint, make_active=True, make_default=True))
         return ep
 

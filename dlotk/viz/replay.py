@@ -152,12 +152,26 @@ def scene_bounds(episodes: Sequence[EpisodeData], margin: float = 0.05) -> Bound
         The bounds in view coordinates (y flipped), as the blueprint expects them.
 
     """
-    pts = np.concatenate(
-        [to_view(a).reshape(-1, 2) for ep in episodes for a in (ep.X, ep.goal, ep.r[..., :2])]
-    )
+    bounds = points_bounds([a for ep in episodes for a in (ep.X, ep.goal, ep.r[..., :2])], margin)
+    return Bounds2D((-0.5, 0.5), (-0.5, 0.5)) if bounds is None else bounds
+
+
+def points_bounds(point_sets: Sequence[np.ndarray], margin: float = 0.05) -> Bounds2D | None:
+    """Region of the 2D view that holds every finite point of ``point_sets`` (table frame, ``(..., 2)``).
+
+    Args:
+        point_sets: Point arrays in the table frame.
+        margin: Space (m) added on every side, on top of the gripper drawings.
+
+    Returns:
+        The bounds in view coordinates (y flipped), or ``None`` when there is no finite point.
+    """
+    if not point_sets:
+        return None
+    pts = np.concatenate([to_view(np.asarray(a, dtype=np.float64)).reshape(-1, 2) for a in point_sets])
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if len(pts) == 0:
-        return Bounds2D((-0.5, 0.5), (-0.5, 0.5))
+        return None
     pad = margin + HEADING_LENGTH
     lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
     return Bounds2D((float(lo[0]), float(hi[0])), (float(lo[1]), float(hi[1])))
