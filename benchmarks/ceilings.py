@@ -85,7 +85,21 @@ def bmm_rate(
 
     call()
     flops = 2.0 * max(batch, 1) * m * k * n
-    return best_rate(call, seconds, rounds) * flops / 1e9
+    rate = best_rate(call, seconds, rounds) * flops / 1e9
+    if 1 in (k, n):
+        # A product with a width-1 side is a dot product per row (n = 1) or an outer product
+        # (k = 1), where the matmul kernels are slow (2-3 GFLOP/s at 2 x 256 x 256 -> 1 on Zen 3)
+        # and dlotk's SAC uses the elementwise form; the ceiling is the faster of the two.
+        bt = b.transpose(-1, -2)
+
+        def elementwise() -> None:
+            torch.linalg.vecdot(a, bt) if n == 1 else torch.mul(a, b, out=out)
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+
+        elementwise()
+        rate = max(rate, best_rate(elementwise, seconds, rounds) * flops / 1e9)
+    return rate
 
 
 def read_bandwidth(nbytes: int = 256 << 20, rounds: int = 5) -> float:

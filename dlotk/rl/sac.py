@@ -283,6 +283,20 @@ class ObsNormalizer(nn.Module):
         return ((x - self._shift) * self._scale).clamp_(-self.clip, self.clip)
 
 
+def _output_layer(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``h @ w + b`` for the last layer, ``(members, B, out)``.
+
+    A width-1 output (each critic's Q) is a dot product per row, computed as one: a batched
+    matrix product with one output column is a pathological shape for the CPU kernels. On Zen 3
+    with two threads, 2 x 256 x 256 -> 1 took 92-116 us forward as ``baddbmm`` (2-3 GFLOP/s)
+    against 30 us as ``vecdot``, and 386 against 276 us forward and backward
+    (``benchmarks/README.md``, "SAC's width-1 output layer").
+    """
+    if w.shape[-1] == 1:
+        return torch.linalg.vecdot(h, w.transpose(1, 2)).unsqueeze(-1) + b
+    return torch.baddbmm(b, h, w)
+
+
 class EnsembleMLP(nn.Module):
     """``members`` independent ReLU MLPs evaluated together: weights ``(members, in, out)``.
 
@@ -342,13 +356,13 @@ class EnsembleMLP(nn.Module):
                 # interleaved with SB3: 1.25 -> 1.36 times SB3's updates per second.
                 h = torch.bmm(h, w).add_(b).relu_()
             elif not torch.is_autocast_enabled(h.device.type):
-                h = torch.baddbmm(b, h, w)
+                h = _output_layer(h, w, b)
             else:
                 # The output layer (width 1 for Q, 2 act_dim for the policy) stays float32 under
                 # bf16 autocast: its outputs keep float32 precision, and at these widths the
                 # bf16 kernels are slower than float32 anyway (no AMX tile to fill).
                 with torch.autocast(h.device.type, enabled=False):
-                    h = torch.baddbmm(b, h.float(), w)
+                    h = _output_layer(h.float(), w, b)
         return h
 
     def forward_pair(
