@@ -12,6 +12,8 @@ from collections.abc import Callable, Collection, Mapping, Sequence
 from typing import Any, ParamSpec, TypeVar
 
 import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from dlotk.errors import DlotkError
 from dlotk.settings import flags_of
@@ -233,3 +235,20 @@ def config_command(
     body.__name__ = body.__qualname__ = command.replace("-", "_")
     body.__doc__ = doc
     return one_line_errors(body)
+
+
+def progress_bar(console: Console, quiet: bool) -> Progress:
+    """The commands' progress bar: description, bar, done/total, a live-metrics field, elapsed time.
+
+    Tasks are added with a ``live`` field (``bar.add_task(..., live="")``) that the caller
+    updates with its metrics.
+    """
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[live]}"),
+        TimeElapsedColumn(),
+        console=console,
+        disable=quiet,
+    )

@@ -8,9 +8,8 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from dlotk.cli.common import config_command
+from dlotk.cli.common import config_command, progress_bar
 from dlotk.eval.evaluate import DemoConfig, EvalConfig, evaluate, prepare
 from dlotk.eval.suites import EvalSuite
 from dlotk.progress import Progress as ProgressReport
@@ -45,23 +44,11 @@ Examples:
 """
 
 
-def _progress_bar(console: Console, quiet: bool) -> Progress:
-    return Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[live]}"),
-        TimeElapsedColumn(),
-        console=console,
-        disable=quiet,
-    )
-
-
 def _run(cfg: EvalConfig, quiet: bool, suites: list[EvalSuite] | None = None) -> EvalReport:
     plan = prepare(cfg, suites)  # every input is checked before the bar opens
     console = Console(stderr=True)
     counts = {"ok": 0}
-    with _progress_bar(console, quiet) as bar:
+    with progress_bar(console, quiet) as bar:
         task = bar.add_task("eval", total=plan.n_episodes, live="")
 
         def progress(p: ProgressReport) -> None:

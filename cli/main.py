@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from dlotk.cli import collect, dataset, evaluate, plot, replay, run, train
+from dlotk.cli import collect, dataset, evaluate, plot, replay, rig, run, train
 
 app = typer.Typer(
     name="dlotk",
@@ -24,6 +24,7 @@ def _register() -> None:
     app.add_typer(dataset.app, name="dataset")
     app.add_typer(train.app, name="train")
     app.add_typer(plot.app, name="plot")
+    app.add_typer(rig.app, name="rig")
 
 
 _register()

@@ -18,7 +18,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from dlotk.cli.common import config_command, reflow
+from dlotk.cli.common import config_command, progress_bar, reflow
 from dlotk.models.config import FitDatasetConfig
 from dlotk.progress import Progress as ProgressReport
 from dlotk.rl.export import RunExportConfig, export_run
@@ -70,16 +70,8 @@ def _model(datasets: list[Path], out: Path, quiet: bool, **settings: Any) -> Non
     cfg = FitDatasetConfig(datasets=tuple(datasets), out=out, **settings)
     data = load_fit_data(cfg)  # datasets and output folder checked before the bar opens
     console = Console(stderr=True)
-    with Progress(
-        TextColumn("[bold]model"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[live]}"),
-        TimeElapsedColumn(),
-        console=console,
-        disable=quiet,
-    ) as bar:
-        task = bar.add_task("fit", total=cfg.max_epochs, live="")
+    with progress_bar(console, quiet) as bar:
+        task = bar.add_task("model", total=cfg.max_epochs, live="")
 
         def on_epoch(epoch: int, _model: Any) -> None:
             bar.update(task, completed=epoch, live=f"epoch {epoch}")

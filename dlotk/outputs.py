@@ -46,7 +46,7 @@ def _command(blob: dict[str, Any] | None, key: str = "command") -> str:
     words = str((blob or {}).get(key) or "").split()
     if len(words) < 2 or words[0] != "dlotk":
         return ""
-    sub = words[2:3] if words[1] in ("train", "dataset") else []
+    sub = words[2:3] if words[1] in ("train", "dataset", "rig") else []
     return " ".join([*words[:2], *[w for w in sub if not w.startswith("-")]])
 
 

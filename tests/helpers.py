@@ -2,11 +2,19 @@
 
 from __future__ import annotations
 
+import signal
+import socket
+import subprocess
+import time
+from collections import Counter
+from pathlib import Path
 from typing import Any
 
+from rerun.chunk import RrdReader
 from typer.testing import CliRunner
 
 from dlotk.cli.main import app
+from dlotk.viz import live as lv
 
 runner = CliRunner()
 
@@ -76,3 +84,55 @@ def train_flags(**settings: Any) -> list[str]:
 def train_args(algo: str, run_dir: Any, **settings: Any) -> list[str]:
     """``train ALGO --run-dir RUN_DIR`` with ``settings`` (:func:`train_flags`), quiet."""
     return ["train", algo, "--run-dir", str(run_dir), *train_flags(**settings), "--quiet"]
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class LoopbackServer:
+    """A rerun gRPC server on 127.0.0.1 that saves what it receives; :meth:`stop` finishes the file."""
+
+    def __init__(self, rrd: Path) -> None:
+        exe = lv.viewer_executable()
+        assert exe is not None, "the rerun binary belongs in the venv (rerun-sdk)"
+        self.rrd = rrd
+        self.port = free_port()
+        self.url = lv.viewer_url("127.0.0.1", self.port)
+        argv = [str(exe), "--bind", "127.0.0.1", "--port", str(self.port), "--save", str(rrd)]
+        self.proc = subprocess.Popen(
+            argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+        deadline = time.monotonic() + 30
+        while lv._listening("127.0.0.1", self.port, 0.2) is not None:
+            assert self.proc.poll() is None, "the rerun server exited"
+            assert time.monotonic() < deadline, "the rerun server did not listen"
+            time.sleep(0.1)
+
+    def stop(self) -> dict[str, Counter[str]]:
+        """Stop the server (its own pid) and count rows per entity: ``{"temporal": ..., "static": ...}``."""
+        # The client's flush returns once the data is sent, not once the server has written it:
+        # wait for the file to stop growing before asking the server to finish it.
+        deadline, last, stable_since = time.monotonic() + 10, -1, time.monotonic()
+        while self.proc.poll() is None and time.monotonic() < deadline:
+            size = self.rrd.stat().st_size if self.rrd.exists() else 0
+            if size != last:
+                last, stable_since = size, time.monotonic()
+            elif time.monotonic() - stable_since > 0.5:
+                break
+            time.sleep(0.05)
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        counts: dict[str, Counter[str]] = {"temporal": Counter(), "static": Counter()}
+        for chunk in RrdReader(self.rrd).stream():
+            kind = "static" if chunk.is_static else "temporal"
+            counts[kind][chunk.entity_path.lstrip("/")] += chunk.num_rows
+        return counts

@@ -14,14 +14,17 @@ from dlotk.hw.base import HardwareError
 from dlotk.hw.calibration import (
     CALIBRATION_VERSION,
     Calibration,
+    Chessboard,
     chessboard_points,
     find_chessboard,
     fit_chessboard,
     fit_homography,
     fit_rigid_2d,
 )
-from dlotk.hw.sim_camera import SimCamera
-from dlotk.sim.model import MaterialParams, build_mjcf, build_model, marker_height
+from dlotk.hw.sim_camera import SimCamera, SimCameraConfig
+from dlotk.hw.twin import HIDDEN_GROUP, board_model
+from dlotk.sim.config import EnvConfig
+from dlotk.sim.model import MaterialParams, build_model, marker_height
 
 
 @pytest.fixture(scope="module")
@@ -129,50 +132,35 @@ def test_fit_homography_rejects_degenerate_input(pixels: np.ndarray, table: np.n
     assert "\n" not in str(err.value)
 
 
-def _board_model(
-    square: float, size: tuple[int, int], centre: tuple[float, float], yaw: float, z: float
-) -> mujoco.MjModel:
-    """The twin's scene with a chessboard of black and white tiles (thin boxes) lying at height ``z``."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    nx, ny = size
-    geoms = [
-        # A white margin, lower than the tiles so that they do not flicker against it.
-        f'<geom type="box" size="{(nx / 2 + 1) * square} {(ny / 2 + 1) * square} 0.0005" '
-        f'pos="{centre[0]} {centre[1]} {z - 0.003}" euler="0 0 {yaw}" rgba="1 1 1 1" contype="0" conaffinity="0"/>'
-    ]
-    for i in range(nx):
-        for j in range(ny):
-            lx, ly = (i - nx / 2 + 0.5) * square, (j - ny / 2 + 0.5) * square
-            rgba = "0 0 0 1" if (i + j) % 2 == 0 else "1 1 1 1"
-            geoms.append(
-                f'<geom type="box" size="{square / 2} {square / 2} 0.0005" '
-                f'pos="{centre[0] + c * lx - s * ly} {centre[1] + s * lx + c * ly} {z - 0.0005}" '
-                f'euler="0 0 {yaw}" rgba="{rgba}" contype="0" conaffinity="0"/>'
-            )
-    xml = build_mjcf(MaterialParams()).replace("</worldbody>", "".join(geoms) + "</worldbody>")
-    return mujoco.MjModel.from_xml_string(xml)
+def _board_image(board: Chessboard, multisamples: int = 0) -> tuple[np.ndarray, SimCamera]:
+    """One frame of the twin's camera with ``board`` rendered on the table (the cable hidden)."""
+    env = EnvConfig()
+    model = board_model(env, board)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    cam = SimCamera(model, lambda: data, SimCameraConfig(multisamples=multisamples))
+    with cam:
+        return cam.read().image, cam
 
 
 def test_rendered_chessboard_calibrates_like_the_camera_model() -> None:
     square, yaw, z, centre = 0.03, 0.3, 0.004, (0.02, 0.2)
-    model = _board_model(square, (8, 5), centre, yaw, z)
-    data = mujoco.MjData(model)
-    mujoco.mj_forward(model, data)
-    with SimCamera(model, lambda: data) as cam:
-        image = cam.read().image
-    # The first corner in reading order from the image's top-left is the tile lattice's corner
-    # (-3, +1.5) squares from the centre (7 x 4 inner corners).
+    # The first corner (at the black corner square) is the tile lattice's corner (-3, +1.5)
+    # squares from the centre (7 x 4 inner corners).
     c, s = math.cos(yaw), math.sin(yaw)
     lx, ly = -3 * square, 1.5 * square
     origin = (centre[0] + c * lx - s * ly, centre[1] + s * lx + c * ly)
+    board = Chessboard((7, 4), square, origin, yaw, z)
+    image, cam = _board_image(board)
     H, rms = fit_chessboard(image, (7, 4), square, origin, yaw)
     assert rms < 0.3
-    board = Calibration(H, plane_height=z)
+    fitted = Calibration(H, plane_height=z)
     model_cal = cam.calibration(plane_height=z)
     # Compared over the board's neighbourhood (a homography from one board extrapolates poorly).
-    pts = chessboard_points((7, 4), square, origin, yaw)
+    pts = board.points()
+    np.testing.assert_allclose(pts, chessboard_points((7, 4), square, origin, yaw))
     px = model_cal.table_to_pixel(pts)
-    err = np.linalg.norm(board.pixel_to_table(px) - pts, axis=1)
+    err = np.linalg.norm(fitted.pixel_to_table(px) - pts, axis=1)
     assert err.max() < 0.5e-3
     # The corners come in the documented order: a wrong yaw or origin would be centimetres off.
     np.testing.assert_allclose(model_cal.pixel_to_table(find_chessboard(image, (7, 4))), pts, atol=1e-3)
@@ -180,6 +168,61 @@ def test_rendered_chessboard_calibrates_like_the_camera_model() -> None:
         find_chessboard(image, (9, 6))
     with pytest.raises(HardwareError, match="cols != rows"):
         find_chessboard(image, (4, 4))
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 75.0, 120.0, 180.0, -100.0])
+def test_the_first_corner_is_at_the_black_corner_square_however_the_board_lies(yaw_deg: float) -> None:
+    # A 9x6 board (10 x 7 squares) has black squares at one end's corners and white at the
+    # other's; turned past 90 degrees, "nearer the image's top-left" would pick the wrong end.
+    board = Chessboard((9, 6), 0.035, None, math.radians(yaw_deg), 0.006)
+    image, cam = _board_image(board, multisamples=4)
+    found = cam.calibration(plane_height=0.006).pixel_to_table(find_chessboard(image, (9, 6)))
+    np.testing.assert_allclose(found, board.points(), atol=1e-3)
+
+
+def test_a_board_alike_at_both_ends_starts_nearer_the_top_left() -> None:
+    # 8x6 inner corners (9 x 7 squares): black at all four corners, so only the image tells the ends apart.
+    for yaw_deg, flipped in ((20.0, False), (160.0, True)):
+        board = Chessboard((8, 6), 0.035, None, math.radians(yaw_deg), 0.006)
+        image, cam = _board_image(board, multisamples=4)
+        found = cam.calibration(plane_height=0.006).pixel_to_table(find_chessboard(image, (8, 6)))
+        want = board.points()[::-1] if flipped else board.points()
+        np.testing.assert_allclose(found, want, atol=1e-3)
+
+
+def test_chessboard_geometry_and_its_checks() -> None:
+    board = Chessboard((9, 6), 0.04)
+    # Centred on the origin: the first corner 4 squares left and 2.5 up, rows along +x.
+    assert board.first_corner == pytest.approx((-0.16, 0.10))
+    np.testing.assert_allclose(board.points().mean(axis=0), [0.0, 0.0], atol=1e-12)
+    squares = board.squares()
+    assert len(squares) == 10 * 7 and sum(black for _, black in squares) == 35
+    centre, black = squares[0]  # the square outside the first corner
+    assert black and centre == pytest.approx([-0.18, 0.12])
+    assert board.describe() == "chessboard 9x6, 40 mm"
+    turned = Chessboard((9, 6), 0.04, (0.1, 0.2), math.pi / 2)
+    np.testing.assert_allclose(turned.points()[[0, 1, 9]], [[0.1, 0.2], [0.1, 0.24], [0.14, 0.2]], atol=1e-12)
+    for kwargs, needle in (
+        ({"pattern": (6, 6)}, "cols != rows"),
+        ({"pattern": (1, 6)}, "cols != rows"),
+        ({"square": 0.0}, "square"),
+        ({"yaw": float("nan")}, "yaw"),
+        ({"origin": (0.0, float("inf"))}, "origin"),
+    ):
+        with pytest.raises(HardwareError, match=needle):
+            Chessboard(**kwargs)  # type: ignore[arg-type]
+
+
+def test_board_scene_keeps_the_twin_state_layout_and_hides_the_cable() -> None:
+    env = EnvConfig()
+    plain = build_model(env.material, env.timestep)
+    model = board_model(env, Chessboard((9, 6), 0.04, None, 0.0, 0.006))
+    # The twin's data draws in it: the same joints and mocap bodies; the board only adds geoms.
+    assert (model.nq, model.nmocap, model.nbody) == (plain.nq, plain.nmocap, plain.nbody)
+    assert model.ngeom == plain.ngeom + 1 + 35
+    on_bodies = model.geom_bodyid != 0
+    assert np.all(model.geom_group[on_bodies] == HIDDEN_GROUP)
+    assert np.all(model.geom_contype[~on_bodies] == 0) and np.all(model.geom_conaffinity[~on_bodies] == 0)
 
 
 def test_save_load_round_trip(tmp_path: Path, twin: Calibration) -> None:

@@ -392,6 +392,10 @@ def test_field_names_in_library_errors_read_as_the_commands_flags() -> None:
 def _command_configs() -> list[tuple[tuple[str, ...], type]]:
     from dlotk.eval.evaluate import DemoConfig, EvalConfig
     from dlotk.eval.suites import SuiteConfig
+    from dlotk.hw.calibrate import CalibrateConfig
+    from dlotk.hw.check import RigCheckConfig
+    from dlotk.hw.config import RigRunConfig
+    from dlotk.hw.targets import RecordTargetsConfig
     from dlotk.logs.lerobot import ExportConfig
     from dlotk.logs.ops import MergeConfig, SplitConfig
     from dlotk.models.config import FitDatasetConfig
@@ -412,6 +416,10 @@ def _command_configs() -> list[tuple[tuple[str, ...], type]]:
         (("replay",), ReplayConfig),
         (("plot", "curriculum"), CurriculumPlotConfig),
         (("plot", "curves"), CurvesPlotConfig),
+        (("run",), RigRunConfig),
+        (("rig", "calibrate"), CalibrateConfig),
+        (("rig", "check"), RigCheckConfig),
+        (("rig", "record-targets"), RecordTargetsConfig),
     ]
 
 

@@ -33,7 +33,7 @@ RUN = {
     ("dataset", c) for c in ("info", "check", "card", "filter", "split", "export", "import", "recover")
 } | {("replay",)}
 # Flags whose value is a path the command writes.
-OUTPUT_FLAGS = {"--out", "-o", "--run-dir"}
+OUTPUT_FLAGS = {"--out", "-o", "--run-dir", "--calibration", "--tuned-out"}
 # Placeholders for the user's own files and cluster (an example cannot ship them).
 USER_INPUTS = ("my_targets.csv", "lab.toml", "HEAD:6379")
 

@@ -58,6 +58,9 @@ class FakeRobot:
         self.accept = True
         self.safety_mode = 1
         self.watchdog_ok = True
+        self.teach_ok = True
+        self.robot_mode = 7  # RUNNING
+        self.stamp = 1000.0  # the controller's clock (s since it started)
         self.fail: dict[str, Exception] = {}
 
     def record(self, name: str, *args: Any) -> None:
@@ -106,6 +109,14 @@ class FakeControl:
         self.robot.record("control.kickWatchdog")
         return True
 
+    def teachMode(self) -> bool:
+        self.robot.record("control.teachMode")
+        return self.robot.teach_ok
+
+    def endTeachMode(self) -> bool:
+        self.robot.record("control.endTeachMode")
+        return True
+
     def stopScript(self) -> None:
         self.robot.record("control.stopScript")
 
@@ -125,6 +136,14 @@ class FakeReceive:
     def getSafetyMode(self) -> int:
         self.robot.record("receive.getSafetyMode")
         return self.robot.safety_mode
+
+    def getRobotMode(self) -> int:
+        self.robot.record("receive.getRobotMode")
+        return self.robot.robot_mode
+
+    def getTimestamp(self) -> float:
+        self.robot.record("receive.getTimestamp")
+        return self.robot.stamp
 
     def disconnect(self) -> None:
         self.robot.record("receive.disconnect")
@@ -284,7 +303,11 @@ def test_connect_builds_both_interfaces_once() -> None:
     arm.connect()
     arm.connect()
     assert arm.is_connected
-    assert robot.calls == [("control.__init__", ("10.0.0.2", -1.0)), ("receive.__init__", ("10.0.0.2", -1.0))]
+    assert robot.calls == [
+        ("control.__init__", ("10.0.0.2", -1.0)),
+        ("receive.__init__", ("10.0.0.2", -1.0)),
+        ("receive.getTimestamp", ()),  # the clocks' offset at connect, to which status() is re-based
+    ]
     arm2, robot2 = make_arm(URArmConfig(host="10.0.0.3", base_pose=BASE, tool_z=0.25, frequency=125))
     arm2.connect()
     assert robot2.calls[0] == ("control.__init__", ("10.0.0.3", 125.0))
@@ -529,6 +552,91 @@ def test_missing_sdk_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
         RealSenseCamera("top", CameraConfig()).connect()
 
 
+# --- bringing the rig up: status, teach mode, the tool in the base frame ------------------------
+
+
+def test_status_reports_modes_pose_and_the_clock_drift_since_connect(monkeypatch: pytest.MonkeyPatch) -> None:
+    host_clock = iter([50.0, 80.0, 80.0])  # host monotonic at connect, then at two status reads
+    arm, robot = make_arm()
+    monkeypatch.setattr("dlotk.hw.ur.time.monotonic", lambda: next(host_clock))
+    robot.stamp = 1000.0
+    arm.connect()  # host - controller = -950 s, the zero of the offset
+    robot.stamp = 1029.75  # the controller's clock ran 29.75 s while the host's ran 30 s
+    robot.calls.clear()
+    status = arm.status()
+    assert status["mode"] == "RUNNING, NORMAL"
+    assert status["clock_offset_s"] == pytest.approx(0.25, abs=1e-9)
+    np.testing.assert_allclose(status["pose"], START, atol=1e-12)
+    assert status["model"] == "UR at 10.0.0.2" and status["teach_mode"] is False
+    # Reading the status sends nothing that moves.
+    assert not {"control.servoL", "control.speedL", "control.teachMode"} & set(robot.names())
+    robot.safety_mode, robot.robot_mode = 3, 5
+    assert arm.status()["mode"] == "IDLE, PROTECTIVE STOP"
+
+
+def test_status_without_a_controller_clock_has_no_offset(caplog: pytest.LogCaptureFixture) -> None:
+    arm, robot = make_arm()
+    robot.fail["receive.getTimestamp"] = RuntimeError("no such field")
+    with caplog.at_level(logging.WARNING, logger="dlotk.hw.ur"):
+        arm.connect()  # a missing clock does not fail the connection
+    assert arm.is_connected and "cannot read the controller's clock" in caplog.text
+    assert arm.status()["clock_offset_s"] is None
+    arm.disconnect()
+    with pytest.raises(HardwareError, match="not connected"):
+        arm.status()
+
+
+def test_teach_mode_blocks_streaming_and_disconnect_leaves_it() -> None:
+    arm, robot = make_arm()
+    arm.connect()
+    arm.teach_mode(True)
+    assert arm.status()["teach_mode"] is True
+    robot.calls.clear()
+    with pytest.raises(HardwareError, match="teach") as err:
+        arm.send_action(np.array([0.001, 0.0, 0.0]))
+    assert "\n" not in str(err.value)
+    assert sent(robot) == [] and "control.isProgramRunning" not in robot.names()
+    robot.calls.clear()
+    arm.disconnect()
+    # Free-drive ends before the script stops and the connection closes.
+    assert robot.names() == [
+        "control.endTeachMode",
+        "control.servoStop",
+        "control.stopScript",
+        "control.disconnect",
+        "receive.disconnect",
+    ]
+    arm.connect()
+    arm.teach_mode(True)
+    arm.teach_mode(False)
+    arm.send_action(np.zeros(3))  # streaming again once teach mode is left
+    assert len(sent(robot)) == 1
+
+
+def test_refused_teach_mode_is_one_line_and_leaves_it_off() -> None:
+    arm, robot = make_arm()
+    arm.connect()
+    robot.teach_ok, robot.safety_mode = False, 5
+    with pytest.raises(HardwareError, match=r"refused teachMode.*safeguard stop") as err:
+        arm.teach_mode(True)
+    assert "\n" not in str(err.value) and arm.status()["teach_mode"] is False
+    robot.fail["control.teachMode"] = RuntimeError("RTDE control script is not running\nreconnect")
+    with pytest.raises(HardwareError, match="teachMode failed: RTDE control script is not running reconnect"):
+        arm.teach_mode(True)
+    with pytest.raises(HardwareError, match="not connected"):
+        make_arm()[0].teach_mode(True)
+
+
+def test_tool_point_in_base_is_what_the_robot_reports() -> None:
+    arm, robot = make_arm()
+    arm.connect()
+    robot.tcp = [0.31, -0.42, 0.05, 3.1, 0.0, 0.0]  # the tool pressed on the table, by hand
+    np.testing.assert_array_equal(arm.tool_point_in_base(), [0.31, -0.42])
+    robot.tcp = [float("nan")] * 6
+    with pytest.raises(HardwareError, match="invalid tool pose"):
+        arm.tool_point_in_base()
+
+
 # --- the calls the fakes saw exist on the real SDKs ----------------------------------------------
 
 
@@ -576,7 +684,12 @@ def _exercise_ur_driver() -> list[tuple[str, tuple[Any, ...]]]:
         with pytest.raises(HardwareError):
             arm.send_action(np.zeros(3))
         arm.stop()
-        arm.disconnect()
+        arm.status()
+        arm.teach_mode(True)
+        arm.tool_point_in_base()
+        arm.teach_mode(False)
+        arm.teach_mode(True)
+        arm.disconnect()  # leaves teach mode first
         calls += robot.calls
     return calls
 
@@ -589,6 +702,12 @@ def test_every_rtde_call_exists_on_the_real_ur_rtde_with_that_arity() -> None:
     calls = _exercise_ur_driver()
     seen = {name for name, _ in calls}
     assert {"control.servoL", "control.speedL", "receive.getActualTCPPose", "control.servoStop"} <= seen
+    assert {
+        "control.teachMode",
+        "control.endTeachMode",
+        "receive.getTimestamp",
+        "receive.getRobotMode",
+    } <= seen
     for qualified, args in calls:
         owner, method = qualified.split(".")
         real = getattr(classes[owner], method, None)

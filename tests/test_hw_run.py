@@ -34,8 +34,15 @@ from dlotk.hw.config import RigConfigError, load_rig_config
 from dlotk.hw.limits import ArmLimits
 from dlotk.hw.rig import Rig, Watchdog
 from dlotk.hw.run import RigEpisode, run_episode
-from dlotk.hw.session import TWIN_MAX_SPEED, RigRunConfig, TwinFaults, open_rig, sim_twin_config
-from dlotk.hw.twin import SimArm
+from dlotk.hw.session import (
+    TWIN_MAX_SPEED,
+    RigRunConfig,
+    TwinFaults,
+    open_rig,
+    sim_twin_config,
+    twin_arms,
+)
+from dlotk.hw.twin import SimArm, TwinWorld
 from dlotk.logs import schema
 from dlotk.logs.dataset import Dataset
 from dlotk.logs.reader import read_episode
@@ -741,3 +748,64 @@ def test_shield_rejects_non_finite_requests() -> None:
         dr[1, 2] = bad
         with pytest.raises(HardwareError, match="non-finite"):
             rig.shield(r, dr)
+
+
+# -- the twin's arms when a rig is brought up -------------------------------------------------------
+
+
+def test_twin_arm_reports_its_tool_in_its_own_base_frame() -> None:
+    cfg = sim_twin_config()
+    world = TwinWorld(cfg.env(), cfg.loop.frame_period)
+    bases = np.array([[-0.75, 0.0, 0.0], [0.75, 0.1, math.pi / 2]])
+    left, right = twin_arms(cfg, world, bases=bases)
+    for arm in (left, right):
+        arm.connect()
+    # The straight cable's ends at (-0.25, 0) and (0.25, 0): 0.5 m along the left base's +x; the
+    # right base stands at (0.75, 0.1) turned by 90 degrees, so the point is at its (-0.1, 0.5).
+    np.testing.assert_allclose(left.tool_point_in_base(), [0.5, 0.0], atol=1e-9)
+    np.testing.assert_allclose(right.tool_point_in_base(), [-0.1, 0.5], atol=1e-9)
+    # Poses and commands stay in the table frame.
+    np.testing.assert_allclose(right.get_pose()[:2], [0.25, 0.0], atol=1e-9)
+    status = left.status()
+    assert status["mode"] == "twin" and status["clock_offset_s"] is None and status["model"] == "twin left"
+
+
+def test_twin_free_drive_moves_only_the_reading_and_refuses_commands() -> None:
+    cfg = sim_twin_config()
+    world = TwinWorld(cfg.env(), cfg.loop.frame_period)
+    arm = twin_arms(cfg, world, bases=np.array([[-0.75, 0.0, 0.0], [0.75, 0.0, math.pi]]))[1]
+    arm.connect()
+    with pytest.raises(HardwareError, match="not in teach mode"):
+        arm.free_drive([0.2, 0.1])
+    arm.teach_mode(True)
+    arm.free_drive([0.2, 0.1])
+    # The right base faces -x from (0.75, 0): the point is 0.55 m ahead of it and 0.1 m to its right.
+    np.testing.assert_allclose(arm.tool_point_in_base(), [0.55, -0.1], atol=1e-9)
+    np.testing.assert_allclose(world.r[1, :2], [0.25, 0.0], atol=1e-9)  # the simulated cable did not move
+    with pytest.raises(HardwareError, match="teach"):
+        arm.send_action(np.zeros(3))
+    assert arm.sent == []
+    arm.teach_mode(False)  # the tool is back at the simulated gripper
+    np.testing.assert_allclose(arm.tool_point_in_base(), [0.5, 0.0], atol=1e-9)
+    arm.send_action(np.zeros(3))
+    arm.teach_mode(True)
+    with pytest.raises(HardwareError, match="finite"):
+        arm.free_drive([float("nan"), 0.0])
+
+
+def test_twin_touch_noise_is_seeded_and_of_the_stated_size() -> None:
+    cfg = sim_twin_config()
+    world = TwinWorld(cfg.env(), cfg.loop.frame_period)
+
+    def readings(seed: int) -> np.ndarray:
+        arm = twin_arms(cfg, world, touch_noise=0.002, seed=seed)[0]
+        arm.connect()
+        return np.array([arm.tool_point_in_base() for _ in range(400)])
+
+    a, b = readings(3), readings(3)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, readings(4))
+    np.testing.assert_allclose(a.mean(axis=0), [-0.25, 0.0], atol=4e-4)  # 4 standard errors
+    assert 0.0017 < a.std(axis=0).min() <= a.std(axis=0).max() < 0.0023
+    with pytest.raises(HardwareError, match="touch_noise"):
+        SimArm("left", 0, world, cfg.arms[0].limits, 0.1, touch_noise=-1.0)

@@ -9,20 +9,14 @@ which the tests then read back entity by entity.
 from __future__ import annotations
 
 import json
-import signal
-import socket
-import subprocess
 import sys
-import time
-from collections import Counter
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pytest
-from helpers import invoke, one_line_error
+from helpers import LoopbackServer, free_port, invoke, one_line_error
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
@@ -34,58 +28,6 @@ from dlotk.viz.blueprint import EpisodePaths
 
 # The server saving to --save writes a stream without the footer that `rr.save` adds.
 pytestmark = pytest.mark.filterwarnings("ignore:RRD file has no footer")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class LoopbackServer:
-    """A rerun gRPC server on 127.0.0.1 that saves what it receives; :meth:`stop` finishes the file."""
-
-    def __init__(self, rrd: Path) -> None:
-        exe = lv.viewer_executable()
-        assert exe is not None, "the rerun binary belongs in the venv (rerun-sdk)"
-        self.rrd = rrd
-        self.port = _free_port()
-        self.url = lv.viewer_url("127.0.0.1", self.port)
-        argv = [str(exe), "--bind", "127.0.0.1", "--port", str(self.port), "--save", str(rrd)]
-        self.proc = subprocess.Popen(
-            argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-        )
-        deadline = time.monotonic() + 30
-        while lv._listening("127.0.0.1", self.port, 0.2) is not None:
-            assert self.proc.poll() is None, "the rerun server exited"
-            assert time.monotonic() < deadline, "the rerun server did not listen"
-            time.sleep(0.1)
-
-    def stop(self) -> dict[str, Counter[str]]:
-        """Stop the server (its own pid) and count rows per entity: ``{"temporal": ..., "static": ...}``."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        counts: dict[str, Counter[str]] = {"temporal": Counter(), "static": Counter()}
-        for chunk in RrdReader(self.rrd).stream():
-            kind = "static" if chunk.is_static else "temporal"
-            counts[kind][chunk.entity_path.lstrip("/")] += chunk.num_rows
-        return counts
-
-
-@pytest.fixture
-def server(tmp_path: Path) -> Iterator[LoopbackServer]:
-    srv = LoopbackServer(tmp_path / "received.rrd")
-    try:
-        yield srv
-    finally:
-        if srv.proc.poll() is None:
-            srv.proc.kill()
-            srv.proc.wait()
 
 
 def _image_count(path: Path) -> int:
@@ -284,7 +226,7 @@ def test_eval_refuses_live_with_two_workers(tmp_path: Path) -> None:
 
 
 def test_nothing_listening_is_one_line_and_writes_nothing(tmp_path: Path) -> None:
-    url = lv.viewer_url("127.0.0.1", _free_port())
+    url = lv.viewer_url("127.0.0.1", free_port())
     out = tmp_path / "o"
     one_line_error(
         invoke(
@@ -305,7 +247,7 @@ def test_spawn_without_a_display_or_binary_is_one_line(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     # A free port: no viewer is there to reuse, so --live would spawn one; it never gets that far.
-    monkeypatch.setattr(lv, "DEFAULT_PORT", _free_port())
+    monkeypatch.setattr(lv, "DEFAULT_PORT", free_port())
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     out = tmp_path / "o"
@@ -328,7 +270,7 @@ def test_a_viewer_that_exits_at_once_is_one_line(monkeypatch: pytest.MonkeyPatch
     monkeypatch.setenv("DISPLAY", ":99")
     monkeypatch.setattr(lv, "viewer_executable", lambda: Path("/bin/false"))
     with pytest.raises(DlotkError, match="the rerun viewer exited at once"):
-        lv.spawn_viewer(_free_port(), timeout=10)
+        lv.spawn_viewer(free_port(), timeout=10)
 
 
 def test_url_checks() -> None:

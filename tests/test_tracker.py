@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import replace
+from typing import Any
 
 import cv2
 import mujoco
@@ -14,8 +15,10 @@ from dlotk.constants import N_KEYPOINTS
 from dlotk.eval.suites import resolve_suite
 from dlotk.hw.base import Camera, Frame, HardwareError, StaleFrameError
 from dlotk.hw.calibration import Calibration
+from dlotk.hw.config import RigConfigError, replace_table_keys
 from dlotk.hw.sim_camera import SimCamera, SimCameraConfig
-from dlotk.hw.tracker import MarkerTracker, TrackerConfig, Tracking
+from dlotk.hw.tracker import BlobDetector, Blobs, MarkerTracker, TrackerConfig, Tracking, find_blobs
+from dlotk.hw.tune import MarkerFitError, fit_markers
 from dlotk.sim.config import EnvConfig
 from dlotk.sim.env import DLOShapeEnv
 
@@ -351,6 +354,9 @@ def test_bad_tracker_config_names_the_field(overrides: dict[str, object], needle
         ({"noise_std": -1.0}, "noise_std"),
         ({"fps": 0.0}, "fps"),
         ({"width": 10}, "width"),
+        ({"marker_rgba": (1.5, 0.0, 0.0, 1.0)}, "marker_rgba"),
+        ({"light_diffuse": (0.5, 0.5)}, "light_diffuse"),
+        ({"headlight_ambient": (0.1, float("nan"), 0.1)}, "headlight_ambient"),
     ],
 )
 def test_bad_sim_camera_config_names_the_field(overrides: dict[str, object], needle: str) -> None:
@@ -369,3 +375,152 @@ def test_sim_camera_refuses_what_it_cannot_render(twin: Twin) -> None:
         twin.tracker().track(twin.camera.read(), np.zeros(3))
     with pytest.raises(HardwareError, match="DLO length"):
         MarkerTracker(TrackerConfig(), Calibration(np.eye(3)), 0.0)
+
+
+# -- the twin's appearance, and fitting the tracker to it --------------------------------------------
+
+GREEN = (0.1, 0.75, 0.2, 1.0)
+DIM_WARM: dict[str, Any] = {"light_diffuse": (0.35, 0.3, 0.22), "headlight_diffuse": (0.2, 0.2, 0.25)}
+
+
+def _marker_hsv(t: Twin) -> np.ndarray:
+    hsv = cv2.cvtColor(t.camera.read().image, cv2.COLOR_BGR2HSV)
+    return np.array([hsv[v, u] for u, v in np.rint(t.camera.marker_pixels()).astype(int)])
+
+
+def test_marker_colour_and_light_reach_the_render_not_the_model() -> None:
+    plain, green = Twin(), Twin(SimCameraConfig(marker_rgba=GREEN, **DIM_WARM))
+    with plain.camera, green.camera:
+        red_px, green_px = _marker_hsv(plain), _marker_hsv(green)
+        table = [cv2.cvtColor(t.camera.read().image, cv2.COLOR_BGR2HSV)[40, 40] for t in (plain, green)]
+    assert np.all((red_px[:, 0] <= 10) | (red_px[:, 0] >= 170))
+    assert np.all(np.abs(green_px[:, 0].astype(int) - 64) <= 4)  # OpenCV hue 64: 128 degrees
+    assert table[1][2] < 0.7 * table[0][2]  # the dimmer lamp darkens the table
+    # The caller's model keeps its red markers and its lamp: only the renderer's copy is dressed.
+    model = green.env.sim.model
+    assert np.allclose(model.geom_rgba[green.camera._markers], (1, 0, 0, 1))
+    assert np.allclose(model.light_diffuse, 0.7) and np.allclose(model.vis.headlight.diffuse, 0.4)
+    assert green.camera.describe()["marker_rgba"] == GREEN
+
+
+WRONG = TrackerConfig(hsv_ranges=(((90, 200, 200), (100, 255, 255)),), min_area_px=500, max_area_px=600)
+"""Settings that find nothing on any twin: cyan, large blobs."""
+
+
+@pytest.mark.parametrize(
+    "camera",
+    [
+        SimCameraConfig(marker_rgba=GREEN, **DIM_WARM),
+        SimCameraConfig(marker_rgba=(0.9, 0.1, 0.8, 1.0), light_diffuse=(0.3, 0.3, 0.45), noise_std=5.0),
+        SimCameraConfig(marker_rgba=(0.95, 0.85, 0.1, 1.0), light_ambient=(0.1, 0.1, 0.0)),
+        SimCameraConfig(light_diffuse=(0.3, 0.3, 0.3), noise_std=4.0),
+    ],
+    ids=["green-dim", "magenta-bluish-noisy", "yellow-ambient", "red-dim-noisy"],
+)
+def test_fit_from_wrong_settings_tracks_other_shapes(camera: SimCameraConfig) -> None:
+    t = Twin(camera)
+    suite = resolve_suite("diverse")
+    with t.camera:
+        # Fitted on two shapes, ...
+        images = []
+        for case in suite.cases[:2]:
+            t.env.reset(seed=0, options={"state": (case.init_X, case.init_r)})
+            images.append(t.camera.read().image)
+        assert len(BlobDetector(WRONG).detect_blobs(images[0])) == 0
+        fit = fit_markers(images, WRONG)
+        # ... tracked on four others, each to the accuracy of the default settings on red markers.
+        tracker = MarkerTracker(fit.tracker, t.calibration, LENGTH)
+        errors = []
+        for case in suite.cases[2:6]:
+            t.env.reset(seed=0, options={"state": (case.init_X, case.init_r)})
+            tracker.reset()
+            result = tracker.track(t.camera.read(), t.ends())
+            assert result.visible.all() and not result.lost, result.reason
+            errors.append(_errors(result, t.env.X))
+    assert float(np.sqrt(np.mean(np.square(errors)))) < 0.5e-3
+    # Only the fitted keys changed; a red fit wraps round hue 0 in two ranges.
+    assert (
+        replace(
+            fit.tracker,
+            **{
+                k: getattr(WRONG, k)
+                for k in ("hsv_ranges", "min_area_px", "max_area_px", "min_fill", "max_aspect")
+            },
+        )
+        == WRONG
+    )
+    assert len(fit.tracker.hsv_ranges) == (2 if camera.marker_rgba is None else 1)
+    assert fit.s_plateau[0] <= fit.s_min <= fit.s_plateau[1]
+
+
+def test_fit_refuses_a_hidden_marker_and_the_wrong_count() -> None:
+    hidden = Twin(SimCameraConfig(occlude=(6,)))
+    with hidden.camera:
+        image = hidden.camera.read().image
+    with pytest.raises(MarkerFitError, match="12 blobs of a size in frame 1") as err:
+        fit_markers([image], TrackerConfig())
+    assert "\n" not in str(err.value)
+    t = Twin()
+    with t.camera:
+        image = t.camera.read().image
+    with pytest.raises(MarkerFitError, match="exactly 14 compact blobs"):
+        fit_markers([image], TrackerConfig(n_markers=14))
+    with pytest.raises(MarkerFitError, match="at least one frame"):
+        fit_markers([], TrackerConfig())
+    with pytest.raises(MarkerFitError, match="uint8 BGR"):
+        fit_markers([np.zeros((4, 4), np.uint8)], TrackerConfig())
+
+
+def test_blob_statistics() -> None:
+    mask = np.zeros((60, 80), np.uint8)
+    cv2.circle(mask, (20, 20), 6, 255, -1)
+    cv2.rectangle(mask, (40, 30), (69, 35), 255, -1)  # a 30 x 6 bar
+    blobs = find_blobs(mask)
+    disc, bar = np.argsort(blobs.centroids[:, 0])
+    # A digital disc of radius 6 fills 113 of its 13 x 13 box (pi / 4 = 0.79 in the limit).
+    assert blobs.width[disc] == blobs.height[disc] == 13 and blobs.fill[disc] == pytest.approx(113 / 169)
+    assert blobs.aspect[bar] == 5.0 and blobs.fill[bar] == 1.0 and blobs.area[bar] == 180
+    assert blobs.kept(TrackerConfig()).tolist() == [i == disc for i in range(2)]
+    assert len(find_blobs(np.zeros((5, 5), np.uint8))) == 0 and isinstance(
+        blobs.subset(blobs.area > 0), Blobs
+    )
+
+
+# -- rewriting a rig file's [tracker] table ------------------------------------------------------------
+
+
+def test_replace_table_keys_keeps_every_other_line() -> None:
+    text = (
+        'name = "a # not a comment [x]"  # top\n'
+        "calibration = 'c.json'\n"
+        "\n"
+        "[tracker]  # the tracker\n"
+        "hsv_ranges = [  # spans lines\n"
+        "  [[0, 90, 60], [10, 255, 255]],  # low red\n"
+        "  [[170, 90, 60], [179, 255, 255]],\n"
+        "]  # end\n"
+        "min_fill = 0.35        # fill\n"
+        "kernel_px = 3\n"
+        "\n"
+        "[arms.left]\n"
+        'driver = "sim"\n'
+    )
+    new = replace_table_keys(
+        text, "tracker", {"hsv_ranges": [[[60, 70, 76], [68, 255, 255]]], "min_fill": 0.5, "max_aspect": 2.0}
+    )
+    lines = new.splitlines()
+    assert lines[:4] == text.splitlines()[:4] and lines[-3:] == text.splitlines()[-3:]
+    assert "hsv_ranges = [[[60, 70, 76], [68, 255, 255]]]  # end" in lines
+    # The comment stays in its column.
+    assert "min_fill = 0.5         # fill" in lines and "min_fill = 0.35        # fill" in text
+    assert lines[lines.index("kernel_px = 3") + 1] == "max_aspect = 2.0"
+    root = replace_table_keys(new, "", {"calibration": "../c.json"})
+    assert root.splitlines()[1] == 'calibration = "../c.json"' and root.splitlines()[2:] == lines[2:]
+    crlf = replace_table_keys(text.replace("\n", "\r\n"), "tracker", {"min_fill": 0.5})
+    assert "min_fill = 0.5         # fill\r\n" in crlf
+    added = replace_table_keys('name = "x"\n', "tracker", {"min_fill": 0.5})
+    assert added == 'name = "x"\n\n[tracker]\nmin_fill = 0.5\n'
+    with pytest.raises(RigConfigError, match="cannot rewrite the \\[tracker\\] table in place"):
+        replace_table_keys("tracker = { min_fill = 0.3 }\n", "tracker", {"min_fill": 0.5})
+    with pytest.raises(RigConfigError, match="not a valid TOML file"):
+        replace_table_keys("name = \n", "tracker", {"min_fill": 0.5})

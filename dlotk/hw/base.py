@@ -10,6 +10,8 @@ needs:
   controllers and the tracker share; a driver maps them to its robot's base frame.
 * A :class:`Camera` yields :class:`Frame` objects: a BGR image and two clocks (monotonic for
   freshness and latency, wall-clock for the log).
+* :class:`ArmBringUp` is what ``dlotk rig`` (calibrate, check, record-targets) asks of an arm
+  besides: its status, free-drive (teach) mode, and the tool's point in its own base frame.
 
 Hardware SDKs (``ur_rtde``, ``pyrealsense2``) are imported only inside the drivers that need
 them; see :func:`require`.
@@ -109,6 +111,43 @@ class Arm(Protocol):
 
     def stop(self) -> None:
         """Stop moving now (the watchdog's call; must not raise)."""
+        ...
+
+
+class ArmBringUp(Protocol):
+    """What bringing a rig up asks of an arm besides :class:`Arm`: ``dlotk rig ...``.
+
+    An optional capability, kept out of :class:`Arm` (which code checks with ``isinstance``)
+    so that an arm that streams commands need not have it. Both drivers have it:
+    :class:`dlotk.hw.ur.URArm` and the twin's :class:`dlotk.hw.twin.SimArm`.
+
+    Nothing here moves an arm by itself; :meth:`teach_mode` lets a person move it by hand,
+    so callers ask for an explicit confirmation first (:func:`dlotk.hw.prompt.confirm_motion`).
+    """
+
+    name: str
+
+    def status(self) -> dict[str, Any]:
+        """What the arm reports about itself, without moving it.
+
+        Returns:
+            At least ``"mode"`` (``str``: the UR's robot and safety mode, ``"RUNNING, NORMAL"``;
+            ``"twin"``), ``"pose"`` (``(3,)`` table-frame ``(x, y, yaw)``), ``"clock_offset_s"``
+            (host clock minus the controller's, re-based at connect so that its drift shows;
+            ``None`` where there is no second clock), ``"model"`` (``"UR at 192.168.1.102"``,
+            ``"twin left"``) and ``"teach_mode"`` (``bool``).
+        """
+        ...
+
+    def teach_mode(self, on: bool) -> None:
+        """Enter (``True``) or leave (``False``) free-drive, where the arm is moved by hand.
+
+        Streaming commands is refused while it is on. Asks for no confirmation itself.
+        """
+        ...
+
+    def tool_point_in_base(self) -> np.ndarray:
+        """The tool centre point's ``(x, y)`` ``(2,)`` in the robot's own base frame, as it reports it."""
         ...
 
 

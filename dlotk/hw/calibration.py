@@ -10,8 +10,10 @@ A :class:`Calibration` holds two things:
   table-frame poses into its robot's frame and back.
 
 The homography is fitted from matched pixels and table points (:func:`fit_homography`), for
-example the inner corners of a printed chessboard laid on the table (:func:`fit_chessboard`);
-a base pose from points touched by the gripper, known in both frames (:func:`fit_rigid_2d`).
+example the inner corners of a printed chessboard laid on the table (a :class:`Chessboard`,
+:func:`find_chessboard`, :func:`fit_chessboard`); a base pose from points touched by the
+gripper, known in both frames (:func:`fit_rigid_2d`, :func:`base_to_table`).
+``dlotk rig calibrate`` (:mod:`dlotk.hw.calibrate`) does both on a rig or its twin.
 The twin computes both from its camera model (:meth:`dlotk.hw.sim_camera.SimCamera.calibration`).
 
 Files are versioned JSON (:meth:`Calibration.save`, :meth:`Calibration.load`).
@@ -102,28 +104,11 @@ class Calibration:
     # -- table <-> robot bases -------------------------------------------------------------
     def base_to_table(self, arm: int, pose: np.ndarray) -> np.ndarray:
         """Poses ``(..., 3)`` or points ``(..., 2)`` in arm ``arm``'s base frame, in the table frame."""
-        bx, by, byaw = self._base(arm)
-        p = _pose_array(pose)
-        c, s = math.cos(byaw), math.sin(byaw)
-        out = p.copy()
-        out[..., 0] = c * p[..., 0] - s * p[..., 1] + bx
-        out[..., 1] = s * p[..., 0] + c * p[..., 1] + by
-        if p.shape[-1] == 3:
-            out[..., 2] = p[..., 2] + byaw
-        return out
+        return base_to_table(self._base(arm), pose)
 
     def table_to_base(self, arm: int, pose: np.ndarray) -> np.ndarray:
         """Poses ``(..., 3)`` or points ``(..., 2)`` in the table frame, in arm ``arm``'s base frame."""
-        bx, by, byaw = self._base(arm)
-        p = _pose_array(pose)
-        c, s = math.cos(byaw), math.sin(byaw)
-        dx, dy = p[..., 0] - bx, p[..., 1] - by
-        out = p.copy()
-        out[..., 0] = c * dx + s * dy
-        out[..., 1] = -s * dx + c * dy
-        if p.shape[-1] == 3:
-            out[..., 2] = p[..., 2] - byaw
-        return out
+        return table_to_base(self._base(arm), pose)
 
     def _base(self, arm: int) -> tuple[float, float, float]:
         if not (isinstance(arm, (int, np.integer)) and 0 <= arm < N_GRIPPERS):
@@ -147,11 +132,7 @@ class Calibration:
 
     def save(self, path: Path | str) -> Path:
         """Write the calibration as JSON to ``path`` (atomically: a partial file never replaces it)."""
-        p = Path(path)
-        tmp = p.with_name(p.name + ".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-        os.replace(tmp, p)
-        return p
+        return write_atomic(path, (json.dumps(self.to_dict(), indent=2) + "\n").encode())
 
     @classmethod
     def load(cls, path: Path | str) -> Calibration:
@@ -201,6 +182,42 @@ class Calibration:
             )
         except HardwareError as exc:
             raise HardwareError(f"{p}: {exc}") from None
+
+
+def write_atomic(path: Path | str, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file beside it, so a partial file never replaces it."""
+    p = Path(path)
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, p)
+    return p
+
+
+def base_to_table(base_pose: np.ndarray | tuple[float, float, float], pose: np.ndarray) -> np.ndarray:
+    """Poses ``(..., 3)`` or points ``(..., 2)`` in a base frame at ``base_pose`` ``(x, y, yaw)``, in the table frame."""
+    bx, by, byaw = (float(v) for v in np.asarray(base_pose, dtype=np.float64).reshape(3))
+    p = _pose_array(pose)
+    c, s = math.cos(byaw), math.sin(byaw)
+    out = p.copy()
+    out[..., 0] = c * p[..., 0] - s * p[..., 1] + bx
+    out[..., 1] = s * p[..., 0] + c * p[..., 1] + by
+    if p.shape[-1] == 3:
+        out[..., 2] = p[..., 2] + byaw
+    return out
+
+
+def table_to_base(base_pose: np.ndarray | tuple[float, float, float], pose: np.ndarray) -> np.ndarray:
+    """Poses ``(..., 3)`` or points ``(..., 2)`` in the table frame, in a base frame at ``base_pose``."""
+    bx, by, byaw = (float(v) for v in np.asarray(base_pose, dtype=np.float64).reshape(3))
+    p = _pose_array(pose)
+    c, s = math.cos(byaw), math.sin(byaw)
+    dx, dy = p[..., 0] - bx, p[..., 1] - by
+    out = p.copy()
+    out[..., 0] = c * dx + s * dy
+    out[..., 1] = -s * dx + c * dy
+    if p.shape[-1] == 3:
+        out[..., 2] = p[..., 2] - byaw
+    return out
 
 
 def _pose_array(pose: np.ndarray) -> np.ndarray:
@@ -299,15 +316,95 @@ def chessboard_points(
     return pts + np.asarray(origin, dtype=np.float64)
 
 
+@dataclass(frozen=True)
+class Chessboard:
+    """A printed chessboard lying flat on the table, and where its inner corners are.
+
+    The first corner in reading order (see :func:`chessboard_points`) is the inner corner at
+    the board's black corner square: on a board of odd by even inner corners (9x6, 7x4) one
+    end has black corner squares and the other white ones, which tells the two ends apart
+    however the board lies (see :func:`find_chessboard`).
+
+    Attributes:
+        pattern: Inner corners ``(cols, rows)``, ``cols`` along a row; they must differ.
+        square: Side of one square (m).
+        origin: Table position of the first corner (m); ``None`` centres the board on the
+            table frame's origin.
+        yaw: Direction of the rows in the table frame (rad).
+        height: Height (m) of the board's top face: the plane the homography is valid on,
+            which should be the markers' top faces.
+    """
+
+    pattern: tuple[int, int] = (9, 6)
+    square: float = 0.04
+    origin: tuple[float, float] | None = None
+    yaw: float = 0.0
+    height: float = 0.0
+
+    def __post_init__(self) -> None:
+        cols, rows = self.pattern
+        if not (isinstance(cols, int) and isinstance(rows, int) and cols >= 2 and rows >= 2 and cols != rows):
+            raise HardwareError(
+                f"chessboard pattern {self.pattern} must be (cols, rows) >= 2 inner corners with cols != rows"
+            )
+        if not (math.isfinite(self.square) and 1e-3 <= self.square <= 0.5):
+            raise HardwareError(f"chessboard square={self.square!r} m is out of range [0.001, 0.5]")
+        for name, value in (("yaw", self.yaw), ("height", self.height)):
+            if not math.isfinite(value):
+                raise HardwareError(f"chessboard {name}={value!r} is not a finite number")
+        if self.origin is not None and not (
+            len(self.origin) == 2 and all(math.isfinite(float(v)) for v in self.origin)
+        ):
+            raise HardwareError(f"chessboard origin={self.origin!r} must be two finite numbers (x, y)")
+
+    @property
+    def first_corner(self) -> tuple[float, float]:
+        """Table position (m) of the first inner corner: :attr:`origin`, or the centred board's."""
+        if self.origin is not None:
+            return float(self.origin[0]), float(self.origin[1])
+        cols, rows = self.pattern
+        half = chessboard_points(self.pattern, self.square, (0.0, 0.0), self.yaw)[[0, cols * rows - 1]].mean(
+            axis=0
+        )
+        return float(-half[0]), float(-half[1])
+
+    def points(self) -> np.ndarray:
+        """Table coordinates ``(cols * rows, 2)`` of the inner corners in reading order."""
+        return chessboard_points(self.pattern, self.square, self.first_corner, self.yaw)
+
+    def squares(self) -> list[tuple[np.ndarray, bool]]:
+        """Every square's centre ``(2,)`` in the table frame and whether it is black.
+
+        Square ``(i, j)``, ``i`` in ``[0, cols]`` along a row and ``j`` in ``[0, rows]`` across,
+        lies diagonally outside corner ``(i - 1, j - 1)`` ... ``(i, j)``; square ``(0, 0)``, the
+        one outside the first corner, is black.
+        """
+        cols, rows = self.pattern
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        along, across = np.array([c, s]) * self.square, np.array([s, -c]) * self.square
+        first = np.asarray(self.first_corner)
+        return [
+            (first + (i - 0.5) * along + (j - 0.5) * across, (i + j) % 2 == 0)
+            for j in range(rows + 1)
+            for i in range(cols + 1)
+        ]
+
+    def describe(self) -> str:
+        """``"chessboard 9x6, 40 mm"``."""
+        return f"chessboard {self.pattern[0]}x{self.pattern[1]}, {self.square * 1000:g} mm"
+
+
 def find_chessboard(image: np.ndarray, pattern: tuple[int, int]) -> np.ndarray:
     """Sub-pixel inner corners ``(cols * rows, 2)`` of a chessboard in a BGR or grey image.
 
     The corners come in reading order as seen from above (see :func:`chessboard_points`),
-    starting from the end of the board nearer the image's top-left corner. OpenCV may list them
-    from any corner and either way round; fixing the order here makes the board's first corner
-    the same however it was found. (A camera above the table never sees it mirrored, so the
-    order is the same in the image and on the table. ``cols`` and ``rows`` must differ: a square
-    pattern could also be found turned by 90 degrees.)
+    starting from the inner corner at the board's black corner square (see
+    :class:`Chessboard`). OpenCV may list them from any corner and either way round; fixing the
+    order here makes the board's first corner the same however it was found and however it
+    lies. (A camera above the table never sees it mirrored, so the order is the same in the
+    image and on the table. ``cols`` and ``rows`` must differ: a square pattern could also be
+    found turned by 90 degrees.) A board whose two ends look alike (both counts odd, or both
+    even) starts from the end nearer the image's top-left corner instead.
 
     Raises:
         HardwareError: The pattern is square or too small, or the board is not found.
@@ -334,9 +431,26 @@ def find_chessboard(image: np.ndarray, pattern: tuple[int, int]) -> np.ndarray:
     if along[0] * across[1] - along[1] * across[0] < 0:
         grid = grid[:, ::-1]
     pts = grid.reshape(-1, 2)
-    if np.sum(pts[-1]) < np.sum(pts[0]):
+    first = _corner_square_grey(grey, grid[0, 0], grid[1, 1])
+    last = _corner_square_grey(grey, grid[-1, -1], grid[-2, -2])
+    # A black and a white square differ by far more than the light's gradient across a board;
+    # two squares of one colour (a board alike at both ends) do not.
+    if first is not None and last is not None and abs(first - last) > max(20.0, 0.3 * max(first, last)):
+        if first > last:  # the listing starts at the white end
+            pts = pts[::-1]
+    elif np.sum(pts[-1]) < np.sum(pts[0]):
         pts = pts[::-1]
     return np.ascontiguousarray(pts)
+
+
+def _corner_square_grey(grey: np.ndarray, corner: np.ndarray, inner: np.ndarray) -> float | None:
+    """Mean grey level of the corner square diagonally outside ``corner`` (away from ``inner``), if in view."""
+    centre = corner + (corner - inner) / 2.0
+    r = max(1, int(0.15 * float(np.linalg.norm(corner - inner))))
+    u, v = round(float(centre[0])), round(float(centre[1]))
+    if not (r <= u < grey.shape[1] - r and r <= v < grey.shape[0] - r):
+        return None
+    return float(grey[v - r : v + r + 1, u - r : u + r + 1].mean())
 
 
 def fit_chessboard(

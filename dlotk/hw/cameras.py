@@ -18,6 +18,7 @@ counts frames the capture thread received, so a gap counts frames the loop did n
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -61,6 +62,7 @@ class _ThreadedCamera(Device):
         self._connected = False
         self._first_number: int | None = None
         self._problem = ""  # the last transient failure, for the stall message
+        self._device: dict[str, Any] = {}  # what the device said about itself on open
 
     # -- the device, per subclass --------------------------------------------------------------
 
@@ -83,6 +85,25 @@ class _ThreadedCamera(Device):
 
     def _where(self) -> str:
         return f"{self.kind} camera {self.name!r}"
+
+    def describe(self) -> dict[str, Any]:
+        """What the camera is and how it streams, for ``dlotk rig check``.
+
+        The configured mode, overridden by what the device reported when it was opened
+        (its serial number, product name, reported rate and exposure), where it did.
+        """
+        cfg = self.config
+        return {
+            "kind": self.kind,
+            "name": self.name,
+            "serial": cfg.serial,
+            "width": cfg.width,
+            "height": cfg.height,
+            "fps": cfg.fps,
+            "exposure": cfg.exposure,
+            "auto_exposure": cfg.auto_exposure,
+            **self._device,
+        }
 
     def connect(self) -> None:
         """Open the device, check the first frame's size and start the capture thread (idempotent).
@@ -304,6 +325,12 @@ class OpenCVCamera(_ThreadedCamera):
             logger.warning(
                 "%s: the device reports %.1f fps, not the configured %d", self._where(), fps, cfg.fps
             )
+        self._device = {"device": cfg.device, "reported_fps": fps if fps > 0 else None}
+        exposure = float(cap.get(cv2.CAP_PROP_EXPOSURE))
+        if exposure:  # 0 is what a backend without the property says
+            self._device["exposure"] = exposure
+        with contextlib.suppress(Exception):  # not every capture (nor a test's fake) names its backend
+            self._device["backend"] = str(cap.getBackendName())
         self._cap = cap
 
     def _grab(self) -> _Grab | None:
@@ -343,6 +370,7 @@ class RealSenseCamera(_ThreadedCamera):
 
     def _open(self) -> None:
         rs = self._rs if self._rs is not None else require("pyrealsense2", "the RealSense camera")
+        self._rs = rs  # describe() reads the exposure options through it
         cfg = self.config
         serial = f" (serial {cfg.serial})" if cfg.serial else ""
         pipeline = rs.pipeline()
@@ -358,6 +386,7 @@ class RealSenseCamera(_ThreadedCamera):
                 f"at {cfg.fps} fps: {_one_line(exc)}"
             ) from exc
         self._pipeline = pipeline
+        self._device = self._device_info(rs, profile)
         try:
             manual = cfg.manual_exposure
             if manual is not None or cfg.exposure is not None:
@@ -371,6 +400,37 @@ class RealSenseCamera(_ThreadedCamera):
             raise HardwareError(
                 f"{self._where()}{serial}: cannot set the exposure: {_one_line(exc)}"
             ) from exc
+
+    def _device_info(self, rs: Any, profile: Any) -> dict[str, Any]:
+        """Serial number, product and firmware of the device streaming (what it reports of them)."""
+        info: dict[str, Any] = {}
+        try:
+            device = profile.get_device()
+            for key, field in (
+                ("serial", "serial_number"),
+                ("product", "name"),
+                ("firmware", "firmware_version"),
+            ):
+                info[key] = str(device.get_info(getattr(rs.camera_info, field)))
+        except Exception as exc:  # a device (or stand-in) that cannot say is still a camera
+            logger.debug("%s: no device info: %s", self._where(), _one_line(exc))
+        return info
+
+    def _read_exposure(self) -> None:
+        """The colour sensor's exposure and auto-exposure as the device has them now."""
+        rs = self._rs
+        try:
+            sensor = self._pipeline.get_active_profile().get_device().first_color_sensor()
+            self._device["exposure"] = float(sensor.get_option(rs.option.exposure))
+            self._device["auto_exposure"] = bool(sensor.get_option(rs.option.enable_auto_exposure))
+        except Exception as exc:
+            logger.debug("%s: exposure not readable: %s", self._where(), _one_line(exc))
+
+    def describe(self) -> dict[str, Any]:
+        """As :meth:`_ThreadedCamera.describe`, with the exposure read from the device now."""
+        if self._pipeline is not None:
+            self._read_exposure()
+        return super().describe()
 
     def _grab(self) -> _Grab | None:
         try:

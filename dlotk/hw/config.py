@@ -23,7 +23,9 @@ Layout::
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import re
 import tomllib
 import types
 import typing
@@ -550,8 +552,18 @@ def _arm(name: str, table: dict[str, Any], where: str) -> ArmSpec:
         raise RigConfigError(f"{where}: {exc}") from None
 
 
-def load_rig_config(path: Path | str) -> RigConfig:
-    """Read and validate a rig file.
+def load_rig_config(path: Path | str, need_calibration: bool = True) -> RigConfig:
+    """Read and validate a rig file: a hardware rig, or the twin described as one.
+
+    A twin's file (``camera.kind = "sim"``, both arms ``driver = "sim"``) needs no
+    calibration: the twin's is computed from its camera model. Its ``[camera]`` table holds
+    :class:`~dlotk.hw.sim_camera.SimCameraConfig`'s settings (the markers' colour and the
+    light among them).
+
+    Args:
+        path: The rig file.
+        need_calibration: Refuse a hardware rig whose calibration file does not exist yet
+            (``dlotk rig calibrate``, which writes it, passes ``False``).
 
     Raises:
         RigConfigError: The file is missing, is not TOML, or holds a bad value (named).
@@ -571,6 +583,9 @@ def load_rig_config(path: Path | str) -> RigConfig:
     unknown = sorted(set(top) - allowed)
     if unknown:
         raise RigConfigError(f"{name}: unknown key {unknown[0]!r}; valid keys: {', '.join(sorted(allowed))}")
+    for key in ("loop", "camera", "tracker"):
+        if not isinstance(top.get(key, {}), dict):
+            raise RigConfigError(f"{name}: {key}: expected a table [{key}], got {top[key]!r}")
     arms = top.get("arms")
     if not isinstance(arms, dict) or set(arms) != {"left", "right"}:
         raise RigConfigError(f"{name}: arms: needs exactly two tables, [arms.left] and [arms.right]")
@@ -578,9 +593,23 @@ def load_rig_config(path: Path | str) -> RigConfig:
     right = _arm("right", arms["right"], f"{name}: arms.right")
     cam = dict(top.get("camera", {}))
     kind = cam.pop("kind", None)
-    if kind not in ("realsense", "opencv"):
-        raise RigConfigError(f"{name}: camera.kind: expected 'realsense' or 'opencv', got {kind!r}")
-    camera = from_table(CameraConfig, cam, f"{name}: camera")
+    if kind not in ("realsense", "opencv", "sim"):
+        raise RigConfigError(f"{name}: camera.kind: expected 'realsense', 'opencv' or 'sim', got {kind!r}")
+    twin = kind == "sim"
+    for side, spec in (("left", left), ("right", right)):
+        if (spec.driver == "sim") != twin:
+            need = "'sim' (the twin's camera is simulated)" if twin else "'ur' (the camera is real)"
+            raise RigConfigError(
+                f"{name}: arms.{side}.driver: {spec.driver!r} does not go with camera.kind = {kind!r}; "
+                f"use {need}"
+            )
+    camera: CameraConfig | SimCameraConfig
+    if twin:
+        from dlotk.hw.sim_camera import SimCameraConfig  # MuJoCo: only for a twin's file
+
+        camera = from_table(SimCameraConfig, cam, f"{name}: camera")
+    else:
+        camera = from_table(CameraConfig, cam, f"{name}: camera")
     tracker = from_table(TrackerConfig, dict(top.get("tracker", {})), f"{name}: tracker")
     loop_table = dict(top.get("loop", {}))
     # The arms' speed limits are enforced per command as max_speed * frame_period, and a
@@ -592,19 +621,27 @@ def load_rig_config(path: Path | str) -> RigConfig:
     loop = from_table(LoopConfig, loop_table, f"{name}: loop")
     if abs(loop.frame_period - camera_period) > 1e-3 * camera_period:
         raise RigConfigError(
-            f"{name}: loop.frame_period: {loop.frame_period:g} s does not match camera.fps = {camera.fps} "
+            f"{name}: loop.frame_period: {loop.frame_period:g} s does not match camera.fps = {camera.fps:g} "
             f"({camera_period:g} s); leave it out to take the camera's"
         )
     calib = top.get("calibration")
-    if not isinstance(calib, str):
-        raise RigConfigError(f"{name}: calibration: expected the calibration file's path, got {calib!r}")
-    calib_path = (path.parent / calib).resolve()
-    # Checked on load, with the field named, rather than when the rig is opened.
-    if not calib_path.is_file():
-        raise RigConfigError(
-            f"{name}: calibration: no such file {calib_path} (relative to the rig file); "
-            "calibrate the rig first (see datasets/rigs/README.md)"
-        )
+    calib_path: Path | None = None
+    if twin:
+        # The twin's calibration is its camera model's; a path given is where
+        # `dlotk rig calibrate` writes the one it measures (to compare), not what is used.
+        if calib is not None and not isinstance(calib, str):
+            raise RigConfigError(f"{name}: calibration: expected a file's path or nothing, got {calib!r}")
+        calib_path = (path.parent / calib).resolve() if calib else None
+    else:
+        if not isinstance(calib, str):
+            raise RigConfigError(f"{name}: calibration: expected the calibration file's path, got {calib!r}")
+        calib_path = (path.parent / calib).resolve()
+        # Checked on load, with the field named, rather than when the rig is opened.
+        if need_calibration and not calib_path.is_file():
+            raise RigConfigError(
+                f"{name}: calibration: no such file {calib_path} (relative to the rig file); "
+                f"calibrate the rig first (dlotk rig calibrate --rig {path})"
+            )
     try:
         return RigConfig(
             name=str(top.get("name", path.stem)),
@@ -620,6 +657,225 @@ def load_rig_config(path: Path | str) -> RigConfig:
         )
     except (ValueError, TypeError) as exc:
         raise RigConfigError(f"{name}: {exc}") from None
+
+
+# -- writing -----------------------------------------------------------------------------------
+
+
+def toml_value(value: Any) -> str:
+    """``value`` (a number, bool, string, list, tuple, dict or dataclass) as a TOML value.
+
+    Raises:
+        ValueError: ``None`` (TOML has no null: leave the key out), or a non-finite float.
+    """
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        value = plain(value)
+    if value is None:
+        raise ValueError("TOML has no null; leave the key out")
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        if not math.isfinite(value):
+            raise ValueError(f"{value!r} is not a finite number")
+        return repr(float(value))
+    if isinstance(value, (str, Path)):
+        # JSON's string escapes are TOML's basic-string escapes.
+        return json.dumps(str(value), ensure_ascii=False)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {toml_value(v)}" for k, v in value.items()) + " }"
+    raise ValueError(f"{value!r} has no TOML form")
+
+
+def _toml_lines(table: dict[str, Any]) -> list[str]:
+    return [f"{k} = {toml_value(v)}" for k, v in table.items() if v is not None]
+
+
+def twin_rig_toml(rig: RigConfig, header: str = "") -> str:
+    """A twin's rig (``camera_kind == "sim"``) as a rig file that :func:`load_rig_config` reads back.
+
+    Every setting is written, defaults included, so the file shows what can be changed;
+    ``loop.frame_period`` is left out (it is the camera's), and so are settings that are
+    ``None`` (TOML has no null; left out, they take their default, ``None``).
+
+    Args:
+        rig: The twin's configuration (e.g. :func:`dlotk.hw.session.sim_twin_config`).
+        header: Comment lines for the top of the file (without the ``#``).
+
+    Raises:
+        ValueError: ``rig`` is not a twin's.
+    """
+    if not rig.is_twin:
+        raise ValueError(f"rig {rig.name!r} is not the twin (camera kind {rig.camera_kind!r})")
+    lines = [f"# {ln}".rstrip() for ln in header.splitlines()]
+    top = {"name": rig.name, "dlo_length": rig.dlo_length, "stretch_limit": rig.stretch_limit}
+    if rig.calibration is not None:
+        top["calibration"] = str(rig.calibration)
+    lines += [*([""] if lines else []), *_toml_lines(top)]
+    loop = {k: v for k, v in plain(rig.loop).items() if k != "frame_period"}
+    lines += ["", "[loop]", *_toml_lines(loop)]
+    lines += ["", "[camera]", 'kind = "sim"', *_toml_lines(plain(rig.camera))]
+    lines += ["", "[tracker]", *_toml_lines(plain(rig.tracker))]
+    for side, arm in zip(("left", "right"), rig.arms, strict=True):
+        own = {"driver": arm.driver, "box": plain(arm.box), "max_speed": arm.max_speed}
+        lines += ["", f"[arms.{side}]", *_toml_lines({**own, "max_yaw_rate": arm.max_yaw_rate})]
+    return "\n".join(lines) + "\n"
+
+
+_HEADER = re.compile(r"\s*\[")
+_KEY = re.compile(r"\s*([A-Za-z0-9_-]+)\s*=")
+_TRIPLE = ('"""', "'" * 3)
+
+
+def _scan(text: str) -> list[tuple[int, int]]:
+    """For each line of a TOML document: the bracket depth at its start, and its comment's column (-1: none).
+
+    Strings (basic, literal and multi-line) are skipped, so a ``#`` or a bracket in one
+    counts for nothing. A line that starts inside a multi-line value has a depth above 0;
+    one that starts inside a multi-line string has -1.
+    """
+    out: list[tuple[int, int]] = []
+    depth, quote, i = 0, "", 0
+    line_start, comment, line_depth = 0, -1, 0
+    while i <= len(text):
+        ch = text[i] if i < len(text) else "\n"
+        if quote:
+            if ch == "\\" and quote[0] == '"':
+                i += 2
+                continue
+            if text.startswith(quote, i):
+                i += len(quote)
+                quote = ""
+                continue
+            if ch == "\n" and len(quote) == 1:
+                quote = ""  # an unterminated one-line string: an error tomllib reports
+        elif comment < 0:
+            if text.startswith(_TRIPLE, i):
+                quote = text[i : i + 3]
+                i += 3
+                continue
+            if ch in "\"'":
+                quote = ch
+            elif ch == "#":
+                comment = i - line_start
+            elif ch in "[{":
+                depth += 1
+            elif ch in "]}":
+                depth -= 1
+        if ch == "\n":
+            out.append((line_depth, comment))
+            line_start, comment = i + 1, -1
+            line_depth = -1 if quote else depth
+        i += 1
+    return out
+
+
+def replace_table_keys(text: str, table: str, values: dict[str, Any]) -> str:
+    """A TOML document with keys of one top-level table set to ``values``, every other line kept.
+
+    Each key's value (over as many lines as it spans) is replaced in place, its trailing
+    comment kept; a key the table lacks is added after its last key, and a table the document
+    lacks is added at its end. The result is parsed again and must equal the original with
+    those keys changed, or it is refused.
+
+    Args:
+        text: The document.
+        table: The table's name (``"tracker"``); ``""`` for the keys before the first table.
+        values: Key -> new value (see :func:`toml_value`).
+
+    Raises:
+        RigConfigError: The document is not TOML, or the table cannot be rewritten this way
+            (an inline table, dotted keys of it elsewhere).
+    """
+    try:
+        before = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise RigConfigError(f"not a valid TOML file ({exc})") from None
+    lines = text.splitlines(keepends=True)
+    info = _scan(text)[: len(lines)]
+    start: int | None = -1  # the table's header line (-1: the root table, before any header)
+    if table:
+        header = re.compile(rf"\s*\[\s*{re.escape(table)}\s*\]\s*(#.*)?$")
+        start = next(
+            (k for k, ln in enumerate(lines) if info[k][0] == 0 and header.match(ln.rstrip("\r\n"))), None
+        )
+    pending = dict(values)
+    if start is None:
+        sep = "" if not lines or lines[-1].endswith("\n") else "\n"
+        new = text + sep + f"\n[{table}]\n" + "".join(f"{k} = {toml_value(v)}\n" for k, v in pending.items())
+    else:
+        end = next(
+            (k for k in range(start + 1, len(lines)) if info[k][0] == 0 and _HEADER.match(lines[k])),
+            len(lines),
+        )
+        out = lines[: start + 1]
+        last_key = start  # the line of ``out`` after which missing keys go
+        k = start + 1
+        while k < end:
+            m = _KEY.match(lines[k]) if info[k][0] == 0 else None
+            if m is None:
+                out.append(lines[k])
+                k += 1
+                continue
+            stop = k  # a value runs on while the next line starts inside it
+            while stop + 1 < end and info[stop + 1][0] != 0:
+                stop += 1
+            if m.group(1) in pending:
+                last, cut = lines[stop], info[stop][1]
+                eol = "\r\n" if last.endswith("\r\n") else "\n"
+                line = f"{lines[k][: m.end()].rstrip('= ')} = {toml_value(pending.pop(m.group(1)))}"
+                if cut >= 0:  # the comment stays where it was, if the new value leaves room
+                    col = cut if stop == k else len(line) + 2
+                    line = line.ljust(col) if len(line) + 2 <= col else line + "  "
+                    line += last[cut:].rstrip("\r\n")
+                out.append(line + eol)
+            else:
+                out.extend(lines[k : stop + 1])
+            last_key = len(out) - 1
+            k = stop + 1
+        if pending and last_key >= 0 and not out[last_key].endswith("\n"):
+            out[last_key] += "\n"
+        out[last_key + 1 : last_key + 1] = [f"{k} = {toml_value(v)}\n" for k, v in pending.items()]
+        new = "".join(out + lines[end:])
+    try:
+        after: dict[str, Any] | None = tomllib.loads(new)
+    except tomllib.TOMLDecodeError:
+        after = None
+    if table:
+        old_table = before.get(table, {})
+        want = {**before, table: {**(old_table if isinstance(old_table, dict) else {}), **values}}
+    else:
+        want = {**before, **values}
+    if after != _as_parsed(want):
+        shown = f"[{table}] table" if table else "top-level keys"
+        raise RigConfigError(
+            f"cannot rewrite the {shown} in place (an inline table, or its keys set elsewhere?); "
+            f"write its keys as one {shown}"
+        )
+    return new
+
+
+def _as_parsed(obj: Any) -> Any:
+    """``obj`` as :mod:`tomllib` reads back what :func:`toml_value` writes: tuples as lists."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        obj = plain(obj)
+    if isinstance(obj, dict):
+        return {k: _as_parsed(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_as_parsed(v) for v in obj]
+    return obj
+
+
+TUNED_KEYS = ("hsv_ranges", "min_area_px", "max_area_px", "min_fill", "max_aspect")
+"""The ``[tracker]`` keys that ``dlotk rig check --tune-markers`` fits and writes."""
+
+
+def tracker_values(tracker: TrackerConfig, keys: tuple[str, ...] = TUNED_KEYS) -> dict[str, Any]:
+    """The ``[tracker]`` keys ``keys`` of ``tracker``, as a rig file holds them."""
+    return {k: plain(getattr(tracker, k)) for k in keys}
 
 
 @dataclass(frozen=True)

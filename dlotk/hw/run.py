@@ -80,7 +80,7 @@ class RigEpisode:
     path: Path | None = None
 
 
-class _Recorder:
+class FrameRecorder:
     """What one rig episode records, frame by frame and step by step.
 
     The episode file (when a writer is given), the error curves, stages, decision and frame
@@ -295,7 +295,7 @@ def run_episode(
     # state; on the rig a person may have moved it), and act on stale markers meanwhile.
     rig.tracker.reset()
     executed = getattr(controller, "executed", None)
-    rec = _Recorder(rig, cfg, goal, writer, world, status, shown)
+    rec = FrameRecorder(rig, cfg, goal, writer, world, status, shown)
     end, message = "time_limit", ""
     try:
         obs = rig.observe(cfg.frame_timeout)

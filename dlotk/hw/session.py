@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 
 from dlotk.errors import DlotkError
 from dlotk.eval.evaluate import check_controller_file, protocol_label
@@ -88,6 +89,63 @@ def sim_twin_config(faults: TwinFaults | None = None, base: EnvConfig | None = N
     )
 
 
+def twin_arms(
+    rig_cfg: RigConfig,
+    world: TwinWorld,
+    faults: TwinFaults | None = None,
+    bases: npt.ArrayLike | None = None,
+    touch_noise: float = 0.0,
+    seed: int = 0,
+) -> tuple[SimArm, SimArm]:
+    """The twin's two arms on ``world`` (not yet connected).
+
+    Args:
+        rig_cfg: The twin's rig (its boxes, limits and frame period).
+        world: The simulation they move.
+        faults: Injected faults (the left arm's refused commands).
+        bases: ``(2, 3)`` where the simulated robots' bases stand in the table frame; zeros
+            (the twin's arms report in the table frame) by default.
+        touch_noise: Standard deviation (m) of each arm's base-frame tool readings.
+        seed: Seed of that noise (the right arm's stream is the next seed).
+    """
+    period = rig_cfg.loop.frame_period
+    where = np.zeros((2, 3)) if bases is None else np.asarray(bases, dtype=np.float64).reshape(2, 3)
+    refuse = ArmFaults((faults or TwinFaults()).refuse_at)
+    left, right = rig_cfg.arms
+    return (
+        SimArm("left", 0, world, left.limits, period, refuse, where[0], touch_noise, seed),
+        SimArm("right", 1, world, right.limits, period, None, where[1], touch_noise, seed + 1),
+    )
+
+
+def ur_arms(
+    rig_cfg: RigConfig, bases: npt.ArrayLike | None = None, watchdog: bool = True
+) -> tuple[URArm, URArm]:
+    """A hardware rig's two UR arms (not yet connected), built from its rig file.
+
+    Args:
+        rig_cfg: The rig.
+        bases: ``(2, 3)`` the base poses to use (a calibration's); the rig file's
+            ``base_pose`` by default.
+        watchdog: Keep the rig file's ``watchdog_hz``. ``False`` for work that streams no
+            commands (free-drive, status reads), which the watchdog would stop.
+
+    Raises:
+        DlotkError: An arm whose driver is not ``"ur"``.
+    """
+    period = rig_cfg.loop.frame_period
+    arms = []
+    for i, (name, spec) in enumerate(zip(("left", "right"), rig_cfg.arms, strict=True)):
+        if spec.driver != "ur" or spec.ur is None:
+            raise DlotkError(f"{rig_cfg.source}: arms.{name}.driver = 'sim' needs rig=sim-twin")
+        ur_cfg = spec.ur if watchdog else replace(spec.ur, watchdog_hz=None)
+        if bases is not None:
+            x, y, yaw = (float(v) for v in np.asarray(bases, dtype=np.float64).reshape(2, 3)[i])
+            ur_cfg = replace(ur_cfg, base_pose=(x, y, yaw))
+        arms.append(URArm(name, ur_cfg, spec.limits, period))
+    return arms[0], arms[1]
+
+
 def open_rig(
     rig_cfg: RigConfig,
     faults: TwinFaults | None = None,
@@ -101,16 +159,12 @@ def open_rig(
     """
     env = rig_cfg.env()
     period = rig_cfg.loop.frame_period
-    faults = faults or TwinFaults()
     if rig_cfg.is_twin:
         world = TwinWorld(env, period)
         assert isinstance(rig_cfg.camera, SimCameraConfig)  # the twin's rig is built with one
         camera = SimCamera(world.model, world.render_data, rig_cfg.camera, name="twin_overhead")
         calibration = camera.calibration()
-        arms = (
-            SimArm("left", 0, world, rig_cfg.arms[0].limits, period, ArmFaults(faults.refuse_at)),
-            SimArm("right", 1, world, rig_cfg.arms[1].limits, period),
-        )
+        arms = twin_arms(rig_cfg, world, faults)
         tracker = MarkerTracker(rig_cfg.tracker, calibration, rig_cfg.dlo_length)
         return Rig(arms, camera, tracker, env, dry_run, echo), world, calibration
 
@@ -118,16 +172,10 @@ def open_rig(
     calibration = Calibration.load(rig_cfg.calibration)
     assert isinstance(rig_cfg.camera, CameraConfig)  # a hardware rig file's [camera] table
     hw_camera = make_camera(rig_cfg.camera_kind, "overhead", rig_cfg.camera)  # type: ignore[arg-type]
-    ur_arms = []
-    for i, (name, spec) in enumerate(zip(("left", "right"), rig_cfg.arms, strict=True)):
-        if spec.driver != "ur" or spec.ur is None:
-            raise DlotkError(f"{rig_cfg.source}: arms.{name}.driver = 'sim' needs rig=sim-twin")
-        # The calibration, not the rig file, says where each base is: it is what was measured.
-        x, y, yaw = (float(v) for v in calibration.arm_bases[i])
-        ur_cfg = replace(spec.ur, base_pose=(x, y, yaw))
-        ur_arms.append(URArm(name, ur_cfg, spec.limits, period))
+    # The calibration, not the rig file, says where each base is: it is what was measured.
+    ur = ur_arms(rig_cfg, calibration.arm_bases)
     tracker = MarkerTracker(rig_cfg.tracker, calibration, rig_cfg.dlo_length)
-    return Rig((ur_arms[0], ur_arms[1]), hw_camera, tracker, env, dry_run, echo), None, calibration
+    return Rig(ur, hw_camera, tracker, env, dry_run, echo), None, calibration
 
 
 @dataclass

@@ -8,7 +8,10 @@ copied first; the caller's data is never modified).
 
 Faults of a real camera can be injected (:class:`SimCameraConfig`): dropped frames (the frame
 index still advances, so the gap is visible), a "hand" over chosen markers from a chosen
-frame on, and Gaussian pixel noise.
+frame on, and Gaussian pixel noise. So can what a real rig changes under the tracker: the
+markers' colour and the light (the lamp's and the headlight's diffuse and ambient colours),
+set on the renderer's own copy of the model, so that ``dlotk rig check --tune-markers`` has
+something to recover from.
 
 It also knows its own pinhole model, for ground truth: :meth:`SimCamera.project` maps world
 points to pixels, and :meth:`SimCamera.calibration` gives the twin's exact
@@ -22,6 +25,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import mujoco
@@ -36,6 +40,16 @@ OCCLUDER_BGR = (170, 180, 200)
 """Colour of the injected occluder, a pale work glove. Its hue is near the markers' red, but
 its saturation (0.15) is far below theirs (0.4-0.8 as rendered), so a tracker must not take
 the hand for a marker."""
+
+
+APPEARANCE = {
+    "marker_rgba": 4,
+    "light_diffuse": 3,
+    "light_ambient": 3,
+    "headlight_diffuse": 3,
+    "headlight_ambient": 3,
+}
+"""The appearance settings of :class:`SimCameraConfig` and how many channels each has."""
 
 
 @dataclass(frozen=True)
@@ -65,6 +79,12 @@ class SimCameraConfig:
         multisamples: Multisample anti-aliasing samples (0 = none), overriding the model's
             (4). Off by default: 24 ms a frame in software OpenGL, and the marker centroids are
             as accurate without it (0.18 against 0.22 mm RMS over 40 twin frames).
+        marker_rgba: The markers' colour ``(r, g, b, a)`` in [0, 1]; ``None``: the model's red.
+        light_diffuse: The lamp's diffuse colour ``(r, g, b)`` in [0, 1] (its intensity and
+            tint); ``None``: the model's (0.7 grey).
+        light_ambient: The lamp's ambient colour; ``None``: the model's (none).
+        headlight_diffuse: The viewer's headlight's diffuse colour; ``None``: the model's (0.4).
+        headlight_ambient: The headlight's ambient colour; ``None``: the model's (0.1).
     """
 
     width: int = 640
@@ -82,6 +102,11 @@ class SimCameraConfig:
     seed: int = 0
     shadows: bool = False
     multisamples: int = 0
+    marker_rgba: tuple[float, float, float, float] | None = None
+    light_diffuse: tuple[float, float, float] | None = None
+    light_ambient: tuple[float, float, float] | None = None
+    headlight_diffuse: tuple[float, float, float] | None = None
+    headlight_ambient: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         for name in ("width", "height"):
@@ -128,6 +153,16 @@ class SimCameraConfig:
             raise HardwareError(
                 f"sim camera multisamples={self.multisamples!r} must be an integer in [0, 16]"
             )
+        for name, size in APPEARANCE.items():
+            value = getattr(self, name)
+            if value is None:
+                continue
+            ok = isinstance(value, tuple) and len(value) == size
+            if not (ok and all(isinstance(c, (int, float)) and 0.0 <= c <= 1.0 for c in value)):
+                raise HardwareError(
+                    f"sim camera {name}={value!r} must be {size} numbers in [0, 1], or left out"
+                )
+            object.__setattr__(self, name, tuple(float(c) for c in value))
 
     def occluded(self, index: int) -> bool:
         """Whether frame ``index`` hides the ``occlude`` markers."""
@@ -236,6 +271,7 @@ class SimCamera(Device):
         # caller's model (the copy is the same model, so the caller's data fits it).
         render_model = copy.copy(self.model)
         render_model.vis.quality.offsamples = self.config.multisamples
+        self._dress(render_model)
         self._renderer = open_renderer(
             render_model, self.config.height, self.config.width, "sim camera", HardwareError
         )
@@ -327,7 +363,41 @@ class SimCamera(Device):
         """Pixels ``(13, 2)`` of the markers' top-face centres in ``data`` (the source's state by default)."""
         return self._marker_pixels(self._sync(data if data is not None else self._source()))
 
+    def describe(self) -> dict[str, Any]:
+        """What this camera is, for ``dlotk rig check``: kind, mode and appearance."""
+        cfg = self.config
+        return {
+            "kind": "twin (MuJoCo render)",
+            "name": self.name,
+            "serial": None,
+            "width": cfg.width,
+            "height": cfg.height,
+            "fps": cfg.fps,
+            "exposure": None,
+            "auto_exposure": None,
+            **{name: getattr(cfg, name) for name in APPEARANCE if getattr(cfg, name) is not None},
+        }
+
     # -- internals -------------------------------------------------------------------------
+    def _dress(self, model: mujoco.MjModel) -> None:
+        """Apply the configured marker colour and light to ``model`` (the renderer's copy)."""
+        cfg = self.config
+        if cfg.marker_rgba is not None:
+            if np.any(self._markers < 0):
+                raise HardwareError(
+                    f"sim camera: the model has no marker geoms ({MARKER_GEOM.format(0)!r}, ...) to colour"
+                )
+            model.geom_rgba[self._markers] = cfg.marker_rgba
+        # Every lamp of the model (dlotk's has one, straight above the table).
+        if cfg.light_diffuse is not None:
+            model.light_diffuse[:] = cfg.light_diffuse
+        if cfg.light_ambient is not None:
+            model.light_ambient[:] = cfg.light_ambient
+        if cfg.headlight_diffuse is not None:
+            model.vis.headlight.diffuse[:] = cfg.headlight_diffuse
+        if cfg.headlight_ambient is not None:
+            model.vis.headlight.ambient[:] = cfg.headlight_ambient
+
     def _marker_pixels(self, d: mujoco.MjData) -> np.ndarray:
         ids = self._markers
         if np.any(ids < 0):

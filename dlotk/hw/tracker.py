@@ -32,14 +32,15 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from dlotk.hw.base import Frame, HardwareError
 from dlotk.hw.calibration import Calibration
-from dlotk.hw.config import TrackerConfig
+from dlotk.hw.config import HSVRange, TrackerConfig
 
 LINK_RANGE = (0.6, 1.04)
 """Distances between neighbouring markers, in spacings, that :meth:`MarkerTracker.track`
@@ -66,6 +67,7 @@ class Tracking:
         compute_s: The tracker's own processing time (s).
         index: The frame's index.
         n_blobs: Marker-coloured blobs that passed the area and shape filters.
+        areas: ``(n,)`` area (px) of the blob measured for each marker, NaN where unseen.
     """
 
     X: np.ndarray
@@ -79,6 +81,120 @@ class Tracking:
     compute_s: float
     index: int
     n_blobs: int
+    areas: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+@dataclass(frozen=True, eq=False)
+class Blobs:
+    """Connected components of a marker mask, with the statistics the filters use.
+
+    Attributes:
+        centroids: ``(m, 2)`` mask centroids (px, sub-pixel).
+        area: ``(m,)`` pixel counts.
+        width: ``(m,)`` bounding-box widths (px).
+        height: ``(m,)`` bounding-box heights (px).
+    """
+
+    centroids: np.ndarray
+    area: np.ndarray
+    width: np.ndarray
+    height: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.area)
+
+    @property
+    def fill(self) -> np.ndarray:
+        """Area over bounding-box area (a disc is 0.79)."""
+        return self.area / np.maximum(self.width * self.height, 1.0)
+
+    @property
+    def aspect(self) -> np.ndarray:
+        """Long over short side of the bounding box."""
+        return np.maximum(self.width, self.height) / np.maximum(np.minimum(self.width, self.height), 1.0)
+
+    def kept(self, config: TrackerConfig) -> np.ndarray:
+        """Which blobs pass ``config``'s area and shape filters."""
+        w, h, area = self.width, self.height, self.area
+        return (
+            (area >= config.min_area_px)
+            & (area <= config.max_area_px)
+            & (area >= config.min_fill * w * h)
+            & (np.maximum(w, h) <= config.max_aspect * np.minimum(w, h))
+        )
+
+    def subset(self, keep: np.ndarray) -> Blobs:
+        """The blobs where ``keep`` is true."""
+        return Blobs(self.centroids[keep], self.area[keep], self.width[keep], self.height[keep])
+
+
+def range_bounds(ranges: Sequence[HSVRange]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The low and high bounds of HSV ranges as the uint8 arrays ``cv2.inRange`` takes."""
+    lows = [np.array(lo, dtype=np.uint8) for lo, _ in ranges]
+    highs = [np.array(hi, dtype=np.uint8) for _, hi in ranges]
+    return lows, highs
+
+
+def opening_kernel(kernel_px: int) -> np.ndarray | None:
+    """The square opening kernel of side ``kernel_px`` (``None`` for 1: no opening)."""
+    return cv2.getStructuringElement(cv2.MORPH_RECT, (kernel_px, kernel_px)) if kernel_px > 1 else None
+
+
+def marker_mask(
+    hsv: np.ndarray, lows: Sequence[np.ndarray], highs: Sequence[np.ndarray], kernel: np.ndarray | None
+) -> np.ndarray:
+    """The pixels of an HSV image inside any of the ranges, after the opening (uint8, 0 or 255)."""
+    mask = cv2.inRange(hsv, lows[0], highs[0])
+    for lo, hi in zip(lows[1:], highs[1:], strict=True):
+        mask = cv2.bitwise_or(mask, cv2.inRange(hsv, lo, hi))
+    if kernel is not None:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel)
+    return mask
+
+
+def find_blobs(mask: np.ndarray) -> Blobs:
+    """The 8-connected components of a mask and their statistics."""
+    # Labelling only the box around the marker pixels is 20x faster than the whole frame
+    # (0.07 against 1.5 ms at 640x480), whose cost is per pixel however empty it is.
+    x0, y0, bw, bh = cv2.boundingRect(mask)
+    if bw == 0 or bh == 0:
+        empty = np.zeros(0)
+        return Blobs(np.zeros((0, 2)), empty, empty, empty)
+    _, _, stats, centroids = cv2.connectedComponentsWithStats(
+        mask[y0 : y0 + bh, x0 : x0 + bw], connectivity=8
+    )
+    stats, centroids = stats[1:], centroids[1:] + np.array([x0, y0])  # label 0 is the background
+    return Blobs(
+        centroids.astype(np.float64),
+        stats[:, cv2.CC_STAT_AREA].astype(np.float64),
+        stats[:, cv2.CC_STAT_WIDTH].astype(np.float64),
+        stats[:, cv2.CC_STAT_HEIGHT].astype(np.float64),
+    )
+
+
+class BlobDetector:
+    """Step 1 and 2 of the tracker (see the module docstring): segment a frame and filter its blobs.
+
+    Args:
+        config: The colour ranges, opening kernel and blob filters (the rest is not used).
+    """
+
+    def __init__(self, config: TrackerConfig) -> None:
+        self.config = config
+        self._lows, self._highs = range_bounds(config.hsv_ranges)
+        self._kernel = opening_kernel(config.kernel_px)
+
+    def detect_blobs(self, image: np.ndarray) -> Blobs:
+        """Marker-coloured blobs of a BGR image that pass the area and shape filters.
+
+        Raises:
+            HardwareError: The image is not ``(H, W, 3)`` uint8.
+        """
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise HardwareError(f"tracker needs a (H, W, 3) uint8 BGR image, got {image.shape} {image.dtype}")
+        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+        blobs = find_blobs(marker_mask(hsv, self._lows, self._highs, self._kernel))
+        return blobs.subset(blobs.kept(self.config))
 
 
 class MarkerTracker:
@@ -98,10 +214,7 @@ class MarkerTracker:
         self.length = float(length)
         n = config.n_markers
         self.spacing = self.length / (n - 1)
-        self._lows = [np.array(lo, dtype=np.uint8) for lo, _ in config.hsv_ranges]
-        self._highs = [np.array(hi, dtype=np.uint8) for _, hi in config.hsv_ranges]
-        k = config.kernel_px
-        self._kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)) if k > 1 else None
+        self.detector = BlobDetector(config)
         self._s = np.arange(n) / (n - 1)
         self.reset()
 
@@ -114,36 +227,14 @@ class MarkerTracker:
         self._lost = False
 
     # -- one frame -------------------------------------------------------------------------
+    def detect_blobs(self, image: np.ndarray) -> Blobs:
+        """Marker-coloured blobs of a BGR image that pass the area and shape filters."""
+        return self.detector.detect_blobs(image)
+
     def detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Marker-coloured blobs of a BGR image: centroids ``(m, 2)`` (px) and areas ``(m,)`` (px)."""
-        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise HardwareError(f"tracker needs a (H, W, 3) uint8 BGR image, got {image.shape} {image.dtype}")
-        cfg = self.config
-        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
-        mask = cv2.inRange(hsv, self._lows[0], self._highs[0])
-        for lo, hi in zip(self._lows[1:], self._highs[1:], strict=True):
-            mask = cv2.bitwise_or(mask, cv2.inRange(hsv, lo, hi))
-        if self._kernel is not None:
-            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
-        # Labelling only the box around the marker pixels is 20x faster than the whole frame
-        # (0.07 against 1.5 ms at 640x480), whose cost is per pixel however empty it is.
-        x0, y0, bw, bh = cv2.boundingRect(mask)
-        if bw == 0 or bh == 0:
-            return np.zeros((0, 2)), np.zeros(0)
-        _, _, stats, centroids = cv2.connectedComponentsWithStats(
-            mask[y0 : y0 + bh, x0 : x0 + bw], connectivity=8
-        )
-        stats, centroids = stats[1:], centroids[1:] + np.array([x0, y0])  # label 0 is the background
-        w = stats[:, cv2.CC_STAT_WIDTH].astype(np.float64)
-        h = stats[:, cv2.CC_STAT_HEIGHT].astype(np.float64)
-        area = stats[:, cv2.CC_STAT_AREA].astype(np.float64)
-        keep = (
-            (area >= cfg.min_area_px)
-            & (area <= cfg.max_area_px)
-            & (area >= cfg.min_fill * w * h)
-            & (np.maximum(w, h) <= cfg.max_aspect * np.minimum(w, h))
-        )
-        return centroids[keep].astype(np.float64), area[keep]
+        blobs = self.detect_blobs(image)
+        return blobs.centroids, blobs.area
 
     def track(self, frame: Frame, ends: np.ndarray | None = None) -> Tracking:
         """Markers of one frame.
@@ -166,7 +257,7 @@ class MarkerTracker:
                 raise HardwareError(
                     f"tracker ends must be two finite grasp points (2, 2), got shape {ends.shape}"
                 )
-        pix, _ = self.detect(frame.image)
+        pix, blob_area = self.detect(frame.image)
         pts = self.calibration.pixel_to_table(pix) if len(pix) else np.zeros((0, 2))
         assign = np.full(len(pts), -1)
         reason = ""  # why this frame has no usable detection
@@ -201,6 +292,8 @@ class MarkerTracker:
         X[assign[seen]] = pts[seen]
         pixels[assign[seen]] = pix[seen]
         visible[assign[seen]] = True
+        areas = np.full(n, np.nan)
+        areas[assign[seen]] = blob_area[seen]
         from_ends = np.zeros(n, dtype=bool)
         if ends is not None:
             for k, i in enumerate((0, n - 1)):
@@ -240,6 +333,7 @@ class MarkerTracker:
             compute_s=done - t0,
             index=frame.index,
             n_blobs=len(pts),
+            areas=areas,
         )
 
     # -- steps -----------------------------------------------------------------------------

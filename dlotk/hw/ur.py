@@ -61,11 +61,37 @@ _SAFETY_MODES = {
     13: "three-position enabling stop",
 }
 
+_ROBOT_MODES = {
+    -1: "no controller",
+    0: "disconnected",
+    1: "confirm safety",
+    2: "booting",
+    3: "power off",
+    4: "power on",
+    5: "idle",
+    6: "backdrive",
+    7: "running",
+    8: "updating firmware",
+}
+"""RTDE's robot modes (``getRobotMode``)."""
+
 
 def _one_line(exc: BaseException) -> str:
     """An exception's message on one line (vendor messages often span several)."""
     text = " ".join(str(exc).split())
     return text or type(exc).__name__
+
+
+def _mode_name(read: Callable[[], Any], names: dict[int, str]) -> str:
+    """The name of the mode ``read()`` returns, for reports and messages.
+
+    A failure to read it gives ``"unknown"``: it must not hide the error being reported.
+    """
+    try:
+        mode = int(read())
+    except Exception:
+        return "unknown"
+    return names.get(mode, f"mode {mode}")
 
 
 def wrap_angle(angle: float, centre: float = 0.0) -> float:
@@ -267,6 +293,9 @@ class URArm(Device):
         # The watchdog may call stop() from another thread while send_action is writing;
         # ur_rtde's interface is not documented as thread-safe, so calls into it are serialised.
         self._lock = threading.RLock()
+        self._teaching = False
+        # Host monotonic clock minus the controller's RTDE clock at connect (None: unread).
+        self._clock_zero: float | None = None
 
     @property
     def is_connected(self) -> bool:
@@ -314,15 +343,34 @@ class URArm(Device):
                 )
         with self._lock:
             self._control, self._receive = control, receive
+            self._teaching = False
+            self._clock_zero = self._clock_offset(receive)
+
+    def _clock_offset(self, receive: Any) -> float | None:
+        """Host ``time.monotonic()`` minus the controller's RTDE timestamp (s), or ``None`` if unread."""
+        # Only for reports: a controller that gives no timestamp must not fail the connection.
+        try:
+            stamp = float(receive.getTimestamp())
+        except Exception as exc:
+            logger.warning("UR arm %r: cannot read the controller's clock: %s", self.name, _one_line(exc))
+            return None
+        return time.monotonic() - stamp if math.isfinite(stamp) else None
 
     def disconnect(self) -> None:
-        """Stop the arm, end the control script and close both interfaces.
+        """Leave teach mode, stop the arm, end the control script and close both interfaces.
 
         Idempotent and safe after a failure: every step is tried, errors are logged.
         """
         with self._lock:
             if self._control is None and self._receive is None:
                 return
+            if self._teaching:
+                # Never leave a robot in free-drive behind a closed connection.
+                try:
+                    self._control.endTeachMode()
+                except Exception as exc:
+                    logger.warning("UR arm %r: endTeachMode failed: %s", self.name, _one_line(exc))
+                self._teaching = False
             self.stop()
             control, receive = self._control, self._receive
             self._control = self._receive = None
@@ -382,6 +430,70 @@ class URArm(Device):
         tcp = self.get_tcp_pose()
         return {"pose": self._planar(tcp), "tcp_pose": tcp, "stamp": time.monotonic()}
 
+    # -- bringing the rig up (dlotk.hw.base.ArmBringUp) -------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        """What the robot reports, without moving it (see :class:`~dlotk.hw.base.ArmBringUp`).
+
+        Returns:
+            ``"mode"`` (robot and safety mode, ``"RUNNING, NORMAL"``), ``"pose"`` (table frame)
+            and ``"tcp_pose"`` (base frame), ``"clock_offset_s"`` (host monotonic clock minus the
+            controller's RTDE timestamp, minus the same at connect: 0 at connect, and its change
+            is the clocks' drift plus the age of the last RTDE packet; ``None`` if the controller
+            gives no timestamp), ``"model"``, ``"teach_mode"``, ``"program_running"``.
+
+        Raises:
+            HardwareError: Not connected, or the robot gives no valid pose.
+        """
+        with self._lock:
+            control, receive = self._interfaces()
+            tcp = self.get_tcp_pose()
+            zero = self._clock_zero
+            offset = self._clock_offset(receive) if zero is not None else None
+            try:
+                running: bool | None = bool(control.isProgramRunning())
+            except Exception:
+                running = None
+            return {
+                "mode": f"{self._robot_mode(receive).upper()}, {self._safety_mode(receive).upper()}",
+                "pose": self._planar(tcp),
+                "tcp_pose": tcp,
+                "clock_offset_s": None if offset is None or zero is None else offset - zero,
+                "model": f"UR at {self.config.host}",
+                "teach_mode": self._teaching,
+                "program_running": running,
+            }
+
+    def teach_mode(self, on: bool) -> None:
+        """Enter or leave free-drive (``teachMode`` / ``endTeachMode``): the arm is moved by hand.
+
+        This asks for no confirmation: callers do (:func:`dlotk.hw.prompt.confirm_motion`).
+        While it is on, :meth:`send_action` refuses to stream; :meth:`disconnect` leaves it.
+
+        Raises:
+            HardwareError: Not connected, or the robot refused (one line, with its safety mode).
+        """
+        with self._lock:
+            control, receive = self._interfaces()
+            what = "teachMode" if on else "endTeachMode"
+            try:
+                ok = control.teachMode() if on else control.endTeachMode()
+            except Exception as exc:
+                raise HardwareError(f"UR arm {self.name!r}: {what} failed: {_one_line(exc)}") from exc
+            if ok is False:
+                raise HardwareError(
+                    f"UR arm {self.name!r}: the robot refused {what} (safety mode: {self._safety_mode(receive)})"
+                )
+            self._teaching = bool(on)
+
+    def tool_point_in_base(self) -> np.ndarray:
+        """The tool centre point's ``(x, y)`` ``(2,)`` in the robot's base frame (``getActualTCPPose``).
+
+        Raises:
+            HardwareError: Not connected, or the robot gives no valid pose.
+        """
+        return self.get_tcp_pose()[:2].copy()
+
     def send_action(self, dr: np.ndarray) -> np.ndarray:
         """Move by ``dr`` ``(3,)`` (table frame) over one period; returns the increment sent.
 
@@ -390,13 +502,18 @@ class URArm(Device):
         ``servoL`` (or, in ``speedL`` mode, the velocity ``clipped / period``).
 
         Raises:
-            HardwareError: Not connected; ``dr`` is not finite; the tool is off its fixed
-                height or tilt (the first target would jump it there); the control script is
-                not running (protective stop, emergency stop, watchdog); or the robot refused
-                the command. Nothing is sent in the first three cases.
+            HardwareError: Not connected; in teach mode; ``dr`` is not finite; the tool is off
+                its fixed height or tilt (the first target would jump it there); the control
+                script is not running (protective stop, emergency stop, watchdog); or the robot
+                refused the command. Nothing is sent in the first four cases.
         """
         with self._lock:
             control, receive = self._interfaces()
+            if self._teaching:
+                raise HardwareError(
+                    f"UR arm {self.name!r} is in teach (free-drive) mode; leave it before streaming, "
+                    "nothing was sent"
+                )
             tcp = self.get_tcp_pose()
             self._check_plane(tcp)
             pose = self._planar(tcp)
@@ -451,13 +568,11 @@ class URArm(Device):
                 "nothing was sent"
             )
 
+    def _robot_mode(self, receive: Any) -> str:
+        return _mode_name(lambda: receive.getRobotMode(), _ROBOT_MODES)
+
     def _safety_mode(self, receive: Any) -> str:
-        # Only for the message: a failure to read it must not hide the original error.
-        try:
-            mode = int(receive.getSafetyMode())
-        except Exception:
-            return "unknown"
-        return _SAFETY_MODES.get(mode, f"mode {mode}")
+        return _mode_name(lambda: receive.getSafetyMode(), _SAFETY_MODES)
 
     def stop(self) -> None:
         """Decelerate to rest now (servoStop or speedStop); never raises, errors are logged."""
