@@ -79,7 +79,7 @@ def test_check_on_the_twin_is_ready_and_streams_every_annotated_frame(
     out = tmp_path / "check"
     result = check("--rig", "sim-twin", "--frames", str(frames), "--live-url", server.url, "--out", str(out))
     assert result.exit_code == 0, result.output
-    assert verdict_line(result).startswith("ready: 13/13 markers"), result.output
+    assert verdict_line(result).startswith("ready: at least 13/13 markers"), result.output
     assert (
         "camera: twin (MuJoCo render)" in result.output and "arm left: twin left, mode twin" in result.output
     )
@@ -201,7 +201,7 @@ def test_tune_markers_recovers_green_markers_under_a_dim_light(tmp_path: Path) -
     assert cfg.camera == load_rig_config(rig).camera and cfg.arms == load_rig_config(rig).arms
     again = tmp_path / "again"
     result = check("--rig", str(tuned), "--frames", "10", "--no-view", "--out", str(again))
-    assert result.exit_code == 0 and verdict_line(result).startswith("ready: 13/13"), result.output
+    assert result.exit_code == 0 and verdict_line(result).startswith("ready: at least 13/13"), result.output
     assert report(again)["tracking_rms_mm"] < TUNED_RMS_MM
     # The original file is untouched, and a second tune does not overwrite the copy unasked.
     assert rig.read_text() == twin_file(tmp_path, "same.toml", **GREEN_DIM).read_text()

@@ -931,7 +931,7 @@ def verdict(summary: dict[str, Any]) -> tuple[bool, str]:
     f = markers["found_per_frame"]
     tail = f"; tracking RMS {rms:.2f} mm against the twin" if rms is not None else ""
     return True, (
-        f"ready: {f['min']:.0f}/{n} markers or more in every frame of {read}, {lost} lost, {dropped} dropped; "
+        f"ready: at least {f['min']:.0f}/{n} markers in every frame of {read}, {lost} lost, {dropped} dropped; "
         f"tracking p99 {lat['track_p99_ms']:.1f} ms of a {lat['frame_period_ms']:.1f} ms frame{tail}"
     )
 
