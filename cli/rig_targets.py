@@ -24,7 +24,7 @@ Move the grippers by hand in free-drive (f: UR teach mode on both arms) or jog t
 
 Written, each file atomically at every record and undo (a crash keeps what was recorded): OUT (a .csv, one target a line, 26 numbers x0,y0,...,x12,y12 in metres), OUT with .json (the gripper poses left / right (x, y, yaw) of each target, its episode, frame and markers seen), OUT with .png (the targets and grippers seen from above, at the end), and the dataset (--dataset, default OUT without its suffix): one MCAP episode per target, from the previous record (or the start) to the recorded frame, with the camera frames, tracking, gripper poses and calibration, for dlotk replay and dlotk dataset check. The dataset folder is also a suite (suite.json) whose cases start where their episodes started: dlotk run --target OUT starts every target from the straight DLO, --target DATASET from where the recording was. An existing OUT, its .json and .png or a dataset of this command is replaced only with --force.
 
---rig sim-twin with --script-walk N: no user; the twin's grippers jog along a bounded random walk (--walk-every steps between targets, within --walk-radius of the start, --seed) and record N targets. --occlude hides markers from the twin's camera.
+On the twin (--rig sim-twin, or a twin rig file such as datasets/rigs/twin.toml) --script-walk N replaces the user: the twin's grippers jog along a bounded random walk (--walk-every steps between targets, within --walk-radius of the start, --seed) and record N targets. --occlude hides markers from the camera of --rig sim-twin.
 
 Examples:
 

@@ -238,7 +238,7 @@ def test_existing_outputs_are_kept_without_force_and_replaced_with_it(tmp_path: 
     [
         (["--script-walk", "0"], "--script-walk 0 is out of range [1, 1000]"),
         (["--script-walk", "-2"], "--script-walk -2 is out of range [1, 1000]"),
-        (["--rig", str(EXAMPLE), "--script-walk", "2"], "replaces the user on --rig sim-twin only"),
+        (["--rig", str(EXAMPLE), "--script-walk", "2"], "replaces the user on the twin only"),
         (["--rig", str(EXAMPLE), "--occlude", "3"], "--occlude 3 is a twin fault"),
         (["--rig", "missing.toml"], "no such rig file"),
         (["--jog-step", "0.05"], "--jog-step 0.05 is out of range"),
@@ -251,6 +251,16 @@ def test_bad_input_is_refused_in_one_line_before_anything_is_written(
     result = invoke("rig", "record-targets", *args, "--out", str(tmp_path / "t.csv"))
     one_line_error(result, needle, alone=True)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_twin_rig_file_takes_a_scripted_walk(tmp_path: Path) -> None:
+    out = tmp_path / "t.csv"
+    twin = REPO / "datasets" / "rigs" / "twin.toml"
+    result = invoke(
+        "rig", "record-targets", "--rig", str(twin), "--script-walk", "1", "--out", str(out), "-q"
+    )
+    assert result.exit_code == 0, result.output
+    assert _csv_targets(out).shape == (1, N_KEYPOINTS, 2)
 
 
 def test_bad_output_paths_are_refused(tmp_path: Path) -> None:

@@ -246,15 +246,13 @@ class RecordTargetsConfig:
             raise ValueError(
                 f"out={self.out} must be a .csv file (26 numbers a line, what dlotk run --target reads)"
             )
-        if self.rig != SIM_TWIN:
-            if self.script_walk is not None:
-                raise ValueError(
-                    f"script_walk={self.script_walk} replaces the user on rig={SIM_TWIN} only; on a real "
-                    "rig free-drive or jog the grippers yourself"
-                )
-            if self.occlude:
-                shown = " ".join(map(str, self.occlude))
-                raise ValueError(f"occlude={shown} is a twin fault: it works only with rig={SIM_TWIN}")
+        if self.rig != SIM_TWIN and self.occlude:
+            # A twin rig file sets its faults in its own [camera] table.
+            shown = " ".join(map(str, self.occlude))
+            raise ValueError(
+                f"occlude={shown} is a twin fault: it works only with rig={SIM_TWIN} "
+                "(a twin rig file sets occlude in its [camera] table)"
+            )
         if self.dataset is not None and Path(self.dataset).resolve() == Path(self.out).resolve():
             raise ValueError(f"dataset={self.dataset} is the target file itself; give a folder")
 
@@ -920,6 +918,11 @@ def record_targets(
     from dlotk.hw.session import open_rig, sim_twin_config
 
     rig_cfg = sim_twin_config(config.faults) if config.is_twin else load_rig_config(config.rig)
+    if config.script_walk is not None and not rig_cfg.is_twin:  # a twin rig file is a twin too
+        raise DlotkError(
+            f"script_walk={config.script_walk} replaces the user on the twin only ({SIM_TWIN} or a twin "
+            "rig file); on a real rig free-drive or jog the grippers yourself"
+        )
     check_outputs(config)
     if config.script_walk is None and prompter is None:
         raise DlotkError("recording targets needs a person at the keys (or, on the twin, script_walk=N)")
