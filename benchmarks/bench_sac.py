@@ -42,7 +42,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from ceilings import MatmulShape, efficiency, machine, matmul_ceiling
+from ceilings import MatmulShape, best_rate, efficiency, machine, matmul_ceiling
 from dlotk.constants import ACTION_DIM, OBS_DIM
 from dlotk.rl import SAC, ReplayBuffer, SACConfig, TransitionBatch
 from dlotk.rl.sac import DEFAULT_ACTION_HIGH
@@ -157,6 +157,47 @@ def update_shapes(n: int = 256, hidden: int = 256) -> list[MatmulShape]:
     return actor + critic + actor + pair + critic_back + pi_back + actor_back
 
 
+def output_layer_us(members: int = 2, n: int = 256, hidden: int = 256, rounds: int = 5) -> dict[str, float]:
+    """Microseconds of the critics' width-1 output layer as ``baddbmm`` (the form before) and as dlotk's.
+
+    dlotk's :func:`dlotk.rl.sac._output_layer` computes a one-column output as a dot product per
+    row (``torch.linalg.vecdot``); the batched matmul is the baseline, timed in the same run at
+    the same shape, forward alone and forward with backward (the weights' and the input's
+    gradients, as the critics' loss needs them). Best of ``rounds``.
+    """
+    from dlotk.rl.sac import _output_layer
+
+    g = torch.Generator().manual_seed(0)
+    h0 = torch.randn(members, n, hidden, generator=g)
+    w = torch.randn(members, hidden, 1, generator=g, requires_grad=True)
+    b = torch.randn(members, 1, 1, generator=g, requires_grad=True)
+    forms: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
+        "baddbmm": lambda h: torch.baddbmm(b, h, w),
+        "dlotk": lambda h: _output_layer(h, w, b),
+    }
+    out: dict[str, float] = {}
+    for name, form in forms.items():
+        forward, both = _layer_calls(form, h0)
+        with torch.no_grad():
+            out[f"{name}_forward_us"] = 1e6 / best_rate(forward, 0.2, rounds)
+        out[f"{name}_forward_backward_us"] = 1e6 / best_rate(both, 0.2, rounds)
+    return {k: round(v, 1) for k, v in out.items()}
+
+
+def _layer_calls(
+    form: Callable[[torch.Tensor], torch.Tensor], h0: torch.Tensor
+) -> tuple[Callable[[], None], Callable[[], None]]:
+    """A layer form's forward call and its forward-and-backward call, for :func:`output_layer_us`."""
+
+    def forward() -> None:
+        form(h0)
+
+    def both() -> None:
+        form(h0.detach().requires_grad_(True)).sum().backward()
+
+    return forward, both
+
+
 def _rate(fn: Callable[[int], None], steps: int) -> float:
     t0 = time.perf_counter()
     fn(steps)
@@ -193,6 +234,7 @@ def main() -> None:
 
     best = {k: max(v) for k, v in rates.items()}
     ceil = matmul_ceiling(update_shapes(), torch.float32, "cpu", seconds=0.2)
+    layer = output_layer_us()
     result = {
         "updates_vs_sb3": round(best["dlotk"] / best["sb3"], 3),
         "sequential_vs_sb3": round(best["dlotk_sequential"] / best["sb3"], 3),
@@ -200,6 +242,9 @@ def main() -> None:
         "sequential_efficiency": efficiency(ceil["seconds"] * best["dlotk_sequential"], 1.0),
         "update_matmul_floor_ms": round(ceil["seconds"] * 1e3, 3),
         "update_gflop": round(ceil["flops"] / 1e9, 4),
+        # The critics' width-1 output layer, dlotk's form against baddbmm's, in this run.
+        "output_layer_us": layer,
+        "output_layer_forward_vs_baddbmm": round(layer["baddbmm_forward_us"] / layer["dlotk_forward_us"], 2),
         "dlotk_updates_per_s": round(best["dlotk"], 1),
         "dlotk_sequential_updates_per_s": round(best["dlotk_sequential"], 1),
         "sb3_updates_per_s": round(best["sb3"], 1),

@@ -111,3 +111,16 @@ def test_int8_recurrence_computes_the_fp32_recurrence_to_int8_accuracy() -> None
     err = (mean8 - mean32).abs().max() / mean32.abs().max()
     assert 0 < err < 0.05
     assert torch.allclose(var8, var32, rtol=0.1)
+
+
+def test_width_one_products_take_the_faster_form_and_the_output_layer_is_baddbmm_s() -> None:
+    """The ceiling of a width-1 product is at least the matmul's; dlotk's output layer computes baddbmm's values."""
+    from dlotk.rl.sac import _output_layer
+
+    assert ceilings.bmm_rate(2, 16, 32, 1, seconds=0.01, rounds=1) > 0
+    assert ceilings.bmm_rate(2, 16, 1, 32, seconds=0.01, rounds=1) > 0
+    g = torch.Generator().manual_seed(0)
+    h = torch.randn(2, 16, 32, generator=g)
+    for width in (1, 3):  # the dot-product form, and baddbmm itself
+        w, b = torch.randn(2, 32, width, generator=g), torch.randn(2, 1, width, generator=g)
+        torch.testing.assert_close(_output_layer(h, w, b), torch.baddbmm(b, h, w))

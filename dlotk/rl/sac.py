@@ -288,9 +288,9 @@ def _output_layer(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Te
 
     A width-1 output (each critic's Q) is a dot product per row, computed as one: a batched
     matrix product with one output column is a pathological shape for the CPU kernels. On Zen 3
-    with two threads, 2 x 256 x 256 -> 1 took 92-116 us forward as ``baddbmm`` (2-3 GFLOP/s)
-    against 30 us as ``vecdot``, and 386 against 276 us forward and backward
-    (``benchmarks/README.md``, "SAC's width-1 output layer").
+    with two threads, 2 x 256 x 256 -> 1 took 92 us forward as ``baddbmm`` (2-3 GFLOP/s) against
+    31 us as ``vecdot``, and 269 against 218 us forward and backward (``benchmarks/bench_sac.py``
+    times both in every run: ``output_layer_us``).
     """
     if w.shape[-1] == 1:
         return torch.linalg.vecdot(h, w.transpose(1, 2)).unsqueeze(-1) + b
