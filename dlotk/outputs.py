@@ -23,6 +23,7 @@ holds and what to do. :func:`claim_file` is the same rule for commands that writ
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -204,3 +205,19 @@ def claim_stem(stem: Path | str, command: str, outputs: Sequence[Path], *, field
     for p in outputs:
         if p.is_dir():
             raise DlotkError(f"{field}={stem}: {p} is a folder; {command} writes {names}; give another stem")
+
+
+def write_atomic(path: Path | str, data: bytes | str) -> Path:
+    """Write ``data`` to ``path`` through a synced temporary file beside it and a rename.
+
+    A reader never sees half a file under the name, and a crash leaves either the old file or
+    the new one (the data is on disk before the rename).
+    """
+    p = Path(path)
+    tmp = p.with_name(p.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data.encode() if isinstance(data, str) else data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, p)
+    return p

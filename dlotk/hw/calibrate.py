@@ -52,7 +52,6 @@ from dlotk.hw.calibration import (
     fit_homography,
     fit_rigid_2d,
     table_to_base,
-    write_atomic,
 )
 from dlotk.hw.cameras import make_camera
 from dlotk.hw.config import SIM_TWIN, CameraConfig, RigConfig, load_rig_config
@@ -60,7 +59,7 @@ from dlotk.hw.prompt import Prompter, PromptError, confirm_motion
 from dlotk.hw.session import sim_twin_config, twin_arms, ur_arms
 from dlotk.hw.sim_camera import SimCamera, SimCameraConfig
 from dlotk.hw.twin import TWIN_ARM_BASES, TwinWorld, board_model
-from dlotk.outputs import check_parents
+from dlotk.outputs import check_parents, write_atomic
 from dlotk.progress import Progress, ProgressFn
 from dlotk.provenance import provenance
 from dlotk.settings import check_settings, setting

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,6 +32,7 @@ import numpy as np
 
 from dlotk.constants import N_GRIPPERS
 from dlotk.hw.base import HardwareError
+from dlotk.outputs import write_atomic
 
 CALIBRATION_FORMAT = "dlotk-calibration"
 CALIBRATION_VERSION = 1
@@ -182,15 +182,6 @@ class Calibration:
             )
         except HardwareError as exc:
             raise HardwareError(f"{p}: {exc}") from None
-
-
-def write_atomic(path: Path | str, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file beside it, so a partial file never replaces it."""
-    p = Path(path)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, p)
-    return p
 
 
 def base_to_table(base_pose: np.ndarray | tuple[float, float, float], pose: np.ndarray) -> np.ndarray:

@@ -52,7 +52,7 @@ from dlotk.hw.config import (
     twin_rig_toml,
 )
 from dlotk.hw.tracker import BlobDetector, MarkerTracker, Tracking
-from dlotk.outputs import check_parents, claim_folder
+from dlotk.outputs import check_parents, claim_folder, write_atomic
 from dlotk.progress import Progress, ProgressFn
 from dlotk.settings import check_settings, setting
 
@@ -1038,15 +1038,15 @@ def _write_out(
     assert out is not None
     out.mkdir(parents=True, exist_ok=True)
     files = [
-        _atomic(out / "check.json", (json.dumps(summary, indent=1, default=str) + "\n").encode()),
-        _atomic(out / "check.md", markdown.encode()),
+        write_atomic(out / "check.json", (json.dumps(summary, indent=1, default=str) + "\n").encode()),
+        write_atomic(out / "check.md", markdown.encode()),
     ]
     if worst is not None:
-        files.append(_atomic(out / "check.png", _png(worst[0])))
+        files.append(write_atomic(out / "check.png", _png(worst[0])))
     if tune_images is not None:
-        files.append(_atomic(out / "tune.png", _png(np.hstack(tune_images))))
+        files.append(write_atomic(out / "tune.png", _png(np.hstack(tune_images))))
     if records:
-        files.append(_atomic(out / "frames.png", _frames_plot(records, rig_cfg)))
+        files.append(write_atomic(out / "frames.png", _frames_plot(records, rig_cfg)))
     return files
 
 
@@ -1055,13 +1055,6 @@ def _png(image: np.ndarray) -> bytes:
     if not ok:
         raise DlotkError("cannot encode the PNG")
     return buf.tobytes()
-
-
-def _atomic(path: Path, data: bytes) -> Path:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-    return path
 
 
 def _frames_plot(records: list[FrameRecord], rig_cfg: RigConfig) -> bytes:

@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import shutil
 import time
 from collections.abc import Callable
@@ -66,7 +65,7 @@ from dlotk.hw.config import SIM_TWIN, RigConfig, TwinFaults, load_rig_config, pl
 from dlotk.hw.prompt import Prompter, PromptError, confirm_motion
 from dlotk.logs import schema
 from dlotk.logs.types import REWARD_TERMS
-from dlotk.outputs import check_parents, claim_folder
+from dlotk.outputs import check_parents, claim_folder, write_atomic
 from dlotk.progress import Progress, ProgressFn
 from dlotk.provenance import provenance
 from dlotk.settings import check_settings, setting
@@ -354,16 +353,6 @@ class TargetsReport:
     undone: list[RecordedTarget] = field(default_factory=list)
     refused: list[str] = field(default_factory=list)
     plot: Path | None = None
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    """Write ``path`` through a temporary file and a rename: never half a file under the name."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _measured(tracking: Tracking) -> np.ndarray:
@@ -741,7 +730,7 @@ class TargetSession:
             f"frame); gripper poses in {cfg.sidecar.name}, episodes in {cfg.dataset_dir}",
             *(",".join(f"{v:.6f}" for v in t.keypoints.reshape(-1)) for t in self.targets),
         ]
-        _atomic_text(out, "\n".join(lines) + "\n")
+        write_atomic(out, "\n".join(lines) + "\n")
         ids = self.case_ids()
         body = {
             "format": SIDECAR_FORMAT,
@@ -756,7 +745,7 @@ class TargetSession:
             "targets": [t.to_json(j, ids[j]) for j, t in enumerate(self.targets)],
             "undone": [t.to_json(j, "") for j, t in enumerate(self.undone)],
         }
-        _atomic_text(cfg.sidecar, json.dumps(body, indent=1) + "\n")
+        write_atomic(cfg.sidecar, json.dumps(body, indent=1) + "\n")
         cases = [
             EvalCase(cid, t.init_X, t.init_r, t.keypoints, (), t.episode_id, 0)
             for cid, t in zip(ids, self.targets, strict=True)

@@ -56,7 +56,7 @@ from dlotk.logs.writer import PARTIAL_SUFFIX
 from dlotk.models.ensemble import Ensemble, EnsembleConfig
 from dlotk.models.fitting import FitConfig, fit
 from dlotk.models.model_env import ModelEnv
-from dlotk.outputs import claim_folder
+from dlotk.outputs import claim_folder, write_atomic
 from dlotk.progress import Progress, ProgressFn
 from dlotk.provenance import cpu, provenance
 from dlotk.rl.buffers import ReplayBuffer, TransitionBatch, sample_mixed
@@ -167,9 +167,7 @@ class TrainSummary:
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(obj, indent=2) + "\n")
 
 
 def _read_checkpoint(path: Path) -> dict[str, Any]:
