@@ -110,6 +110,17 @@ def test_twin_calibration_recovers_the_true_homography_and_bases(tmp_path: Path)
     assert f"wrote {md}" in result.output
 
 
+def test_a_twin_rig_file_calibrates_like_sim_twin(tmp_path: Path) -> None:
+    out = tmp_path / "cal.json"
+    result = _calibrate("--rig", str(REPO / "datasets" / "rigs" / "twin.toml"), "-o", str(out))
+    assert result.exit_code == 0, result.output
+    cal = Calibration.load(out)
+    assert _homography_error_mm(cal, _twin_truth()) < HOMOGRAPHY_MM
+    for i in (0, 1):
+        box_mm, deg, origin_mm = _base_errors(i, cal.arm_bases[i])
+        assert box_mm < BOX_MM and deg < BASE_DEG and origin_mm < BASE_MM, (i, box_mm, deg, origin_mm)
+
+
 def test_twin_board_pose_options_and_noiseless_touches(tmp_path: Path) -> None:
     # A board turned by 120 degrees (past the point where "nearer the top-left" would pick the
     # wrong end), other squares; touches without noise fit the bases exactly.
