@@ -11,6 +11,11 @@ averaging, automatic entropy tuning, tanh-squashed Gaussian policy), with these 
   as in SB3. Including the scale's Jacobian (CleanRL does) would shift the entropy by
   ``sum(log scale)`` = -27.6 nats for the DLO's 10 mm / 0.05 rad bounds, below even the
   uniform distribution's, and alpha would grow without limit.
+* **Hand-written gradients.** In float32 an update computes its gradients without autograd
+  (:mod:`dlotk.rl.sac_grad`: the same matmuls, about a third fewer operations around them, and
+  autograd's result up to float rounding), and steps the fused Adam kernel directly
+  (:func:`fused_adam_step`). At batch 256 most of an update is per-operation cost, not FLOPs.
+  Under bf16 autocast the update stays on autograd.
 * **Observation normalisation** with running statistics (see :class:`ObsNormalizer`).
 * **Truncation.** The target uses ``(1 - terminated)``; batches carry no ``done`` or
   ``truncated`` (see :mod:`dlotk.rl.buffers`), so a time limit always bootstraps.
@@ -41,6 +46,7 @@ from torch.nn import functional as F  # noqa: N812  (the universal torch idiom)
 
 from dlotk.constants import ACTION_DIM, N_KEYPOINTS, OBS_DIM
 from dlotk.errors import DlotkError
+from dlotk.rl import sac_grad
 from dlotk.rl.buffers import TransitionBatch
 
 DEFAULT_ACTION_HIGH = (0.01, 0.01, 0.05, 0.01, 0.01, 0.05)
@@ -458,6 +464,62 @@ class Actor(nn.Module):
         return torch.tanh(u), log_prob
 
 
+def fused_adam_step(optimizer: torch.optim.Optimizer) -> bool:
+    """One step of a fused ``torch.optim.Adam``, as ``optimizer.step()`` computes it, with less Python around it.
+
+    ``Adam.step`` spends about 0.3 ms an update here (Zen 3, two threads) in Python around its
+    fused kernel: per-group checks, regrouping every tensor by device and dtype, the profiler's
+    markers. This calls the same kernel (``torch._fused_adam_``) on the optimiser's own state,
+    once per distinct set of hyper-parameters, with the same arithmetic: the result is
+    ``optimizer.step()``'s bit for bit (``tests/test_sac_grad.py``). It steps nothing and
+    returns ``False`` where that does not hold or cannot be checked: another optimiser, AMSGrad,
+    ``maximize``, a tensor learning rate, a parameter without state yet (the first step, which
+    ``optimizer.step()`` must initialise), or a torch without the kernel.
+
+    Returns:
+        Whether the step was taken.
+    """
+    if not (isinstance(optimizer, torch.optim.Adam) and hasattr(torch, "_fused_adam_")):
+        return False
+    calls: dict[tuple[float, float, float, float, float], list[list[torch.Tensor]]] = {}
+    for group in optimizer.param_groups:
+        if (
+            not group.get("fused")
+            or group["amsgrad"]
+            or group["maximize"]
+            or group.get("decoupled_weight_decay")
+        ):
+            return False
+        if isinstance(group["lr"], torch.Tensor) or group.get("capturable") or group.get("differentiable"):
+            return False
+        params = [p for p in group["params"] if p.grad is not None]
+        states = [optimizer.state.get(p) for p in params]
+        if not all(states):
+            return False
+        if not params:
+            continue
+        beta1, beta2 = group["betas"]
+        key = (
+            float(group["lr"]),
+            float(beta1),
+            float(beta2),
+            float(group["weight_decay"]),
+            float(group["eps"]),
+        )
+        lists = calls.setdefault(key, [[], [], [], [], []])
+        for p, st in zip(params, states, strict=True):
+            assert st is not None
+            for dst, t in zip(lists, (p, p.grad, st["exp_avg"], st["exp_avg_sq"], st["step"]), strict=True):
+                dst.append(t)
+    for (lr, beta1, beta2, weight_decay, eps), (params, grads, exp_avgs, exp_avg_sqs, steps) in calls.items():
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(
+            params, grads, exp_avgs, exp_avg_sqs, [], steps,
+            lr=lr, beta1=beta1, beta2=beta2, weight_decay=weight_decay, eps=eps, amsgrad=False, maximize=False,
+        )  # fmt: skip
+    return True
+
+
 _WORKERS: dict[tuple[int, int], tuple[ThreadPoolExecutor, ThreadPoolExecutor]] = {}
 
 
@@ -490,12 +552,35 @@ def _worker_pair(threads_each: int) -> tuple[ThreadPoolExecutor, ThreadPoolExecu
 
 
 class _Prepared(NamedTuple):
-    """One update's inputs in :meth:`SAC.update_many`."""
+    """One update's inputs: the batch, its normalised ``[next_obs; obs]`` and the policy noise for both.
+
+    The next observations come first, as in :meth:`SAC.update`'s order of draws (``a'`` for the
+    TD target, then ``a``), so the hand-written update runs the actor once on both (``2B`` rows).
+    """
 
     batch: TransitionBatch
-    obs: torch.Tensor
-    noise_next: torch.Tensor
+    x: torch.Tensor
     noise: torch.Tensor
+
+    @property
+    def rows(self) -> int:
+        """The batch size ``B``."""
+        return int(self.batch.obs.shape[0])
+
+    @property
+    def obs(self) -> torch.Tensor:
+        """Normalised observations ``(B, obs_dim)``."""
+        return self.x[self.rows :]
+
+    @property
+    def noise_next(self) -> torch.Tensor:
+        """The draws of the TD target's ``a'``."""
+        return self.noise[: self.rows]
+
+    @property
+    def noise_pi(self) -> torch.Tensor:
+        """The draws of the policy's ``a``."""
+        return self.noise[self.rows :]
 
 
 @contextlib.contextmanager
@@ -601,6 +686,14 @@ class SAC:
             target = torch.minimum(target.clamp(min=low), high + bonus)
         return target
 
+    @property
+    def _by_hand(self) -> bool:
+        """Whether updates use the hand-written gradients (:mod:`dlotk.rl.sac_grad`): float32 always.
+
+        Under bf16 autocast they use autograd, whose casts define what that precision means here.
+        """
+        return not self.config.bf16
+
     def update(self, batch: TransitionBatch) -> dict[str, float]:
         """One gradient step of critics, actor and alpha, then a Polyak step of the targets.
 
@@ -610,6 +703,10 @@ class SAC:
         critic update (as in softlearning, the authors' code); CleanRL and SB3 step the
         critics first. The difference is one step of lag; it has not been ablated here.
 
+        In float32 the gradients are the hand-written ones of :mod:`dlotk.rl.sac_grad` (the
+        same result as autograd's up to float rounding, with fewer operations); under bf16
+        autocast, autograd's.
+
         Args:
             batch: Transitions with actions in env units (as stored in the buffers).
 
@@ -617,6 +714,23 @@ class SAC:
             ``q_loss``, ``policy_loss``, ``alpha``, ``alpha_loss``, ``entropy`` (of the
             ``[-1, 1]`` action, nats) and ``q_mean``.
         """
+        if not self._by_hand:
+            return self._update_autograd(batch)
+        prep = self._prepare(lambda: batch)
+        alpha = self.log_alpha.detach().exp()
+        shared: Future[torch.Tensor] = Future()
+        with torch.no_grad():
+            shared.set_result(sac_grad.critic_first_product(list(self.critic.weights), prep.obs))
+        nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = Future()
+        # The actor's half first: it makes the critics' half's a' (and needs only the shared product).
+        policy_loss, alpha_loss, entropy, _ = self._actor_half_by_hand(prep, alpha, shared, nxt, None)
+        q_loss, q_mean = self._critic_half_by_hand(prep, shared, nxt)
+        self._step()
+        stats = torch.stack([q_loss, policy_loss, alpha, alpha_loss, entropy, q_mean])
+        return dict(zip(_METRICS, stats.tolist(), strict=True))
+
+    def _update_autograd(self, batch: TransitionBatch) -> dict[str, float]:
+        """:meth:`update` with autograd's gradients (the bf16 form, and the reference the hand-written one is tested against)."""
         self._observe(batch)
         target = self.td_target(batch)
         obs = self._norm_obs(batch.obs)
@@ -691,23 +805,26 @@ class SAC:
         """
         rows = []
         prepared: _Prepared | Exception | None = self._prepare(sample)
+        critic_half, actor_half = (
+            (self._critic_half_by_hand, self._actor_half_by_hand)
+            if self._by_hand
+            else (self._critic_half, self._actor_half)
+        )
         for k in range(n):
             if isinstance(prepared, Exception):  # the helper's sample() or its checks failed
                 raise prepared
             assert prepared is not None  # the helper prepares every update but the first
-            batch, obs, noise_next, noise = prepared
             alpha = self.log_alpha.exp().detach()
-            self.optimizer.zero_grad(set_to_none=True)
+            if not self._by_hand:  # autograd accumulates; the hand-written halves assign
+                self.optimizer.zero_grad(set_to_none=True)
             shared: Future[torch.Tensor] = Future()
             nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = Future()
             more = sample if k + 1 < n else None
-            actor_half = helper.submit(
-                self._actor_half, batch, obs, noise_next, noise, alpha, shared, nxt, more
-            )
+            actor_future = helper.submit(actor_half, prepared, alpha, shared, nxt, more)
             try:
-                q_loss, q_mean = self._critic_half(batch, obs, shared, nxt)
+                q_loss, q_mean = critic_half(prepared, shared, nxt)
             finally:
-                policy_loss, alpha_loss, entropy, prepared = actor_half.result()
+                policy_loss, alpha_loss, entropy, prepared = actor_future.result()
             self._step()
             rows.append(torch.stack([q_loss, policy_loss, alpha, alpha_loss, entropy, q_mean]))
         return dict(zip(_METRICS, torch.stack(rows).mean(0).tolist(), strict=True))
@@ -720,16 +837,79 @@ class SAC:
         # update()'s order of draws: a' for the TD target first, then a.
         noise_next = torch.randn((b, d), generator=self.generator, device=self.device)
         noise = torch.randn((b, d), generator=self.generator, device=self.device)
-        return _Prepared(batch, self._norm_obs(batch.obs), noise_next, noise)
+        with torch.no_grad():
+            x = self._norm_obs(torch.cat([batch.next_obs, batch.obs]))
+        return _Prepared(batch, x, torch.cat([noise_next, noise]))
+
+    @torch.no_grad()
+    def _critic_half_by_hand(
+        self,
+        prep: _Prepared,
+        shared: Future[torch.Tensor],
+        nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_critic_half` with the hand-written gradients (assigned to the critics' ``.grad``)."""
+        weights, biases = list(self.critic.weights), list(self.critic.biases)
+        if not shared.done():  # SAC.update computes it before either half
+            with _handing(shared):
+                shared.set_result(sac_grad.critic_first_product(weights, prep.obs))
+        action = self._norm_act(prep.batch.action)
+        q, hidden = sac_grad.critic_forward(weights, biases, shared.result(), action)
+        target = self._target_from(prep.batch, *nxt.result())
+        diff = q - target
+        q_loss = diff.square().mean(1).sum()  # each twin's MSE, summed
+        q_mean = q.mean()
+        inputs = torch.cat([prep.obs, action], 1)
+        sac_grad.critic_backward(weights, biases, inputs, hidden, diff.mul_(2.0 / prep.rows))
+        return q_loss, q_mean
+
+    @torch.no_grad()
+    def _actor_half_by_hand(
+        self,
+        prep: _Prepared,
+        alpha: torch.Tensor,
+        shared: Future[torch.Tensor],
+        nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
+        sample: Callable[[], TransitionBatch] | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, _Prepared | Exception | None]:
+        """:meth:`_actor_half` with the hand-written gradients.
+
+        The actor runs once on ``[next_obs; obs]``: its first ``B`` rows are the TD target's
+        ``a'``, handed over at once, the rest the policy's ``a``, scored by the critics' current
+        weights (the gradient reaches ``a`` only, as autograd's through detached weights).
+        """
+        b = prep.rows
+        weights, biases = list(self.actor.net.weights), list(self.actor.net.biases)
+        with _handing(nxt):
+            both = sac_grad.actor_forward(weights, biases, prep.x, prep.noise, LOG_STD_MIN, LOG_STD_MAX)
+            nxt.set_result((prep.x[:b], both.action[:b], both.log_prob[:b]))
+        pi = both.rows(b, 2 * b)
+        critic_w = list(self.critic.weights)
+        q_pi, hidden = sac_grad.critic_forward(critic_w, list(self.critic.biases), shared.result(), pi.action)
+        q_min, d_q = sac_grad.min_member_grad(q_pi, -1.0 / b)
+        policy_loss = (alpha * pi.log_prob - q_min).mean()
+        d_action = sac_grad.critic_action_grad(critic_w, hidden, d_q, self.config.act_dim)
+        sac_grad.actor_backward(weights, biases, pi, d_action, alpha / b, LOG_STD_MIN, LOG_STD_MAX)
+        log_prob_mean = pi.log_prob.mean()
+        alpha_loss = -(self.log_alpha.detach() * (log_prob_mean + self.target_entropy))
+        if self.config.autotune_alpha:
+            self.log_alpha.grad = -(log_prob_mean + self.target_entropy)
+        prepared: _Prepared | Exception | None = None
+        if sample is not None:
+            try:
+                prepared = self._prepare(sample)
+            except Exception as e:  # raised after this update's step, as update() would order it
+                prepared = e
+        return policy_loss, alpha_loss, -log_prob_mean, prepared
 
     def _critic_half(
         self,
-        batch: TransitionBatch,
-        obs: torch.Tensor,
+        prep: _Prepared,
         shared: Future[torch.Tensor],
         nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The critics' loss and its backward; returns it and the mean Q, detached."""
+        batch, obs = prep.batch, prep.obs
         # autocast is per thread: each half enters its own.
         with _handing(shared), self._autocast():
             shared.set_result(self.critic.first_product(obs))
@@ -742,10 +922,7 @@ class SAC:
 
     def _actor_half(
         self,
-        batch: TransitionBatch,
-        obs: torch.Tensor,
-        noise_next: torch.Tensor,
-        noise: torch.Tensor,
+        prep: _Prepared,
         alpha: torch.Tensor,
         shared: Future[torch.Tensor],
         nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
@@ -761,10 +938,11 @@ class SAC:
             ``policy_loss``, ``alpha_loss``, the entropy (detached) and the next inputs (or
             the exception that preparing them raised).
         """
+        batch, obs = prep.batch, prep.obs
         with _handing(nxt):
-            nxt.set_result(self._next_action(batch, noise_next))
+            nxt.set_result(self._next_action(batch, prep.noise_next))
         with self._autocast():
-            a, logp = self.actor.sample(obs, self.generator, noise)
+            a, logp = self.actor.sample(obs, self.generator, prep.noise_pi)
             q_pi = self.critic.from_product(shared.result(), a, detach=True).float()
         policy_loss = (alpha * logp - q_pi.min(0).values.squeeze(-1)).mean()
         alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
@@ -788,7 +966,8 @@ class SAC:
         """Clip the critics' gradients, one Adam step of all three groups, a Polyak step of the targets."""
         if self.config.max_grad_norm is not None:
             torch.nn.utils.clip_grad_norm_(self._online, self.config.max_grad_norm, foreach=True)
-        self.optimizer.step()
+        if not fused_adam_step(self.optimizer):
+            self.optimizer.step()
         with torch.no_grad():  # target <- target + tau (online - target)
             torch._foreach_lerp_(self._target, self._online, self.config.tau)
         self.n_updates += 1
