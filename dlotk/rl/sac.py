@@ -723,8 +723,8 @@ class SAC:
             shared.set_result(sac_grad.critic_first_product(list(self.critic.weights), prep.obs))
         nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = Future()
         # The actor's half first: it makes the critics' half's a' (and needs only the shared product).
-        policy_loss, alpha_loss, entropy, _ = self._actor_half_by_hand(prep, alpha, shared, nxt, None)
-        q_loss, q_mean = self._critic_half_by_hand(prep, shared, nxt)
+        policy_loss, alpha_loss, entropy = self._actor_half_by_hand(prep, alpha, shared, nxt)
+        q_loss, q_mean, _ = self._critic_half_by_hand(prep, shared, nxt, None)
         self._step()
         stats = torch.stack([q_loss, policy_loss, alpha, alpha_loss, entropy, q_mean])
         return dict(zip(_METRICS, stats.tolist(), strict=True))
@@ -811,20 +811,19 @@ class SAC:
             else (self._critic_half, self._actor_half)
         )
         for k in range(n):
-            if isinstance(prepared, Exception):  # the helper's sample() or its checks failed
+            if isinstance(prepared, Exception):  # sample() or its checks failed
                 raise prepared
-            assert prepared is not None  # the helper prepares every update but the first
+            assert prepared is not None  # the critics' half prepares every update but the first
             alpha = self.log_alpha.exp().detach()
             if not self._by_hand:  # autograd accumulates; the hand-written halves assign
                 self.optimizer.zero_grad(set_to_none=True)
             shared: Future[torch.Tensor] = Future()
             nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = Future()
-            more = sample if k + 1 < n else None
-            actor_future = helper.submit(actor_half, prepared, alpha, shared, nxt, more)
+            actor_future = helper.submit(actor_half, prepared, alpha, shared, nxt)
             try:
-                q_loss, q_mean = critic_half(prepared, shared, nxt)
+                q_loss, q_mean, prepared = critic_half(prepared, shared, nxt, sample if k + 1 < n else None)
             finally:
-                policy_loss, alpha_loss, entropy, prepared = actor_future.result()
+                policy_loss, alpha_loss, entropy = actor_future.result()
             self._step()
             rows.append(torch.stack([q_loss, policy_loss, alpha, alpha_loss, entropy, q_mean]))
         return dict(zip(_METRICS, torch.stack(rows).mean(0).tolist(), strict=True))
@@ -841,13 +840,23 @@ class SAC:
             x = self._norm_obs(torch.cat([batch.next_obs, batch.obs]))
         return _Prepared(batch, x, torch.cat([noise_next, noise]))
 
+    def _prepare_next(self, sample: Callable[[], TransitionBatch] | None) -> _Prepared | Exception | None:
+        """:meth:`_prepare` for the next update of a block, or the exception it raised (``None``: no next)."""
+        if sample is None:
+            return None
+        try:
+            return self._prepare(sample)
+        except Exception as e:  # raised after this update's step, as update() would order it
+            return e
+
     @torch.no_grad()
     def _critic_half_by_hand(
         self,
         prep: _Prepared,
         shared: Future[torch.Tensor],
         nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        sample: Callable[[], TransitionBatch] | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, _Prepared | Exception | None]:
         """:meth:`_critic_half` with the hand-written gradients (assigned to the critics' ``.grad``)."""
         weights, biases = list(self.critic.weights), list(self.critic.biases)
         if not shared.done():  # SAC.update computes it before either half
@@ -861,7 +870,7 @@ class SAC:
         q_mean = q.mean()
         inputs = torch.cat([prep.obs, action], 1)
         sac_grad.critic_backward(weights, biases, inputs, hidden, diff.mul_(2.0 / prep.rows))
-        return q_loss, q_mean
+        return q_loss, q_mean, self._prepare_next(sample)
 
     @torch.no_grad()
     def _actor_half_by_hand(
@@ -870,8 +879,7 @@ class SAC:
         alpha: torch.Tensor,
         shared: Future[torch.Tensor],
         nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
-        sample: Callable[[], TransitionBatch] | None,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, _Prepared | Exception | None]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """:meth:`_actor_half` with the hand-written gradients.
 
         The actor runs once on ``[next_obs; obs]``: its first ``B`` rows are the TD target's
@@ -894,21 +902,26 @@ class SAC:
         alpha_loss = -(self.log_alpha.detach() * (log_prob_mean + self.target_entropy))
         if self.config.autotune_alpha:
             self.log_alpha.grad = -(log_prob_mean + self.target_entropy)
-        prepared: _Prepared | Exception | None = None
-        if sample is not None:
-            try:
-                prepared = self._prepare(sample)
-            except Exception as e:  # raised after this update's step, as update() would order it
-                prepared = e
-        return policy_loss, alpha_loss, -log_prob_mean, prepared
+        return policy_loss, alpha_loss, -log_prob_mean
 
     def _critic_half(
         self,
         prep: _Prepared,
         shared: Future[torch.Tensor],
         nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The critics' loss and its backward; returns it and the mean Q, detached."""
+        sample: Callable[[], TransitionBatch] | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, _Prepared | Exception | None]:
+        """The critics' loss and its backward; then, with ``sample``, the next update's inputs.
+
+        Preparing them here, once this half has the TD target's ``a'``, is safe: the actor's
+        half has then used the normaliser for the last time in this update, neither half
+        draws noise (it was drawn by :meth:`_prepare`), and the order of ``sample`` calls and
+        draws is kept. It goes on this half because this half waits at its end otherwise.
+
+        Returns:
+            The loss and the mean Q, detached, and the next inputs (or the exception that
+            preparing them raised).
+        """
         batch, obs = prep.batch, prep.obs
         # autocast is per thread: each half enters its own.
         with _handing(shared), self._autocast():
@@ -918,7 +931,7 @@ class SAC:
         target = self._target_from(batch, *nxt.result())
         q_loss = (q - target).square().mean(1).sum()
         q_loss.backward()
-        return q_loss.detach(), q.detach().mean()
+        return q_loss.detach(), q.detach().mean(), self._prepare_next(sample)
 
     def _actor_half(
         self,
@@ -926,17 +939,11 @@ class SAC:
         alpha: torch.Tensor,
         shared: Future[torch.Tensor],
         nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
-        sample: Callable[[], TransitionBatch] | None,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, _Prepared | Exception | None]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The TD target's ``a'``, the policy's and the temperature's losses and their backward.
 
-        Then, with ``sample``, the next update's inputs (:meth:`_prepare`), while the critics'
-        half may still run: this half was the normaliser's last user in this update, the
-        critics' half draws no noise, and the order of ``sample`` calls and draws is kept.
-
         Returns:
-            ``policy_loss``, ``alpha_loss``, the entropy (detached) and the next inputs (or
-            the exception that preparing them raised).
+            ``policy_loss``, ``alpha_loss`` and the entropy, detached.
         """
         batch, obs = prep.batch, prep.obs
         with _handing(nxt):
@@ -947,13 +954,7 @@ class SAC:
         policy_loss = (alpha * logp - q_pi.min(0).values.squeeze(-1)).mean()
         alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
         (policy_loss + (alpha_loss if self.config.autotune_alpha else 0.0)).backward()
-        prepared: _Prepared | Exception | None = None
-        if sample is not None:
-            try:
-                prepared = self._prepare(sample)
-            except Exception as e:  # raised after this update's step, as update() would order it
-                prepared = e
-        return policy_loss.detach(), alpha_loss.detach(), -logp.detach().mean(), prepared
+        return policy_loss.detach(), alpha_loss.detach(), -logp.detach().mean()
 
     def _observe(self, batch: TransitionBatch) -> None:
         """The observation statistics' part of an update (and the check that they exist)."""
