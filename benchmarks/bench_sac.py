@@ -12,14 +12,18 @@ and the sampling is part of what is timed:
 * sb3: ``model.train(gradient_steps=steps, batch_size=256)``.
 * dlotk: what the trainer runs, blocks of ``--block`` (its ``updates_per_step``, 20) updates,
   ``agent.update_many(lambda: buffer.sample(256, rng), block)``: on two or more threads each
-  update as two concurrent halves (float32, or bf16 autocast with ``--bf16``).
+  update as two concurrent halves; in float32 with the hand-written gradients
+  (:mod:`dlotk.rl.sac_grad`), under ``--bf16`` with autograd's in bf16 autocast.
 * dlotk_sequential: ``steps`` times ``agent.update(buffer.sample(256, rng))``, one update at
-  a time on all threads (the form before the halves, kept as the in-run baseline).
+  a time on all threads (the form before the halves, kept as an in-run baseline).
+* dlotk_autograd: the same one at a time with autograd's gradients (``SAC._update_autograd``,
+  the update before the hand-written ones, kept as the in-run baseline of those).
 
 This machine's speed drifts (shared cores), so the three are measured interleaved, round after
 round, and each keeps its best round (the median is printed too). The last line is a JSON
-object with ``updates_vs_sb3`` (dlotk updates/s / sb3 updates/s, target >= 1.5) and
-``sequential_vs_sb3``.
+object with ``updates_vs_sb3`` (dlotk updates/s / sb3 updates/s, target >= 1.5),
+``sequential_vs_sb3``, ``autograd_vs_sb3`` and ``by_hand_vs_autograd`` (one at a time, the
+hand-written gradients over autograd's).
 
 Against the machine's own ceiling (:mod:`ceilings`): every matmul one dlotk update executes
 (:func:`update_shapes`) is timed alone at its shape in the same run, on all threads, and
@@ -103,9 +107,12 @@ def _sb3_model(data: dict[str, np.ndarray], seed: int) -> Callable[[int], None]:
 
 
 def _dlotk_agent(
-    data: dict[str, np.ndarray], seed: int, bf16: bool, block: int | None
+    data: dict[str, np.ndarray], seed: int, bf16: bool, block: int | None, autograd: bool = False
 ) -> Callable[[int], None]:
-    """dlotk's SAC on ``data``: blocks of ``block`` updates through ``update_many``, or one at a time."""
+    """dlotk's SAC on ``data``: blocks of ``block`` updates through ``update_many``, or one at a time.
+
+    With ``autograd`` (one at a time only), the update with autograd's gradients instead.
+    """
     n = len(data["reward"])
     buf = ReplayBuffer(n)
     buf.add(data["obs"], data["action"], data["reward"], data["next_obs"], data["terminated"], False)
@@ -115,10 +122,12 @@ def _dlotk_agent(
     def sample() -> TransitionBatch:
         return buf.sample(256, rng)
 
+    update = agent._update_autograd if autograd else agent.update
+
     def run(steps: int) -> None:
         if block is None:
             for _ in range(steps):
-                agent.update(sample())
+                update(sample())
             return
         for start in range(0, steps, block):
             agent.update_many(sample, min(block, steps - start))
@@ -127,20 +136,22 @@ def _dlotk_agent(
 
 
 def update_shapes(n: int = 256, hidden: int = 256) -> list[MatmulShape]:
-    """The matmuls of one :meth:`dlotk.rl.SAC.update` at batch ``n`` (actor a 1-member, critics a 2-member bmm stack).
+    """The matmuls of one float32 :meth:`dlotk.rl.SAC.update` at batch ``n`` (:mod:`dlotk.rl.sac_grad`'s).
 
-    Forward: the actor on the next observations and the target critics (TD target), the actor
-    on the observations, the critics' pair pass (the observations' first-layer product shared
-    by the buffer's and the policy's actions). Backward: the critics' weight and input
-    gradients along the buffer-action pass, input gradients only along the policy's (detached
-    critic weights), the actor's weight and input gradients.
+    The actor is a 1-member stack, the critics a 2-member one. Forward: the actor once on the
+    next observations and the observations (``2n`` rows), the target critics (TD target), the
+    observations' first-layer product shared by the critics' two passes, the buffer's actions'
+    pass and the policy's. Backward: the critics' weight and input gradients along the buffer's
+    pass, input gradients only along the policy's, the actor's weight and input gradients.
+    The width-1 products are counted as matmuls; :func:`ceilings.bmm_rate` times them at the
+    faster of that and the elementwise form the code uses.
     """
     o, a, h = OBS_DIM, ACTION_DIM, hidden
-    actor = [(1.0, 1, n, o, h), (1.0, 1, n, h, h), (1.0, 1, n, h, 2 * a)]
+    actor = [(1.0, 1, 2 * n, o, h), (1.0, 1, 2 * n, h, h), (1.0, 1, 2 * n, h, 2 * a)]
     critic = [(1.0, 2, n, o + a, h), (1.0, 2, n, h, h), (1.0, 2, n, h, 1)]
     pair = [(1.0, 2, n, o, h), (2.0, 2, n, a, h), (2.0, 2, n, h, h), (2.0, 2, n, h, 1)]
     critic_back = [
-        (1.0, 2, h, n, 1),
+        (1.0, 2, 1, n, h),
         (1.0, 2, n, 1, h),
         (1.0, 2, h, n, h),
         (1.0, 2, n, h, h),
@@ -154,7 +165,7 @@ def update_shapes(n: int = 256, hidden: int = 256) -> list[MatmulShape]:
         (1.0, 1, n, h, h),
         (1.0, 1, o, n, h),
     ]
-    return actor + critic + actor + pair + critic_back + pi_back + actor_back
+    return actor + critic + pair + critic_back + pi_back + actor_back
 
 
 def output_layer_us(members: int = 2, n: int = 256, hidden: int = 256, rounds: int = 5) -> dict[str, float]:
@@ -221,6 +232,7 @@ def main() -> None:
         "sb3": _sb3_model(data, seed=0),
         "dlotk": _dlotk_agent(data, seed=0, bf16=args.bf16, block=args.block),
         "dlotk_sequential": _dlotk_agent(data, seed=0, bf16=args.bf16, block=None),
+        "dlotk_autograd": _dlotk_agent(data, seed=0, bf16=args.bf16, block=None, autograd=True),
     }
     for run in agents.values():  # warm-up: allocator, oneDNN kernels, optimiser state
         run(20)
@@ -238,6 +250,9 @@ def main() -> None:
     result = {
         "updates_vs_sb3": round(best["dlotk"] / best["sb3"], 3),
         "sequential_vs_sb3": round(best["dlotk_sequential"] / best["sb3"], 3),
+        "autograd_vs_sb3": round(best["dlotk_autograd"] / best["sb3"], 3),
+        # Both one update at a time, in this run: what the hand-written gradients gain.
+        "by_hand_vs_autograd": round(best["dlotk_sequential"] / best["dlotk_autograd"], 3),
         "efficiency": efficiency(ceil["seconds"] * best["dlotk"], 1.0),
         "sequential_efficiency": efficiency(ceil["seconds"] * best["dlotk_sequential"], 1.0),
         "update_matmul_floor_ms": round(ceil["seconds"] * 1e3, 3),
@@ -247,6 +262,7 @@ def main() -> None:
         "output_layer_forward_vs_baddbmm": round(layer["baddbmm_forward_us"] / layer["dlotk_forward_us"], 2),
         "dlotk_updates_per_s": round(best["dlotk"], 1),
         "dlotk_sequential_updates_per_s": round(best["dlotk_sequential"], 1),
+        "dlotk_autograd_updates_per_s": round(best["dlotk_autograd"], 1),
         "sb3_updates_per_s": round(best["sb3"], 1),
         "median_ratio": round(
             statistics.median(d / s for d, s in zip(rates["dlotk"], rates["sb3"], strict=True)), 3
