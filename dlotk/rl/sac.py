@@ -12,9 +12,10 @@ averaging, automatic entropy tuning, tanh-squashed Gaussian policy), with these 
   ``sum(log scale)`` = -27.6 nats for the DLO's 10 mm / 0.05 rad bounds, below even the
   uniform distribution's, and alpha would grow without limit.
 * **Hand-written gradients.** In float32 an update computes its gradients without autograd
-  (:mod:`dlotk.rl.sac_grad`: the same matmuls, about a third fewer operations around them, and
+  (:mod:`dlotk.rl.sac_grad`: the same matmuls, about a quarter fewer operations around them, and
   autograd's result up to float rounding), and steps the fused Adam kernel directly
-  (:func:`fused_adam_step`). At batch 256 most of an update is per-operation cost, not FLOPs.
+  (:func:`fused_adam_step`). At batch 256 a third to a half of an update is spent around its
+  matmuls rather than in them (`benchmarks/bench_sac.py`: `efficiency`).
   Under bf16 autocast the update stays on autograd.
 * **Observation normalisation** with running statistics (see :class:`ObsNormalizer`).
 * **Truncation.** The target uses ``(1 - terminated)``; batches carry no ``done`` or

@@ -1,14 +1,16 @@
 """The SAC update's gradients written out by hand (float32), for :class:`dlotk.rl.sac.SAC`.
 
 Why not autograd: at batch 256 with 256 x 256 networks an update is about 600 MFLOP of
-matmuls (about 4 ms on two Zen 3 cores) and some 200 small operations around them, and on a
-CPU each of those costs PyTorch's per-operation overhead: recording the graph, the backward
+matmuls (about 4 ms on two Zen 3 cores) and a few hundred small operations around them, and on
+a CPU each of those costs PyTorch's per-operation overhead: recording the graph, the backward
 engine's bookkeeping, a fresh output for every gradient. The networks here are plain ReLU MLPs
 and the losses are short, so their gradients are a few lines each, computed with exactly the
-matmuls autograd would run (no extra FLOP) and about a third fewer operations around them. The
+matmuls autograd would run (no FLOP added or removed) and about a quarter fewer operations
+around them (234 against 316 dispatched operations an update at the default sizes). The
 functions mirror the forward code of :class:`~dlotk.rl.sac.Actor` and
 :class:`~dlotk.rl.sac.EnsembleMLP` and are checked against autograd on the same batches
-(``tests/test_sac_grad.py``: every gradient, every metric, several steps, every option).
+(``tests/test_sac_grad.py``: every gradient and metric, over several steps, for each option
+that changes the losses).
 
 Shapes: ``B`` rows, ``M`` critic members, weights ``(M, in, out)`` (the actor is a one-member
 stack), biases ``(M, 1, out)``. Everything here runs under ``torch.no_grad``; gradients are
