@@ -552,6 +552,10 @@ def _worker_pair(threads_each: int) -> tuple[ThreadPoolExecutor, ThreadPoolExecu
     return _WORKERS[key]
 
 
+_NextAction = Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+"""The TD target's ``(next_obs, a', log pi(a'))``, handed from the actor's half to the critics'."""
+
+
 class _Prepared(NamedTuple):
     """One update's inputs: the batch, its normalised ``[next_obs; obs]`` and the policy noise for both.
 
@@ -722,7 +726,7 @@ class SAC:
         shared: Future[torch.Tensor] = Future()
         with torch.no_grad():
             shared.set_result(sac_grad.critic_first_product(list(self.critic.weights), prep.obs))
-        nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = Future()
+        nxt: _NextAction = Future()
         # The actor's half first: it makes the critics' half's a' (and needs only the shared product).
         policy_loss, alpha_loss, entropy = self._actor_half_by_hand(prep, alpha, shared, nxt)
         q_loss, q_mean, _ = self._critic_half_by_hand(prep, shared, nxt, None)
@@ -764,10 +768,12 @@ class SAC:
         backward) beside the actor's and the temperature's (policy actions, Q through detached
         critic weights, both losses, backward). Their parameters are disjoint, and so are their
         gradients; one Adam step follows, and the policy noise is drawn first in
-        :meth:`update`'s order, so the result is :meth:`update`'s up to float rounding. At
-        batch 256 an update is mostly PyTorch's per-operation overhead, which one thread pays
-        for the whole update where two pay for half each (``benchmarks/bench_sac.py``). The
-        workers keep their own thread counts, so the caller's is never switched (switching it
+        :meth:`update`'s order, so the result is :meth:`update`'s up to float rounding (in
+        float32 both use the hand-written gradients). At batch 256 a good part of an update is
+        PyTorch's per-operation overhead, which one thread pays for the whole update where two
+        pay for half each, and the critics' half also prepares the next update's batch and
+        noise while the actor's finishes (``benchmarks/bench_sac.py``). The workers keep their
+        own thread counts, so the caller's is never switched (switching it
         clears oneDNN's primitive cache: it cost more than the overlap gains).
 
         Args:
@@ -800,9 +806,9 @@ class SAC:
 
         The halves hand each other one tensor each, through a future: the critics' half computes
         the observations' first-layer product first (the actor's half needs it for ``Q(s, pi)``),
-        the actor's half the TD target's ``a'`` first (the critics' half needs it last). That
-        puts the TD target's actor pass on the lighter half; each sets its future, or its
-        exception, before anything else, so neither can wait for ever.
+        the actor's half the TD target's ``a'`` first (the critics' half needs it last). Each
+        sets its future, or its exception, before anything else, so neither can wait for ever.
+        The critics' half then draws the next update's inputs (:meth:`_prepare_next`).
         """
         rows = []
         prepared: _Prepared | Exception | None = self._prepare(sample)
@@ -819,7 +825,7 @@ class SAC:
             if not self._by_hand:  # autograd accumulates; the hand-written halves assign
                 self.optimizer.zero_grad(set_to_none=True)
             shared: Future[torch.Tensor] = Future()
-            nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = Future()
+            nxt: _NextAction = Future()
             actor_future = helper.submit(actor_half, prepared, alpha, shared, nxt)
             try:
                 q_loss, q_mean, prepared = critic_half(prepared, shared, nxt, sample if k + 1 < n else None)
@@ -855,7 +861,7 @@ class SAC:
         self,
         prep: _Prepared,
         shared: Future[torch.Tensor],
-        nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
+        nxt: _NextAction,
         sample: Callable[[], TransitionBatch] | None,
     ) -> tuple[torch.Tensor, torch.Tensor, _Prepared | Exception | None]:
         """:meth:`_critic_half` with the hand-written gradients (assigned to the critics' ``.grad``)."""
@@ -879,7 +885,7 @@ class SAC:
         prep: _Prepared,
         alpha: torch.Tensor,
         shared: Future[torch.Tensor],
-        nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
+        nxt: _NextAction,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """:meth:`_actor_half` with the hand-written gradients.
 
@@ -909,7 +915,7 @@ class SAC:
         self,
         prep: _Prepared,
         shared: Future[torch.Tensor],
-        nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
+        nxt: _NextAction,
         sample: Callable[[], TransitionBatch] | None,
     ) -> tuple[torch.Tensor, torch.Tensor, _Prepared | Exception | None]:
         """The critics' loss and its backward; then, with ``sample``, the next update's inputs.
@@ -939,7 +945,7 @@ class SAC:
         prep: _Prepared,
         alpha: torch.Tensor,
         shared: Future[torch.Tensor],
-        nxt: Future[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
+        nxt: _NextAction,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The TD target's ``a'``, the policy's and the temperature's losses and their backward.
 
