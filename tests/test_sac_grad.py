@@ -98,15 +98,16 @@ def test_the_gradients_are_real_finite_differences() -> None:
     act = torch.randn(n, act_dim, dtype=torch.float64)
     target = torch.randn(n, dtype=torch.float64)
 
+    def first_product(ws: list[torch.Tensor]) -> torch.Tensor:  # as EnsembleMLP.first_product
+        return torch.bmm(obs.expand(members, *obs.shape), ws[0][:, :obs_dim])
+
     def loss(ws: list[torch.Tensor], bs: list[torch.Tensor]) -> torch.Tensor:
-        q, _ = sac_grad.critic_forward(ws, bs, sac_grad.critic_first_product(ws, obs), act)
+        q, _ = sac_grad.critic_forward(ws, bs, first_product(ws), act)
         return (q - target).square().mean(1).sum()
 
     params = [torch.nn.Parameter(t.clone()) for t in ws + bs]
     with torch.no_grad():
-        q, hidden_acts = sac_grad.critic_forward(
-            params[:3], params[3:], sac_grad.critic_first_product(params[:3], obs), act
-        )
+        q, hidden_acts = sac_grad.critic_forward(params[:3], params[3:], first_product(params[:3]), act)
         sac_grad.critic_backward(
             params[:3], params[3:], torch.cat([obs, act], 1), hidden_acts, (q - target) * (2.0 / n)
         )

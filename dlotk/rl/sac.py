@@ -725,7 +725,7 @@ class SAC:
         alpha = self.log_alpha.detach().exp()
         shared: Future[torch.Tensor] = Future()
         with torch.no_grad():
-            shared.set_result(sac_grad.critic_first_product(list(self.critic.weights), prep.obs))
+            shared.set_result(self.critic.first_product(prep.obs))
         nxt: _NextAction = Future()
         # The actor's half first: it makes the critics' half's a' (and needs only the shared product).
         policy_loss, alpha_loss, entropy = self._actor_half_by_hand(prep, alpha, shared, nxt)
@@ -868,7 +868,7 @@ class SAC:
         weights, biases = list(self.critic.weights), list(self.critic.biases)
         if not shared.done():  # SAC.update computes it before either half
             with _handing(shared):
-                shared.set_result(sac_grad.critic_first_product(weights, prep.obs))
+                shared.set_result(self.critic.first_product(prep.obs))
         action = self._norm_act(prep.batch.action)
         q, hidden = sac_grad.critic_forward(weights, biases, shared.result(), action)
         target = self._target_from(prep.batch, *nxt.result())

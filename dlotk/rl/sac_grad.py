@@ -138,16 +138,12 @@ def actor_backward(
             g = _relu_backward(torch.mm(g, weights[i][0].T), h_in, 0)
 
 
-def critic_first_product(weights: list[torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
-    """``obs W_x``, the observations' part of the first layer, ``(M, B, hidden)`` (as ``EnsembleMLP.first_product``)."""
-    w = weights[0]
-    return torch.bmm(obs.expand(w.shape[0], *obs.shape), w[:, : obs.shape[1]])
-
-
 def critic_forward(
     weights: list[torch.Tensor], biases: list[torch.Tensor], shared: torch.Tensor, action: torch.Tensor
 ) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """Every member's Q of ``(obs, action)`` given ``shared`` = :func:`critic_first_product` ``(obs)``.
+    """Every member's Q of ``(obs, action)``, given the observations' part of the first layer.
+
+    ``shared`` is ``EnsembleMLP.first_product(obs)``, ``(M, B, hidden)``.
 
     Returns:
         ``(q, hidden)``: ``q`` is ``(M, B)``; ``hidden`` every hidden activation (after its
